@@ -1,0 +1,143 @@
+"""The ``semcond`` command. Subcommand handlers live next to the code they drive and are imported
+lazily (``module:function``), so ``semcond --help`` is instant and a broken optional part cannot
+break the others. Every handler takes the parsed ``argparse.Namespace`` and returns an exit code.
+A :class:`~semcond_core.errors.SemcondError` (or a missing file) becomes one line on stderr, exit 2.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from typing import Callable, Sequence
+
+from .errors import SemcondError
+
+log = logging.getLogger("semcond")
+
+FRAMES_HELP = "frame selection: all | even | odd | train | test | every=K"
+METHODS = ("conditioned", "xfeat-mnn", "lighterglue", "sift")
+
+
+def _handler(target: str) -> Callable[[argparse.Namespace], int]:
+    def run(args: argparse.Namespace) -> int:
+        module, func = target.split(":")
+        return getattr(importlib.import_module(module), func)(args)
+    return run
+
+
+def _add_extraction_args(p: argparse.ArgumentParser, method: bool = True) -> None:
+    if method:
+        p.add_argument("--method", choices=METHODS, default="conditioned",
+                       help="feature/matching method (default: conditioned)")
+    p.add_argument("--max-keypoints", type=int, default=2048, help="keypoints per image (default 2048)")
+    p.add_argument("--semantic", default="efficientnet_lite0",
+                   help="semantic backbone: efficientnet_lite0 (default) | dinov2_vits14")
+    p.add_argument("--semantic-weights", default=None,
+                   help="local path (or URL, downloaded only because you asked) of backbone weights, e.g. DINOv2")
+    p.add_argument("--checkpoint", default=None, help="reasoning checkpoint (default: the packaged one)")
+    p.add_argument("--no-reasoning", action="store_true",
+                   help="conditioned method without the learned reasoning module (raw descriptors)")
+    p.add_argument("--device", default="auto", help="cpu | cuda | auto (default)")
+    p.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="semcond", description="semcond: semantically conditioned local features for visual localization (maps, localization, ROS 2 replay, benchmarks).")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    # map build
+    p_map = sub.add_parser("map", help="map bundles").add_subparsers(dest="map_command", required=True)
+    p = p_map.add_parser("build", help="build a map bundle from a dataset (known poses → triangulation, else SfM)")
+    p.add_argument("dataset", help="KIND:PATH, e.g. synthetic:demo, 7scenes:ROOT/SCENE, strecha:DIR, colmap:DIR, bag:PATH")
+    p.add_argument("--out", required=True, help="output map directory")
+    p.add_argument("--frames", default="all", help=FRAMES_HELP)
+    p.add_argument("--pairs", default="auto", help="pair selection: auto | all | retrieval=K | sequential=K")
+    _add_extraction_args(p)
+    p.set_defaults(func=_handler("semcond_core.mapping:cli_map_build"))
+
+    p = sub.add_parser("localize", help="localize dataset frames against a map; writes hloc results")
+    p.add_argument("map", help="map directory")
+    p.add_argument("dataset", help="KIND:PATH")
+    p.add_argument("--frames", default="all", help=FRAMES_HELP)
+    p.add_argument("--results", required=True, help="output file: name qw qx qy qz tx ty tz (cam_from_world)")
+    p.add_argument("--max-keypoints", type=int, default=None, help="default: the map's setting")
+    p.add_argument("--retrieval-k", type=int, default=10)
+    p.add_argument("--ransac-max-error", type=float, default=12.0)
+    p.add_argument("--min-inliers", type=int, default=30)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"))
+    p.set_defaults(func=_handler("semcond_core.localization:cli_localize"))
+
+    p = sub.add_parser("evaluate", help="7Scenes-style table of an hloc results file against ground truth")
+    p.add_argument("results", help="hloc results file")
+    p.add_argument("dataset", help="KIND:PATH with ground-truth poses")
+    p.add_argument("--frames", default="all", help=FRAMES_HELP)
+    p.add_argument("--json", default=None, help="write metrics JSON here")
+    p.set_defaults(func=_handler("semcond_core.evaluation:cli_evaluate"))
+
+    p_bag = sub.add_parser("bag", help="ROS 2 bags").add_subparsers(dest="bag_command", required=True)
+    p = p_bag.add_parser("write", help="write Image + CameraInfo + ground-truth PoseStamped to a bag")
+    p.add_argument("dataset", help="KIND:PATH")
+    p.add_argument("--out", required=True, help="bag path (.mcap default; a name ending in .db3 writes sqlite3)")
+    p.add_argument("--frames", default="all", help=FRAMES_HELP)
+    p.add_argument("--rate", type=float, default=10.0, help="frame rate of the stamps (Hz)")
+    p.set_defaults(func=_handler("semcond_ros.bag:cli_bag_write"))
+    p = p_bag.add_parser("eval", help="run the localizer node on a bag replay and score it")
+    p.add_argument("bag", help="bag path")
+    p.add_argument("--map", required=True, help="map directory")
+    p.add_argument("--json", default=None)
+    p.add_argument("--plot", default=None, help="PNG: top view of ground truth vs estimates + error CDF")
+    p.add_argument("--rate", default="ack", help="replay pacing: ack (wait for the node) | recorded | HZ")
+    p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for one answer in ack mode")
+    p.add_argument("--max-keypoints", type=int, default=None)
+    p.set_defaults(func=_handler("semcond_ros.replay:cli_bag_eval"))
+
+    p = sub.add_parser("pairs", help="relative pose AUC on image pairs (SuperGlue/LoFTR pairs format)")
+    p.add_argument("pairs_file")
+    p.add_argument("images_dir")
+    p.add_argument("--resize", default=None, help="WxH, e.g. 640x480 (K is scaled accordingly)")
+    p.add_argument("--json", default=None)
+    _add_extraction_args(p)
+    p.set_defaults(func=_handler("semcond_core.pairs:cli_pairs"))
+
+    p = sub.add_parser("train", help="train the reasoning module from a YAML config")
+    p.add_argument("config")
+    p.add_argument("--resume", action="store_true", help="resume from the last periodic checkpoint")
+    p.set_defaults(func=_handler("semcond_core.training.train:cli_train"))
+
+    p = sub.add_parser("bench", help="benchmarks (JSON + optional PNG)")
+    p.add_argument("which", choices=("matching", "latency", "sfm"))
+    p.add_argument("--json", required=True)
+    p.add_argument("--plot", default=None)
+    p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
+    p.set_defaults(func=_handler("benchmarks.cli:cli_bench"))
+
+    p = sub.add_parser("demo", help="synthetic scene → map → localizer node → bag replay → error table")
+    p.add_argument("--out", default="out/demo")
+    p.add_argument("--scene", default="synthetic:demo", help="dataset for the demo (default synthetic:demo)")
+    p.set_defaults(func=_handler("semcond_ros.demo:cli_demo"))
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    try:
+        return int(args.func(args) or 0)
+    except SemcondError as err:
+        print(f"semcond: error: {err}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as err:
+        print(f"semcond: error: file not found: {err.filename or err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("semcond: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
