@@ -1,0 +1,73 @@
+"""hloc-style localization results files.
+
+One query per line: ``name qw qx qy qz tx ty tz`` with the pose ``cam_from_world`` and a (w, x, y, z)
+quaternion, exactly what hloc writes and its evaluation scripts read. Blank lines and lines
+starting with ``#`` are ignored. Image names must not contain whitespace.
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from .errors import DatasetError, InputError
+from .types import Pose
+
+log = logging.getLogger(__name__)
+
+
+def write_results(path: str | Path, poses: Mapping[str, Pose], header: str | None = None) -> None:
+    """Write ``poses`` (name → cam_from_world) as an hloc results file; parent folders are created.
+
+    ``header`` (optional) is written as ``#`` comment lines first.
+    """
+    path = Path(path)
+    lines = []
+    if header:
+        lines += [f"# {h}" for h in header.splitlines()]
+    for name, pose in poses.items():
+        if not name or any(c.isspace() for c in name):
+            raise InputError(f"image name {name!r} cannot be written to a results file (empty or has whitespace)")
+        q, t = pose.qvec, pose.t
+        lines.append(" ".join([name, *(repr(float(v)) for v in q), *(repr(float(v)) for v in t)]))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + ("\n" if lines else ""))
+    log.debug("wrote %d poses to %s", len(poses), path)
+
+
+def read_results(path: str | Path) -> dict[str, Pose]:
+    """Read an hloc results file into name → cam_from_world.
+
+    Raises :class:`DatasetError` naming the file and line for a malformed line or a repeated name,
+    and ``FileNotFoundError`` when the file does not exist.
+    """
+    path = Path(path)
+    poses: dict[str, Pose] = {}
+    with path.open() as f:
+        for lineno, raw in enumerate(f, start=1):
+            line = raw.strip()
+            if not line or line.startswith("#"):
+                continue
+            fields = line.split()
+            where = f"{path}:{lineno}"
+            if len(fields) != 8:
+                raise DatasetError(
+                    f"{where}: expected 'name qw qx qy qz tx ty tz' (8 fields), got {len(fields)}: {line[:80]!r}")
+            name = fields[0]
+            try:
+                vals = np.array([float(v) for v in fields[1:]], dtype=np.float64)
+            except ValueError:
+                raise DatasetError(f"{where}: non-numeric pose value in {line[:80]!r}") from None
+            if not np.all(np.isfinite(vals)):
+                raise DatasetError(f"{where}: non-finite pose value in {line[:80]!r}")
+            qn = np.linalg.norm(vals[:4])
+            if qn < 1e-8:
+                raise DatasetError(f"{where}: zero quaternion for {name!r}")
+            if abs(qn - 1.0) > 1e-3:
+                log.warning("%s: quaternion of %s has norm %.4f; normalising", where, name, qn)
+            if name in poses:
+                raise DatasetError(f"{where}: image {name!r} appears twice")
+            poses[name] = Pose.from_qt(vals[:4], vals[4:])
+    return poses
