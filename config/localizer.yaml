@@ -1,0 +1,23 @@
+# Default parameters of the semcond localizer node (ros2 run semcond_ros localizer --ros-args --params-file ...).
+# `map` has no usable default: set it here or with -p map:=DIR.
+/**:  # any node this file is given to (namespaced or not)
+  ros__parameters:
+    map: ""                    # map bundle directory (semcond map build)
+    device: auto               # cpu | cuda | auto
+    precision: fp32            # fp32 | bf16 | fp16
+    max_keypoints: 0           # 0 = the map's setting
+    retrieval_k: 10
+    ransac_max_error: 12.0     # px
+    min_inliers: 30
+    max_rate_hz: 0.0           # 0 = as fast as possible
+    image_topic: image
+    camera_info_topic: camera_info
+    compressed_topic: ""       # e.g. image/compressed; empty = off
+    qos: sensor_data           # sensor_data | reliable
+    map_frame: map
+    camera_frame: ""           # empty = the image header's frame_id
+    queue_size: 1
+    feature_cache_size: 16
+    publish_tf: true
+    warmup: true
+    num_threads: 0             # torch CPU threads; 0 = default

@@ -1,0 +1,566 @@
+"""The ``localizer`` ROS 2 node: camera images in, camera pose in the map frame out.
+
+Run it as ``ros2 run semcond_ros localizer --ros-args -p map:=DIR`` (or the ``localizer`` console
+script, or ``python -m semcond_ros.localizer_node``); ``localizer --help`` lists the parameters.
+
+Data flow: the image callback only converts the message (zero-copy for bgr8/mono8) and stores it as
+the latest frame (a bounded queue that drops the oldest frame, counted); a worker thread extracts
+features (recent frames' features stay in a small LRU cache), localizes against the map with the
+last successful pose as the tracking prior, and publishes. The ``relocalize`` service
+(std_srvs/Trigger) forgets the prior.
+
+Topics (relative names, so namespaces and remaps work):
+
+* in: ``image`` (sensor_msgs/Image), ``camera_info`` (sensor_msgs/CameraInfo), optionally
+  ``compressed_topic`` (sensor_msgs/CompressedImage);
+* out: ``pose`` (geometry_msgs/PoseStamped) and ``pose_with_covariance``
+  (PoseWithCovarianceStamped) in ``map_frame``, stamped with the image's stamp, only when the frame
+  was localized; ``~/frame_status`` (diagnostic_msgs/DiagnosticArray, one per processed frame,
+  stamped with the image stamp: level OK = localized, WARN = not, with reason, inliers and timings);
+  ``/diagnostics`` once per second; TF map → camera when ``tf2_ros`` is importable.
+
+Exit codes: 0 after SIGINT/SIGTERM, 2 when the map is missing or unusable (one line on stderr).
+"""
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+import time
+from collections import OrderedDict, deque
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+NODE_NAME = "localizer"
+
+#: name → (default, description). Integers use 0 for "not set", strings "".
+PARAMETERS: dict[str, tuple[Any, str]] = {
+    "map": ("", "map bundle directory (semcond map build); required"),
+    "device": ("auto", "cpu | cuda | auto"),
+    "precision": ("fp32", "fp32 | bf16 | fp16"),
+    "max_keypoints": (0, "keypoints per query image; 0 = the map's setting"),
+    "retrieval_k": (10, "map images retrieved per query"),
+    "ransac_max_error": (12.0, "PnP RANSAC inlier threshold in pixels"),
+    "min_inliers": (30, "PnP inliers needed to report a pose"),
+    "max_rate_hz": (0.0, "process at most this many frames per second; 0 = as fast as possible"),
+    "image_topic": ("image", "sensor_msgs/Image input"),
+    "camera_info_topic": ("camera_info", "sensor_msgs/CameraInfo input; without it the map's camera is used"),
+    "compressed_topic": ("", "sensor_msgs/CompressedImage input; empty = off"),
+    "qos": ("sensor_data", "input QoS: sensor_data (best effort, matches any publisher) | reliable"),
+    "map_frame": ("map", "frame_id of the published poses"),
+    "camera_frame": ("", "child frame of the TF map→camera; empty = the image header's frame_id"),
+    "queue_size": (1, "frames waiting for the worker; when full the oldest is dropped (counted)"),
+    "feature_cache_size": (16, "recent frames whose features are kept (LRU)"),
+    "publish_tf": (True, "broadcast TF map→camera when tf2_ros is available"),
+    "warmup": (True, "run one extraction on a blank image at start-up (first-call overhead)"),
+    "num_threads": (0, "torch CPU threads; 0 = torch's default"),
+}
+
+USAGE = f"""usage: localizer [--help] --ros-args -p map:=MAP_DIR [-p NAME:=VALUE ...]
+
+ROS 2 visual localizer (semcond): subscribes to `image` + `camera_info`, publishes `pose`,
+`pose_with_covariance` (frame `map`), `~/frame_status`, `/diagnostics`; service `relocalize`.
+
+parameters:
+""" + "\n".join(f"  {k:<20} {v[1]} (default: {v[0]!r})" for k, v in PARAMETERS.items()) + """
+
+exit codes: 0 on SIGINT/SIGTERM, 2 when the map is missing or unusable.
+"""
+
+
+class StartupError(Exception):
+    """A problem that stops the node before it runs (exit code 2, one line on stderr)."""
+
+
+@dataclass
+class Frame:
+    stamp: Any                 # builtin_interfaces/Time of the image
+    stamp_ns: int
+    frame_id: str
+    image: np.ndarray          # uint8 BGR or grey
+    received: float            # time.monotonic() at receipt
+    key: tuple                 # feature-cache key
+
+
+@dataclass
+class Stats:
+    """Counters and rolling windows for /diagnostics (guarded by ``lock``)."""
+
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    received: int = 0
+    processed: int = 0
+    localized: int = 0
+    failed: int = 0
+    dropped: int = 0
+    rate_skipped: int = 0
+    errors: int = 0
+    malformed: int = 0
+    malformed_by_reason: dict[str, int] = field(default_factory=dict)
+    camera_info_malformed: int = 0
+    latencies_ms: deque = field(default_factory=lambda: deque(maxlen=200))
+    inliers: deque = field(default_factory=lambda: deque(maxlen=50))
+    stage_ms: dict[str, deque] = field(default_factory=dict)
+    last_reason: str = ""
+    last_success: bool = False
+
+    def count_malformed(self, reason: str) -> None:
+        with self.lock:
+            self.malformed += 1
+            self.malformed_by_reason[reason] = self.malformed_by_reason.get(reason, 0) + 1
+
+
+def percentile(values: Sequence[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values, dtype=np.float64), q)) if len(values) else float("nan")
+
+
+class LRU:
+    def __init__(self, size: int) -> None:
+        self.size = max(0, int(size))
+        self._d: OrderedDict = OrderedDict()
+
+    def get(self, key):
+        if key in self._d:
+            self._d.move_to_end(key)
+            return self._d[key]
+        return None
+
+    def put(self, key, value) -> None:
+        if self.size == 0:
+            return
+        self._d[key] = value
+        self._d.move_to_end(key)
+        while len(self._d) > self.size:
+            self._d.popitem(last=False)
+
+    def __len__(self) -> int:
+        return len(self._d)
+
+
+def _map_camera(localizer: Any):
+    """The map's first camera (fallback intrinsics), whatever attribute the localizer keeps it in."""
+    for attr in ("map", "bundle", "map_bundle"):
+        bundle = getattr(localizer, attr, None)
+        cams = getattr(bundle, "cameras", None)
+        if cams:
+            return cams[0]
+    cam = getattr(localizer, "camera", None)
+    return cam
+
+
+def _make_node_class():
+    """Build the Node subclass (imports rclpy only when the node is actually run)."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+    from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy, HistoryPolicy, qos_profile_sensor_data
+    from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+    from std_srvs.srv import Trigger
+
+    from semcond_core.errors import MapError, SemcondError
+
+    from . import conversions as conv
+
+    class LocalizerNode(Node):
+        def __init__(self) -> None:
+            super().__init__(NODE_NAME)
+            for name, (default, desc) in PARAMETERS.items():
+                self.declare_parameter(name, default, ParameterDescriptor(description=desc))
+            p = {name: self.get_parameter(name).value for name in PARAMETERS}
+            self.params = p
+            if not p["map"]:
+                raise StartupError("no map given: pass --ros-args -p map:=MAP_DIR (build one with `semcond map build`)")
+            if p["qos"] not in ("sensor_data", "reliable"):
+                raise StartupError(f"parameter qos must be sensor_data or reliable, got {p['qos']!r}")
+            if int(p["queue_size"]) < 1:
+                raise StartupError(f"parameter queue_size must be ≥ 1, got {p['queue_size']}")
+            if int(p["num_threads"]) > 0:
+                import torch
+
+                torch.set_num_threads(int(p["num_threads"]))
+            try:
+                from semcond_core.localization import Localizer, LocalizerConfig
+
+                cfg = LocalizerConfig(retrieval_k=int(p["retrieval_k"]), ransac_max_error=float(p["ransac_max_error"]),
+                                      min_inliers=int(p["min_inliers"]),
+                                      max_keypoints=int(p["max_keypoints"]) or None,
+                                      device=str(p["device"]), precision=str(p["precision"]))
+                self.localizer = Localizer.from_map(p["map"], cfg)
+            except MapError as err:
+                raise StartupError(str(err)) from None
+            except SemcondError as err:
+                raise StartupError(f"cannot start the localizer with map {p['map']}: {err}") from None
+            self.map_camera = _map_camera(self.localizer)
+            self.stats = Stats()
+            self.queue: deque[Frame] = deque(maxlen=int(p["queue_size"]))
+            self.cond = threading.Condition()
+            self.stop_event = threading.Event()
+            self.features = LRU(int(p["feature_cache_size"]))
+            self.prior_lock = threading.Lock()
+            self.prior = None
+            self.camera = None  # from camera_info
+            self._scaled_camera: tuple | None = None
+            self._warned_map_camera = False
+            self._last_accept = 0.0
+            self._last_diag = (time.monotonic(), 0, 0)
+
+            if p["warmup"]:
+                self._warmup()
+
+            # outputs
+            out_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+            self.pub_pose = self.create_publisher(PoseStamped, "pose", out_qos)
+            self.pub_pose_cov = self.create_publisher(PoseWithCovarianceStamped, "pose_with_covariance", out_qos)
+            self.pub_status = self.create_publisher(DiagnosticArray, "~/frame_status", QoSProfile(depth=50))
+            self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", QoSProfile(depth=10))
+            self.tf = None
+            if p["publish_tf"]:
+                try:
+                    from tf2_ros import TransformBroadcaster  # type: ignore[import-not-found]
+
+                    self.tf = TransformBroadcaster(self)
+                except ImportError:
+                    self.get_logger().info("tf2_ros is not installed: no TF broadcast (poses are still published)")
+            self._msgs = (DiagnosticArray, DiagnosticStatus, KeyValue)
+            self._conv = conv
+
+            # inputs
+            in_qos = qos_profile_sensor_data if p["qos"] == "sensor_data" else \
+                QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
+            self.create_subscription(CameraInfo, p["camera_info_topic"], self._on_camera_info, in_qos)
+            self.create_subscription(Image, p["image_topic"], self._on_image, in_qos)
+            if p["compressed_topic"]:
+                self.create_subscription(CompressedImage, p["compressed_topic"], self._on_compressed, in_qos)
+            self.create_service(Trigger, "relocalize", self._on_relocalize)
+            self.create_timer(1.0, self._publish_diagnostics)
+            self.worker = threading.Thread(target=self._work, name="localizer-worker", daemon=True)
+            self.worker.start()
+            self.get_logger().info(
+                f"ready: map {p['map']} ({len(getattr(_bundle(self.localizer), 'names', ()) or ())} images), "
+                f"listening on {self.resolve_topic_name(p['image_topic'])}")
+
+        # ---------------------------------------------------------------- start-up helpers
+        def _warmup(self) -> None:
+            extract = getattr(self.localizer, "extract", None)
+            cam = self.map_camera
+            if extract is None:
+                return
+            w, h = (cam.width, cam.height) if cam is not None else (640, 480)
+            try:
+                rng = np.random.default_rng(0)
+                img = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+                extract(img)
+            except Exception as err:  # a warm-up failure is not fatal; real frames will report it
+                self.get_logger().warning(f"warm-up extraction failed: {err}")
+
+        # ---------------------------------------------------------------- callbacks (executor thread)
+        def _malformed(self, what: str, err: Exception) -> None:
+            reason = getattr(err, "reason", type(err).__name__)
+            self.stats.count_malformed(reason)
+            self.get_logger().warning(f"dropping malformed {what} ({reason}): {err}", throttle_duration_sec=5.0)
+
+        def _on_camera_info(self, msg) -> None:
+            try:
+                self.camera = self._conv.camera_from_info(msg)
+            except Exception as err:
+                with self.stats.lock:
+                    self.stats.camera_info_malformed += 1
+                self._malformed("camera_info", err)
+
+        def _on_image(self, msg) -> None:
+            self._accept(msg, self._conv.image_msg_to_bgr, "image")
+
+        def _on_compressed(self, msg) -> None:
+            self._accept(msg, self._conv.compressed_msg_to_bgr, "compressed image")
+
+        def _accept(self, msg, convert, what: str) -> None:
+            now = time.monotonic()
+            with self.stats.lock:
+                self.stats.received += 1
+            rate = float(self.params["max_rate_hz"])
+            if rate > 0 and now - self._last_accept < 1.0 / rate:
+                with self.stats.lock:
+                    self.stats.rate_skipped += 1
+                return
+            try:
+                image = convert(msg)
+            except Exception as err:
+                self._malformed(what, err)
+                return
+            self._last_accept = now
+            stamp_ns = self._conv.stamp_to_ns(msg.header.stamp)
+            frame = Frame(msg.header.stamp, stamp_ns, msg.header.frame_id, image, now,
+                          (stamp_ns, msg.header.frame_id, image.shape))
+            with self.cond:
+                if len(self.queue) == self.queue.maxlen:
+                    with self.stats.lock:
+                        self.stats.dropped += 1
+                self.queue.append(frame)
+                self.cond.notify()
+
+        def _on_relocalize(self, request, response):
+            with self.prior_lock:
+                had = self.prior is not None
+                self.prior = None
+            response.success = True
+            response.message = "tracking prior cleared" if had else "no tracking prior was set"
+            self.get_logger().info(f"relocalize: {response.message}")
+            return response
+
+        # ---------------------------------------------------------------- worker thread
+        def _camera_for(self, image: np.ndarray):
+            h, w = image.shape[:2]
+            cam = self.camera
+            if cam is None:
+                cam = self.map_camera
+                if cam is None:
+                    raise conv.ConversionError("no_camera", "no camera_info received and the map has no camera")
+                if not self._warned_map_camera:
+                    self._warned_map_camera = True
+                    self.get_logger().info("no camera_info received yet: using the map's camera intrinsics")
+            if (cam.width, cam.height) == (w, h):
+                return cam
+            sx, sy = w / cam.width, h / cam.height
+            if abs(sx - sy) > 0.01 * max(sx, sy):
+                raise conv.ConversionError("size_mismatch", f"image is {w}x{h} but the camera is "
+                                                            f"{cam.width}x{cam.height} (different aspect ratio)")
+            if self._scaled_camera is None or self._scaled_camera[0] != (cam, w, h):
+                self._scaled_camera = ((cam, w, h), cam.scaled(sx, sy))
+            return self._scaled_camera[1]
+
+        def _work(self) -> None:
+            while not self.stop_event.is_set():
+                with self.cond:
+                    while not self.queue and not self.stop_event.is_set():
+                        self.cond.wait(timeout=0.2)
+                    if self.stop_event.is_set():
+                        return
+                    frame = self.queue.popleft()
+                try:
+                    self._process(frame)
+                except Exception as err:  # never let one frame kill the worker
+                    with self.stats.lock:
+                        self.stats.errors += 1
+                        self.stats.last_reason = f"error: {err}"
+                    self.get_logger().error(f"localization failed with an exception: {type(err).__name__}: {err}",
+                                            throttle_duration_sec=5.0)
+                    self._publish_status(frame, None, f"error: {type(err).__name__}: {err}", {}, float("nan"))
+
+        def _process(self, frame: Frame) -> None:
+            try:
+                camera = self._camera_for(frame.image)
+            except conv.ConversionError as err:
+                self._malformed("image", err)
+                self._publish_status(frame, None, f"malformed: {err}", {}, float("nan"))
+                return
+            with self.prior_lock:
+                prior = self.prior
+            loc = self.localizer
+            timings: dict[str, float] = {}
+            extract = getattr(loc, "extract", None) or getattr(getattr(loc, "method", None), "extract", None)
+            if extract is not None and hasattr(loc, "localize_features"):
+                feats = self.features.get(frame.key)
+                if feats is None:
+                    t0 = time.perf_counter()
+                    feats = extract(frame.image)
+                    timings["extract"] = 1e3 * (time.perf_counter() - t0)
+                    self.features.put(frame.key, feats)
+                else:
+                    timings["extract"] = 0.0
+                result = loc.localize_features(feats, camera, prior)
+            else:
+                result = loc.localize(frame.image, camera, prior)
+            for k, v in (result.timings_ms or {}).items():
+                timings.setdefault(k, float(v))
+            if result.success and result.pose is not None:
+                frame_id = self.params["map_frame"]
+                self.pub_pose.publish(conv.pose_stamped_msg(result.pose, frame_id, frame.stamp))
+                self.pub_pose_cov.publish(conv.pose_with_covariance_msg(result.pose, result.covariance,
+                                                                        frame_id, frame.stamp))
+                if self.tf is not None:
+                    child = self.params["camera_frame"] or frame.frame_id or "camera"
+                    self.tf.sendTransform(conv.transform_msg(result.pose, frame_id, child, frame.stamp))
+                with self.prior_lock:
+                    self.prior = result.pose
+            latency = 1e3 * (time.monotonic() - frame.received)
+            with self.stats.lock:
+                s = self.stats
+                s.processed += 1
+                s.last_success = bool(result.success)
+                s.last_reason = result.reason or ("localized" if result.success else "not localized")
+                if result.success:
+                    s.localized += 1
+                else:
+                    s.failed += 1
+                s.latencies_ms.append(latency)
+                s.inliers.append(int(result.num_inliers))
+                for k, v in timings.items():
+                    s.stage_ms.setdefault(k, deque(maxlen=50)).append(v)
+            self._publish_status(frame, result, s.last_reason, timings, latency)
+
+        def _publish_status(self, frame: Frame, result, reason: str, timings: dict, latency_ms: float) -> None:
+            DiagnosticArray, DiagnosticStatus, KeyValue = self._msgs
+            ok = bool(result is not None and result.success)
+            values = [KeyValue(key="localized", value=str(ok).lower()),
+                      KeyValue(key="latency_ms", value=f"{latency_ms:.2f}")]
+            if result is not None:
+                values += [KeyValue(key="num_inliers", value=str(int(result.num_inliers))),
+                           KeyValue(key="num_matches", value=str(int(result.num_matches)))]
+            values += [KeyValue(key=f"time_{k}_ms", value=f"{v:.2f}") for k, v in timings.items()]
+            status = DiagnosticStatus(level=DiagnosticStatus.OK if ok else DiagnosticStatus.WARN,
+                                      name=f"{self.get_fully_qualified_name()}: frame", message=reason[:200],
+                                      hardware_id=frame.frame_id, values=values)
+            msg = DiagnosticArray(status=[status])
+            msg.header.stamp = frame.stamp
+            msg.header.frame_id = frame.frame_id
+            self.pub_status.publish(msg)
+
+        # ---------------------------------------------------------------- diagnostics (timer)
+        def _publish_diagnostics(self) -> None:
+            DiagnosticArray, DiagnosticStatus, KeyValue = self._msgs
+            now = time.monotonic()
+            with self.stats.lock:
+                s = self.stats
+                t_prev, rx_prev, out_prev = self._last_diag
+                dt = max(now - t_prev, 1e-6)
+                in_rate = (s.received - rx_prev) / dt
+                out_rate = (s.localized - out_prev) / dt
+                self._last_diag = (now, s.received, s.localized)
+                lat = list(s.latencies_ms)
+                vals = {
+                    "input_rate_hz": f"{in_rate:.2f}", "output_rate_hz": f"{out_rate:.2f}",
+                    "latency_ms_p50": f"{percentile(lat, 50):.1f}", "latency_ms_p95": f"{percentile(lat, 95):.1f}",
+                    "received": s.received, "processed": s.processed, "localized": s.localized,
+                    "failed": s.failed, "dropped": s.dropped, "rate_skipped": s.rate_skipped,
+                    "errors": s.errors, "malformed": s.malformed,
+                    "camera_info_malformed": s.camera_info_malformed,
+                    "inliers_mean": f"{np.mean(s.inliers):.1f}" if s.inliers else "nan",
+                    "feature_cache": len(self.features),
+                }
+                vals.update({f"malformed_{k}": v for k, v in sorted(s.malformed_by_reason.items())})
+                vals.update({f"time_{k}_ms": f"{np.mean(v):.2f}" for k, v in sorted(s.stage_ms.items())})
+                if s.errors and not s.last_success:
+                    level, message = DiagnosticStatus.ERROR, f"localization raised errors: {s.last_reason}"
+                elif s.processed == 0:
+                    level, message = DiagnosticStatus.OK, "ready, waiting for images"
+                elif s.last_success:
+                    level, message = DiagnosticStatus.OK, "localized"
+                else:
+                    level, message = DiagnosticStatus.WARN, f"not localized: {s.last_reason}"
+            status = DiagnosticStatus(level=level, name=f"{self.get_fully_qualified_name()}: localization",
+                                      message=message[:200], hardware_id="semcond",
+                                      values=[KeyValue(key=k, value=str(v)) for k, v in vals.items()])
+            msg = DiagnosticArray(status=[status])
+            msg.header.stamp = self.get_clock().now().to_msg()
+            self.pub_diag.publish(msg)
+
+        def shutdown(self) -> None:
+            self.stop_event.set()
+            with self.cond:
+                self.cond.notify_all()
+            if self.worker.is_alive():
+                self.worker.join(timeout=10.0)
+
+    return LocalizerNode
+
+
+def _bundle(localizer: Any):
+    for attr in ("map", "bundle", "map_bundle"):
+        if getattr(localizer, attr, None) is not None:
+            return getattr(localizer, attr)
+    return None
+
+
+def _startup_error(message: str) -> int:
+    one_line = " ".join(message.split())  # e.g. YAML parser errors span several lines
+    print(f"localizer: error: {one_line}", file=sys.stderr, flush=True)
+    return 2
+
+
+def _wants_help(argv: Sequence[str]) -> bool:
+    user = list(argv[1:])
+    if "--ros-args" in user:
+        user = user[:user.index("--ros-args")]
+    return any(a in ("-h", "--help") for a in user)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``localizer`` executable. Returns the exit code (also via sys.exit)."""
+    argv = list(sys.argv if argv is None else argv)
+    if _wants_help(argv):
+        print(USAGE)
+        return 0
+
+    stop = threading.Event()
+    starting = [True]
+
+    def on_signal(signum, _frame) -> None:
+        stop.set()
+        if starting[0]:  # still loading the map: abort start-up
+            raise KeyboardInterrupt
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    def install() -> dict:
+        # pycolmap's glog installs a failure handler for SIGTERM when it is imported: put ours back
+        return {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    old = install()
+    node = None
+    code = 0
+    try:
+        from rclpy.exceptions import NameValidationException, ParameterException
+
+        try:  # pycolmap's glog installs a SIGTERM "failure" handler on import: import it first, then ours
+            import pycolmap  # noqa: F401
+        except ImportError:  # pragma: no cover - a core dependency
+            pass
+        install()
+
+        try:
+            rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+        except Exception as err:  # malformed --ros-args
+            return _startup_error(f"cannot parse the ROS arguments: {err}")
+        import semcond_core.localization  # noqa: F401  (heavy imports first, then re-install handlers)
+
+        install()
+        try:
+            node = _make_node_class()()
+        except StartupError as err:
+            return _startup_error(str(err))
+        except (ParameterException, NameValidationException) as err:
+            return _startup_error(f"invalid parameter or topic name: {type(err).__name__}: {err}")
+        install()
+        starting[0] = False
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+            if not node.worker.is_alive():
+                node.get_logger().error("the localization worker stopped unexpectedly; exiting")
+                code = 1
+                break
+    except KeyboardInterrupt:
+        pass
+    finally:
+        if node is not None:
+            try:
+                node.shutdown()
+                node.destroy_node()
+            except Exception:
+                pass
+        try:
+            rclpy.try_shutdown()
+        except Exception:
+            pass
+        for s, h in old.items():
+            signal.signal(s, h)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

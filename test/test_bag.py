@@ -1,0 +1,234 @@
+"""Bags: ``semcond bag write`` → read back (MCAP and sqlite3), the ``bag:`` dataset, bad bags, and the
+replay evaluation through a real localizer node."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rosbags")
+
+import ros_utils  # noqa: E402
+from ros_utils import DOMAIN_ID  # noqa: E402
+
+from semcond_core.datasets import load_dataset  # noqa: E402
+from semcond_core.datasets.bag import (GT_TOPIC, camera_from_info, image_to_bgr8, pose_from_ros,  # noqa: E402
+                                       resolve_bag_path, stamp_name, stamp_to_ns)
+from semcond_core.errors import DatasetError, InputError, MapError  # noqa: E402
+from semcond_ros.bag import T0_NS, read_bag_messages, summarize_bag, write_bag  # noqa: E402
+
+IMAGE_TOPIC, INFO_TOPIC = "/camera/image_raw", "/camera/camera_info"
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return ros_utils.scene("test")
+
+
+@pytest.fixture(scope="module")
+def bags(frames, tmp_path_factory):
+    root = tmp_path_factory.mktemp("bags")
+    return {
+        "mcap": write_bag(frames, root / "bag_mcap.mcap", rate_hz=4.0, progress=False),
+        "db3": write_bag(frames, root / "bag_db3.db3", rate_hz=4.0, progress=False),
+    }
+
+
+@pytest.mark.parametrize("storage", ["mcap", "db3"])
+def test_write_then_read_back(bags, frames, storage):
+    bag = bags[storage]
+    assert (bag / f"{bag.name}.{storage}").is_file() and (bag / "metadata.yaml").is_file()
+    n = len(frames)
+    stamps = [T0_NS + i * 250_000_000 for i in range(n)]
+    images = read_bag_messages(bag, IMAGE_TOPIC)
+    infos = read_bag_messages(bag, INFO_TOPIC)
+    gts = read_bag_messages(bag, GT_TOPIC)
+    assert len(images) == len(infos) == len(gts) == n
+    for i, frame in enumerate(frames):
+        for ts, msg in (images[i], infos[i], gts[i]):
+            assert ts == stamps[i] and stamp_to_ns(msg.header.stamp) == stamps[i]
+        img = images[i][1]
+        assert img.encoding == "bgr8" and img.header.frame_id == "camera"
+        np.testing.assert_array_equal(image_to_bgr8(img), frame.load_image())
+        assert camera_from_info(infos[i][1]) == frame.camera
+        gt = gts[i][1]
+        assert gt.header.frame_id == "map"
+        np.testing.assert_allclose(pose_from_ros(gt.pose).matrix, frame.cam_from_world.matrix, atol=1e-9)
+        np.testing.assert_allclose([gt.pose.position.x, gt.pose.position.y, gt.pose.position.z],
+                                   frame.cam_from_world.center, atol=1e-9)
+
+
+def test_bag_paths_and_no_overwrite(bags, frames):
+    assert resolve_bag_path(str(bags["db3"]) + ".db3") == bags["db3"]
+    assert resolve_bag_path(str(bags["mcap"]) + ".mcap") == bags["mcap"]
+    assert resolve_bag_path(bags["mcap"] / "bag_mcap.mcap").is_file()  # the storage file itself also works
+    with pytest.raises(InputError, match="exists already"):
+        write_bag(frames, str(bags["mcap"]) + ".mcap", progress=False)
+    with pytest.raises(DatasetError, match="does not exist"):
+        resolve_bag_path(bags["mcap"].parent / "nothing_here")
+
+
+@pytest.mark.parametrize("storage", ["mcap", "db3"])
+def test_bag_dataset(bags, frames, storage):
+    ds = load_dataset(f"bag:{bags[storage]}", "all")
+    assert ds.kind == "bag" and len(ds) == len(frames)
+    for i, (im, frame) in enumerate(zip(ds, frames)):
+        assert im.name == stamp_name(T0_NS + i * 250_000_000)
+        assert im.camera == frame.camera
+        np.testing.assert_allclose(im.cam_from_world.matrix, frame.cam_from_world.matrix, atol=1e-9)
+        np.testing.assert_array_equal(im.load_image(), frame.load_image())
+    odd = load_dataset(f"bag:{bags[storage]}", "odd")
+    assert odd.names == ds.names[1::2]
+
+
+def test_cli_bag_write(frames, tmp_path):
+    from semcond_core.cli import main
+
+    os.environ.setdefault("SEMCOND_CACHE", str(ros_utils.CACHE))
+    spec = f"7scenes:{ros_utils.scene_root()}"
+    assert main(["bag", "write", spec, "--frames", "test", "--out", str(tmp_path / "cli.db3"), "--rate", "2"]) == 0
+    s = summarize_bag(tmp_path / "cli.db3")
+    assert s.num_images == len(frames) and s.encoding == "bgr8" and len(s.ground_truth) == len(frames)
+    assert s.image_stamps[1] - s.image_stamps[0] == 500_000_000
+    assert main(["bag", "write", spec, "--out", str(tmp_path / "bad"), "--rate", "0"]) == 2
+
+
+# --------------------------------------------------------------------------------------- bad bags
+
+def _custom_bag(path, encoding="bgr8", with_gt=True, with_image=True):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from semcond_ros.bag import _Msgs
+
+    m = _Msgs()
+    frame = ros_utils.scene("test")[0]
+    img = frame.load_image()
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        ci = w.add_connection(INFO_TOPIC, "sensor_msgs/msg/CameraInfo", typestore=m.store)
+        w.write(ci, T0_NS, m.serialize(m.camera_info(frame.camera, T0_NS)))
+        if with_image:
+            c = w.add_connection(IMAGE_TOPIC, "sensor_msgs/msg/Image", typestore=m.store)
+            msg = m.image(img, T0_NS)
+            msg.encoding = encoding
+            w.write(c, T0_NS, m.serialize(msg))
+        if with_gt:
+            g = w.add_connection(GT_TOPIC, "geometry_msgs/msg/PoseStamped", typestore=m.store)
+            w.write(g, T0_NS, m.serialize(m.pose_stamped(frame.cam_from_world, T0_NS)))
+    return path
+
+
+def test_bad_bags_give_clear_errors(tmp_path, bags):
+    with pytest.raises(DatasetError, match="/ground_truth/pose"):
+        summarize_bag(_custom_bag(tmp_path / "nogt", with_gt=False))
+    with pytest.raises(DatasetError, match="no sensor_msgs/msg/Image"):
+        summarize_bag(_custom_bag(tmp_path / "noimg", with_image=False))
+    with pytest.raises(DatasetError, match="yuv422"):
+        summarize_bag(_custom_bag(tmp_path / "yuv", encoding="yuv422"))
+    # truncated: half of the storage file of a good bag
+    import shutil
+
+    trunc = tmp_path / "trunc"
+    shutil.copytree(bags["mcap"], trunc)
+    src = trunc / "bag_mcap.mcap"
+    (trunc / "trunc.mcap").write_bytes(src.read_bytes()[: src.stat().st_size // 2])
+    src.unlink()
+    meta = (trunc / "metadata.yaml").read_text().replace("bag_mcap.mcap", "trunc.mcap")
+    (trunc / "metadata.yaml").write_text(meta)
+    with pytest.raises(DatasetError, match="trunc"):
+        summarize_bag(trunc)
+    with pytest.raises(DatasetError):
+        load_dataset(f"bag:{trunc}")
+
+
+# --------------------------------------------------------------------------------------- replay
+
+@pytest.fixture(scope="module")
+def map_dir():
+    return ros_utils.map_dir()
+
+
+def test_replay_ack_scores_every_frame(bags, frames, map_dir, tmp_path):
+    from semcond_ros.replay import ReplayConfig, run_replay, write_outputs
+
+    res = run_replay(ReplayConfig(bag=str(bags["mcap"]), map_dir=str(map_dir), rate="ack", domain_id=DOMAIN_ID,
+                                  progress=False))
+    assert res.ok, res.error
+    assert res.node_exit_code == 0
+    assert res.frames_sent == len(frames)
+    assert res.frames_answered + res.frames_dropped == res.frames_sent
+    assert res.frames_dropped == 0 and res.frames_timed_out == 0  # ack pacing waits for every answer
+    m = res.metrics
+    assert m.num_queries == len(frames)
+    assert m.localized_fraction >= (len(frames) - 1) / len(frames)
+    assert m.median_translation_m < 0.05 and m.median_rotation_deg < 1.0
+    assert m.recall["0.25m,2deg"] >= (len(frames) - 1) / len(frames)
+    assert len(res.latencies_ms) == res.frames_answered and min(res.latencies_ms) > 0
+    js, png = tmp_path / "r.json", tmp_path / "r.png"
+    write_outputs(res, str(js), str(png))
+    data = json.loads(js.read_text())
+    for key in ("median_translation_m", "median_rotation_deg", "localized_fraction", "recall", "latency_ms_p50",
+                "latency_ms_p95", "frames_sent", "poses_received", "frames_dropped"):
+        assert key in data, key
+    assert data["frames_sent"] == len(frames) and data["poses_received"] == res.poses_received
+    assert data["latency_ms_p95"] >= data["latency_ms_p50"] > 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "queries" in res.format_summary()
+
+
+def test_replay_fixed_rate_counts_drops_and_node_death(bags, frames, map_dir, tmp_path):
+    """At 20 Hz the node (≈1 frame/s here) drops frames: each is answered or counted as dropped. Killing
+    the node mid-replay ends it with a clear error and keeps what was measured."""
+    from semcond_ros.replay import ReplayConfig, run_replay, write_outputs
+
+    res = run_replay(ReplayConfig(bag=str(bags["db3"]), map_dir=str(map_dir), rate="20", timeout=60,
+                                  domain_id=DOMAIN_ID, progress=False))
+    assert res.ok, res.error
+    assert res.frames_sent == len(frames)
+    assert res.frames_answered + res.frames_dropped == res.frames_sent
+    assert res.frames_answered >= 1
+    assert res.metrics.num_queries == len(frames)  # unanswered frames count as not localized
+    assert res.metrics.localized_fraction <= res.frames_answered / len(frames)
+
+    def kill_after_two(i, proc):
+        if i == 1:
+            os.kill(proc.pid, signal.SIGKILL)
+
+    res = run_replay(ReplayConfig(bag=str(bags["mcap"]), map_dir=str(map_dir), rate="ack", timeout=60,
+                                  domain_id=DOMAIN_ID, progress=False, on_frame=kill_after_two))
+    assert not res.ok and "died" in res.error
+    assert res.node_exit_code == -signal.SIGKILL
+    # the kill lands asynchronously: a third frame may go out before the death is noticed
+    assert res.frames_answered == 2 and res.frames_sent in (2, 3)
+    js = tmp_path / "partial.json"
+    write_outputs(res, str(js), None)
+    data = json.loads(js.read_text())
+    assert data["complete"] is False and data["frames_sent"] == res.frames_sent and "died" in data["error"]
+    assert data["num_queries"] == res.frames_sent and data["frames_answered"] == 2
+    assert data["node_log"] and os.path.exists(data["node_log"])  # kept for a node that died
+    os.unlink(data["node_log"])
+
+
+def test_replay_bad_input_fails_before_starting_a_node(bags, tmp_path):
+    from semcond_core.cli import main
+    from semcond_ros.replay import ReplayConfig, run_replay
+
+    with pytest.raises(MapError, match="does not exist"):
+        run_replay(ReplayConfig(bag=str(bags["mcap"]), map_dir=str(tmp_path / "nomap"), domain_id=DOMAIN_ID))
+    with pytest.raises(InputError, match="--rate"):
+        run_replay(ReplayConfig(bag=str(bags["mcap"]), map_dir=str(tmp_path), rate="fast", domain_id=DOMAIN_ID))
+    nogt = _custom_bag(tmp_path / "nogt", with_gt=False)
+    assert main(["bag", "eval", str(nogt), "--map", str(tmp_path)]) == 2
+
+
+def test_parse_rate_and_up_axis(frames):
+    from semcond_ros.replay import parse_rate, up_axis
+
+    assert parse_rate("ack") == "ack" and parse_rate("Recorded") == "recorded" and parse_rate("12.5") == 12.5
+    for bad in ("0", "-3", "nan", "fast"):
+        with pytest.raises(InputError):
+            parse_rate(bad)
+    # the synthetic room has z up (7-Scenes layout, camera y pointing down)
+    assert up_axis([f.cam_from_world for f in frames]) == 2
