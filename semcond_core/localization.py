@@ -1,0 +1,377 @@
+"""Localize a query image against a map bundle: retrieval → matching → 2D–3D → PnP + covariance.
+
+:class:`Localizer` does one query at a time and never substitutes anything for a failed
+localization: a failure is ``LocalizationResult(success=False, pose=None, reason=...)``.
+``extract`` and ``localize_features`` are separate so a caller (the ROS node) can cache features.
+
+Covariance (``LocalizationResult.covariance``): 6×6 in ROS ``PoseWithCovariance`` order
+(x, y, z, rot_x, rot_y, rot_z) of ``world_from_camera`` in the map frame — the camera centre and a
+rotation perturbation about the fixed map axes, ``R_wc' = Exp(δθ) R_wc``. With
+``covariance="jacobian"`` (default) it comes from the Jacobian of the inliers' reprojection
+residuals at the solution, scaled by the residual variance (see :func:`pose_covariance`; it
+accounts for the Cauchy loss of pycolmap's refinement). ``covariance="pycolmap"`` takes
+pycolmap's refinement covariance (computed for σ = 1 px, rotation in the quaternion-manifold
+tangent = half the rotation vector), converted to the ROS parametrisation and scaled by the
+residual variance; it overstates the spread by ~30 % at 1 px noise, hence not the default.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .errors import DatasetError, InputError
+from .mapbundle import MapBundle, camera_to_pycolmap, pose_from_rigid3d
+from .retrieval import prior_candidates, retrieve, tiny_image_descriptor
+from .types import Camera, Features, LocalizationResult, Pose
+
+log = logging.getLogger(__name__)
+
+#: identity keys that only change how many keypoints a query gets, not what the features are
+QUERY_SIDE_KEYS = ("max_keypoints",)
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    retrieval_k: int = 10            # map images matched per query (global retrieval)
+    ransac_max_error: float = 12.0   # px, PnP RANSAC inlier threshold
+    min_inliers: int = 30            # fewer PnP inliers → not localized
+    max_keypoints: int | None = None  # query keypoints; None = the map's setting
+    device: str = "auto"
+    precision: str = "fp32"
+    prior_k: int = 10                # map images matched when a pose prior is given
+    refine: bool = True              # non-linear refinement after RANSAC
+    min_inlier_ratio: float = 0.1    # sanity: inliers / 2D–3D matches
+    fallback_to_retrieval: bool = True  # a prior that fails → try global retrieval
+    covariance: str = "jacobian"     # jacobian | pycolmap | none
+    ransac_seed: int = 0             # fixed seed: the same query gives the same pose
+
+
+class Localizer:
+    """Localize query images against ``bundle`` with ``method`` (which must match the map's features)."""
+
+    def __init__(self, bundle: MapBundle, method, config: LocalizerConfig = LocalizerConfig()) -> None:
+        if config.covariance not in ("jacobian", "pycolmap", "none"):
+            raise InputError(f"LocalizerConfig.covariance must be jacobian | pycolmap | none, "
+                             f"got {config.covariance!r}")
+        bundle.check_identity(method.identity(), ignore=QUERY_SIDE_KEYS)
+        self.bundle = bundle
+        self.method = method
+        self.config = config
+        self._colmap_cams: dict[Camera, object] = {}
+        self.last_extract_ms: float = 0.0
+        import pycolmap
+
+        self._refine_options = pycolmap.AbsolutePoseRefinementOptions()
+
+    @classmethod
+    def from_map(cls, map_dir: str | Path, config: LocalizerConfig = LocalizerConfig()) -> "Localizer":
+        """Load a map and build the method it was built with (``map.yaml`` settings), checking identity."""
+        bundle = MapBundle.load(map_dir)
+        method = bundle.settings.build(device=config.device, precision=config.precision,
+                                       max_keypoints=config.max_keypoints)
+        return cls(bundle, method, config)
+
+    # ------------------------------------------------------------------ public
+    def extract(self, image_bgr: np.ndarray) -> Features:
+        """Query features (with a global descriptor). Sets ``last_extract_ms``."""
+        img = np.asarray(image_bgr)
+        if img.ndim not in (2, 3) or img.dtype != np.uint8 or (img.ndim == 3 and img.shape[2] != 3):
+            raise InputError(f"query image must be uint8 BGR (H, W, 3) or grey (H, W), got {img.dtype} "
+                             f"{img.shape}")
+        t = time.perf_counter()
+        feats = self.method.extract(img)
+        if feats.global_descriptor is None:
+            feats = replace(feats, global_descriptor=tiny_image_descriptor(img))
+        self.last_extract_ms = (time.perf_counter() - t) * 1e3
+        return feats
+
+    def localize(self, image_bgr: np.ndarray, camera: Camera, prior: Pose | None = None) -> LocalizationResult:
+        """Localize one BGR image taken with ``camera``; ``prior`` (cam_from_world) narrows retrieval."""
+        self._check_camera(camera, (np.asarray(image_bgr).shape[1], np.asarray(image_bgr).shape[0]))
+        t0 = time.perf_counter()
+        feats = self.extract(image_bgr)
+        res = self.localize_features(feats, camera, prior)
+        timings = {"extract": self.last_extract_ms, **res.timings_ms}
+        timings["total"] = (time.perf_counter() - t0) * 1e3
+        return replace(res, timings_ms=timings)
+
+    def localize_features(self, features: Features, camera: Camera,
+                          prior: Pose | None = None) -> LocalizationResult:
+        """Localize from already extracted query features (see :meth:`extract`)."""
+        t0 = time.perf_counter()
+        self._check_camera(camera, tuple(features.image_size))
+        timings = {"retrieval": 0.0, "matching": 0.0, "pnp": 0.0}
+        if len(features) == 0:
+            return self._fail("no keypoints in the query image", 0, 0, timings, t0)
+        notes = ""
+        if prior is not None:
+            t = time.perf_counter()
+            cand = prior_candidates(self.bundle, prior, self.config.prior_k)
+            timings["retrieval"] += (time.perf_counter() - t) * 1e3
+            res = self._attempt(features, camera, cand, timings, t0)
+            if res.success or not self.config.fallback_to_retrieval:
+                return res
+            notes = f"pose prior failed ({res.reason}); used global retrieval"
+            log.debug(notes)
+        if features.global_descriptor is None:
+            raise InputError("query features have no global descriptor: extract them with Localizer.extract()")
+        t = time.perf_counter()
+        cand = retrieve(features.global_descriptor, self.bundle.global_descriptors, self.config.retrieval_k)
+        timings["retrieval"] += (time.perf_counter() - t) * 1e3
+        res = self._attempt(features, camera, cand, timings, t0)
+        if notes:
+            res = replace(res, reason=f"{notes}: {res.reason}" if res.reason else notes)
+        return res
+
+    # ------------------------------------------------------------------ internals
+    def _check_camera(self, camera: Camera, size: tuple[int, int]) -> None:
+        if not isinstance(camera, Camera):
+            raise InputError(f"camera must be a semcond_core.types.Camera, got {type(camera).__name__}")
+        if (camera.width, camera.height) != (int(size[0]), int(size[1])):
+            raise InputError(f"camera is {camera.width}x{camera.height} but the image is {size[0]}x{size[1]}: "
+                             "the intrinsics do not belong to this image (scale them with Camera.scaled)")
+
+    def _colmap_camera(self, camera: Camera):
+        cam = self._colmap_cams.get(camera)
+        if cam is None:
+            cam = camera_to_pycolmap(camera, 1)
+            self._colmap_cams[camera] = cam
+        return cam
+
+    def _fail(self, reason: str, num_matches: int, num_inliers: int, timings: dict, t0: float,
+              retrieved: tuple[str, ...] = ()) -> LocalizationResult:
+        timings = dict(timings)
+        timings["total"] = (time.perf_counter() - t0) * 1e3
+        return LocalizationResult(False, None, int(num_inliers), int(num_matches), None, timings, retrieved, reason)
+
+    def correspondences(self, features: Features, candidates: Sequence[int]) -> tuple[np.ndarray, np.ndarray,
+                                                                                        np.ndarray]:
+        """Match the query against map images ``candidates`` → (query keypoint idx, point3D id, score),
+        one row per query keypoint (the best-scoring 3D point when several matched)."""
+        cands = [int(c) for c in candidates]
+        refs = [self.bundle.features(j) for j in cands]
+        matches = self.method.match_many(features, refs)
+        q_idx, p_ids, scores = [], [], []
+        for j, m in zip(cands, matches):
+            if len(m) == 0:
+                continue
+            pids = self.bundle.point3D_ids(j)[np.asarray(m.idx1, np.int64)]
+            ok = pids >= 0
+            q_idx.append(np.asarray(m.idx0, np.int64)[ok])
+            p_ids.append(pids[ok])
+            scores.append(np.asarray(m.scores, np.float32)[ok])
+        if not q_idx:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32)
+        q = np.concatenate(q_idx)
+        p = np.concatenate(p_ids)
+        s = np.concatenate(scores)
+        order = np.lexsort((-s, q))            # by query keypoint, best score first
+        q, p, s = q[order], p[order], s[order]
+        first = np.r_[True, q[1:] != q[:-1]]
+        return q[first], p[first], s[first]
+
+    def _attempt(self, features: Features, camera: Camera, candidates: np.ndarray, timings: dict,
+                 t0: float) -> LocalizationResult:
+        import pycolmap
+
+        cfg = self.config
+        names = tuple(self.bundle.names[int(i)] for i in candidates)
+        if len(candidates) == 0:
+            return self._fail("no map image to match against", 0, 0, timings, t0, names)
+        t = time.perf_counter()
+        q, pids, _ = self.correspondences(features, candidates)
+        timings["matching"] += (time.perf_counter() - t) * 1e3
+        n = len(q)
+        if n < max(cfg.min_inliers, 4):
+            return self._fail(f"only {n} 2D-3D matches (< {max(cfg.min_inliers, 4)})", n, 0, timings, t0, names)
+        t = time.perf_counter()
+        p2d = features.keypoints[q].astype(np.float64)
+        p3d = self.bundle.points_xyz(pids)
+        est = pycolmap.AbsolutePoseEstimationOptions()
+        est.ransac.max_error = float(cfg.ransac_max_error)
+        est.ransac.random_seed = int(cfg.ransac_seed)
+        cam = self._colmap_camera(camera)
+        want_cov = cfg.covariance == "pycolmap"
+        if cfg.refine:
+            ret = pycolmap.estimate_and_refine_absolute_pose(p2d + 0.5, p3d, cam, est, self._refine_options,
+                                                             return_covariance=want_cov)
+        else:
+            ret = pycolmap.estimate_absolute_pose(p2d + 0.5, p3d, cam, est)
+        if ret is None:
+            timings["pnp"] += (time.perf_counter() - t) * 1e3
+            return self._fail(f"PnP RANSAC found no pose from {n} 2D-3D matches", n, 0, timings, t0, names)
+        try:
+            pose = pose_from_rigid3d(ret["cam_from_world"])
+        except ValueError:
+            timings["pnp"] += (time.perf_counter() - t) * 1e3
+            return self._fail("PnP returned a non-finite pose", n, 0, timings, t0, names)
+        inl = np.asarray(ret["inlier_mask"], bool).ravel()
+        n_inl = int(inl.sum())
+        reason = self._sanity(pose, p3d[inl], n, n_inl)
+        if reason:
+            timings["pnp"] += (time.perf_counter() - t) * 1e3
+            return self._fail(reason, n, n_inl, timings, t0, names)
+        cov = None
+        if cfg.covariance != "none":
+            if want_cov and ret.get("covariance") is not None:
+                sigma2 = residual_variance(pose, p2d[inl], p3d[inl], camera)
+                cov = colmap_covariance_to_ros(np.asarray(ret["covariance"]), pose) * sigma2
+            else:
+                cov = pose_covariance(pose, p2d[inl], p3d[inl], camera,
+                                      loss_scale=self._refine_options.loss_function_scale if cfg.refine else None)
+        timings["pnp"] += (time.perf_counter() - t) * 1e3
+        timings["total"] = (time.perf_counter() - t0) * 1e3
+        return LocalizationResult(True, pose, n_inl, n, cov, dict(timings), names, "")
+
+    def _sanity(self, pose: Pose, inlier_xyz: np.ndarray, n: int, n_inl: int) -> str:
+        cfg = self.config
+        if n_inl < cfg.min_inliers:
+            return f"{n_inl} PnP inliers < min_inliers {cfg.min_inliers} ({n} 2D-3D matches)"
+        if n_inl < cfg.min_inlier_ratio * n:
+            return f"inlier ratio {n_inl}/{n} below {cfg.min_inlier_ratio:g}"
+        depth = pose.transform(inlier_xyz)[:, 2]
+        if np.mean(depth > 0) < 0.99:
+            return f"{int(np.sum(depth <= 0))} inlier points behind the camera"
+        return ""
+
+
+# ------------------------------------------------------------------------------------------- covariance
+
+def _rotvec_to_R(w: np.ndarray) -> np.ndarray:
+    th = float(np.linalg.norm(w))
+    K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]], dtype=np.float64)
+    if th < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + math.sin(th) / th * K + (1 - math.cos(th)) / th ** 2 * (K @ K)
+
+
+def _residuals(pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Camera) -> np.ndarray:
+    return (camera.project(pose.transform(p3d)) - p2d).ravel()
+
+
+def residual_variance(pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Camera) -> float:
+    """Per-coordinate reprojection variance σ² = Σ r² / (2n − 6) of the given (inlier) points, px²."""
+    r = _residuals(pose, p2d, p3d, camera)
+    return float(np.sum(r ** 2) / max(len(r) - 6, 1))
+
+
+def _ros_perturbed(pose: Pose, d: np.ndarray) -> Pose:
+    """cam_from_world after perturbing world_from_camera by (δc, δθ) in ROS order."""
+    R_wc = _rotvec_to_R(d[3:]) @ pose.R.T
+    c = pose.center + d[:3]
+    return Pose(R_wc.T, -R_wc.T @ c)
+
+
+def _jacobian(pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Camera, eps: float = 1e-6) -> np.ndarray:
+    """(n, 2, 6) derivative of each point's reprojection residual w.r.t. the ROS-order perturbation."""
+    J = np.empty((2 * len(p2d), 6))
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = eps
+        rp = _residuals(_ros_perturbed(pose, d), p2d, p3d, camera)
+        d[k] = -eps
+        rm = _residuals(_ros_perturbed(pose, d), p2d, p3d, camera)
+        J[:, k] = (rp - rm) / (2 * eps)
+    return J.reshape(-1, 2, 6)
+
+
+def pose_covariance(pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Camera,
+                    loss_scale: float | None = 1.0) -> np.ndarray:
+    """6×6 ROS-order covariance of world_from_camera estimated from the reprojection residuals.
+
+    ``loss_scale=None``: least squares, ``σ² (JᵀJ)⁻¹`` with ``σ² = Σ r² / (2n − 6)``. Otherwise the
+    estimate is taken to be what pycolmap's refinement computes — a Cauchy M-estimate with that
+    scale (px) — and the covariance is the Gauss–Newton sandwich ``H⁻¹ B H⁻¹`` with
+    ``H = Σ Jᵢᵀ (ρ'ᵢ I + 2ρ''ᵢ rᵢrᵢᵀ) Jᵢ`` and ``B = σ_w² JᵀJ``, ``σ_w² = Σ ρ'ᵢ² ‖rᵢ‖² / (2n − 6)``
+    (ρ of the squared residual norm). On synthetic 1 px noise it matches the Monte-Carlo spread of
+    pycolmap's estimate within ~5 %, where ``σ²(JᵀJ)⁻¹`` is ~10–15 % low (the robust estimator is
+    less efficient than least squares) and pycolmap's own covariance ~30 % high.
+    """
+    p2d = np.asarray(p2d, np.float64).reshape(-1, 2)
+    p3d = np.asarray(p3d, np.float64).reshape(-1, 3)
+    J = _jacobian(pose, p2d, p3d, camera)
+    r = _residuals(pose, p2d, p3d, camera).reshape(-1, 2)
+    dof = max(2 * len(r) - 6, 1)
+    JtJ = np.einsum("nai,naj->ij", J, J)
+    if loss_scale is None:
+        cov = np.linalg.pinv(JtJ) * float(np.sum(r ** 2) / dof)
+    else:
+        a2 = float(loss_scale) ** 2
+        sq = np.sum(r ** 2, axis=1)
+        w = 1.0 / (1.0 + sq / a2)                 # ρ'(s) of Cauchy ρ(s) = a² log(1 + s/a²)
+        w2 = -w ** 2 / a2                          # ρ''(s)
+        W = w[:, None, None] * np.eye(2) + 2.0 * w2[:, None, None] * r[:, :, None] * r[:, None, :]
+        H = np.einsum("nai,nab,nbj->ij", J, W, J)
+        if np.linalg.eigvalsh(0.5 * (H + H.T)).min() <= 0:  # far from the minimum: IRLS weights only
+            H = np.einsum("n,nai,naj->ij", w, J, J)
+        Hi = np.linalg.pinv(H)
+        cov = Hi @ (JtJ * float(np.sum(w ** 2 * sq) / dof)) @ Hi
+    return 0.5 * (cov + cov.T)
+
+
+def colmap_covariance_to_ros(cov: np.ndarray, pose: Pose) -> np.ndarray:
+    """pycolmap's cam_from_world covariance → ROS order of world_from_camera (same pixel σ).
+
+    pycolmap orders it (rotation, translation) with the rotation in Ceres' quaternion-manifold
+    tangent, a left perturbation ``q' = [cos|δ|, sin|δ| δ/|δ|] ⊗ q`` (rotation vector ``ω = 2δ``,
+    ``R' = Exp(ω) R``) and ``t' = t + δt``. To first order ``δθ = −2 Rᵀ δ`` and
+    ``δc = −2 Rᵀ [t]× δ − Rᵀ δt``.
+    """
+    R, t = pose.R, pose.t
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]], dtype=np.float64)
+    A = np.zeros((6, 6))
+    A[:3, :3] = -2.0 * R.T @ tx
+    A[:3, 3:] = -R.T
+    A[3:, :3] = -2.0 * R.T
+    out = A @ np.asarray(cov, np.float64) @ A.T
+    return 0.5 * (out + out.T)
+
+
+# ------------------------------------------------------------------------------------------- CLI
+
+def cli_localize(args) -> int:
+    """``semcond localize MAPDIR DATASET [--frames SEL] --results FILE``."""
+    import sys
+
+    from tqdm import tqdm
+
+    from .datasets import load_dataset
+    from .evaluation import evaluate_localization
+    from .results_io import write_results
+
+    config = LocalizerConfig(retrieval_k=args.retrieval_k, ransac_max_error=args.ransac_max_error,
+                             min_inliers=args.min_inliers, max_keypoints=args.max_keypoints,
+                             device=args.device, precision=args.precision)
+    loc = Localizer.from_map(args.map, config)
+    dataset = load_dataset(args.dataset, args.frames)
+    poses: dict[str, Pose] = {}
+    failed: list[tuple[str, str]] = []
+    totals: list[float] = []
+    for im in tqdm(dataset.images, desc="localize", unit="img"):
+        res = loc.localize(im.load_image(), im.camera)
+        totals.append(res.timings_ms.get("total", 0.0))
+        if res.success:
+            poses[im.name] = res.pose
+        else:
+            failed.append((im.name, res.reason))
+            log.debug("%s not localized: %s", im.name, res.reason)
+    write_results(args.results, poses)
+    n = len(dataset.images)
+    if failed:
+        log.warning("%d/%d frames not localized (not written to %s), e.g. %s: %s", len(failed), n,
+                    args.results, failed[0][0], failed[0][1])
+    sys.stdout.write(f"localized {len(poses)}/{n} frames against {args.map} "
+                     f"(median {np.median(totals):.0f} ms per frame); results: {args.results}\n")
+    gt = {im.name: im.cam_from_world for im in dataset.images if im.cam_from_world is not None}
+    if gt and len(gt) == n:
+        sys.stdout.write(evaluate_localization(poses, gt).format_table() + "\n")
+    if not poses:
+        raise DatasetError(f"none of the {n} frames of {args.dataset!r} could be localized against {args.map}: "
+                           "does the dataset show the mapped scene, with the right intrinsics?")
+    return 0

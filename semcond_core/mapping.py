@@ -1,0 +1,521 @@
+"""Build a map bundle from a dataset: extract → pairs → match → verify → COLMAP database →
+triangulate (known poses) or incremental SfM (unknown poses) → point ids back into ``features.h5``.
+
+Feature extraction is cached image by image in ``features.h5`` (flushed after every image), so a
+build that was killed resumes where it stopped: images already in the file are not extracted again.
+Everything after extraction is cheap and is redone from scratch on every run. ``map.yaml`` is
+written last; see :mod:`semcond_core.mapbundle` for the format.
+"""
+from __future__ import annotations
+
+import logging
+import re
+import shutil
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .errors import DatasetError, InputError, MapError
+from .mapbundle import (DATABASE, FEATURES, FORMAT, MAP_YAML, SFM_DIR, VERSION, FeatureStore, MapBundle,
+                        MethodSettings, camera_to_pycolmap, file_sizes, identity_diff, identity_sha, pose_to_rigid3d,
+                        quiet_colmap, write_map_yaml)
+from .retrieval import retrieve, tiny_image_descriptor
+from .types import Camera, Features, Matches, Pose
+
+log = logging.getLogger(__name__)
+
+__all__ = ["MapBuildConfig", "MapBuildReport", "MapBundle", "MethodSettings", "build_map", "cli_map_build",
+           "select_pairs", "parse_pairs_spec", "sampson_error_px"]
+
+_PAIRS_RE = re.compile(r"^(all|auto|retrieval=(\d+)|sequential=(\d+))$")
+
+
+@dataclass(frozen=True)
+class MapBuildConfig:
+    """Map-building settings.
+
+    ``settings`` records how the method was built (stored in ``map.yaml`` so that localization can
+    build the same one); the method object passed to :func:`build_map` must match it (its identity
+    is what the map is checked against). ``pairs``: ``auto`` (all pairs up to
+    ``all_pairs_max_images`` images, else retrieval top-``auto_retrieval_k`` ∪ ``auto_sequential_k``
+    sequential neighbours), ``all``, ``retrieval=K`` or ``sequential=K``.
+    """
+
+    settings: MethodSettings = field(default_factory=MethodSettings)
+    pairs: str = "auto"
+    all_pairs_max_images: int = 30
+    auto_retrieval_k: int = 10
+    auto_sequential_k: int = 5
+    epipolar_max_error: float = 4.0      # px, Sampson distance under known poses
+    ransac_max_error: float = 4.0        # px, two-view geometry when poses are unknown
+    min_verified_matches: int = 15       # a pair with fewer inliers is dropped
+    min_inlier_ratio: float = 0.1        # ... and so is one where fewer than this fraction of matches verify
+    use_known_poses: bool = True         # False: run SfM even when the dataset has poses
+    align_sfm: bool = True               # SfM map of a dataset with (some) poses: similarity-align it to them
+    keep_two_view_tracks: bool = True    # triangulate points seen in two images only
+    extract_colors: bool = True
+    feature_cache_size: int = 256        # images whose descriptors are kept in RAM while matching
+    progress: bool = True
+
+
+@dataclass(frozen=True)
+class MapBuildReport:
+    out_dir: Path
+    mode: str                       # "triangulation" (known poses) or "sfm"
+    num_images: int                 # images in the dataset
+    num_registered: int             # images with a pose in the map
+    num_points: int
+    mean_track_length: float
+    mean_reprojection_error: float  # px
+    num_pairs: int
+    num_verified_pairs: int
+    num_verified_matches: int
+    num_extracted: int              # images extracted in this run
+    num_cached: int                 # images whose features came from the cache
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        d["out_dir"] = str(self.out_dir)
+        return d
+
+
+# ------------------------------------------------------------------------------------------- pairs
+
+def parse_pairs_spec(spec: str) -> tuple[str, int]:
+    """``auto | all | retrieval=K | sequential=K`` → (kind, K)."""
+    m = _PAIRS_RE.match(str(spec).strip().lower())
+    if not m:
+        raise InputError(f"invalid --pairs {spec!r}; use auto | all | retrieval=K | sequential=K")
+    kind = m.group(1).split("=")[0]
+    k = int(m.group(2) or m.group(3) or 0)
+    if kind in ("retrieval", "sequential") and k < 1:
+        raise InputError(f"invalid --pairs {spec!r}: K must be >= 1")
+    return kind, k
+
+
+def select_pairs(num_images: int, spec: str, global_descs: np.ndarray | None = None,
+                 config: MapBuildConfig = MapBuildConfig()) -> list[tuple[int, int]]:
+    """Sorted unique index pairs (i < j) to match, following ``spec`` (see :class:`MapBuildConfig`)."""
+    kind, k = parse_pairs_spec(spec)
+    n = int(num_images)
+    pairs: set[tuple[int, int]] = set()
+
+    def sequential(kk: int) -> None:
+        for i in range(n):
+            for j in range(i + 1, min(n, i + kk + 1)):
+                pairs.add((i, j))
+
+    def by_retrieval(kk: int) -> None:
+        if global_descs is None:
+            raise InputError("retrieval pairs need global descriptors")
+        for i in range(n):
+            for j in retrieve(global_descs[i], global_descs, kk, exclude=[i]):
+                pairs.add((min(i, int(j)), max(i, int(j))))
+
+    if kind == "all" or (kind == "auto" and n <= config.all_pairs_max_images):
+        pairs = {(i, j) for i in range(n) for j in range(i + 1, n)}
+    elif kind == "auto":
+        by_retrieval(config.auto_retrieval_k)
+        sequential(config.auto_sequential_k)
+    elif kind == "retrieval":
+        by_retrieval(k)
+    else:
+        sequential(k)
+    return sorted(pairs)
+
+
+# ------------------------------------------------------------------------------------------- geometry
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]], dtype=np.float64)
+
+
+def sampson_error_px(kp0: np.ndarray, kp1: np.ndarray, cam0: Camera, cam1: Camera,
+                     pose0: Pose, pose1: Pose) -> np.ndarray:
+    """Sampson distance (px) of point pairs under the relative pose of two posed cameras.
+
+    Computed on undistorted normalised coordinates with E = [t]× R of ``cam1_from_cam0`` and scaled
+    by the mean focal length of the two cameras. NaN when the baseline is zero.
+    """
+    x0 = np.c_[cam0.unproject(kp0), np.ones(len(kp0))]
+    x1 = np.c_[cam1.unproject(kp1), np.ones(len(kp1))]
+    rel = pose1 @ pose0.inverse()
+    if np.linalg.norm(rel.t) < 1e-12:
+        return np.full(len(kp0), np.nan)
+    E = _skew(rel.t / np.linalg.norm(rel.t)) @ rel.R
+    Ex0 = x0 @ E.T
+    Etx1 = x1 @ E
+    num = np.sum(x1 * Ex0, axis=1)
+    den = Ex0[:, 0] ** 2 + Ex0[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2
+    f = 0.25 * (cam0.K[0, 0] + cam0.K[1, 1] + cam1.K[0, 0] + cam1.K[1, 1])
+    return np.abs(num) / np.sqrt(np.maximum(den, 1e-300)) * f
+
+
+def _two_view_from_poses(matches: np.ndarray, cam0: Camera, cam1: Camera, pose0: Pose, pose1: Pose):
+    import pycolmap
+
+    rel = pose1 @ pose0.inverse()
+    E = _skew(rel.t) @ rel.R
+    F = np.linalg.inv(cam1.K).T @ E @ np.linalg.inv(cam0.K)
+    return pycolmap.TwoViewGeometry(
+        config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED, E=E, F=F,
+        cam2_from_cam1=pycolmap.Rigid3d(pycolmap.Rotation3d(rel.R), rel.t),
+        inlier_matches=np.ascontiguousarray(matches, dtype=np.uint32).reshape(-1, 2))
+
+
+# ------------------------------------------------------------------------------------------- build
+
+def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Least-squares similarity (s, R, t) with ``dst ≈ s R src + t`` (Umeyama 1991), N×3 inputs."""
+    src = np.asarray(src, np.float64)
+    dst = np.asarray(dst, np.float64)
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
+    D = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[2, 2] = -1
+    R = U @ D @ Vt
+    var = np.mean(np.sum(a ** 2, axis=1))
+    s = float(np.trace(np.diag(S) @ D) / max(var, 1e-300))
+    return s, R, mu_d - s * R @ mu_s
+
+
+def _align_to_known_poses(rec, dataset) -> None:
+    """Move an SfM reconstruction into the dataset's frame (similarity fitted on camera centres)."""
+    import pycolmap
+
+    src, dst = [], []
+    for _, im in rec.images.items():
+        if im.has_pose and im.name in dataset and dataset.by_name(im.name).cam_from_world is not None:
+            src.append(np.asarray(im.projection_center(), np.float64))
+            dst.append(dataset.by_name(im.name).cam_from_world.center)
+    if len(src) < 3:
+        if dataset.images and any(im.cam_from_world is not None for im in dataset.images):
+            log.warning("only %d registered images have known poses: the SfM map stays in its own frame", len(src))
+        return
+    s, R, t = umeyama(np.array(src), np.array(dst))
+    rec.transform(pycolmap.Sim3d(s, pycolmap.Rotation3d(R), t))
+    moved = np.array([np.asarray(im.projection_center()) for _, im in rec.images.items()
+                      if im.has_pose and im.name in dataset and dataset.by_name(im.name).cam_from_world is not None])
+    rms = float(np.sqrt(np.mean(np.sum((moved - np.array(dst)) ** 2, axis=1))))
+    log.info("SfM map aligned to %d known camera centres (scale %.4g, RMS %.3g m)", len(src), s, rms)
+
+
+def _camera_ids(cameras: Sequence[Camera]) -> tuple[list[Camera], list[int]]:
+    uniq: dict[Camera, int] = {}
+    ids = []
+    for c in cameras:
+        if c not in uniq:
+            uniq[c] = len(uniq) + 1
+        ids.append(uniq[c])
+    return list(uniq), ids
+
+
+def _image_root(dataset) -> Path | None:
+    """Folder the image names are relative to (for COLMAP colour extraction), if there is one."""
+    roots = set()
+    for im in dataset.images:
+        if im.image_path is None:
+            return None
+        p = Path(im.image_path).as_posix()
+        if not p.endswith("/" + im.name):
+            return None
+        roots.add(p[: -len(im.name) - 1])
+    return Path(roots.pop()) if len(roots) == 1 else None
+
+
+def _extract_all(dataset, store: FeatureStore, method, progress: bool) -> tuple[int, int]:
+    from tqdm import tqdm
+
+    todo = [im for im in dataset.images if im.name not in store]
+    cached = len(dataset.images) - len(todo)
+    if cached:
+        log.info("features of %d/%d images found in %s (resuming)", cached, len(dataset.images), store.path)
+    for im in tqdm(todo, desc="extract", unit="img", disable=not progress):
+        img = im.load_image()
+        h, w = img.shape[:2]
+        if (w, h) != (im.camera.width, im.camera.height):
+            raise DatasetError(f"image {im.name} is {w}x{h} but its camera is {im.camera.width}x"
+                               f"{im.camera.height}; fix the dataset's intrinsics")
+        feats = method.extract(img)
+        if feats.global_descriptor is None:
+            feats = Features(feats.keypoints, feats.scores, feats.desc_texture, feats.desc_semantic,
+                             feats.image_size, tiny_image_descriptor(img))
+        store.put(im.name, feats)
+    return len(todo), cached
+
+
+class _FeatureCache:
+    """LRU of full features by dataset index (a large map's descriptors need not all sit in RAM)."""
+
+    def __init__(self, store: FeatureStore, names: Sequence[str], size: int) -> None:
+        self.store, self.names, self.size = store, list(names), max(int(size), 2)
+        self._d: OrderedDict[int, Features] = OrderedDict()
+
+    def __getitem__(self, i: int) -> Features:
+        f = self._d.get(i)
+        if f is None:
+            f = self._d[i] = self.store.get(self.names[i])
+            if len(self._d) > self.size:
+                self._d.popitem(last=False)
+        else:
+            self._d.move_to_end(i)
+        return f
+
+
+def _match_pairs(pairs: list[tuple[int, int]], feats: _FeatureCache, method,
+                 progress: bool) -> dict[tuple[int, int], Matches]:
+    from tqdm import tqdm
+
+    by_first: dict[int, list[int]] = {}
+    for i, j in pairs:
+        by_first.setdefault(i, []).append(j)
+    out: dict[tuple[int, int], Matches] = {}
+    with tqdm(total=len(pairs), desc="match", unit="pair", disable=not progress) as bar:
+        for i, js in by_first.items():
+            q = feats[i]
+            for j, m in zip(js, method.match_many(q, [feats[j] for j in js])):
+                out[(i, j)] = m
+            bar.update(len(js))
+    return out
+
+
+def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = MapBuildConfig()) -> MapBuildReport:
+    """Build a map bundle in ``out_dir`` from ``dataset`` with ``method`` (see the module doc)."""
+    import pycolmap
+
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    out = Path(out_dir).expanduser()
+    images = list(dataset.images)
+    if len(images) < 2:
+        raise DatasetError(f"a map needs at least 2 images, the dataset has {len(images)}")
+    out.mkdir(parents=True, exist_ok=True)
+    if (out / MAP_YAML).exists():
+        log.info("rebuilding the map in %s", out)
+        (out / MAP_YAML).unlink()  # the directory is not a valid map until this build finishes
+    identity = method.identity()
+
+    # ---- features (cached per image)
+    t = time.perf_counter()
+    store = FeatureStore(out / FEATURES, "a")
+    try:
+        old = store.identity
+        if old is not None and identity_sha(old) != identity_sha(identity):
+            diff = ", ".join(identity_diff(old, identity))
+            raise MapError(f"{out / FEATURES} holds features of another method (differing: {diff}); "
+                           "use another --out or delete that directory")
+        store.set_identity(identity)
+        n_extracted, n_cached = _extract_all(dataset, store, method, config.progress)
+        kps = [store.keypoints(im.name) for im in images]
+        gdescs = np.stack([store.global_descriptor(im.name) for im in images]).astype(np.float32)
+        feats = _FeatureCache(store, [im.name for im in images], config.feature_cache_size)
+        timings["extract"] = time.perf_counter() - t
+
+        # ---- pairs and matches
+        t = time.perf_counter()
+        pairs = select_pairs(len(images), config.pairs, gdescs, config)
+        log.info("matching %d image pairs (%s)", len(pairs), config.pairs)
+        matches = _match_pairs(pairs, feats, method, config.progress)
+        timings["match"] = time.perf_counter() - t
+
+        # ---- geometric verification
+        t = time.perf_counter()
+        known = config.use_known_poses and dataset.has_poses
+        cams, cam_ids = _camera_ids([im.camera for im in images])
+        col_cams = []
+        for cid, c in enumerate(cams, start=1):
+            cc = camera_to_pycolmap(c, cid)
+            cc.has_prior_focal_length = True
+            col_cams.append(cc)
+        verified: dict[tuple[int, int], object] = {}
+        from tqdm import tqdm
+
+        for (i, j), m in tqdm(matches.items(), desc="verify", unit="pair", disable=not config.progress):
+            if len(m) < config.min_verified_matches:
+                continue
+            mm = np.stack([m.idx0, m.idx1], 1).astype(np.int64)
+            if known:
+                err = sampson_error_px(kps[i][mm[:, 0]], kps[j][mm[:, 1]],
+                                       images[i].camera, images[j].camera,
+                                       images[i].cam_from_world, images[j].cam_from_world)
+                keep = mm[np.nan_to_num(err, nan=np.inf) < config.epipolar_max_error]
+                if len(keep) >= max(config.min_verified_matches, config.min_inlier_ratio * len(mm)):
+                    verified[(i, j)] = _two_view_from_poses(keep, images[i].camera, images[j].camera,
+                                                            images[i].cam_from_world, images[j].cam_from_world)
+            else:
+                opts = pycolmap.TwoViewGeometryOptions()
+                opts.ransac.max_error = float(config.ransac_max_error)
+                opts.min_num_inliers = int(config.min_verified_matches)
+                tvg = pycolmap.estimate_two_view_geometry(
+                    col_cams[cam_ids[i] - 1], kps[i].astype(np.float64) + 0.5,
+                    col_cams[cam_ids[j] - 1], kps[j].astype(np.float64) + 0.5,
+                    mm.astype(np.uint32), opts)
+                if len(tvg.inlier_matches) >= max(config.min_verified_matches, config.min_inlier_ratio * len(mm)):
+                    verified[(i, j)] = tvg
+        n_inl = int(sum(len(v.inlier_matches) for v in verified.values()))
+        log.info("%d/%d pairs verified (%d inlier matches)", len(verified), len(pairs), n_inl)
+        timings["verify"] = time.perf_counter() - t
+        if not verified:
+            raise MapError(f"no image pair of the dataset has {config.min_verified_matches} geometrically "
+                           f"verified matches (and {100 * config.min_inlier_ratio:g} % of its matches; "
+                           f"{len(pairs)} pairs tried): the images do not overlap, or the poses/intrinsics "
+                           "are wrong")
+
+        # ---- COLMAP database
+        t = time.perf_counter()
+        db_path = out / DATABASE
+        if db_path.exists():
+            db_path.unlink()
+        db = pycolmap.Database.open(str(db_path))
+        try:
+            for cc in col_cams:
+                db.write_camera(cc, use_camera_id=True)
+            for idx, im in enumerate(images):
+                db.write_image(pycolmap.Image(name=im.name, camera_id=cam_ids[idx], image_id=idx + 1),
+                               use_image_id=True)
+                db.write_keypoints(idx + 1, kps[idx].astype(np.float32).reshape(-1, 2) + 0.5)
+            for (i, j), m in matches.items():
+                db.write_matches(i + 1, j + 1, np.stack([m.idx0, m.idx1], 1).astype(np.uint32).reshape(-1, 2))
+            for (i, j), tvg in verified.items():
+                db.write_two_view_geometry(i + 1, j + 1, tvg)
+        finally:
+            db.close()
+        timings["database"] = time.perf_counter() - t
+
+        # ---- reconstruction
+        t = time.perf_counter()
+        sfm = out / SFM_DIR
+        if sfm.exists():
+            shutil.rmtree(sfm)
+        sfm.mkdir()
+        image_root = _image_root(dataset)
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.extract_colors = bool(config.extract_colors and image_root is not None)
+        opts.triangulation.ignore_two_view_tracks = not config.keep_two_view_tracks
+        opts.ba_refine_focal_length = False
+        opts.ba_refine_principal_point = False
+        opts.ba_refine_extra_params = False
+        image_dir = str(image_root) if image_root is not None else str(out)
+        if known:
+            rec = pycolmap.Reconstruction()
+            for cc in col_cams:
+                rec.add_camera_with_trivial_rig(cc)
+            for idx, im in enumerate(images):
+                pose = im.cam_from_world
+                col_im = pycolmap.Image(name=im.name, keypoints=kps[idx].astype(np.float64) + 0.5,
+                                        camera_id=cam_ids[idx], image_id=idx + 1)
+                rec.add_image_with_trivial_frame(col_im, pose_to_rigid3d(pose))
+            log.info("triangulating with the dataset's poses")
+            with quiet_colmap():
+                rec = pycolmap.triangulate_points(rec, str(db_path), image_dir, str(sfm), options=opts)
+            mode = "triangulation"
+        else:
+            log.info("running incremental SfM (the dataset has no poses%s)",
+                     "" if not dataset.has_poses else ": use_known_poses=False")
+            tmp = out / "sfm_models"
+            if tmp.exists():
+                shutil.rmtree(tmp)
+            tmp.mkdir()
+            with quiet_colmap():
+                recs = pycolmap.incremental_mapping(str(db_path), image_dir, str(tmp), opts)
+            if not recs:
+                raise MapError("incremental SfM registered no images: the images do not overlap enough")
+            rec = max(recs.values(), key=lambda r: r.num_reg_images())
+            shutil.rmtree(tmp)
+            mode = "sfm"
+            if config.align_sfm:
+                _align_to_known_poses(rec, dataset)
+        rec.write(str(sfm))
+        timings["reconstruct"] = time.perf_counter() - t
+        if rec.num_points3D() == 0:
+            raise MapError("no 3D point could be triangulated from the verified matches: the images do not "
+                           "overlap (or their baselines are too small)")
+
+        # ---- point3D ids back into features.h5
+        invalid = pycolmap.INVALID_POINT3D_ID
+        for idx, im in enumerate(images):  # unregistered images (SfM) keep no stale ids
+            store.set_point3D_ids(im.name, np.full(len(kps[idx]), -1, np.int64))
+        for iid, cim in rec.images.items():
+            ids = np.array([p.point3D_id for p in cim.points2D], dtype=np.uint64)
+            ids = np.where(ids == np.uint64(invalid), -1, ids.astype(np.int64)).astype(np.int64)
+            store.set_point3D_ids(cim.name, ids)
+        store.flush()
+    finally:
+        store.close()
+
+    num_reg = sum(1 for _, im in rec.images.items() if im.has_pose)
+    report = MapBuildReport(
+        out_dir=out, mode=mode, num_images=len(images), num_registered=num_reg,
+        num_points=int(rec.num_points3D()), mean_track_length=float(rec.compute_mean_track_length()),
+        mean_reprojection_error=float(rec.compute_mean_reprojection_error()),
+        num_pairs=len(pairs), num_verified_pairs=len(verified), num_verified_matches=n_inl,
+        num_extracted=n_extracted, num_cached=n_cached, timings_s=timings)
+    timings["total"] = time.perf_counter() - t_start
+    meta = {
+        "format": FORMAT,
+        "version": VERSION,
+        "identity_sha": identity_sha(identity),
+        "identity": identity,
+        "settings": config.settings.to_dict(),
+        "build": {"dataset_kind": dataset.kind, "dataset_root": str(dataset.root), "mode": mode,
+                  "pairs": config.pairs, "epipolar_max_error": config.epipolar_max_error,
+                  "ransac_max_error": config.ransac_max_error,
+                  "min_verified_matches": config.min_verified_matches,
+                  "min_inlier_ratio": config.min_inlier_ratio,
+                  "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")},
+        "cameras": [dict(id=cid, **c.to_dict()) for cid, c in enumerate(cams, start=1)],
+        "counts": {"images": num_reg, "dataset_images": len(images), "points": report.num_points,
+                   "mean_track_length": round(report.mean_track_length, 4),
+                   "mean_reprojection_error": round(report.mean_reprojection_error, 4),
+                   "pairs": len(pairs), "verified_pairs": len(verified), "verified_matches": n_inl},
+    }
+    meta["files"] = file_sizes(out)
+    write_map_yaml(out / MAP_YAML, meta)
+    log.info("map %s: %d/%d images, %d points, track length %.2f, reprojection error %.2f px (%s, %.1f s)",
+             out, num_reg, len(images), report.num_points, report.mean_track_length,
+             report.mean_reprojection_error, mode, timings["total"])
+    return report
+
+
+# ------------------------------------------------------------------------------------------- CLI
+
+def _abs_if_file(p: str | None) -> str | None:
+    """Local paths become absolute (the map must find them from anywhere); URLs stay as they are."""
+    if not p:
+        return None
+    q = Path(p).expanduser()
+    return str(q.resolve()) if "://" not in str(p) else str(p)
+
+
+def settings_from_args(args) -> MethodSettings:
+    """The ``--method/--max-keypoints/--semantic/--semantic-weights/--checkpoint/--no-reasoning`` args."""
+    return MethodSettings(name=args.method, max_keypoints=int(args.max_keypoints), semantic=args.semantic,
+                          semantic_weights=_abs_if_file(args.semantic_weights),
+                          checkpoint=_abs_if_file(args.checkpoint), reasoning=not bool(args.no_reasoning))
+
+
+def cli_map_build(args) -> int:
+    """``semcond map build DATASET --out MAPDIR [...]``."""
+    from .datasets import load_dataset
+
+    parse_pairs_spec(args.pairs)  # fail before loading anything
+    dataset = load_dataset(args.dataset, args.frames)
+    settings = settings_from_args(args)
+    method = settings.build(device=args.device, precision=args.precision)
+    config = MapBuildConfig(settings=settings, pairs=args.pairs)
+    report = build_map(dataset, args.out, method, config)
+    import sys
+
+    sys.stdout.write(
+        f"map {report.out_dir}: {report.num_registered}/{report.num_images} images, {report.num_points} points, "
+        f"mean track length {report.mean_track_length:.2f}, mean reprojection error "
+        f"{report.mean_reprojection_error:.2f} px ({report.mode}; {report.num_verified_pairs}/{report.num_pairs} "
+        f"pairs verified; {report.num_extracted} images extracted, {report.num_cached} from cache)\n")
+    return 0

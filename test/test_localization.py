@@ -1,0 +1,251 @@
+"""Localization against a map bundle (semcond_core.localization / retrieval) and its CLI.
+
+The map is the session's synthetic:small map from test_mapping.small_map (built once).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from semcond_core.errors import InputError, MapError
+from semcond_core.evaluation import evaluate_localization
+from semcond_core.localization import (Localizer, LocalizerConfig, _rotvec_to_R, colmap_covariance_to_ros,
+                                       pose_covariance, residual_variance)
+from semcond_core.mapbundle import MapBundle, camera_to_pycolmap, pose_from_rigid3d
+from semcond_core.retrieval import nearest_by_pose, prior_candidates, retrieve
+from semcond_core.types import Camera, Pose
+
+from test_mapping import small_map  # noqa: E402  (the session's map, built once)
+
+
+@pytest.fixture(scope="module")
+def smap(tmp_path_factory, synthetic_small):
+    return small_map(tmp_path_factory, synthetic_small)
+
+
+@pytest.fixture(scope="module")
+def localizer(smap):
+    bundle = MapBundle.load(smap.path)
+    loc = Localizer(bundle, smap.method, LocalizerConfig(retrieval_k=5, prior_k=5))
+    yield loc
+    bundle.close()
+
+
+@pytest.fixture(scope="module")
+def query(smap, localizer):
+    """One test frame with its extracted features (extracted once, reused by several tests)."""
+    im = smap.test[3]
+    img = im.load_image()
+    return im, img, localizer.extract(img)
+
+
+def _rot_err_deg(R: np.ndarray) -> float:
+    return math.degrees(math.acos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+
+
+# ------------------------------------------------------------------------------------------ end to end
+
+def test_cli_localize_test_trajectory(smap, synthetic_cache, tmp_path, monkeypatch, capsys):
+    """Map = mapping trajectory (seq-01), queries = the test trajectory (seq-02), through the CLI.
+
+    Bounds: the synthetic scene has exact poses and intrinsics (640×480, f = 525 px), so one pixel
+    at 3 m is ~6 mm; PnP over hundreds of inliers averages keypoint noise down, and triangulated
+    points from exact poses are accurate to well under a pixel, so a median well under 5 cm / 2° is
+    expected (observed: a few mm / < 0.1°). ≥ 90 % localized: every test frame sees mapped surfaces.
+    """
+    from semcond_core.cli import main
+    from semcond_core.results_io import read_results
+
+    monkeypatch.setenv("SEMCOND_CACHE", str(synthetic_cache))
+    results = tmp_path / "results.txt"
+    rc = main(["localize", str(smap.path), "synthetic:small", "--frames", "test", "--results", str(results),
+               "--retrieval-k", "5", "--device", "cpu"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "localized" in out and "median translation" in out
+    est = read_results(results)
+    gt = {im.name: im.cam_from_world for im in smap.test}
+    assert set(est) <= set(gt)
+    m = evaluate_localization(est, gt)
+    assert m.localized_fraction >= 0.9, m.format_table()
+    assert m.median_translation_m <= 0.05 and m.median_rotation_deg <= 2.0, m.format_table()
+
+
+def test_localize_result_fields(smap, localizer, query):
+    im, img, feats = query
+    res = localizer.localize(img, im.camera)
+    assert res.success and res.reason == ""
+    dt = np.linalg.norm(res.pose.center - im.cam_from_world.center)
+    assert dt < 0.05 and _rot_err_deg(res.pose.R @ im.cam_from_world.R.T) < 2.0
+    assert res.num_inliers >= 30 and res.num_matches >= res.num_inliers
+    assert len(res.retrieved) == 5 and set(res.retrieved) <= set(smap.train.names)
+    assert set(res.timings_ms) >= {"extract", "retrieval", "matching", "pnp", "total"}
+    assert res.timings_ms["total"] >= res.timings_ms["matching"] + res.timings_ms["pnp"]
+    # covariance: ROS order of world_from_camera, symmetric positive definite, and the actual error
+    # is within a few standard deviations (not a constant: it scales with the residuals)
+    C = res.covariance
+    assert C.shape == (6, 6) and np.allclose(C, C.T) and np.linalg.eigvalsh(C).min() > 0
+    sd_pos = np.sqrt(np.trace(C[:3, :3]))
+    assert sd_pos < 0.05
+    assert dt < 10 * sd_pos + 1e-3
+    # features path gives the same pose (RANSAC is seeded)
+    res2 = localizer.localize_features(feats, im.camera)
+    np.testing.assert_allclose(res2.pose.matrix, res.pose.matrix, atol=1e-9)
+
+
+def test_correspondences_one_per_query_keypoint(smap, localizer, query):
+    _, _, feats = query
+    cand = retrieve(feats.global_descriptor, localizer.bundle.global_descriptors, 5)
+    q, pids, scores = localizer.correspondences(feats, cand)
+    assert len(q) > 100
+    assert len(np.unique(q)) == len(q) and np.all(pids >= 0)
+    # each kept 3D point is the best-scoring one among all matches of that query keypoint
+    best: dict[int, float] = {}
+    for j, m in zip(cand, localizer.method.match_many(feats, [localizer.bundle.features(int(j)) for j in cand])):
+        ok = localizer.bundle.point3D_ids(int(j))[m.idx1] >= 0
+        for a, s in zip(m.idx0[ok], m.scores[ok]):
+            best[int(a)] = max(best.get(int(a), -np.inf), float(s))
+    assert set(best) == set(q.tolist())
+    np.testing.assert_allclose(scores, [best[int(a)] for a in q], rtol=1e-6)
+
+
+def test_blank_image_not_localized(smap, localizer):
+    res = localizer.localize(np.full((480, 640, 3), 127, np.uint8), smap.test[0].camera)
+    assert not res.success and res.pose is None and res.covariance is None
+    assert res.reason
+    assert "total" in res.timings_ms
+
+
+def test_prior_localization_and_fallback(smap, localizer, query):
+    im, _, feats = query
+    gt = im.cam_from_world
+    # a prior 20 cm off: matched against the prior's neighbourhood
+    near_prior = Pose(gt.R, gt.t + np.array([0.2, 0.0, 0.0]))
+    res = localizer.localize_features(feats, im.camera, prior=near_prior)
+    assert res.success and res.reason == ""
+    assert np.linalg.norm(res.pose.center - gt.center) < 0.05
+    expect = {smap.train.names[int(i)] for i in prior_candidates(localizer.bundle, near_prior, 5)}
+    assert set(res.retrieved) == expect
+    # a prior looking the opposite way: its neighbourhood does not see the query's view
+    flip = Pose(_rotvec_to_R(np.array([0.0, math.pi, 0.0])) @ gt.R, np.zeros(3))
+    wrong_prior = Pose(flip.R, -flip.R @ gt.center)
+    strict = Localizer(localizer.bundle, localizer.method,
+                       LocalizerConfig(retrieval_k=5, prior_k=5, fallback_to_retrieval=False))
+    res = strict.localize_features(feats, im.camera, prior=wrong_prior)
+    assert not res.success and res.pose is None
+    res = localizer.localize_features(feats, im.camera, prior=wrong_prior)   # falls back to retrieval
+    assert res.success and "prior failed" in res.reason
+    assert np.linalg.norm(res.pose.center - gt.center) < 0.05
+
+
+def test_camera_errors(smap, localizer, query):
+    im, img, feats = query
+    with pytest.raises(InputError, match="camera is 320x240 but the image is 640x480"):
+        localizer.localize(img, im.camera.scaled(0.5))
+    with pytest.raises(InputError, match="Camera"):
+        localizer.localize_features(feats, im.camera.K)
+    with pytest.raises(InputError, match="uint8"):
+        localizer.extract(img.astype(np.float32))
+
+
+def test_identity_mismatch_refused(smap, localizer):
+    from semcond_core.methods import build_method
+
+    other = build_method("xfeat-mnn", max_keypoints=512, device="cpu")
+    with pytest.raises(MapError, match="method: map='conditioned' vs method='xfeat-mnn'"):
+        Localizer(localizer.bundle, other)
+    with pytest.raises(MapError, match="xfeat-mnn"):
+        MapBundle.load(smap.path, expected_identity=other.identity())
+
+
+def test_from_map_builds_the_maps_method(smap):
+    loc = Localizer.from_map(smap.path, LocalizerConfig(max_keypoints=512, device="cpu"))
+    try:
+        assert loc.method.name == "conditioned"
+        assert loc.method.max_keypoints == 512          # query-side keypoint count may differ
+        assert loc.bundle.identity == smap.method.identity()
+    finally:
+        loc.bundle.close()
+
+
+# ------------------------------------------------------------------------------------------ retrieval
+
+def test_retrieve():
+    db = np.array([[1, 0, 0], [0.9, 0.1, 0], [0, 1, 0], [0, 0, 1]], np.float32)
+    np.testing.assert_array_equal(retrieve(np.array([1, 0.05, 0]), db, 2), [0, 1])
+    np.testing.assert_array_equal(retrieve(np.array([1, 0.05, 0]), db, 2, exclude=[0]), [1, 2])
+    assert len(retrieve(np.array([1, 0, 0]), db, 10)) == 4
+    with pytest.raises(InputError, match="does not match"):
+        retrieve(np.ones(5), db, 1)
+
+
+def test_nearest_by_pose(smap, localizer):
+    b = localizer.bundle
+    i = 7
+    near = nearest_by_pose(b, b.poses[i], 3)
+    assert near[0] == i
+    d = np.linalg.norm(b.centers[near] - b.centers[i], axis=1)
+    assert np.all(np.diff(d) >= 0)
+    cand = prior_candidates(b, b.poses[i], 6)
+    assert len(cand) == len(set(cand.tolist())) == 6 and cand[0] == i
+
+
+# ------------------------------------------------------------------------------------------ PnP / covariance
+
+def _pnp_problem(seed=0, n=150, camera=None):
+    rng = np.random.default_rng(seed)
+    cam = camera or Camera("PINHOLE", 640, 480, (525.0, 525.0, 319.5, 239.5))
+    Xc = rng.uniform([-2, -1.5, 2], [2, 1.5, 5], (n, 3))
+    gt = Pose(_rotvec_to_R(np.array([0.1, -0.3, 0.2])), np.array([0.2, 0.1, -0.4]))
+    return cam, gt, gt.inverse().transform(Xc), cam.project(Xc), rng
+
+
+def test_covariance_matches_monte_carlo():
+    """Over repeated 1 px noise draws, the predicted standard deviations (ROS order, map frame)
+    match the empirical spread of pycolmap's estimates."""
+    import cv2
+    import pycolmap
+
+    cam, gt, Xw, uv, rng = _pnp_problem()
+    pc = camera_to_pycolmap(cam)
+    errs, sds = [], []
+    for _ in range(150):
+        obs = uv + rng.normal(0, 1.0, uv.shape)
+        ret = pycolmap.estimate_and_refine_absolute_pose(obs + 0.5, Xw, pc)
+        p = pose_from_rigid3d(ret["cam_from_world"])
+        dtheta = cv2.Rodrigues(p.R.T @ gt.R)[0].ravel()          # R_wc,est = Exp(δθ) R_wc,gt
+        errs.append(np.r_[p.center - gt.center, dtheta])
+        sds.append(np.sqrt(np.diag(pose_covariance(p, obs, Xw, cam))))
+    emp = np.std(np.array(errs), axis=0)
+    pred = np.mean(sds, axis=0)
+    np.testing.assert_allclose(pred, emp, rtol=0.25)
+
+
+def test_pycolmap_covariance_conversion():
+    """pycolmap's refinement covariance, converted to the ROS parametrisation, equals the
+    least-squares σ²(JᵀJ)⁻¹ where the robust loss is inactive (tiny noise) — this pins down the
+    quaternion-tangent factor 2 and the frame change."""
+    import pycolmap
+
+    cam, gt, Xw, uv, rng = _pnp_problem(seed=2)
+    obs = uv + rng.normal(0, 0.01, uv.shape)
+    ret = pycolmap.estimate_and_refine_absolute_pose(obs + 0.5, Xw, camera_to_pycolmap(cam), return_covariance=True)
+    p = pose_from_rigid3d(ret["cam_from_world"])
+    s2 = residual_variance(p, obs, Xw, cam)
+    ours = pose_covariance(p, obs, Xw, cam, loss_scale=None)
+    theirs = colmap_covariance_to_ros(ret["covariance"], p) * s2
+    np.testing.assert_allclose(theirs, ours, rtol=0.02, atol=1e-3 * np.abs(ours).max())
+
+
+def test_pnp_with_opencv_distortion():
+    """A distorted camera goes to pycolmap as OPENCV with the +0.5 shift: the pose comes back exact."""
+    import pycolmap
+
+    cam = Camera("OPENCV", 640, 480, (500.0, 505.0, 318.0, 242.0, -0.2, 0.05, 0.001, -0.0005))
+    _, gt, Xw, uv, _ = _pnp_problem(seed=4, camera=cam)
+    ret = pycolmap.estimate_and_refine_absolute_pose(uv + 0.5, Xw, camera_to_pycolmap(cam))
+    p = pose_from_rigid3d(ret["cam_from_world"])
+    assert ret["num_inliers"] == len(uv)
+    assert np.linalg.norm(p.center - gt.center) < 1e-6 and _rot_err_deg(p.R @ gt.R.T) < 1e-5
