@@ -15,7 +15,6 @@ was built with the same features as the method that will use it (:meth:`MapBundl
 """
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import logging
@@ -28,6 +27,9 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
+from .colmap_glue import (camera_to_pycolmap, pose_from_rigid3d, pose_to_rigid3d,  # noqa: F401 (re-exported)
+                          quiet_colmap)
+from .colmap_glue import camera_from_pycolmap as _camera_from_pycolmap
 from .errors import MapError
 from .types import Camera, Features, Pose
 
@@ -111,59 +113,12 @@ class MethodSettings:
 
 # --------------------------------------------------------------------------------------- pycolmap glue
 
-@contextlib.contextmanager
-def quiet_colmap(level: int = 2):
-    """Silence COLMAP's glog INFO output (kept when this module's logger is at DEBUG)."""
-    import pycolmap
-
-    if log.isEnabledFor(logging.DEBUG) or not hasattr(pycolmap, "logging"):
-        yield
-        return
-    old = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = max(int(old), int(level))
-    try:
-        yield
-    finally:
-        pycolmap.logging.minloglevel = old
-
-
-def _pp_idxs(cam) -> list[int]:
-    idx = cam.principal_point_idxs
-    return list(idx() if callable(idx) else idx)
-
-
-def camera_to_pycolmap(camera: Camera, camera_id: int = 1):
-    """:class:`Camera` → pycolmap.Camera (principal point shifted by +0.5 to COLMAP's convention)."""
-    import pycolmap
-
-    cam = pycolmap.Camera(model=camera.model, width=camera.width, height=camera.height,
-                          params=list(camera.params), camera_id=int(camera_id))
-    params = np.array(cam.params, dtype=np.float64)
-    params[_pp_idxs(cam)] += 0.5
-    cam.params = params
-    return cam
-
-
 def camera_from_pycolmap(cam) -> Camera:
-    """pycolmap.Camera → :class:`Camera` (principal point shifted by −0.5 to the OpenCV convention)."""
-    model = cam.model_name if hasattr(cam, "model_name") else cam.model.name
-    params = np.array(cam.params, dtype=np.float64)
-    params[_pp_idxs(cam)] -= 0.5
+    """pycolmap.Camera → :class:`Camera`; an unsupported model is a :class:`MapError`."""
     try:
-        return Camera(str(model), int(cam.width), int(cam.height), tuple(params))
+        return _camera_from_pycolmap(cam)
     except ValueError as err:
         raise MapError(f"COLMAP camera {cam.camera_id}: {err}") from None
-
-
-def pose_to_rigid3d(pose: Pose):
-    import pycolmap
-
-    return pycolmap.Rigid3d(pycolmap.Rotation3d(pose.R), pose.t)
-
-
-def pose_from_rigid3d(rigid) -> Pose:
-    M = np.asarray(rigid.matrix(), dtype=np.float64)
-    return Pose(M[:, :3], M[:, 3])
 
 
 # --------------------------------------------------------------------------------------- features.h5

@@ -10,11 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ..colmap_glue import camera_from_pycolmap, camera_to_pycolmap, pose_from_rigid3d
 from ..errors import DatasetError
 from ..types import CAMERA_MODELS, Camera, Pose
 from .base import Dataset, PosedImage, finish, require_dir
 
 _MODEL_SUBDIRS = ("", "sparse", "sparse/0", "sfm", "sfm/0")
+
 
 
 def find_model_dir(root: Path) -> Path:
@@ -26,39 +28,15 @@ def find_model_dir(root: Path) -> Path:
                        f"{', '.join(s or '.' for s in _MODEL_SUBDIRS)}")
 
 
-def _pp_idxs(cam) -> list[int]:
-    idx = cam.principal_point_idxs
-    return list(idx() if callable(idx) else idx)
-
-
 def camera_from_colmap(cam) -> Camera:
     """pycolmap.Camera → :class:`Camera` (principal point shifted by −0.5 to the OpenCV convention)."""
-    model = cam.model_name if hasattr(cam, "model_name") else cam.model.name
-    if model not in CAMERA_MODELS:
-        raise DatasetError(f"COLMAP camera {cam.camera_id}: model {model} is not supported "
-                           f"(supported: {', '.join(CAMERA_MODELS)})")
-    params = np.array(cam.params, dtype=np.float64)
-    for i in _pp_idxs(cam):
-        params[i] -= 0.5
-    return Camera(model, int(cam.width), int(cam.height), tuple(params))
+    try:
+        return camera_from_pycolmap(cam)
+    except ValueError as err:
+        raise DatasetError(f"COLMAP camera {cam.camera_id}: {err} (supported: {', '.join(CAMERA_MODELS)})") from None
 
 
-def camera_to_colmap(camera: Camera, camera_id: int = 1):
-    """:class:`Camera` → pycolmap.Camera (principal point shifted by +0.5)."""
-    import pycolmap
-
-    cam = pycolmap.Camera(model=camera.model, width=camera.width, height=camera.height,
-                          params=list(camera.params), camera_id=camera_id)
-    params = np.array(cam.params, dtype=np.float64)
-    for i in _pp_idxs(cam):
-        params[i] += 0.5
-    cam.params = params
-    return cam
-
-
-def pose_from_rigid3d(rigid) -> Pose:
-    M = np.asarray(rigid.matrix(), dtype=np.float64)
-    return Pose(M[:, :3], M[:, 3])
+camera_to_colmap = camera_to_pycolmap
 
 
 def load_colmap(path: str | Path, frames: str = "all") -> Dataset:
