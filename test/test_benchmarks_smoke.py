@@ -1,0 +1,153 @@
+"""Smoke tests of the latency and SfM-scale benchmarks: their core functions on tiny configurations, the
+JSON they write, and the model arithmetic. No wall-clock assertions (benchmarks are not timed tests)."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from benchmarks import bench_sfm
+from benchmarks.common import write_json
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One intra-op thread: on the 2-core CI machine, shared with other jobs, two spinning OpenMP threads
+    can make these tiny runs many times slower (nothing here measures speed)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+# ---------------------------------------------------------------------------------------------- sfm model
+def test_fit_model_recovers_exact_costs():
+    e, m = 420.0, 3.5
+    ns = [5, 10, 20]
+    totals = [n * e + n * (n - 1) / 2 * m for n in ns]
+    fe, fm = bench_sfm.fit_model(ns, totals)
+    assert fe == pytest.approx(e, rel=1e-9) and fm == pytest.approx(m, rel=1e-9)
+    # a single point cannot separate e from m: the best one-parameter fit still reproduces it
+    fe1, fm1 = bench_sfm.fit_model([7], [1000.0])
+    assert bench_sfm.model_total_ms(7, fe1, fm1) == pytest.approx(1000.0)
+    assert min(fe1, fm1) == 0.0
+
+
+def test_crossover_matches_the_closed_form():
+    # conditioned: 900 ms/image + 2 ms/pair; LighterGlue: 100 ms/image + 300 ms/pair
+    out = bench_sfm.crossover(900.0, 2.0, 100.0, 300.0, n_max=100)
+    n_star = 1 + 2 * (900 - 100) / (300 - 2)
+    assert out["crossover_n_continuous"] == pytest.approx(n_star, abs=1e-3)
+    assert out["crossover_n"] == math.floor(n_star) + 1
+    n = out["crossover_n"]
+    assert bench_sfm.model_total_ms(n, 900, 2) < bench_sfm.model_total_ms(n, 100, 300)
+    assert bench_sfm.model_total_ms(n - 1, 900, 2) >= bench_sfm.model_total_ms(n - 1, 100, 300)
+    # a method that is costlier at both steps never crosses
+    assert bench_sfm.crossover(900.0, 400.0, 100.0, 300.0)["crossover_n"] is None
+
+
+def test_sfm_benchmark_tiny(tmp_path):
+    import ros_utils  # small cached synthetic scene (320×240)
+
+    frames = list(ros_utils.scene("train").images)[:3]
+    import cv2
+
+    images = [(f.name, cv2.resize(f.load_image(), (160, 120), interpolation=cv2.INTER_AREA)) for f in frames]
+    cfg = bench_sfm.SfmBenchConfig(ns=(2, 3), image_size=(160, 120), max_keypoints=128,
+                                   model_ns=tuple(range(2, 21)), progress=False)
+    payload = bench_sfm.run_benchmark(cfg, images, "synthetic rostest")
+    assert payload["measured_n"] == [2, 3]
+    for row in payload["measured"]:
+        n = row["n"]
+        assert row["pairs"] == n * (n - 1) // 2 and row["label"] == "measured"
+        for k in ("conditioned", "lighterglue"):
+            r = row[k]
+            assert len(r["samples"]["extract_ms"]) == n
+            assert len(r["samples"]["match_ms"]) == row["pairs"]
+            parts = r["extract_ms_sum"] + r["cache_write_ms"] + r["cache_read_ms"] + r["match_ms_sum"]
+            assert r["total_ms"] == pytest.approx(parts, abs=0.05)
+            assert 0 < r["keypoints_median"] <= 128
+        # the conditioned extraction carries the semantic and reasoning stages, LighterGlue's does not
+        assert {"texture", "semantic", "reasoning"} <= set(row["conditioned"]["extract_stages_ms_median"])
+        assert "semantic" not in row["lighterglue"]["extract_stages_ms_median"]
+    model = payload["model"]
+    assert model["n"] == list(range(2, 21))
+    for k in ("conditioned", "lighterglue"):
+        f = payload["fit"][k]
+        assert [r["n"] for r in f["residuals"]] == [2, 3]
+        for r in f["residuals"]:
+            assert r["residual_ms"] == pytest.approx(1e3 * (r["measured_s"] - r["model_s"]), abs=1.0)
+        ys = model[f"{k}_s"]
+        assert len(ys) == len(model["n"]) and all(b >= a for a, b in zip(ys, ys[1:]))
+        assert ys[0] == pytest.approx(2 * f["extract_ms_per_image"] / 1e3 + f["match_ms_per_pair"] / 1e3, abs=1e-3)
+    assert payload["ratio_n"] == 20 and "ratio_at_20" in payload
+    tc, tl = model["conditioned_s"][-1], model["lighterglue_s"][-1]
+    assert payload["ratio_at_20"] == pytest.approx(tl / tc, rel=1e-2)
+    if payload["crossover_n"] is not None:
+        i = model["n"].index(payload["crossover_n"])
+        assert model["conditioned_s"][i] < model["lighterglue_s"][i]
+    assert "reasoning_weights" in payload
+    out = write_json(tmp_path / "sfm.json", payload)
+    back = json.loads(out.read_text())
+    assert back["benchmark"] == "sfm" and "machine" in back
+    png = bench_sfm.plot(back, tmp_path / "sfm.png")
+    assert png.stat().st_size > 1000
+
+
+# ---------------------------------------------------------------------------------------------- latency
+def _row(kp, prec, p50, loc, errs):
+    return {"keypoints": kp, "precision": prec, "p50_ms": p50, "p95_ms": p50 * 1.2, "localized": loc,
+            "frames": len(errs), "errors_m": errs, "median_error_m": float(np.median([e if e is not None else
+                                                                                      np.inf for e in errs])),
+            "median_error_deg": 0.1}
+
+
+def test_precision_comparison_and_target():
+    from benchmarks import bench_latency as bl
+
+    rows = [_row(1024, "fp32", 300.0, 3, [0.010, 0.011, 0.012]), _row(1024, "bf16", 200.0, 3, [0.010, 0.012, 0.012]),
+            _row(2048, "fp32", 500.0, 3, [0.010, 0.011, 0.012]), _row(2048, "bf16", 400.0, 2, [0.010, None, 0.012])]
+    cmp = {c["keypoints"]: c for c in bl.compare_precisions(rows)}
+    assert cmp[1024]["bf16_speedup_p50"] == pytest.approx(1.5)
+    assert cmp[1024]["same_frames_localized"] and cmp[1024]["bf16_loses_nothing"]
+    assert not cmp[2048]["same_frames_localized"] and not cmp[2048]["bf16_loses_nothing"]
+    tgt = bl.target_check(rows, {"1024kp-fp32": 10.0})
+    assert tgt["fp32"]["met"] is False and tgt["bf16"]["met"] is True
+    assert tgt["fp32"]["p50_ms_with_reasoning_estimate"] == pytest.approx(310.0)
+
+
+def test_latency_node_tiny(tmp_path):
+    pytest.importorskip("rclpy")
+    import ros_utils
+
+    from benchmarks import bench_latency as bl
+
+    frames = [(f, f.load_image()) for f in list(ros_utils.scene("test").images)[:2]]
+    cfg = bl.NodeConfig(keypoints=256, precision="fp32", map_dir=str(ros_utils.map_dir()))
+    rows = bl.measure_nodes([cfg], frames, passes=1, warmup_frames=1, timeout_s=120.0, threads=1,
+                            domain_id=ros_utils.DOMAIN_ID, progress=False, inprocess_frames=1,
+                            reasoning_estimate=True)
+    assert len(rows) == 1
+    r = rows[0]
+    assert (r["keypoints"], r["precision"]) == (256, "fp32")
+    assert r["frames"] == 2 and r["answered"] == 2 and 0 <= r["localized"] <= 2
+    assert r["p50_ms"] > 0 and r["p95_ms"] >= r["p50_ms"] - 1e-6
+    # the node's own stage timings from ~/frame_status
+    assert {"extract", "retrieval", "matching", "pnp"} <= set(r["stages_ms"])
+    assert r["node_latency_p50_ms"] is not None and r["node_latency_p50_ms"] <= r["p50_ms"] + 1.0
+    assert r["peak_rss_mb"] is not None and r["peak_rss_mb"] > 50
+    assert len(r["errors_m"]) == 2 and len(r["errors_deg"]) == 2
+    if r["localized"]:
+        assert r["median_error_m"] is not None and r["median_error_m"] < 0.5
+    # the in-process breakdown of the same frame, and the random-init reasoning estimate
+    st = r["stages_ms_inprocess"]
+    assert {"extract", "extract.texture", "extract.semantic", "matching", "pnp", "total"} <= set(st)
+    assert st["total"] >= st["extract"] and r["reasoning_ms_estimate"] > 0
+    payload = {"results": rows, "precision_comparison": bl.compare_precisions(rows),
+               "target": bl.target_check(rows)}
+    back = json.loads(write_json(tmp_path / "latency.json", payload).read_text())
+    assert back["results"][0]["keypoints"] == 256 and "stages_ms" in back["results"][0]
