@@ -24,22 +24,22 @@ data:
   seed: 0
   sources:
     - kind: synthetic            # depth + pose pairs with covisibility in [0.4, 0.8]
-      seeds: [101, 102, 103]
-      n_map: 40
-      n_test: 10
-      max_pairs: 120             # per scene
+      seeds: [101, 102]
+      n_map: 36
+      n_test: 0
+      max_pairs: 90             # per scene
       covisibility: [0.4, 0.8]
       split: train
     - kind: synthetic            # a scene never seen in training, for validation
       seeds: [201]
-      n_map: 30
+      n_map: 20
       n_test: 0
-      max_pairs: 40
+      max_pairs: 24
       covisibility: [0.4, 0.8]
       split: val
     - kind: homography
       images: ${SEMCOND_SHARED_DATA:-../../shared/data}/strecha/Herz-Jesus-P25/images
-      pairs_per_image: 12
+      pairs_per_image: 10
       long_edge: 640
       split: auto
       homography: {max_rotation_deg: 25, scale_range: [0.7, 1.4], max_perspective: 0.25,
@@ -51,9 +51,9 @@ model: {dim: 256, layers: 5, heads: 1, mlp_ratio: 2, dropout: 0.0}
 loss: {temperature: 0.1}
 
 train:
-  steps: 1000
+  steps: 450
   batch_size: 4
-  lr: 1.0e-4
+  lr: 2.0e-4                     # 2x the paper's 1e-4: the CPU budget allows only ~450 steps
   grad_clip: 1.0
   seed: 0
   device: auto
@@ -62,4 +62,4 @@ train:
   checkpoint_every: 100
   log_every: 10
   val_every: 100
-  val_max_pairs: 48
+  val_max_pairs: 32

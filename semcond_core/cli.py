@@ -108,10 +108,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_handler("semcond_core.training.train:cli_train"))
 
     p = sub.add_parser("bench", help="benchmarks (JSON + optional PNG)")
-    p.add_argument("which", choices=("matching", "latency", "sfm"))
+    p.add_argument("which", choices=("matching", "latency", "sfm", "pairs"))
     p.add_argument("--json", required=True)
     p.add_argument("--plot", default=None)
     p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
+    p.add_argument("--checkpoint", default=None, help="pairs: reasoning checkpoint to evaluate (default: packaged)")
     p.set_defaults(func=_handler("benchmarks.cli:cli_bench"))
 
     p = sub.add_parser("demo", help="synthetic scene → map → localizer node → bag replay → error table")

@@ -1,0 +1,738 @@
+"""Product-similarity mutual nearest neighbours (DESIGN.md, "The method", step 4).
+
+``C_f = (D¹_t D²_tᵀ) ⊙ (D¹_s D²_sᵀ)``; a match is a mutual nearest neighbour of ``C_f``. Modes
+``"texture"`` (``C_t`` only) and ``"semantic"`` (``C_s`` only) are the ablations.
+
+**Definition** (what :func:`mnn_reference` computes and every other path reproduces exactly):
+
+* descriptors are cast to float32 (float16 upcasts exactly; float64 rounds once);
+* ``C_t``, ``C_s`` are accumulated in float64 and multiplied in float64; ``C_f`` is that product
+  rounded once to float32 — so the result does not depend on a BLAS' float32 summation order;
+* row argmax / column argmax of ``C_f``; ties go to the **lowest index**; a match is a mutual pair;
+* a row (either image) holding a NaN or inf in a descriptor it uses takes part in nothing;
+* ``min_score`` (optional) keeps the mutual pairs with ``C_f >= min_score``;
+* matches are sorted by ``idx0``; ``scores`` are the float32 ``C_f`` values.
+The fast path's exact values come from a float64 dot per pair (another summation order than the
+reference's float64 GEMM), so "identical" holds unless a similarity lies within ~1e-16 of a float32
+rounding boundary *and* decides an argmax — never seen in the tests or benchmarks.
+
+**Fast path** (``MatcherConfig.fast=True``, default): an approximate ``C̃`` with a *rigorous* error
+bound, then an exact recheck of whatever the bound leaves undecided.
+
+1. Approximate similarities, one block of ``chunk_size`` rows at a time. CPU default: int8 GEMMs
+   (``torch._int_mm``, VNNI) of per-row quantised descriptors ``d̃ = s·round(d/s)``, ``s = max|d|/127``.
+   The int32 accumulation is exact, so the only error is the quantisation residual ``e = d − d̃``:
+   ``|a·b − ã·b̃| <= ‖a‖‖e_b‖ + ‖e_a‖‖b̃‖`` (an identity plus Cauchy–Schwarz, per pair, from the
+   measured residual norms). bf16 (error from the residual + output rounding) and fp32
+   (``γ_D‖a‖‖b‖``, widened when TF32/bf16 GEMMs are allowed) are selectable (``approx=``); CUDA uses
+   fp32. Product: ``|C_t C_s − C̃_t C̃_s| <= δ_t(|C̃_s| + δ_s) + |C̃_t| δ_s``.
+2. In the same pass, maxima of 32-column blocks give every row's maximum ``m_i`` and maxima of 16-row
+   blocks a running column maximum ``M_j``; only the blocks within the window ``2δ`` are read again, and
+   their entries within it are the candidates: every entry that can be the exact argmax, ties included.
+   A per-entry bound (``G ± δ_ij``) then drops candidates that cannot beat the best lower bound.
+3. Only rows and columns that can take part in a mutual pair (a candidate pair that is both a row and a
+   column candidate) are resolved. One candidate left: decided. Otherwise float32 dots with a
+   rigorous bound decide, and the pairs still within it get float64 dots and the lowest-index rule.
+   Mutual check, exact float64 scores, ``min_score``.
+If the candidates explode (degenerate inputs, e.g. thousands of identical descriptors) or float32
+could overflow, the call runs the exact chunked path instead; results are the same either way.
+Chunk buffers are kept per thread between calls (page faults on fresh multi-MB buffers cost more than
+the arithmetic); :func:`clear_workspace` frees them.
+
+One-vs-many (:func:`match_one_to_many`) concatenates the references' descriptors (each padded to whole
+32-column blocks): one GEMM per branch and chunk, row maxima per reference segment, column maxima as
+usual; identical to the loop of one-vs-one calls.
+
+Performance notes (2-core AMD EPYC Zen 4 with avx512_bf16/VNNI, no AMX; torch 2.13 CPU, 2 threads;
+the numbers of record are in ``benchmarks/bench_matching.py``'s JSON and the report of this change):
+int8 GEMMs are ~2× bf16 and ~4× fp32 GEMMs here; the int8 window is ~2× wider than bf16's, but the
+per-entry refinement and the mutual-pair pruning keep the exact work to a few thousand pair dots at
+2048 keypoints. A lower-dimensional semantic branch (PCA with a residual bound) was tried and dropped:
+the semantic descriptors are not low-rank (the default 152-d EfficientNet-Lite0 features on the
+fountain pair: 64 principal components keep 88 % of the energy, residual norm ~0.35), so the residual
+bound decides nothing.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from .errors import InputError
+from .types import Features, Matches
+
+log = logging.getLogger(__name__)
+
+MODES: dict[str, tuple[str, ...]] = {
+    "product": ("texture", "semantic"),
+    "texture": ("texture",),
+    "semantic": ("semantic",),
+}
+APPROX = ("auto", "int8", "bf16", "fp32")
+
+_U32 = 2.0 ** -24          # float32 unit roundoff
+_ROW_BLOCK = 32            # columns per block for the row statistics
+_COL_BLOCK = 16            # rows per block for the column statistics
+_NEG_INF = float("-inf")
+
+
+@dataclass(frozen=True)
+class MatcherConfig:
+    mode: str = "product"          # "product" (C_t ⊙ C_s) | "texture" (C_t) | "semantic" (C_s) — ablations
+    min_score: float | None = None  # keep mutual pairs with C_f >= min_score
+    chunk_size: int = 512          # rows per block: memory ~3 × chunk_size × N2 floats; results never change
+    fast: bool = True              # approximate first stage + exact recheck; False = exact float64 chunked path
+    approx: str = "auto"           # first stage of the fast path: auto (int8 on CPU, fp32 on CUDA) | int8 | bf16 | fp32
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise InputError(f"MatcherConfig.mode must be one of {', '.join(MODES)}; got {self.mode!r}")
+        if int(self.chunk_size) < 1:
+            raise InputError(f"MatcherConfig.chunk_size must be >= 1, got {self.chunk_size}")
+        if self.approx not in APPROX:
+            raise InputError(f"MatcherConfig.approx must be one of {', '.join(APPROX)}; got {self.approx!r}")
+        if self.min_score is not None and not np.isfinite(float(self.min_score)):
+            raise InputError(f"MatcherConfig.min_score must be finite or None, got {self.min_score}")
+
+
+# ----------------------------------------------------------------------------------------------
+# inputs
+# ----------------------------------------------------------------------------------------------
+def _empty() -> Matches:
+    return Matches(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32))
+
+
+def _as_tensor(x, name: str, device: torch.device | None) -> torch.Tensor:
+    if x is None:
+        raise InputError(f"{name} is required for this matching mode (got None)")
+    if isinstance(x, torch.Tensor):
+        t = x.detach()
+    else:
+        try:
+            t = torch.from_numpy(np.ascontiguousarray(np.asarray(x)))
+        except (TypeError, ValueError) as err:
+            raise InputError(f"{name} must be a numpy array or torch tensor of floats: {err}") from err
+    if t.dim() != 2:
+        raise InputError(f"{name} must be 2-D (N, D); got shape {tuple(t.shape)}")
+    if not (t.is_floating_point() or t.dtype in (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)):
+        raise InputError(f"{name} must hold real numbers; got dtype {t.dtype}")
+    if device is not None:
+        t = t.to(device)
+    return t.to(torch.float32).contiguous()
+
+
+def _device_of(*xs) -> torch.device:
+    for x in xs:
+        if isinstance(x, torch.Tensor):
+            return x.device
+    return torch.device("cpu")
+
+
+def _branches(dt0, dt1, ds0, ds1, mode: str) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], int, int]:
+    """Validated float32 (A, B) pairs for the branches ``mode`` uses, on one device."""
+    if mode not in MODES:
+        raise InputError(f"matching mode must be one of {', '.join(MODES)}; got {mode!r}")
+    dev = _device_of(dt0, dt1, ds0, ds1)
+    raw = {"texture": (dt0, dt1, "dt0", "dt1"), "semantic": (ds0, ds1, "ds0", "ds1")}
+    out = []
+    n0 = n1 = None
+    for branch in MODES[mode]:
+        a, b, na, nb = raw[branch]
+        A, B = _as_tensor(a, na, dev), _as_tensor(b, nb, dev)
+        if A.shape[1] != B.shape[1]:
+            raise InputError(f"{branch} descriptors have different sizes: {na} is {A.shape[1]}-d, {nb} is {B.shape[1]}-d")
+        if A.shape[1] == 0 and (A.shape[0] or B.shape[0]):
+            hint = " (this extractor has no semantics: use mode='texture')" if branch == "semantic" else ""
+            raise InputError(f"{na}/{nb} are 0-dimensional; mode {mode!r} needs {branch} descriptors{hint}")
+        if n0 is not None and (A.shape[0] != n0 or B.shape[0] != n1):
+            raise InputError(f"texture and semantic descriptors disagree on the keypoint counts: "
+                             f"({n0}, {n1}) vs ({A.shape[0]}, {B.shape[0]})")
+        n0, n1 = A.shape[0], B.shape[0]
+        out.append((A, B))
+    return out, int(n0), int(n1)
+
+
+# ----------------------------------------------------------------------------------------------
+# reference: the definition, brute force, numpy
+# ----------------------------------------------------------------------------------------------
+def mnn_reference(dt0, dt1, ds0=None, ds1=None, mode: str = "product", min_score: float | None = None) -> Matches:
+    """Brute-force definition: full float64 matrix rounded to float32, argmax rows/cols (ties → lowest
+    index), mutual check, optional ``min_score``. Slow and memory-hungry (N1 × N2 float64) on purpose."""
+    branches, n0, n1 = _branches(dt0, dt1, ds0, ds1, mode)
+    if n0 == 0 or n1 == 0:
+        return _empty()
+    np_br = [(a.cpu().numpy().astype(np.float64), b.cpu().numpy().astype(np.float64)) for a, b in branches]
+    ok0 = np.all([np.isfinite(a).all(1) for a, _ in np_br], axis=0)
+    ok1 = np.all([np.isfinite(b).all(1) for _, b in np_br], axis=0)
+    C = None
+    for a, b in np_br:
+        a = np.where(ok0[:, None], a, 0.0)
+        b = np.where(ok1[:, None], b, 0.0)
+        S = a @ b.T
+        C = S if C is None else C * S
+    with np.errstate(over="ignore"):
+        C = C.astype(np.float32)                              # beyond float32: ±inf, ties
+    C[~ok0, :] = -np.inf
+    C[:, ~ok1] = -np.inf
+    r = C.argmax(axis=1)                 # numpy: first occurrence on ties
+    c = C.argmax(axis=0)
+    i = np.arange(n0)
+    keep = ok0 & ok1[r] & (c[r] == i)
+    i, j = i[keep], r[keep]
+    s = C[i, j]
+    if min_score is not None:
+        k = s >= np.float32(min_score)
+        i, j, s = i[k], j[k], s[k]
+    return Matches(i.astype(np.int64), j.astype(np.int64), s.astype(np.float32))
+
+
+# ----------------------------------------------------------------------------------------------
+# exact chunked path (torch, any device)
+# ----------------------------------------------------------------------------------------------
+def _exact_core(A_list, B_list, seg_bounds, chunk: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Exact float64 chunked MNN of finite A rows vs B columns split into segments [s, e).
+    Returns per segment (i, j_local, score) numpy arrays."""
+    n0 = A_list[0].shape[0]
+    dev = A_list[0].device
+    A64 = [a.double() for a in A_list]
+    B64 = [b.double() for b in B_list]
+    out = []
+    for s, e in seg_bounds:
+        n1 = e - s
+        row_best = torch.empty(n0, dtype=torch.long, device=dev)
+        row_val = torch.empty(n0, dtype=torch.float32, device=dev)
+        col_val = torch.full((n1,), _NEG_INF, dtype=torch.float32, device=dev)
+        col_best = torch.zeros(n1, dtype=torch.long, device=dev)
+        for r0 in range(0, n0, chunk):
+            r1 = min(n0, r0 + chunk)
+            C = None
+            for a, b in zip(A64, B64):
+                S = a[r0:r1] @ b[s:e].T
+                C = S if C is None else C.mul_(S)
+            C = C.float()
+            v, idx = C.max(dim=1)                         # first maximal index on ties
+            row_best[r0:r1], row_val[r0:r1] = idx, v
+            cv, ci = C.max(dim=0)
+            better = cv > col_val                         # strictly: earlier (lower) rows win ties
+            col_val = torch.where(better, cv, col_val)
+            col_best = torch.where(better, ci + r0, col_best)
+        i = torch.arange(n0, device=dev)
+        keep = col_best[row_best] == i
+        out.append((i[keep].cpu().numpy(), row_best[keep].cpu().numpy(), row_val[keep].cpu().numpy()))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# fast path: approximate first stage with a rigorous bound + exact recheck
+# ----------------------------------------------------------------------------------------------
+class _Branch:
+    """One similarity branch in the approximate first stage.
+
+    ``raw(r0, r1)`` → float32 (r1-r0, N2p) approximate similarities *before* the optional row/column
+    scales ``row_scale`` / ``col_scale``; ``G`` = scaled ``raw``. For every pair, with exact arithmetic
+    outside the GEMM, ``|a_i·b_j − G_ij| <= err(i, j) = ‖a_i‖‖e_bj‖ + ‖e_ai‖‖b̃_j‖ + extra·‖ã_i‖‖b̃_j‖
+    + rel_in·‖a_i‖‖b_j‖`` (the identity a·b − ã·b̃ = a·e_b + e_a·b̃ and Cauchy–Schwarz; ``extra`` covers
+    accumulation/output rounding inside the GEMM, ``rel_in`` inputs rounded again inside it, e.g. TF32).
+    ``err_row`` / ``err_col``: the same maximised over the other side. Float32 roundings of the
+    elementwise combination are covered by the caller's slack.
+    """
+
+    row_scale: torch.Tensor | None = None
+    col_scale: torch.Tensor | None = None
+
+    def _set_bounds(self, side0: tuple, side1: tuple, extra: float, rel_in: float = 0.0) -> None:
+        """``side*`` = (‖x‖, ‖x̃‖, ‖x − x̃‖) per row, float64 upper bounds (see :func:`_side_norms`)."""
+        (na, ga, ea), (nb, gb, eb) = side0, side1
+        self.v0, self.v1 = side0, side1
+        self.extra, self.rel_in = extra, rel_in
+        self.err_row = na * eb.max() + ea * gb.max() + extra * ga * gb.max() + rel_in * na * nb.max()
+        self.err_col = na.max() * eb + ea.max() * gb + extra * ga.max() * gb + rel_in * na.max() * nb
+        self.mag0, self.mag1 = na, nb
+        self.gmag0 = ga * (1 + extra) + rel_in * na
+        self.gmag1 = gb * (1 + extra) + rel_in * nb
+
+    def numpy_bounds(self) -> dict:
+        (na, ga, ea), (nb, gb, eb) = self.v0, self.v1
+        out = {k: v.cpu().numpy() for k, v in (("na", na), ("ga", ga), ("ea", ea), ("nb", nb), ("gb", gb), ("eb", eb))}
+        out["extra"], out["rel_in"] = self.extra, self.rel_in
+        out["rs"] = None if self.row_scale is None else self.row_scale.double().cpu().numpy()
+        out["cs"] = None if self.col_scale is None else self.col_scale.double().cpu().numpy()
+        return out
+
+
+def _side_norms(X: torch.Tensor, resid: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Float64 upper bounds of (‖x‖, ‖x̃‖, ‖x − x̃‖) per row from float32 ``X`` and the float32 residual
+    ``resid`` = x̃ − x as computed (None: x̃ = x). The float32 norm is within D·2^-24 relative of the
+    true one; the computed residual within 4·2^-24·|x_k| per entry of the true one."""
+    D = X.shape[1]
+    f = 1 + 2 * D * _U32 + 1e-6
+    n = torch.linalg.vector_norm(X, dim=1).double() * f
+    if resid is None:
+        return n, n, torch.zeros_like(n)
+    e = torch.linalg.vector_norm(resid, dim=1).double() * f + 4 * _U32 * n
+    return n, n + e, e                                          # ‖x̃‖ <= ‖x‖ + ‖x − x̃‖
+
+
+def _quantize_int8(X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, tuple]:
+    """Per-row symmetric int8: x̃ = s·q, s = max|x| / 127, q = round(x / s) in [-127, 127]."""
+    amax = X.abs().amax(dim=1).clamp_min_(1e-30)                # (vector_norm(ord=inf) is 15× slower)
+    q = (X * (127.0 / amax)[:, None]).round_()
+    q8 = q.to(torch.int8)
+    scale = amax / 127.0
+    resid = q.mul_(scale[:, None]).sub_(X)                    # x̃ − x, in place
+    return q8, scale, _side_norms(X, resid)
+
+
+class _Int8Branch(_Branch):
+    """int8 × int8 → int32 (exact) with per-row scales: ã = s_a·round(a / s_a), s_a = max|a| / 127."""
+
+    def __init__(self, A: torch.Tensor, B: torch.Tensor) -> None:
+        D = A.shape[1]
+        qa8, sa, side0 = _quantize_int8(A)
+        qb8, sb, side1 = _quantize_int8(B)
+        # torch 2.13's CPU _int_mm returns wrong sums for K == 1: zero-pad K to a multiple of 4
+        pad = (-D) % 4
+        if pad:
+            qa8 = torch.cat([qa8, qa8.new_zeros((qa8.shape[0], pad))], dim=1)
+            qb8 = torch.cat([qb8, qb8.new_zeros((qb8.shape[0], pad))], dim=1)
+        self.qa = qa8.contiguous()
+        self.qbT = qb8.T                                       # a transposed view is as fast
+        self.row_scale, self.col_scale = sa, sb
+        # the int32 sum is exact; its conversion to float32 rounds only when it can exceed 2^24
+        self._set_bounds(side0, side1, _U32 if D * 127 * 127 >= 2 ** 24 else 0.0)
+
+    def raw(self, r0: int, r1: int, out: torch.Tensor | None = None) -> torch.Tensor:
+        if out is None:
+            return torch._int_mm(self.qa[r0:r1], self.qbT)    # int32
+        return torch._int_mm(self.qa[r0:r1], self.qbT, out=out)
+
+    out_dtype = torch.int32
+
+
+class _Bf16Branch(_Branch):
+    """bf16 inputs, float32 accumulation inside oneDNN, output rounded to bf16 (unit roundoff 2^-8)."""
+
+    def __init__(self, A: torch.Tensor, B: torch.Tensor) -> None:
+        D = A.shape[1]
+        self.a = A.to(torch.bfloat16)
+        b = B.to(torch.bfloat16)
+        self.bT = b.T.contiguous()
+        gamma = D * _U32 / (1 - D * _U32)
+        extra = (2.0 ** -8 + gamma) * (1 + 2.0 ** -8)
+        self._set_bounds(_side_norms(A, self.a.float().sub_(A)), _side_norms(B, b.float().sub_(B)), extra)
+
+    def raw(self, r0: int, r1: int, out: torch.Tensor | None = None) -> torch.Tensor:
+        return torch.mm(self.a[r0:r1], self.bT, out=out)       # bf16
+
+    out_dtype = torch.bfloat16
+
+
+class _Fp32Branch(_Branch):
+    """float32 GEMM: |error| <= γ_D ‖a‖‖b‖; when torch may use TF32/bf16 inside float32 GEMMs
+    (``torch.set_float32_matmul_precision`` other than "highest", CUDA ``allow_tf32``) the input
+    rounding is added."""
+
+    def __init__(self, A: torch.Tensor, B: torch.Tensor) -> None:
+        D = A.shape[1]
+        self.a, self.bT = A, B.T.contiguous()
+        gamma = D * _U32 / (1 - D * _U32)
+        rel_in = 0.0
+        if torch.get_float32_matmul_precision() != "highest" or (
+                A.device.type == "cuda" and torch.backends.cuda.matmul.allow_tf32):
+            # the GEMM may round its inputs to TF32 or bf16 (8-bit significand), truncating or not
+            rel_in = 2 * 2.0 ** -7 + 2.0 ** -14
+        self._set_bounds(_side_norms(A, None), _side_norms(B, None), gamma, rel_in)
+
+    def raw(self, r0: int, r1: int, out: torch.Tensor | None = None) -> torch.Tensor:
+        return torch.mm(self.a[r0:r1], self.bT, out=out)
+
+    out_dtype = torch.float32
+
+
+_BRANCHES = {"int8": _Int8Branch, "bf16": _Bf16Branch, "fp32": _Fp32Branch}
+
+
+class _Fallback(Exception):
+    """Candidates exploded (degenerate inputs): use the exact path."""
+
+
+def _resolve_approx(approx: str, dev: torch.device) -> str:
+    if approx == "auto" or dev.type != "cpu":
+        return "int8" if dev.type == "cpu" else "fp32"
+    return approx
+
+
+def _combine_bounds_np(vals: list[np.ndarray], errs: list[np.ndarray]) -> np.ndarray:
+    """Per-entry bound of |C − Ĉ| for C = Π_b C_b, Ĉ = Π_b G_b, given |C_b − G_b| <= δ_b (float64):
+    |C_t C_s − G_t G_s| <= δ_t (|G_s| + δ_s) + |G_t| δ_s; plus slack for float32 roundings/underflow."""
+    if len(vals) == 1:
+        return errs[0] + 16 * _U32 * (np.abs(vals[0]) + errs[0]) + 1e-36
+    (gt, gs), (dt, ds) = vals, errs
+    at, as_ = np.abs(gt), np.abs(gs)
+    return dt * (as_ + ds) + at * ds + 16 * _U32 * (at + dt) * (as_ + ds) + 1e-36
+
+
+_WS = threading.local()
+_WS_MAX_BYTES = 96 << 20        # per thread; larger requests are allocated per call
+
+
+def _workspace(slot: int, shape: tuple[int, int], dtype: torch.dtype, dev: torch.device) -> torch.Tensor:
+    """A (shape, dtype) buffer from this thread's workspace (grown on demand, kept between calls)."""
+    n = shape[0] * shape[1]
+    nbytes = n * torch.empty((), dtype=dtype).element_size()
+    if nbytes > _WS_MAX_BYTES // 3:
+        return torch.empty(shape, dtype=dtype, device=dev)
+    pool = getattr(_WS, "pool", None)
+    if pool is None:
+        pool = _WS.pool = {}
+    key = (slot, dtype, str(dev))
+    buf = pool.get(key)
+    if buf is None or buf.numel() < n:
+        buf = pool[key] = torch.empty(n, dtype=dtype, device=dev)
+    return buf[:n].view(shape)
+
+
+def clear_workspace() -> None:
+    """Free this thread's cached chunk buffers (kept between calls to avoid page faults)."""
+    _WS.pool = {}
+
+
+def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str):
+    """Fast MNN of finite A rows vs B columns split into segments. Same return as ``_exact_core``."""
+    dev = A_list[0].device
+    n0 = A_list[0].shape[0]
+    K = len(seg_bounds)
+    approx = _resolve_approx(approx, dev)
+
+    # layout: rows padded to whole column-statistics blocks, each segment padded to whole row blocks
+    cb = max(1, min(_COL_BLOCK, chunk, n0))
+    chunk = max(cb, (min(chunk, n0) // cb) * cb)
+    n0p = -(-n0 // cb) * cb
+    rb = _ROW_BLOCK
+    widths = [-(-(e - s) // rb) * rb for s, e in seg_bounds]
+    starts = np.concatenate([[0], np.cumsum(widths)[:-1]]).astype(np.int64)
+    n1p = int(sum(widths))
+    real_pos = np.concatenate([np.arange(p, p + (e - s)) for p, (s, e) in zip(starts, seg_bounds)])
+    colmap = np.full(n1p, -1, np.int64)                       # padded column -> row of concatenated B
+    colmap[real_pos] = np.arange(seg_bounds[-1][1])
+    seg_col = np.repeat(np.arange(K), widths)                 # padded column -> segment
+    real_pos_t = torch.from_numpy(real_pos).to(dev)
+    real = torch.zeros(n1p, dtype=torch.bool, device=dev)
+    real[real_pos_t] = True
+    pad_idx = torch.nonzero(~real).flatten() if n1p > len(real_pos) else None
+    seg_of_block = torch.from_numpy(seg_col[::rb].copy()).to(dev)
+
+    branches = []
+    for A, B in zip(A_list, B_list):
+        Ap = torch.cat([A, A.new_zeros((n0p - n0, A.shape[1]))]) if n0p > n0 else A
+        if n1p == B.shape[0]:
+            Bp = B                                             # one segment, no padding
+        else:
+            Bp = B.new_zeros((n1p, B.shape[1]))
+            Bp[real_pos_t] = B
+        branches.append(_BRANCHES[approx](Ap, Bp))
+
+    # coarse windows (per row over all columns, per column over all rows) for the block scan:
+    # 2 × the largest possible error, so the exact argmax and all its ties are inside
+    if len(branches) == 1:
+        b = branches[0]
+        err_row, err_col = b.err_row, b.err_col
+        mag_row, mag_col = b.gmag0 * b.gmag1.max(), b.gmag0.max() * b.gmag1
+    else:
+        t, s = branches
+        err_row = t.err_row * s.mag0 * s.mag1.max() + t.gmag0 * t.gmag1.max() * s.err_row
+        err_col = t.err_col * s.mag0.max() * s.mag1 + t.gmag0.max() * t.gmag1 * s.err_col
+        mag_row = t.gmag0 * t.gmag1.max() * s.gmag0 * s.gmag1.max()
+        mag_col = t.gmag0.max() * t.gmag1 * s.gmag0.max() * s.gmag1
+    if float(mag_row.max()) > 1e30:
+        raise _Fallback()                                      # float32 could overflow: exact path
+    # + 1e-36: float32 underflow (subnormal results) for descriptors of tiny magnitude
+    w_row = (2 * (err_row + 16 * _U32 * mag_row + 1e-36)).float().to(dev) * (1 + 1e-5)
+    w_col = (2 * (err_col + 16 * _U32 * mag_col + 1e-36)).float().to(dev) * (1 + 1e-5)
+    inf_pad = torch.where(real, 0.0, float("inf"))           # padded columns never qualify
+
+    row_scale = col_scale = None
+    for b in branches:
+        if b.row_scale is not None:
+            row_scale = b.row_scale if row_scale is None else row_scale * b.row_scale
+            col_scale = b.col_scale if col_scale is None else col_scale * b.col_scale
+
+    budget = 64 * (n0 + n1p) + 65536
+    n_cand = 0
+    R_f, R_v, C_f, C_v = [], [], [], []                        # flat indices i·n1p + j, values of C̃
+    R_b: list[list[torch.Tensor]] = [[] for _ in branches]     # per-branch raw values at those entries
+    C_b: list[list[torch.Tensor]] = [[] for _ in branches]
+    col_max = torch.full((n1p,), _NEG_INF, dtype=torch.float32, device=dev)
+    nbc = n1p // rb
+    ar_cb = torch.arange(cb, device=dev)
+    # chunk buffers, reused across chunks and calls (fresh multi-MB buffers cost page faults)
+    bufs = [_workspace(k, (chunk, n1p), b.out_dtype, dev) for k, b in enumerate(branches)]
+    G_buf = _workspace(2, (chunk, n1p), torch.float32, dev)
+    for r0 in range(0, n0p, chunk):
+        r1 = min(n0p, r0 + chunk)
+        ch = r1 - r0
+        raws = [b.raw(r0, r1, out=buf[:ch]) for b, buf in zip(branches, bufs)]
+        G = G_buf[:ch]
+        G.copy_(raws[0])
+        for r in raws[1:]:
+            G.mul_(r)
+        if row_scale is not None:
+            G.mul_(row_scale[r0:r1, None]).mul_(col_scale[None, :])
+        if pad_idx is not None:
+            G.index_fill_(1, pad_idx, _NEG_INF)
+        nreal = min(r1, n0) - r0
+        if nreal < ch:
+            G[nreal:] = _NEG_INF
+        Gflat = G.view(-1)
+
+        # rows: maxima of 32-column blocks -> per-segment row max -> candidate blocks -> entries
+        Bm = G[:nreal].view(nreal, nbc, rb).amax(dim=2)
+        if K == 1:
+            thr = Bm.amax(dim=1, keepdim=True) - w_row[r0:r0 + nreal, None]
+            bi, bj = (Bm >= thr).nonzero(as_tuple=True)
+            thr_e = thr[bi, 0]
+        else:
+            m = torch.full((nreal, K), _NEG_INF, device=dev).scatter_reduce_(
+                1, seg_of_block.expand(nreal, nbc).contiguous(), Bm, "amax")
+            thr_b = (m - w_row[r0:r0 + nreal, None])[:, seg_of_block]
+            bi, bj = (Bm >= thr_b).nonzero(as_tuple=True)
+            thr_e = thr_b[bi, bj]
+        blk = bi * nbc + bj                                    # block index = flat index / rb
+        vals = G.view(-1, rb).index_select(0, blk)
+        kk, cc = (vals >= thr_e[:, None]).nonzero(as_tuple=True)
+        f = blk[kk] * rb + cc
+        R_f.append(f + r0 * n1p)
+        R_v.append(Gflat.index_select(0, f))
+        for lst, raw in zip(R_b, raws):
+            lst.append(raw.view(-1).index_select(0, f))
+
+        # columns: maxima of 16-row blocks, running column max, entries within the running window
+        Bc = G.view(ch // cb, cb, n1p).amax(dim=1)
+        col_max = torch.maximum(col_max, Bc.amax(dim=0))
+        thr_c = col_max - w_col + inf_pad
+        bi, bj = (Bc >= thr_c[None, :]).nonzero(as_tuple=True)
+        idx = ((bi * cb)[:, None] + ar_cb[None, :]) * n1p + bj[:, None]
+        vals = Gflat[idx]
+        kk, rr = (vals >= thr_c[bj][:, None]).nonzero(as_tuple=True)
+        f = idx[kk, rr]
+        C_f.append(f + r0 * n1p)
+        C_v.append(Gflat.index_select(0, f))
+        for lst, raw in zip(C_b, raws):
+            lst.append(raw.view(-1).index_select(0, f))
+        n_cand += len(R_f[-1]) + len(C_f[-1])
+        if n_cand > budget:
+            raise _Fallback()
+
+    # per-entry bounds refine the candidate sets: keep j if G_ij + δ_ij >= max_j' (G_ij' − δ_ij')
+    np_br = [b.numpy_bounds() for b in branches]
+
+    def refine(F, V, Bv, by_row: bool):
+        F = torch.cat(F).cpu().numpy()
+        V = torch.cat(V).cpu().numpy().astype(np.float64)
+        I, J = F // n1p, F % n1p
+        gv, ev = [], []
+        for nb_, x in zip(np_br, Bv):
+            g = torch.cat(x).double().cpu().numpy()
+            if nb_["rs"] is not None:
+                g = g * nb_["rs"][I] * nb_["cs"][J]
+            gv.append(g)
+            ev.append(nb_["na"][I] * nb_["eb"][J] + nb_["ea"][I] * nb_["gb"][J]
+                      + nb_["extra"] * nb_["ga"][I] * nb_["gb"][J] + nb_["rel_in"] * nb_["na"][I] * nb_["nb"][J])
+        d = _combine_bounds_np(gv, ev)
+        key = I * K + seg_col[J] if by_row else J
+        best = np.full(n0 * K if by_row else n1p, -np.inf)
+        np.maximum.at(best, key, V - d)
+        keep = V + d >= best[key]
+        return I[keep], J[keep]
+
+    R_i, R_j = refine(R_f, R_v, R_b, True)
+    C_i, C_j = refine(C_f, C_v, C_b, False)
+    norms = [(nb_["na"][:n0], nb_["nb"]) for nb_ in np_br]
+    return _resolve(A_list, B_list, R_i, R_j, C_i, C_j, n0, n1p, K, seg_col, colmap, seg_bounds, norms)
+
+
+def _pair_dots(a: np.ndarray, b: np.ndarray, i: np.ndarray, j: np.ndarray, dtype, step: int = 2048) -> np.ndarray:
+    """a[i]·b[j] per pair, accumulated in ``dtype`` (chunked gathers stay in cache)."""
+    out = np.empty(len(i), dtype)
+    for k in range(0, len(i), step):
+        x, y = np.take(a, i[k:k + step], axis=0), np.take(b, j[k:k + step], axis=0)
+        if dtype == np.float64:
+            x, y = x.astype(np.float64), y.astype(np.float64)
+        out[k:k + step] = np.einsum("ij,ij->i", x, y)
+    return out
+
+
+def _resolve(A_list, B_list, R_i, R_j, C_i, C_j, n0, n1p, K, seg, colmap, seg_bounds, norms):
+    """Exact recheck of the candidates that can form a mutual pair; per-segment (i, j_local, score)."""
+    rowkey = R_i * K + seg[R_j]
+    inter = np.intersect1d(R_i * n1p + R_j, C_i * n1p + C_j, assume_unique=True)
+    ii, jj = inter // n1p, inter % n1p
+    rel_rows = np.zeros(n0 * K, bool)
+    rel_rows[ii * K + seg[jj]] = True
+    rel_cols = np.zeros(n1p, bool)
+    rel_cols[jj] = True
+    A_np = [a.cpu().numpy() for a in A_list]
+    B_np = [b.cpu().numpy() for b in B_list]
+    D = [a.shape[1] for a in A_np]
+    nA = [n for n, _ in norms]                                 # float64 upper bounds, rows of A
+    nB = [n for _, n in norms]                                 # ... columns (padded space)
+
+    def exact(i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """C_f at pairs (i, padded j): float64 dots of the float32 descriptors, product, one rounding."""
+        v = None
+        for a, b in zip(A_np, B_np):
+            s = _pair_dots(a, b, i, colmap[j], np.float64)
+            v = s if v is None else v * s
+        return v.astype(np.float32)
+
+    def decide(key: np.ndarray, other: np.ndarray, i: np.ndarray, j: np.ndarray, size: int) -> np.ndarray:
+        """Per key, the ``other`` index of the largest exact C_f, lowest ``other`` on ties: singletons are
+        decided; the rest by float32 dots with a rigorous bound, float64 only for what stays tied."""
+        win = np.full(size, -1, np.int64)
+        cnt = np.bincount(key, minlength=size)
+        single = cnt[key] == 1
+        win[key[single]] = other[single]
+        m = ~single
+        if not m.any():
+            return win
+        key, other, i, j = key[m], other[m], i[m], j[m]
+        vals, errs = [], []
+        for a, b, d, na, nb in zip(A_np, B_np, D, nA, nB):
+            v = _pair_dots(a, b, i, colmap[j], np.float32).astype(np.float64)
+            gamma = d * _U32 / (1 - d * _U32)
+            vals.append(v)
+            errs.append(gamma * na[i] * nb[j] * (1 + 1e-6))
+        g = vals[0] if len(vals) == 1 else vals[0] * vals[1]
+        e = _combine_bounds_np(vals, errs)
+        best = np.full(size, -np.inf)
+        np.maximum.at(best, key, g - e)
+        keep = g + e >= best[key]
+        key, other, i, j = key[keep], other[keep], i[keep], j[keep]
+        cnt = np.bincount(key, minlength=size)
+        single = cnt[key] == 1
+        win[key[single]] = other[single]
+        m = ~single
+        if m.any():
+            key, other = key[m], other[m]
+            v = exact(i[m], j[m])
+            o = np.lexsort((other, -v.astype(np.float64), key))
+            first = np.r_[True, key[o][1:] != key[o][:-1]]
+            win[key[o][first]] = other[o][first]
+        return win
+
+    sel = rel_rows[rowkey]
+    row_win = decide(rowkey[sel], R_j[sel], R_i[sel], R_j[sel], n0 * K)
+    sel = rel_cols[C_j]
+    col_win = decide(C_j[sel], C_i[sel], C_i[sel], C_j[sel], n1p)
+
+    keys = np.nonzero(row_win >= 0)[0]
+    wi, wk, wj = keys // K, keys % K, row_win[keys]
+    mutual = col_win[wj] == wi
+    wi, wk, wj = wi[mutual], wk[mutual], wj[mutual]
+    sc = exact(wi, wj) if len(wi) else np.zeros(0, np.float32)
+    out = []
+    for k, (s, e) in enumerate(seg_bounds):
+        m = wk == k
+        out.append((wi[m], colmap[wj[m]] - s, sc[m]))      # keys ascending -> idx0 ascending
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# public API
+# ----------------------------------------------------------------------------------------------
+def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: MatcherConfig) -> list[Matches]:
+    """Image-0 branch tensors vs K images' branch tensors: drops non-finite rows, skips empty images,
+    runs one fast (or exact) pass over the concatenation, maps indices back."""
+    results: list[Matches] = [_empty() for _ in Bs]
+    idx0 = torch.nonzero(_finite_rows(A_list)).flatten()
+    if idx0.numel() == 0:
+        return results
+    live, idx1s, seg_bounds, parts = [], [], [], [[] for _ in A_list]
+    pos = 0
+    for k, B_list in enumerate(Bs):
+        idx1 = torch.nonzero(_finite_rows(B_list)).flatten()
+        if idx1.numel() == 0:
+            continue
+        for p, b in zip(parts, B_list):
+            p.append(b if idx1.numel() == b.shape[0] else b[idx1])
+        live.append(k)
+        idx1s.append(idx1.cpu().numpy())
+        seg_bounds.append((pos, pos + idx1.numel()))
+        pos += idx1.numel()
+    if not live:
+        return results
+    A_sub = A_list if idx0.numel() == A_list[0].shape[0] else [a[idx0] for a in A_list]
+    B_sub = [torch.cat(p) if len(p) > 1 else p[0] for p in parts]
+    chunk = int(config.chunk_size)
+    core = None
+    if config.fast:
+        try:
+            core = _fast_core(A_sub, B_sub, seg_bounds, chunk, config.approx)
+        except _Fallback:
+            log.debug("fast matcher: candidate sets too large (degenerate descriptors); using the exact path")
+    if core is None:
+        core = _exact_core(A_sub, B_sub, seg_bounds, chunk)
+    i0 = idx0.cpu().numpy()
+    for k, idx1, (i, j, sc) in zip(live, idx1s, core):
+        if config.min_score is not None:
+            keep = sc >= np.float32(config.min_score)
+            i, j, sc = i[keep], j[keep], sc[keep]
+        results[k] = Matches(i0[i].astype(np.int64), idx1[j].astype(np.int64), sc.astype(np.float32))
+    return results
+
+
+def _finite_rows(tensors: list[torch.Tensor]) -> torch.Tensor:
+    """Rows without NaN/inf in any tensor (x·0 is 0 for finite x, NaN otherwise; no overflow)."""
+    ok = torch.ones(tensors[0].shape[0], dtype=torch.bool, device=tensors[0].device)
+    for t in tensors:
+        if t.shape[1]:
+            ok &= torch.isfinite(t.mul(0).sum(dim=1))
+    return ok
+
+
+def mnn_match(dt0, dt1, ds0=None, ds1=None, config: MatcherConfig = MatcherConfig()) -> Matches:
+    """Mutual nearest neighbours of the product similarity (or of one branch, ``config.mode``).
+    numpy or torch inputs on any device; results identical to :func:`mnn_reference`."""
+    branches, n0, n1 = _branches(dt0, dt1, ds0, ds1, config.mode)
+    if n0 == 0 or n1 == 0:
+        return _empty()
+    return _run([a for a, _ in branches], [[b for _, b in branches]], config)[0]
+
+
+def _check_features(f, name: str) -> Features:
+    if not isinstance(f, Features):
+        raise InputError(f"{name} must be a semcond_core.types.Features, got {type(f).__name__}")
+    return f
+
+
+def match_features(f0: Features, f1: Features, config: MatcherConfig = MatcherConfig()) -> Matches:
+    """Match two cached feature sets (their ``desc_texture`` / ``desc_semantic``) with ``config``."""
+    f0, f1 = _check_features(f0, "f0"), _check_features(f1, "f1")
+    return mnn_match(f0.desc_texture, f1.desc_texture, f0.desc_semantic, f1.desc_semantic, config)
+
+
+def match_one_to_many(q: Features, refs: Sequence[Features], config: MatcherConfig = MatcherConfig()) -> list[Matches]:
+    """Query vs K cached images in one pass: the refs' descriptors are concatenated (one GEMM per
+    branch and chunk), row maxima are taken per ref segment, column maxima are shared. Identical to
+    ``[match_features(q, r, config) for r in refs]``."""
+    q = _check_features(q, "q")
+    refs = [_check_features(r, f"refs[{k}]") for k, r in enumerate(refs)]
+    if not refs:
+        return []
+    A_list, Bs = None, []
+    for r in refs:
+        branches, n0, n1 = _branches(q.desc_texture, r.desc_texture, q.desc_semantic, r.desc_semantic, config.mode)
+        A_list = [a for a, _ in branches] if A_list is None else A_list
+        Bs.append([b for _, b in branches] if n1 else None)
+    if len(q) == 0:
+        return [_empty() for _ in refs]
+    live = [k for k, B in enumerate(Bs) if B is not None]
+    out = [_empty() for _ in refs]
+    if live:
+        for k, m in zip(live, _run(A_list, [Bs[k] for k in live], config)):
+            out[k] = m
+    return out
