@@ -26,14 +26,15 @@ $(STAMP): $(REQS)
 	@touch $(STAMP)
 
 test: setup
-	$(VENV)/bin/python -m pytest -q test
+	OMP_WAIT_POLICY=$${OMP_WAIT_POLICY:-PASSIVE} $(VENV)/bin/python -m pytest -q test
 
 demo: setup
-	$(VENV)/bin/semcond demo --out $(OUT)/demo
+	OMP_WAIT_POLICY=$${OMP_WAIT_POLICY:-PASSIVE} $(VENV)/bin/semcond demo --out $(OUT)/demo
 
 bench: setup
 	$(VENV)/bin/semcond bench matching --json benchmarks/results/matching.json --plot benchmarks/results/matching.png
-	$(VENV)/bin/semcond bench latency --json benchmarks/results/latency.json
+	$(VENV)/bin/semcond bench latency --json benchmarks/results/latency.json --plot benchmarks/results/latency.png
+	$(VENV)/bin/semcond bench pairs --json benchmarks/results/pairs.json
 	$(VENV)/bin/semcond bench sfm --json benchmarks/results/sfm.json --plot benchmarks/results/sfm.png
 
 clean:
