@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     max_kp = 2048
     resize = (640, 427) if not args.quick else (480, 320)
     ckpt = Path(args.checkpoint) if getattr(args, "checkpoint", None) else default_checkpoint("xfeat", "efficientnet_lite0")
-    sets = build_pair_sets(max_synthetic=4 if args.quick else 12)
+    sets = build_pair_sets(max_synthetic=4 if args.quick else 8)
     if args.quick:
         sets = [(n, p[:3], d) for n, p, d in sets]
     out: dict[str, Any] = {"benchmark": "pairs", "machine": machine_info(), "max_keypoints": max_kp,
@@ -125,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
             method = CachedExtract(built[key], mode)
             log.info("%s: %s on %d pairs", set_name, label, len(pairs))
             rep = evaluate_pairs(pairs, images_dir, method, resize=resize if "fountain" in set_name else None)
-            row = {"method": label, **{k: v for k, v in rep.to_json().items() if k != "per_pair"}}
+            row = {**{k: v for k, v in rep.to_json().items() if k not in ("per_pair", "method")}, "method": label}
             rows.append(row)
         base = next(r for r in rows if r["method"] == "xfeat-mnn")
         for r in rows:
@@ -134,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
             b10 = base["auc_best"]["10"]
             r["auc10_ratio"] = r["auc_best"]["10"] / b10 if b10 else None
         out["sets"].append({"name": set_name, "num_pairs": len(pairs), "rows": rows})
+        write_json(args.json, out)  # partial results survive an interrupted run
         log.info("\n%s", format_rows(set_name, rows))
     write_json(args.json, out)
     print("\n\n".join(format_rows(s["name"], s["rows"]) for s in out["sets"]))

@@ -353,7 +353,8 @@ def test_default_config_loads_and_keeps_fountain_out():
     path = REPO / "configs" / "train_default.yaml"
     cfg = load_config(path)
     assert cfg.extractor == "xfeat" and cfg.semantic == "efficientnet_lite0"
-    assert cfg.train.lr == 1e-4 and cfg.model.layers == 5 and cfg.model.dim == 256
+    # lr 2e-4 (2x the paper's 1e-4) because the CPU budget allows only a few hundred steps
+    assert cfg.train.lr == 2e-4 and cfg.model.layers == 5 and cfg.model.dim == 256
     kinds = {type(s) for s in cfg.data.sources}
     assert SyntheticSource in kinds and HomographySource in kinds
     assert "fountain" not in path.read_text().split("must never appear here")[1].lower()
