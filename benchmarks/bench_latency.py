@@ -51,7 +51,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from benchmarks.common import machine_info, passive_omp_wait, set_threads, summarize, write_json
+from benchmarks.common import load_average, machine_info, passive_omp_wait, set_threads, summarize, write_json
 
 log = logging.getLogger(__name__)
 
@@ -164,13 +164,6 @@ def cpu_time_s(pid: int) -> float | None:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
     except (OSError, IndexError, ValueError):
-        return None
-
-
-def load_average() -> list[float] | None:
-    try:
-        return [round(v, 2) for v in os.getloadavg()]
-    except OSError:
         return None
 
 

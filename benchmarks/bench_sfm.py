@@ -41,7 +41,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from benchmarks.common import machine_info, passive_omp_wait, set_threads, write_json
+from benchmarks.common import load_average, machine_info, passive_omp_wait, set_threads, write_json
 
 log = logging.getLogger(__name__)
 
@@ -366,7 +366,7 @@ def run_benchmark(config: SfmBenchConfig = SfmBenchConfig(), images: list | None
         raise ValueError(f"{len(images)} images given, N up to {max(ns)} requested")
     methods, info = build_methods(config.methods, config.max_keypoints, config.device)
     warm_up(methods, images[0][1])
-    load_before = _load_average()
+    load_before = load_average()
     measured = []
     total_steps = sum(n + num_pairs(n) for n in ns)
     t_start = time.perf_counter()
@@ -398,18 +398,11 @@ def run_benchmark(config: SfmBenchConfig = SfmBenchConfig(), images: list | None
                                       "is subtracted, a plain XFeat + LighterGlue SfM front end has none",
             "conditioned_extraction": "XFeat + EfficientNet-Lite0 (+ global descriptor pooled from it) + reasoning",
         },
-        "load_average": {"before": load_before, "end": _load_average(),
+        "load_average": {"before": load_before, "end": load_average(),
                          "note": "1/5/15-min load averages (above the core count: other processes competed)"},
         "bench_wall_s": round(time.perf_counter() - t_start, 1),
     }
     return payload
-
-
-def _load_average() -> list[float] | None:
-    try:
-        return [round(v, 2) for v in os.getloadavg()]
-    except OSError:
-        return None
 
 
 def plot(payload: dict[str, Any], path: str | os.PathLike) -> Path:

@@ -165,6 +165,8 @@ def machine_info() -> dict[str, Any]:
         "python": platform.python_version(),
         "platform": platform.platform(),
     }
+    info["env"] = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "MKL_NUM_THREADS")
+                   if os.environ.get(k) is not None}
     try:
         info["load_avg_1_5_15"] = [round(x, 2) for x in os.getloadavg()]   # >> cores: timings are inflated
     except OSError:
@@ -226,3 +228,11 @@ def passive_omp_wait() -> dict[str, Any]:
     return {"omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default (spin, then sleep)"),
             "set_by_benchmark": user is None and not loaded,
             "effective_in_this_process": not loaded or user is not None}
+
+
+def load_average() -> list[float] | None:
+    """1/5/15-min load averages, rounded (None where the OS has none)."""
+    try:
+        return [round(v, 2) for v in os.getloadavg()]
+    except OSError:
+        return None
