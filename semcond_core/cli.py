@@ -130,7 +130,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except SemcondError as err:
-        print(f"semcond: error: {err}", file=sys.stderr)
+        one_line = "; ".join(line.strip() for line in str(err).splitlines() if line.strip())
+        print(f"semcond: error: {one_line}", file=sys.stderr)
         return 2
     except FileNotFoundError as err:
         print(f"semcond: error: file not found: {err.filename or err}", file=sys.stderr)
