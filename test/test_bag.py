@@ -232,3 +232,28 @@ def test_parse_rate_and_up_axis(frames):
             parse_rate(bad)
     # the synthetic room has z up (7-Scenes layout, camera y pointing down)
     assert up_axis([f.cam_from_world for f in frames]) == 2
+
+
+def test_replay_over_a_real_strecha_scene(shared_data, tmp_path):
+    """Real photos end to end: map from fountain-P11's even frames (known poses), bag of its odd frames,
+    replayed through the node. Neighbouring Strecha frames overlap strongly, so every query must be
+    localized; 5 cm / 1° is loose for this metric scene (measured: sub-centimetre)."""
+    import torch
+
+    from semcond_core.mapbundle import MethodSettings
+    from semcond_core.mapping import MapBuildConfig, build_map
+    from semcond_ros.replay import ReplayConfig, run_replay
+
+    scene = f"strecha:{shared_data / 'strecha' / 'fountain-P11'}"
+    torch.set_num_threads(2)
+    settings = MethodSettings(name="conditioned", max_keypoints=1024, reasoning=False)
+    build_map(load_dataset(scene, "even"), tmp_path / "map", settings.build(device="cpu"),
+              MapBuildConfig(settings=settings, progress=False))
+    queries = load_dataset(scene, "odd")
+    bag = write_bag(queries, tmp_path / "odd.mcap", rate_hz=2.0, progress=False)
+    res = run_replay(ReplayConfig(bag=str(bag), map_dir=str(tmp_path / "map"), rate="ack", domain_id=DOMAIN_ID,
+                                  progress=False))
+    assert res.ok, res.error
+    assert res.frames_sent == len(queries) and res.frames_answered == len(queries)
+    assert res.metrics.localized_fraction == 1.0
+    assert res.metrics.median_translation_m < 0.05 and res.metrics.median_rotation_deg < 1.0
