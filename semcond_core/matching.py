@@ -37,25 +37,48 @@ bound, then an exact recheck of whatever the bound leaves undecided.
 If the candidates explode (degenerate inputs, e.g. thousands of identical descriptors) or float32
 could overflow, the call runs the exact chunked path instead; results are the same either way.
 Chunk buffers are kept per thread between calls (page faults on fresh multi-MB buffers cost more than
-the arithmetic); :func:`clear_workspace` frees them.
+the arithmetic); :func:`clear_workspace` frees them. On CPU only the GEMMs run with the caller's torch
+threads; the bookkeeping between them runs single-threaded (``torch.set_num_threads(1)`` inside the call,
+restored on exit): it is faster on those small tensors, and each parallel region costs a thread wake-up,
+which on a loaded CPU with OpenMP's default active waiting takes milliseconds (measured: 2 threads,
+load 3 on 2 cores, 2048 keypoints — 1.27 s per pair with every op parallel, 0.12 s like this, 23 ms
+with ``OMP_WAIT_POLICY=PASSIVE``, which we recommend for processes sharing a CPU).
 
 One-vs-many (:func:`match_one_to_many`) concatenates the references' descriptors (each padded to whole
 32-column blocks): one GEMM per branch and chunk, row maxima per reference segment, column maxima as
 usual; identical to the loop of one-vs-one calls.
 
-Performance notes (2-core AMD EPYC Zen 4 with avx512_bf16/VNNI, no AMX; torch 2.13 CPU, 2 threads;
-the numbers of record are in ``benchmarks/bench_matching.py``'s JSON and the report of this change):
-int8 GEMMs are ~2× bf16 and ~4× fp32 GEMMs here; the int8 window is ~2× wider than bf16's, but the
-per-entry refinement and the mutual-pair pruning keep the exact work to a few thousand pair dots at
-2048 keypoints. A lower-dimensional semantic branch (PCA with a residual bound) was tried and dropped:
-the semantic descriptors are not low-rank (the default 152-d EfficientNet-Lite0 features on the
-fountain pair: 64 principal components keep 88 % of the energy, residual norm ~0.35), so the residual
-bound decides nothing.
+Measured (``benchmarks/bench_matching.py``; 2-core AMD EPYC Zen 4 with avx512_bf16/VNNI, no AMX; torch
+2.13 CPU, 2 threads, ``OMP_WAIT_POLICY=PASSIVE`` because the machine was shared, load 1.6–3; fountain
+pair, 2048 keypoints; median ms per pair, two runs):
+
+    ==========================================  =============  =============
+    method                                      64+152 dims    256+256 dims
+    ==========================================  =============  =============
+    XFeat + LighterGlue (same run)              250 / 488      250 / 488
+    naive fp32 torch (2 GEMMs, max(1), max(0))  32 / 66        83 / 58
+    fast, int8 first stage (default)            22 / 31        34 / 37
+    fast, bf16 first stage                      20 / 31        48 / 40
+    fast, fp32 first stage                      26 / 52        82 / 58
+    exact float64 chunked (``fast=False``)      43 / 86        146 / 93
+    ==========================================  =============  =============
+
+i.e. 11–16× (64+152) and 7.5–13× (256+256) faster than LighterGlue, every match identical to the
+reference. At one thread, 2048 × 2048 × (256+256) costs ~29 ms: ~11 ms int8 GEMMs, ~18 ms bookkeeping
+(int32→float conversions and scales ~4, block maxima ~2, candidate extraction ~4, quantisation ~3,
+exact recheck and scores ~4). int8 GEMMs are ~2× bf16 and ~4× fp32 GEMMs here; the int8 window is wider
+than bf16's (~3.5k vs ~2.7k row candidates at 2048), but the per-entry refinement and the mutual-pair
+pruning leave ~1.8k float32 pair dots and float64 dots only for the ~970 final scores. A
+lower-dimensional semantic branch (PCA with a residual bound) was evaluated and dropped: the
+semantic descriptors are not low-rank (the default 152-d EfficientNet-Lite0 features of the fountain
+pair: 64 principal components keep 88 % of the energy, residual norm ~0.35), so the bound decides
+nothing.
 """
 from __future__ import annotations
 
 import logging
 import threading
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -84,7 +107,7 @@ _NEG_INF = float("-inf")
 class MatcherConfig:
     mode: str = "product"          # "product" (C_t ⊙ C_s) | "texture" (C_t) | "semantic" (C_s) — ablations
     min_score: float | None = None  # keep mutual pairs with C_f >= min_score
-    chunk_size: int = 512          # rows per block: memory ~3 × chunk_size × N2 floats; results never change
+    chunk_size: int = 1024         # rows per block: memory ~4 × chunk_size × N2 floats; results never change
     fast: bool = True              # approximate first stage + exact recheck; False = exact float64 chunked path
     approx: str = "auto"           # first stage of the fast path: auto (int8 on CPU, fp32 on CUDA) | int8 | bf16 | fp32
 
@@ -232,12 +255,13 @@ def _exact_core(A_list, B_list, seg_bounds, chunk: int) -> list[tuple[np.ndarray
 class _Branch:
     """One similarity branch in the approximate first stage.
 
-    ``raw(r0, r1)`` → float32 (r1-r0, N2p) approximate similarities *before* the optional row/column
-    scales ``row_scale`` / ``col_scale``; ``G`` = scaled ``raw``. For every pair, with exact arithmetic
-    outside the GEMM, ``|a_i·b_j − G_ij| <= err(i, j) = ‖a_i‖‖e_bj‖ + ‖e_ai‖‖b̃_j‖ + extra·‖ã_i‖‖b̃_j‖
-    + rel_in·‖a_i‖‖b_j‖`` (the identity a·b − ã·b̃ = a·e_b + e_a·b̃ and Cauchy–Schwarz; ``extra`` covers
-    accumulation/output rounding inside the GEMM, ``rel_in`` inputs rounded again inside it, e.g. TF32).
-    ``err_row`` / ``err_col``: the same maximised over the other side. Float32 roundings of the
+    ``raw(r0, r1, out)`` → the GEMM of rows r0:r1 against all columns (int32 / bf16 / float32), *before*
+    the optional row/column scales ``row_scale`` / ``col_scale``; ``G`` = scaled ``raw``. For every pair,
+    with exact arithmetic outside the GEMM, ``|a_i·b_j − G_ij| <= ‖a_i‖‖e_bj‖ + ‖e_ai‖‖b̃_j‖
+    + extra·‖ã_i‖‖b̃_j‖ + rel_in·‖a_i‖‖b_j‖`` (the identity a·b − ã·b̃ = a·e_b + e_a·b̃ and
+    Cauchy–Schwarz; ``extra`` covers accumulation/output rounding inside the GEMM, ``rel_in`` inputs
+    rounded again inside it, e.g. TF32). ``err_row`` / ``err_col``: that bound maximised over the other
+    side; ``numpy_bounds`` gives the per-row vectors for the per-entry bound. Float32 roundings of the
     elementwise combination are covered by the caller's slack.
     """
 
@@ -252,8 +276,8 @@ class _Branch:
         self.err_row = na * eb.max() + ea * gb.max() + extra * ga * gb.max() + rel_in * na * nb.max()
         self.err_col = na.max() * eb + ea.max() * gb + extra * ga.max() * gb + rel_in * na.max() * nb
         self.mag0, self.mag1 = na, nb
-        self.gmag0 = ga * (1 + extra) + rel_in * na
-        self.gmag1 = gb * (1 + extra) + rel_in * nb
+        self.gmag0 = ga * (1 + extra) + (rel_in * na if rel_in else 0.0)
+        self.gmag1 = gb * (1 + extra) + (rel_in * nb if rel_in else 0.0)
 
     def numpy_bounds(self) -> dict:
         (na, ga, ea), (nb, gb, eb) = self.v0, self.v1
@@ -279,7 +303,7 @@ def _side_norms(X: torch.Tensor, resid: torch.Tensor | None) -> tuple[torch.Tens
 
 def _quantize_int8(X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, tuple]:
     """Per-row symmetric int8: x̃ = s·q, s = max|x| / 127, q = round(x / s) in [-127, 127]."""
-    amax = X.abs().amax(dim=1).clamp_min_(1e-30)                # (vector_norm(ord=inf) is 15× slower)
+    amax = torch.maximum(X.amax(dim=1), X.amin(dim=1).neg_()).clamp_min_(1e-30)   # max |x|, no temporary
     q = (X * (127.0 / amax)[:, None]).round_()
     q8 = q.to(torch.int8)
     scale = amax / 127.0
@@ -377,14 +401,14 @@ def _combine_bounds_np(vals: list[np.ndarray], errs: list[np.ndarray]) -> np.nda
 
 
 _WS = threading.local()
-_WS_MAX_BYTES = 96 << 20        # per thread; larger requests are allocated per call
+_WS_MAX_BYTES = 128 << 20       # per thread; larger requests are allocated per call
 
 
 def _workspace(slot: int, shape: tuple[int, int], dtype: torch.dtype, dev: torch.device) -> torch.Tensor:
     """A (shape, dtype) buffer from this thread's workspace (grown on demand, kept between calls)."""
     n = shape[0] * shape[1]
     nbytes = n * torch.empty((), dtype=dtype).element_size()
-    if nbytes > _WS_MAX_BYTES // 3:
+    if nbytes > _WS_MAX_BYTES // 4:
         return torch.empty(shape, dtype=dtype, device=dev)
     pool = getattr(_WS, "pool", None)
     if pool is None:
@@ -396,12 +420,26 @@ def _workspace(slot: int, shape: tuple[int, int], dtype: torch.dtype, dev: torch
     return buf[:n].view(shape)
 
 
+@contextmanager
+def _threads(n: int):
+    """Run the block with ``n`` torch intra-op threads (no-op when already so)."""
+    cur = torch.get_num_threads()
+    if n == cur:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(cur)
+
+
 def clear_workspace() -> None:
     """Free this thread's cached chunk buffers (kept between calls to avoid page faults)."""
     _WS.pool = {}
 
 
-def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str):
+def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads: int = 1):
     """Fast MNN of finite A rows vs B columns split into segments. Same return as ``_exact_core``."""
     dev = A_list[0].device
     n0 = A_list[0].shape[0]
@@ -448,7 +486,7 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str):
         err_col = t.err_col * s.mag0.max() * s.mag1 + t.gmag0.max() * t.gmag1 * s.err_col
         mag_row = t.gmag0 * t.gmag1.max() * s.gmag0 * s.gmag1.max()
         mag_col = t.gmag0.max() * t.gmag1 * s.gmag0.max() * s.gmag1
-    if float(mag_row.max()) > 1e30:
+    if not float(torch.maximum(mag_row.max(), mag_col.max())) <= 1e30:     # (NaN-safe)
         raise _Fallback()                                      # float32 could overflow: exact path
     # + 1e-36: float32 underflow (subnormal results) for descriptors of tiny magnitude
     w_row = (2 * (err_row + 16 * _U32 * mag_row + 1e-36)).float().to(dev) * (1 + 1e-5)
@@ -472,13 +510,17 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str):
     # chunk buffers, reused across chunks and calls (fresh multi-MB buffers cost page faults)
     bufs = [_workspace(k, (chunk, n1p), b.out_dtype, dev) for k, b in enumerate(branches)]
     G_buf = _workspace(2, (chunk, n1p), torch.float32, dev)
+    F_buf = _workspace(3, (chunk, n1p), torch.float32, dev) if len(branches) > 1 else None
     for r0 in range(0, n0p, chunk):
         r1 = min(n0p, r0 + chunk)
         ch = r1 - r0
-        raws = [b.raw(r0, r1, out=buf[:ch]) for b, buf in zip(branches, bufs)]
+        with _threads(gemm_threads):
+            raws = [b.raw(r0, r1, out=buf[:ch]) for b, buf in zip(branches, bufs)]
         G = G_buf[:ch]
         G.copy_(raws[0])
         for r in raws[1:]:
+            if r.dtype != torch.float32:                       # mixed-dtype mul_ is 4× slower than
+                r = F_buf[:ch].copy_(r)                        # converting first
             G.mul_(r)
         if row_scale is not None:
             G.mul_(row_scale[r0:r1, None]).mul_(col_scale[None, :])
@@ -671,7 +713,12 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
     core = None
     if config.fast:
         try:
-            core = _fast_core(A_sub, B_sub, seg_bounds, chunk, config.approx)
+            # CPU: only the GEMMs use the caller's intra-op threads; the bookkeeping between them runs
+            # single-threaded (faster on small tensors, and every parallel region costs a thread
+            # wake-up that takes milliseconds on a loaded CPU with OpenMP's default active waiting)
+            gemm_threads = torch.get_num_threads()
+            with _threads(1 if A_sub[0].device.type == "cpu" else gemm_threads):
+                core = _fast_core(A_sub, B_sub, seg_bounds, chunk, config.approx, gemm_threads)
         except _Fallback:
             log.debug("fast matcher: candidate sets too large (degenerate descriptors); using the exact path")
     if core is None:
@@ -686,11 +733,15 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
 
 
 def _finite_rows(tensors: list[torch.Tensor]) -> torch.Tensor:
-    """Rows without NaN/inf in any tensor (x·0 is 0 for finite x, NaN otherwise; no overflow)."""
+    """Rows without NaN/inf in any tensor. A finite row sum proves a finite row; rows whose sum is not
+    finite (a NaN/inf, or a float32 overflow of finite values) are checked entry by entry."""
     ok = torch.ones(tensors[0].shape[0], dtype=torch.bool, device=tensors[0].device)
     for t in tensors:
         if t.shape[1]:
-            ok &= torch.isfinite(t.mul(0).sum(dim=1))
+            bad = ~torch.isfinite(t.sum(dim=1))
+            if bool(bad.any()):
+                idx = torch.nonzero(bad).flatten()
+                ok[idx] &= torch.isfinite(t[idx]).all(dim=1)
     return ok
 
 

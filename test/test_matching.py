@@ -323,3 +323,14 @@ def test_extreme_magnitudes_match_reference():
         assert len(ref) > 10
         for approx in APPROX:
             assert_same(mnn_match(a, b, s0, s1, MatcherConfig(approx=approx)), ref)
+
+
+def test_huge_finite_values_are_not_mistaken_for_nan():
+    """Rows whose float32 sum overflows are finite and take part (the reference says so too)."""
+    rng = np.random.default_rng(13)
+    t0, t1, s0, s1 = clustered_pair(rng, 60, 50)
+    t0 = t0.copy()
+    t0[4] = 3e37                                        # sum over the row overflows float32
+    ref = mnn_reference(t0, t1, s0, s1)
+    assert_same(mnn_match(t0, t1, s0, s1), ref)
+    assert_same(mnn_match(t0, t1, s0, s1, MatcherConfig(fast=False)), ref)
