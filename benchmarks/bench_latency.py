@@ -51,7 +51,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from benchmarks.common import load_average, machine_info, passive_omp_wait, set_threads, summarize, write_json
+from benchmarks.common import (load_average, machine_info, passive_omp_wait, save_figure, set_threads, summarize,
+                               write_json)
 
 log = logging.getLogger(__name__)
 
@@ -627,8 +628,4 @@ def plot(payload: dict[str, Any], path: str | os.PathLike) -> Path:
     ax.legend(fontsize=7)
     ax.grid(True, axis="y", alpha=0.3)
     fig.tight_layout()
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(p, dpi=120)
-    plt.close(fig)
-    return p
+    return save_figure(fig, path)

@@ -41,7 +41,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from benchmarks.common import load_average, machine_info, passive_omp_wait, set_threads, write_json
+from benchmarks.common import load_average, machine_info, passive_omp_wait, save_figure, set_threads, write_json
 
 log = logging.getLogger(__name__)
 
@@ -442,11 +442,7 @@ def plot(payload: dict[str, Any], path: str | os.PathLike) -> Path:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, loc="lower right", bbox_to_anchor=(1.0, 0.05))
     fig.tight_layout()
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(p, dpi=120)
-    plt.close(fig)
-    return p
+    return save_figure(fig, path)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -10,7 +10,7 @@ from typing import Any, ClassVar
 import torch
 
 from ..errors import InputError
-from ..imageio import to_tensor_rgb
+from ..imageio import module_device, to_tensor_rgb
 
 DEFAULT_MAX_KEYPOINTS = 2048
 
@@ -65,9 +65,7 @@ class BaseExtractor(torch.nn.Module):
 
     @property
     def device(self) -> torch.device:
-        for t in list(self.parameters()) + list(self.buffers()):
-            return t.device
-        return torch.device("cpu")
+        return module_device(self)
 
     @torch.no_grad()
     def extract(self, image: Any) -> KeypointSet:

@@ -5,7 +5,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from ..imageio import to_tensor_rgb
+from ..imageio import module_device, to_tensor_rgb
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -36,9 +36,7 @@ class SemanticBackbone(torch.nn.Module):
 
     @property
     def device(self) -> torch.device:
-        for t in list(self.parameters()) + list(self.buffers()):
-            return t.device
-        return torch.device("cpu")
+        return module_device(self)
 
     @torch.no_grad()
     def extract(self, image: Any) -> torch.Tensor:
