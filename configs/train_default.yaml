@@ -4,8 +4,9 @@
 # log.jsonl, loss_curve.png, report.json}; the pair cache (frozen-network outputs + ground truth) and the
 # generated synthetic scenes go to out/train_cache and are reused by later runs with the same data settings.
 #
-# Data: synthetic indoor scenes (exact depth + poses, generated on the fly) and random homographies of the
-# real Strecha Herz-Jesus-P25 photos. fountain-P11 is the held-out evaluation scene: it must never appear here.
+# Data: synthetic indoor scenes (exact depth + poses, generated on the fly), real Herz-Jesus-P25 pairs (ground-truth
+# cameras, LighterGlue candidates kept by the true epipolar geometry) and random homographies of the same photos.
+# fountain-P11 is the held-out evaluation scene: it must never appear here.
 out_dir: ../out/train_default
 extractor: xfeat
 extractor_options: {detection_threshold: 0.0}
@@ -37,6 +38,12 @@ data:
       max_pairs: 24
       covisibility: [0.4, 0.8]
       split: val
+    - kind: multiview            # real 3-D viewpoint changes: GT cameras + LighterGlue candidates, epipolar check
+      dataset: strecha:${SEMCOND_SHARED_DATA:-../../shared/data}/strecha/Herz-Jesus-P25
+      max_gap: 4
+      long_edge: 640
+      epipolar_px: 1.0
+      split: auto                # data.val_fraction of the pairs validate
     - kind: homography
       images: ${SEMCOND_SHARED_DATA:-../../shared/data}/strecha/Herz-Jesus-P25/images
       pairs_per_image: 10
@@ -47,19 +54,20 @@ data:
       photometric: {brightness: 0.15, contrast: 0.25, gamma: [0.75, 1.35], noise_std: 3.0,
                     blur_prob: 0.3, max_blur_sigma: 1.2}
 
-model: {dim: 256, layers: 5, heads: 1, mlp_ratio: 2, dropout: 0.0}
-loss: {temperature: 0.1}
+model: {dim: 256, layers: 5, heads: 1, mlp_ratio: 2, dropout: 0.0, init: identity}
+loss: {temperature: 0.1, dustbin: 0.5, negative_weight: 1.0}   # dustbin: see semcond_core/training/loss.py
 
 train:
-  steps: 450
+  steps: 1000
   batch_size: 4
-  lr: 2.0e-4                     # 2x the paper's 1e-4: the CPU budget allows only ~450 steps
+  lr: 2.0e-4                     # 2x the paper's 1e-4: the CPU budget allows only a few thousand steps
   grad_clip: 1.0
   seed: 0
   device: auto
   precision: bf16                # ~4x faster attention on this CPU (AMX); loss in fp32
   threads: null
-  checkpoint_every: 100
+  checkpoint_every: 200
   log_every: 10
-  val_every: 100
-  val_max_pairs: 32
+  val_every: 200
+  val_max_pairs: 48
+  select: calibrated_precision   # checkpoint_best.pt: most precise at the calibrated min_score (see train.py)

@@ -173,6 +173,24 @@ def load_checkpoint(path: str | os.PathLike, expected_identity: Mapping[str, Any
     return module, meta
 
 
+def export_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, half: bool = True) -> Path:
+    """Re-save a trained checkpoint for shipping: validated on load, float16 weights by default, the
+    same config, identity and ``extra`` (step, validation figures, calibrated ``min_score``)."""
+    module, meta = load_checkpoint(src)
+    return save_checkpoint(dst, module, meta["identity"], extra=meta["extra"], half=half)
+
+
+def cli_export(args) -> int:
+    """``semcond export CHECKPOINT DST [--fp32]``."""
+    import sys
+
+    out = export_checkpoint(args.checkpoint, args.dst, half=not args.fp32)
+    meta = read_checkpoint(out)
+    sys.stdout.write(f"{out}: {out.stat().st_size / 1e6:.2f} MB, sha256 {file_sha256(out)}, "
+                     f"step {meta['extra'].get('step')}, min_score {meta['extra'].get('min_score')}\n")
+    return 0
+
+
 def _norm(v: Any) -> Any:
     if isinstance(v, (list, tuple)):
         return tuple(_norm(x) for x in v)

@@ -38,6 +38,9 @@ def _add_extraction_args(p: argparse.ArgumentParser, method: bool = True) -> Non
     p.add_argument("--checkpoint", default=None, help="reasoning checkpoint (default: the packaged one)")
     p.add_argument("--no-reasoning", action="store_true",
                    help="conditioned method without the learned reasoning module (raw descriptors)")
+    p.add_argument("--min-score", default="auto",
+                   help="conditioned matching: keep mutual pairs with C_f >= this; auto (default) = the "
+                        "checkpoint's calibrated value, none = plain mutual nearest neighbours")
     p.add_argument("--device", default="auto", help="cpu | cuda | auto (default)")
     p.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"))
 
@@ -107,12 +110,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="resume from the last periodic checkpoint")
     p.set_defaults(func=_handler("semcond_core.training.train:cli_train"))
 
+    p = sub.add_parser("export", help="re-save a trained reasoning checkpoint for shipping (float16 by default)")
+    p.add_argument("checkpoint", help="a checkpoint written by `semcond train`, e.g. OUT/checkpoint_best.pt")
+    p.add_argument("dst")
+    p.add_argument("--fp32", action="store_true", help="keep float32 weights")
+    p.set_defaults(func=_handler("semcond_core.checkpoint:cli_export"))
+
     p = sub.add_parser("bench", help="benchmarks (JSON + optional PNG)")
     p.add_argument("which", choices=("matching", "latency", "sfm", "pairs"))
     p.add_argument("--json", required=True)
     p.add_argument("--plot", default=None)
     p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
     p.add_argument("--checkpoint", default=None, help="pairs: reasoning checkpoint to evaluate (default: packaged)")
+    p.add_argument("--max-keypoints", type=int, default=None,
+                   help="pairs: keypoints per image (default 2048)")
     p.set_defaults(func=_handler("benchmarks.cli:cli_bench"))
 
     p = sub.add_parser("demo", help="synthetic scene → map → localizer node → bag replay → error table")

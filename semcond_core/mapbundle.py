@@ -92,6 +92,7 @@ class MethodSettings:
     semantic_weights: str | None = None
     checkpoint: str | None = None
     reasoning: bool = True
+    min_score: float | str | None = "auto"   # conditioned matching threshold on C_f (methods.resolve_min_score)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -107,7 +108,7 @@ class MethodSettings:
 
         return build_method(self.name, max_keypoints=int(max_keypoints or self.max_keypoints),
                             semantic=self.semantic, semantic_weights=self.semantic_weights,
-                            checkpoint=self.checkpoint, reasoning=self.reasoning,
+                            checkpoint=self.checkpoint, reasoning=self.reasoning, min_score=self.min_score,
                             device=device, precision=precision)
 
 

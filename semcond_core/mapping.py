@@ -495,10 +495,11 @@ def _abs_if_file(p: str | None) -> str | None:
 
 
 def settings_from_args(args) -> MethodSettings:
-    """The ``--method/--max-keypoints/--semantic/--semantic-weights/--checkpoint/--no-reasoning`` args."""
+    """The ``--method/--max-keypoints/--semantic/--semantic-weights/--checkpoint/--no-reasoning/--min-score`` args."""
     return MethodSettings(name=args.method, max_keypoints=int(args.max_keypoints), semantic=args.semantic,
                           semantic_weights=_abs_if_file(args.semantic_weights),
-                          checkpoint=_abs_if_file(args.checkpoint), reasoning=not bool(args.no_reasoning))
+                          checkpoint=_abs_if_file(args.checkpoint), reasoning=not bool(args.no_reasoning),
+                          min_score=getattr(args, "min_score", "auto"))
 
 
 def cli_map_build(args) -> int:

@@ -53,6 +53,28 @@ def _timed(timer: StageTimer, stage: str, fn: Callable[[], Any]) -> Any:
 
 
 # ---------------------------------------------------------------------------- conditioned
+def resolve_min_score(spec: float | str | None, checkpoint_meta: dict) -> float | None:
+    """The match-time threshold on ``C_f``: ``"auto"`` = the one calibrated on validation pairs when the
+    checkpoint was trained (``extra.min_score``; none without reasoning), ``"none"``/None = no threshold,
+    else the number given."""
+    if isinstance(spec, str):
+        word = spec.strip().lower()
+        if word == "auto":
+            value = (checkpoint_meta.get("extra") or {}).get("min_score")
+            return None if value is None else float(value)
+        if word == "none":
+            return None
+        try:
+            spec = float(word)
+        except ValueError:
+            raise InputError(f"min_score must be auto, none or a number in [-1, 1], got {spec!r}") from None
+    if spec is None:
+        return None
+    if not -1.0 <= float(spec) <= 1.0:
+        raise InputError(f"min_score must be in [-1, 1] (C_f is a product of cosines), got {spec}")
+    return float(spec)
+
+
 class ConditionedMethod:
     """Semantically conditioned features; matches = MNN of (D_t D_tᵀ) ⊙ (D_s D_sᵀ)."""
 
@@ -60,7 +82,7 @@ class ConditionedMethod:
 
     def __init__(self, max_keypoints: int = 2048, semantic: str = "efficientnet_lite0",
                  semantic_weights: str | None = None, checkpoint: str | None = None, reasoning: bool = True,
-                 device: str = "auto", precision: str = "fp32") -> None:
+                 device: str = "auto", precision: str = "fp32", min_score: float | str | None = "auto") -> None:
         from .matching import MatcherConfig
 
         self.extractor = ConditionedExtractor(ConditionedConfig(
@@ -69,7 +91,10 @@ class ConditionedMethod:
             device=device, precision=precision))
         self.device = self.extractor.device
         self.max_keypoints = int(max_keypoints)
-        self.matcher_config = MatcherConfig(mode="product")
+        self.min_score = resolve_min_score(min_score, self.extractor.checkpoint_meta)
+        self.matcher_config = MatcherConfig(mode="product", min_score=self.min_score)
+        if self.min_score is not None:
+            log.info("conditioned matching keeps mutual pairs with C_f >= %.2f", self.min_score)
         self._timer = StageTimer(self.device)
         self._last_was_match = False
 
@@ -344,9 +369,9 @@ METHODS: dict[str, Callable[..., Method]] = {
 
 def build_method(name: str, max_keypoints: int = 2048, semantic: str = "efficientnet_lite0",
                  semantic_weights: str | None = None, checkpoint: str | None = None, reasoning: bool = True,
-                 device: str = "auto", precision: str = "fp32") -> Method:
-    """Instantiate the method ``name`` (see the module doc). ``checkpoint``/``reasoning`` only concern
-    ``conditioned``; ``semantic`` also selects the global-descriptor backbone of the other methods."""
+                 device: str = "auto", precision: str = "fp32", min_score: float | str | None = "auto") -> Method:
+    """Instantiate the method ``name`` (see the module doc). ``checkpoint``/``reasoning``/``min_score`` only
+    concern ``conditioned``; ``semantic`` also selects the global-descriptor backbone of the other methods."""
     if name not in METHODS:
         raise InputError(f"unknown method {name!r}; choose one of: {', '.join(METHODS)}")
     if int(max_keypoints) < 1:
@@ -354,5 +379,5 @@ def build_method(name: str, max_keypoints: int = 2048, semantic: str = "efficien
     kwargs: dict[str, Any] = dict(max_keypoints=int(max_keypoints), semantic=semantic,
                                   semantic_weights=semantic_weights, device=device, precision=precision)
     if name == ConditionedMethod.name:
-        kwargs.update(checkpoint=checkpoint, reasoning=reasoning)
+        kwargs.update(checkpoint=checkpoint, reasoning=reasoning, min_score=min_score)
     return METHODS[name](**kwargs)

@@ -39,6 +39,7 @@ EPIPOLAR_THRESHOLD = 5e-4          # SuperGlue's correctness threshold on epipol
 FIXED_THRESHOLD_PX = 1.0
 SWEEP_THRESHOLDS_PX = (0.5, 1.0, 2.0, 3.0)
 AUC_THRESHOLDS_DEG = (5, 10, 20)
+MAX_RANSAC_TRIALS = 10_000
 _NUM_FIELDS = 2 + 2 + 9 + 9 + 16
 
 
@@ -230,7 +231,9 @@ def estimate_relative_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray,
         return s if s is not None else (max(1, int(round(2 * K[0, 2] + 1))), max(1, int(round(2 * K[1, 2] + 1))))
     cam0 = _pycolmap_camera(K0, *size(K0, image_size0))
     cam1 = _pycolmap_camera(K1, *size(K1, image_size1))
-    opts = pycolmap.RANSACOptions(max_error=float(threshold_px), confidence=0.99999, random_seed=int(seed))
+    # at most 10 000 LO-RANSAC trials (OpenCV's findEssentialMat, the SuperGlue/LoFTR protocol, stops at 1 000)
+    opts = pycolmap.RANSACOptions(max_error=float(threshold_px), confidence=0.99999, random_seed=int(seed),
+                                  max_num_trials=MAX_RANSAC_TRIALS)
     ret = pycolmap.estimate_essential_matrix(kpts0 + 0.5, kpts1 + 0.5, cam0, cam1, opts)
     if ret is None or ret.get("num_inliers", 0) < 5:
         return None
@@ -450,6 +453,17 @@ def evaluate_pairs(pairs: Sequence[PairSpec], images_dir: str | Path, method: An
         log.debug("%s %s: %d matches, precision %.3f, error %.2f deg", p.name0, p.name1, n,
                   results[-1].precision, errs[fixed_key])
 
+    return summarize_pairs(results, _method_name(method), fixed_threshold_px, sweep_px)
+
+
+def summarize_pairs(results: Sequence[PairResult], method: str, fixed_threshold_px: float = FIXED_THRESHOLD_PX,
+                    sweep_px: Sequence[float] = SWEEP_THRESHOLDS_PX) -> PairsReport:
+    """The :class:`PairsReport` of per-pair results (e.g. a subset of another report's ``per_pair``);
+    the oracle threshold is chosen on these pairs."""
+    if not results:
+        raise InputError("no pair results to summarize")
+    fixed_key = f"{float(fixed_threshold_px):g}"
+    thresholds = sorted(set(float(t) for t in sweep_px) | {float(fixed_threshold_px)})
     auc_by = {f"{th:g}": pose_auc([r.pose_error_deg[f"{th:g}"] for r in results], AUC_THRESHOLDS_DEG)
               for th in thresholds}
     sweep_keys = [f"{float(t):g}" for t in sweep_px] or [fixed_key]
@@ -457,7 +471,7 @@ def evaluate_pairs(pairs: Sequence[PairSpec], images_dir: str | Path, method: An
     extract = np.array([r.extract_ms for r in results])
     match = np.array([r.match_ms for r in results])
     return PairsReport(
-        method=_method_name(method), num_pairs=len(results),
+        method=method, num_pairs=len(results),
         auc_fixed=auc_by[fixed_key], auc_best=auc_by[best_key],
         threshold_fixed_px=float(fixed_threshold_px), threshold_best_px=float(best_key),
         auc_by_threshold=auc_by,
@@ -484,7 +498,8 @@ def cli_pairs(args) -> int:
         raise DatasetError(f"images folder {args.images_dir} does not exist")
     method = build_method(args.method, max_keypoints=args.max_keypoints, semantic=args.semantic,
                           semantic_weights=args.semantic_weights, checkpoint=args.checkpoint,
-                          reasoning=not args.no_reasoning, device=args.device, precision=args.precision)
+                          reasoning=not args.no_reasoning, device=args.device, precision=args.precision,
+                          min_score=args.min_score)
     report = evaluate_pairs(pairs, args.images_dir, method, resize=resize, progress=True)
     sys.stdout.write(report.format_table() + "\n")
     if args.json:

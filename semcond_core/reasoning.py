@@ -39,6 +39,7 @@ class ReasoningConfig:
     heads: int = 1            # attention heads (official training config: 1)
     mlp_ratio: int = 2        # MLP hidden size = mlp_ratio * dim (LightGlue: 2)
     dropout: float = 0.0
+    init: str = "identity"    # "identity": starts as the weight-free product of raw cosines; "default": PyTorch's
 
     def __post_init__(self) -> None:
         for name in ("texture_dim", "semantic_dim", "dim", "layers", "heads", "mlp_ratio"):
@@ -48,6 +49,11 @@ class ReasoningConfig:
             raise ValueError(f"ReasoningConfig.dim ({self.dim}) must be divisible by heads ({self.heads})")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"ReasoningConfig.dropout must be in [0, 1), got {self.dropout}")
+        if self.init not in INITS:
+            raise ValueError(f"ReasoningConfig.init must be one of {', '.join(INITS)}, got {self.init!r}")
+
+
+INITS = ("identity", "default")
 
 
 class AttentionBlock(nn.Module):
@@ -99,6 +105,27 @@ class ReasoningModule(nn.Module):
             AttentionBlock(d, config.heads, config.mlp_ratio, config.dropout) for _ in range(config.layers))
         self.semantic_layers = nn.ModuleList(
             AttentionBlock(d, config.heads, config.mlp_ratio, config.dropout) for _ in range(config.layers))
+        if config.init == "identity":
+            self.reset_to_identity()
+
+    @torch.no_grad()
+    def reset_to_identity(self) -> None:
+        """Initialise so that the untrained module computes the weight-free conditioned similarity.
+
+        Projections become isometries (orthonormal columns, zero bias; a raw size above ``dim`` gets
+        orthonormal rows instead, a projection) and every block's last FFN layer is zeroed, so each residual
+        block starts as the identity: the output is ``(P_t x̂_t, P_s x̂_s)`` and ``C_f`` equals the product of
+        the raw cosines exactly. Training then starts from the method's weight-free variant instead of a
+        random similarity (the zero layers still get gradients through the FFN's hidden activations). Our
+        choice, not the paper's (which does not state one); ``init: default`` restores PyTorch's.
+        """
+        for proj in (self.proj_texture, self.proj_semantic):
+            nn.init.orthogonal_(proj.weight)
+            nn.init.zeros_(proj.bias)
+        for block in (*self.texture_layers, *self.semantic_layers):
+            last = block.ffn[-1]
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
 
     @staticmethod
     def texture_source(layer: int) -> str:

@@ -1,6 +1,8 @@
 """ConditionedExtractor on a small procedural image: raw and with a (random-weight) checkpoint."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -12,6 +14,7 @@ from semcond_core.errors import CheckpointError, InputError
 from semcond_core.reasoning import ReasoningConfig, ReasoningModule
 
 torch.set_num_threads(2)
+REPO = Path(__file__).resolve().parents[1]
 TOP_K = 256
 
 
@@ -227,13 +230,19 @@ def test_fp16_on_cpu_falls_back_to_bf16(caplog):
 
 
 def test_checkpoint_policy(tmp_path, raw):
-    if default_checkpoint("xfeat", "efficientnet_lite0") is None:
+    packaged = default_checkpoint("xfeat", "efficientnet_lite0")
+    if packaged is None:  # no checkpoint ships as the default (README, Training): reasoning says what to do
         with pytest.raises(CheckpointError) as err:
             ConditionedExtractor(_config())
         assert str(err.value) == ("no reasoning checkpoint for (xfeat, efficientnet_lite0): "
                                   "pass --checkpoint PATH or --no-reasoning")
-    else:  # a trained checkpoint ships: the default configuration must load it
-        assert ConditionedExtractor(_config()).identity()["checkpoint"] != "none"
+    else:  # a packaged checkpoint must be what the default configuration loads
+        assert ConditionedExtractor(_config()).checkpoint_path == packaged
+    # the committed CPU-trained checkpoint loads through --checkpoint, with its calibrated threshold
+    committed = REPO / "checkpoints" / "xfeat_efficientnet_lite0_cpu_step400.pt"
+    ex = ConditionedExtractor(_config(checkpoint=str(committed)))
+    assert ex.identity()["checkpoint"] != "none" and ex.checkpoint_meta["extra"]["step"] == 400
+    assert ex.checkpoint_meta["extra"]["min_score"] == pytest.approx(0.54)
     with pytest.raises(CheckpointError, match="does not exist"):
         ConditionedExtractor(_config(checkpoint=str(tmp_path / "nope.pt")))
     # a checkpoint trained on other features is refused, naming the key

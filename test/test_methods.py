@@ -40,8 +40,8 @@ def random_checkpoint(tmp_path_factory):
     ext, bb = build_extractor("xfeat"), build_backbone("efficientnet_lite0")
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("ckpt") / "reasoning.pt"
-    save_checkpoint(path, ReasoningModule(ReasoningConfig(ext.descriptor_dim, bb.out_dim, layers=2)),
-                    input_identity(ext, bb))
+    save_checkpoint(path, ReasoningModule(ReasoningConfig(ext.descriptor_dim, bb.out_dim, layers=2, init="default")),
+                    input_identity(ext, bb), extra={"min_score": 0.25})
     return str(path)
 
 
@@ -110,6 +110,32 @@ def test_empty_features_match_to_nothing(pair):
     blank = method.extract(np.full((240, 320, 3), 90, np.uint8))
     f = method.extract(pair[0])
     assert len(blank) == 0 and len(method.match(blank, f)) == 0 and len(method.match(f, blank)) == 0
+
+
+def test_min_score_comes_from_the_checkpoint_unless_given(pair, random_checkpoint):
+    from semcond_core.methods import resolve_min_score
+
+    assert resolve_min_score("auto", {"extra": {"min_score": 0.4}}) == 0.4
+    assert resolve_min_score("auto", {}) is None and resolve_min_score("none", {"extra": {"min_score": 0.4}}) is None
+    assert resolve_min_score("0.3", {}) == 0.3 and resolve_min_score(None, {}) is None
+    for bad in ("high", 1.5, "-2"):
+        with pytest.raises(InputError, match="min_score"):
+            resolve_min_score(bad, {})
+    auto = build_method("conditioned", max_keypoints=MAX_KP, checkpoint=random_checkpoint, device="cpu")
+    plain = build_method("conditioned", max_keypoints=MAX_KP, checkpoint=random_checkpoint, device="cpu",
+                         min_score="none")
+    raw = build_method("conditioned", max_keypoints=MAX_KP, reasoning=False, device="cpu")
+    assert auto.min_score == 0.25 and plain.min_score is None and raw.min_score is None
+    f0, f1 = plain.extract(pair[0]), plain.extract(pair[1])
+    m_plain = plain.match(f0, f1)
+    t = float(np.median(m_plain.scores))
+    cut = build_method("conditioned", max_keypoints=MAX_KP, checkpoint=random_checkpoint, device="cpu",
+                       min_score=str(t))
+    m_cut = cut.match(f0, f1)
+    # the threshold only removes the mutual pairs below it
+    assert 0 < len(m_cut) < len(m_plain) and (m_cut.scores >= t).all()
+    assert set(zip(m_cut.idx0.tolist(), m_cut.idx1.tolist())) == {
+        (i, j) for i, j, sc in zip(m_plain.idx0.tolist(), m_plain.idx1.tolist(), m_plain.scores) if sc >= t}
 
 
 def test_registry_and_errors():

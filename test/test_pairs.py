@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from semcond_core import pairs as pr
-from semcond_core.errors import DatasetError
+from semcond_core.errors import DatasetError, InputError
 from semcond_core.types import Camera, Features, Matches, Pose
 
 
@@ -271,6 +271,18 @@ def test_evaluate_pairs_correct_geometry_scores_high(scene):
     assert set(j["time_ms"]) == {"match", "extract_per_image", "total_per_pair"}
 
 
+def test_summarize_a_subset_equals_evaluating_it(scene):
+    root, specs = scene
+    full = pr.evaluate_pairs(specs, root, SiftMNN())
+    part = pr.evaluate_pairs(specs[1:], root, SiftMNN())
+    sub = pr.summarize_pairs(full.per_pair[1:], "test-sift")
+    for key in ("auc_fixed", "auc_best", "threshold_best_px", "matches_mean", "precision", "correct_mean",
+                "inlier_ratio"):
+        assert getattr(sub, key) == getattr(part, key), key
+    with pytest.raises(InputError):
+        pr.summarize_pairs([], "x")
+
+
 def test_evaluate_pairs_wrong_geometry_scores_low(scene):
     root, specs = scene
     wrong = []
@@ -340,7 +352,7 @@ def test_cli_pairs_writes_json(scene, tmp_path, monkeypatch, capsys):
                "--no-reasoning", "--device", "cpu", "--json", str(out)])
     assert rc == 0
     assert seen == {"name": "sift", "max_keypoints": 600, "semantic": "efficientnet_lite0", "semantic_weights": None,
-                    "checkpoint": None, "reasoning": False, "device": "cpu", "precision": "fp32"}
+                    "checkpoint": None, "reasoning": False, "device": "cpu", "precision": "fp32", "min_score": "auto"}
     j = json.loads(out.read_text())
     assert j["method"] == "sift" and j["num_pairs"] == 2 and j["auc_fixed"]["20"] > 85
     assert "AUC@5/10/20" in capsys.readouterr().out

@@ -19,9 +19,9 @@ IDENT = input_identity({"name": "xfeat", "descriptor_dim": 64, "top_k": 2048},
                        {"name": "efficientnet_lite0", "layers": [4], "out_dim": 320})
 
 
-def _module(layers: int = 3, dim: int = 32, heads: int = 1, seed: int = 0) -> ReasoningModule:
+def _module(layers: int = 3, dim: int = 32, heads: int = 1, seed: int = 0, init: str = "default") -> ReasoningModule:
     torch.manual_seed(seed)
-    return ReasoningModule(ReasoningConfig(TD, SD, dim=dim, layers=layers, heads=heads)).eval()
+    return ReasoningModule(ReasoningConfig(TD, SD, dim=dim, layers=layers, heads=heads, init=init)).eval()
 
 
 def _inputs(B: int = 2, N: int = 20, seed: int = 1):
@@ -143,6 +143,43 @@ def test_gradients_flow_to_all_parameters():
     assert not missing, missing
 
 
+def _cos(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    a, b = torch.nn.functional.normalize(a, dim=-1), torch.nn.functional.normalize(b, dim=-1)
+    return a @ b.transpose(-1, -2)
+
+
+def test_identity_init_computes_the_raw_product_similarity():
+    m = _module(layers=3, dim=32, init="identity")
+    t, s = _inputs(B=2, N=20)
+    layers = m(t, s)
+    for dt, ds in layers:  # every layer: the isometric embedding of the raw descriptors
+        assert torch.allclose(_cos(dt[0], dt[1]), _cos(t[0], t[1]), atol=1e-5)
+        assert torch.allclose(_cos(ds[0], ds[1]), _cos(s[0], s[1]), atol=1e-5)
+    # a raw size above dim: the semantic projection has orthonormal rows (a projection, norms kept ≤ 1)
+    big = ReasoningModule(ReasoningConfig(TD, 64, dim=32, layers=1, init="identity"))
+    w = big.proj_semantic.weight.detach()
+    assert torch.allclose(w @ w.T, torch.eye(32), atol=1e-5)
+    with pytest.raises(ValueError, match="init"):
+        ReasoningConfig(TD, SD, init="zeros")
+
+
+def test_identity_init_trains_every_parameter_after_one_step():
+    m = _module(layers=2, init="identity").train()
+    t, s = _inputs()
+
+    def loss_of() -> torch.Tensor:
+        return sum((dt * dt.roll(1, 1)).sum() + (ds * ds.roll(1, 1)).sum() for dt, ds in m(t, s))
+
+    loss_of().backward()
+    zero_last = [n for n, p in m.named_parameters() if "ffn.4" in n]
+    assert zero_last and all(torch.any(p.grad != 0) for n, p in m.named_parameters() if n in zero_last)
+    torch.optim.SGD(m.parameters(), lr=0.1).step()
+    m.zero_grad()
+    loss_of().backward()
+    missing = [n for n, p in m.named_parameters() if p.grad is None or not torch.any(p.grad != 0)]
+    assert not missing, missing
+
+
 # ---------------------------------------------------------------- checkpoints
 
 def test_checkpoint_round_trip(tmp_path):
@@ -156,6 +193,22 @@ def test_checkpoint_round_trip(tmp_path):
         assert torch.equal(a, c) and torch.equal(b, d)
     # loading is weights_only: the payload holds only plain containers and tensors
     torch.load(path, map_location="cpu", weights_only=True)
+
+
+def test_export_keeps_extra_and_halves_the_file(tmp_path):
+    from semcond_core.checkpoint import export_checkpoint
+    from semcond_core.cli import main
+
+    m = _module(layers=2, dim=32)
+    src = save_checkpoint(tmp_path / "full.pt", m, IDENT, extra={"step": 3, "min_score": 0.61})
+    dst = export_checkpoint(src, tmp_path / "small.pt")
+    m2, meta = load_checkpoint(dst, IDENT)
+    assert meta["extra"] == {"step": 3, "min_score": 0.61} and m2.config == m.config
+    assert all(v.dtype == torch.float16 for v in read_checkpoint(dst)["state_dict"].values())
+    t, s = _inputs()
+    assert (m(t, s)[-1][0] * m2(t, s)[-1][0]).sum(-1).min() > 0.999
+    assert main(["export", str(src), str(tmp_path / "cli.pt")]) == 0 and (tmp_path / "cli.pt").is_file()
+    assert main(["export", str(tmp_path / "missing.pt"), str(tmp_path / "x.pt")]) == 2
 
 
 def test_checkpoint_half(tmp_path):

@@ -205,6 +205,50 @@ def test_homography_empty_inputs():
     assert res.matches.shape == (0, 2) and res.unmatched1.all() and len(res.unmatched0) == 0
 
 
+def test_epipolar_matches_keep_geometric_candidates_exactly():
+    # camera 1 one metre to the right: epipolar lines are image rows, disparity x0 − x1 = f / Z > 0
+    T = np.eye(4)
+    T[0, 3] = -1.0
+    rng = np.random.default_rng(5)
+    X = np.column_stack([rng.uniform(-1, 1, 12), np.linspace(-0.4, 0.4, 12), rng.uniform(4, 8, 12)])
+    uv0 = X @ K.T
+    uv1 = (X + T[:3, 3]) @ K.T
+    k0, k1 = uv0[:, :2] / uv0[:, 2:], uv1[:, :2] / uv1[:, 2:]
+    perm = rng.permutation(12)
+    k1 = k1[perm]                                            # k1[q] corresponds to k0[perm[q]]
+    truth = {(int(perm[q]), q) for q in range(12)}
+    inv = {i: q for i, q in truth}
+    cand = sorted(truth - {(0, inv[0]), (1, inv[1])})
+    cand.append((0, inv[1]))                                 # wrong: another row (≥ 1 px off the line)
+    # a keypoint 1 px off its row is kept at 1.5 px but not at 0.5 px
+    k1[inv[2], 1] += 0.7
+    # a point on the right row but with x1 > x0: behind a camera, refused although on the line
+    k0 = np.vstack([k0, [50.0, k1[inv[3], 1]]])
+    k1 = np.vstack([k1, [60.0, k1[inv[3], 1]]])
+    cand.append((12, 12))
+    res = gt.epipolar_matches(k0, k1, np.array(cand), K, K, T, px_thresh=1.5)
+    assert {tuple(m) for m in res.matches.tolist()} == truth - {(0, inv[0]), (1, inv[1])}
+    strict = gt.epipolar_matches(k0, k1, np.array(cand), K, K, T, px_thresh=0.5)
+    assert (2, inv[2]) not in {tuple(m) for m in strict.matches.tolist()}
+    # a keypoint on a row with no keypoint of the other image within 5 px is a sure negative
+    k0b = np.vstack([k0, [100.0, 5.0]])
+    res = gt.epipolar_matches(k0b, k1, np.array(cand), K, K, T, px_thresh=1.5)
+    assert res.unmatched0[13] and not res.unmatched0[:12].any()
+    assert res.matches0[13] == gt.UNMATCHED and res.matches0[1] == gt.IGNORE
+    # a keypoint used by two candidates is ambiguous: both candidates go
+    dup = gt.epipolar_matches(k0, k1, np.array(cand + [(5, inv[4])]), K, K, T, px_thresh=1.5)
+    assert all(m[0] != 5 and m[1] != inv[4] for m in dup.matches.tolist())
+    # the fundamental matrix of this pose maps a pixel to its row
+    F = gt.fundamental_matrix(K, K, T)
+    line = F @ np.array([10.0, 42.0, 1.0])
+    assert abs(line[0]) < 1e-12 and abs(-line[2] / line[1] - 42.0) < 1e-9
+
+
+def test_epipolar_matches_empty_inputs():
+    res = gt.epipolar_matches(np.zeros((0, 2)), np.zeros((2, 2)), np.zeros((0, 2)), K, K, np.eye(4))
+    assert res.matches.shape == (0, 2) and res.unmatched1.all()
+
+
 def test_covisibility_of_a_half_shift():
     depth = np.full((H, W), 2.0)
     T = np.eye(4)
@@ -295,10 +339,60 @@ def test_mutual_nearest_and_precision_recall():
     assert precision_recall(c) == (0.5, 0.5)
 
 
+def test_dustbin_nll_by_hand():
+    from semcond_core.training.loss import dustbin_nll
+
+    tau, b = 0.5, 0.2
+    sim = torch.tensor([[[0.8, 0.1], [0.3, -0.2]]])
+    m0, m1 = torch.tensor([[0, -1]]), torch.tensor([[0, -2]])   # 0↔0 a match; kp 1 of image 0 unmatched
+    t = dustbin_nll(sim, m0, m1, None, None, tau, b)
+    e = lambda x: math.exp(x / tau)  # noqa: E731
+    row0 = e(0.8) / (e(0.8) + e(0.1) + e(b))
+    col0 = e(0.8) / (e(0.8) + e(0.3) + e(b))
+    bin_row1 = e(b) / (e(0.3) + e(-0.2) + e(b))
+    assert float(t["pos"]) == pytest.approx(-0.5 * (math.log(row0) + math.log(col0)), rel=1e-5)
+    assert float(t["neg"]) == pytest.approx(-math.log(bin_row1), rel=1e-5)
+    assert float(t["n_pos"]) == 1 and float(t["n_neg"]) == 1
+    # padding is out of both softmaxes and of the negatives
+    pad = dustbin_nll(torch.cat([sim, torch.full((1, 2, 1), 0.9)], 2), m0, torch.tensor([[0, -2, -1]]),
+                      None, torch.tensor([[True, True, False]]), tau, b)
+    assert float(pad["pos"]) == pytest.approx(float(t["pos"]), rel=1e-5) and float(pad["n_neg"]) == 1
+    # the layer loss combines both means; without matches1 a dustbin loss refuses to run
+    crit = DualSoftmaxLoss(LossConfig(temperature=tau, dustbin=b, negative_weight=0.5))
+    d = torch.eye(2)[None]
+    layers0 = [(d, d)]
+    out = crit(layers0, layers0, m0, matches1=m1)
+    s = torch.einsum("bnd,bmd->bnm", d, d) ** 2
+    ref = dustbin_nll(s, m0, m1, None, None, tau, b)
+    assert float(out["total"]) == pytest.approx(float(ref["pos"] + 0.5 * ref["neg"]), rel=1e-5)
+    with pytest.raises(ValueError, match="matches1"):
+        crit(layers0, layers0, m0)
+    with pytest.raises(ValueError, match="dustbin"):
+        LossConfig(dustbin=2.0)
+
+
+def test_predicted_scores_and_min_score_calibration_by_hand():
+    from semcond_core.training.loss import calibrate_min_score, predicted_scores
+
+    sim = torch.tensor([[[0.9, 0.1, 0.0], [0.8, 0.2, 0.1], [0.0, 0.1, 0.7]]])
+    pred = mutual_nearest(sim)                      # [[0, -1, 2]]
+    sc, ok = predicted_scores(sim, pred, torch.tensor([[0, -1, 1]]))
+    assert torch.allclose(sc, torch.tensor([0.9, 0.7])) and ok.tolist() == [True, False]
+    # sorted scores .95 (ok) .90 (wrong) .80 (ok) .60 (ok) .50 (wrong)
+    scores = torch.tensor([0.5, 0.8, 0.95, 0.6, 0.9])
+    correct = torch.tensor([False, True, True, True, False])
+    assert calibrate_min_score(scores, correct, 1) == pytest.approx(0.95)
+    assert calibrate_min_score(scores, correct, 2) == pytest.approx(0.80)   # keeps .95 .90 .80
+    assert calibrate_min_score(scores, correct, 3) == pytest.approx(0.60)
+    assert calibrate_min_score(scores, correct, 4) is None                 # never enough: no threshold
+    assert calibrate_min_score(torch.tensor([0.567]), torch.tensor([True]), 1) == pytest.approx(0.56)  # grid
+
+
 # ------------------------------------------------------------------------------- configs (YAML)
 
 from semcond_core.errors import CheckpointError, InputError  # noqa: E402
-from semcond_core.training.config import HomographySource, SyntheticSource, config_from_dict, load_config  # noqa: E402
+from semcond_core.training.config import (HomographySource, MultiviewSource, SyntheticSource,  # noqa: E402
+                                          config_from_dict, load_config)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -356,11 +450,15 @@ def test_default_config_loads_and_keeps_fountain_out():
     # lr 2e-4 (2x the paper's 1e-4) because the CPU budget allows only a few hundred steps
     assert cfg.train.lr == 2e-4 and cfg.model.layers == 5 and cfg.model.dim == 256
     kinds = {type(s) for s in cfg.data.sources}
-    assert SyntheticSource in kinds and HomographySource in kinds
+    assert {SyntheticSource, HomographySource, MultiviewSource} <= kinds
     assert "fountain" not in path.read_text().split("must never appear here")[1].lower()
     for s in cfg.data.sources:
         if isinstance(s, HomographySource):
             assert "Herz-Jesus-P25" in s.images and "fountain" not in s.images.lower()
+        if isinstance(s, MultiviewSource):
+            assert s.dataset.startswith("strecha:") and "Herz-Jesus-P25" in s.dataset
+            assert "fountain" not in s.dataset.lower()
+    assert cfg.model.init == "identity" and cfg.train.select == "calibrated_precision"
     assert not cfg.out_dir.startswith(str(REPO.parent / "shared"))
     assert not cfg.data.cache_dir.startswith(str(REPO.parent / "shared"))
 
@@ -480,6 +578,46 @@ def test_pair_cache_contents(tiny):
     cut.close()
 
 
+def test_multiview_pairs_agree_with_exact_depth(tiny):
+    """Cameras-only ground truth (LighterGlue candidates + epipolar check) on a scene whose exact depth is
+    known: nearly every kept match must also be a match under the depth-based ground truth."""
+    import h5py
+
+    base, cache, _ = tiny
+    ds = pdata.load_synthetic_scene(cache, SyntheticSource(**{k: (tuple(v) if isinstance(v, list) else v)
+                                                              for k, v in SYN.items()}), 7)
+    raw = {"out_dir": str(base / "mv"),
+           "data": {"cache_dir": str(base / "cache_mv"), "top_k": 256, "num_keypoints": 256,
+                    "sources": [{"kind": "multiview", "dataset": f"7scenes:{ds.root}", "max_gap": 1,
+                                 "long_edge": 256, "split": "train"}]},
+           "train": {"device": "cpu"}}
+    info = build_pair_cache(config_from_dict(raw), progress=False, device="cpu")
+    table = pair_table(info.path)
+    assert len(table) == len(ds.images) - 1 and {r["kind"] for r in table} == {"multiview"}
+    frames = {f"{Path(str(ds.root)).name}/{im.name}": im for im in ds.images}
+    kept = agree = wrong = 0
+    with h5py.File(info.path, "r") as h5:
+        for r in table:
+            g = h5["pairs"][r["key"]]
+            im0, im1 = (h5["images"][g.attrs[k]] for k in ("image0", "image1"))
+            f0, f1 = frames[im0.attrs["name"]], frames[im1.attrs["name"]]
+            k0, k1 = im0["keypoints"][()], im1["keypoints"][()]
+            T = gt.relative_pose(f0.cam_from_world.matrix, f1.cam_from_world.matrix)
+            ref = gt.depth_matches(k0, k1, f0.load_depth(), f1.load_depth(), f0.camera.K, f1.camera.K, T)
+            m0 = g["matches0"][()]
+            i = np.flatnonzero(m0 >= 0)
+            warped, _, _ = gt.warp_depth(k0[i], f0.load_depth(), f0.camera.K, f1.camera.K, T)
+            err = np.linalg.norm(warped - k1[m0[i]], axis=1)
+            kept += len(i)
+            agree += int((err < 3.0).sum())
+            labelled = ref.matches0[i] != gt.IGNORE
+            wrong += int((labelled & (ref.matches0[i] != m0[i])).sum())
+    # measured on this tiny 256x192 scene: 81 of 90 within 3 px of the depth warp, 6 contradict the depth
+    # ground truth (errors along the epipolar line are what a cameras-only check cannot see)
+    assert kept >= 50, kept
+    assert agree / kept > 0.85 and wrong / kept < 0.1, (agree, wrong, kept)
+
+
 def _rows(out: Path) -> list[dict]:
     return [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
 
@@ -499,13 +637,27 @@ def test_short_training_lowers_the_loss(trained):
     assert [r["step"] for r in tr] == [10, 20, 30, 40]
     assert tr[-1]["loss"] < 0.8 * tr[0]["loss"]
     assert va[0]["step"] == 0 and va[-1]["step"] == 40
-    assert va[-1]["val_loss"] < va[0]["val_loss"]
+    # (the validation loss need not fall: the identity init already starts at the raw similarity, and
+    # with dim 32 < 64 input channels the projections are not isometries here — see test_reasoning.py)
+    assert all(math.isfinite(r["val_loss"]) for r in va)
     assert len(tr[0]["layers"]) == 2
     out = Path(cfg.out_dir)
     for name in ("checkpoint.pt", "checkpoint_best.pt", "train_state.pt", "loss_curve.png", "report.json"):
         assert (out / name).is_file(), name
     assert json.loads((out / "report.json").read_text())["steps"] == 40
     assert math.isfinite(rep.seconds_per_step) and rep.raw_val_precision is not None
+    # checkpoint_best.pt: the highest validation precision at the calibrated threshold, which it carries
+    from semcond_core.checkpoint import read_checkpoint
+
+    raw = next(r for r in rows if r["type"] == "raw")
+    for r in va:
+        assert "val_precision_at_min_score" in r
+        if r["val_min_score"] is not None:
+            assert r["val_correct_at_min_score"] >= raw["val_correct"]
+    best = max(va, key=lambda r: (r["val_precision_at_min_score"], -r["step"]))
+    extra = read_checkpoint(out / "checkpoint_best.pt")["extra"]
+    assert extra["step"] == best["step"] and extra.get("min_score") == best["val_min_score"]
+    assert rep.best["step"] == best["step"] and rep.best["min_score"] == best["val_min_score"]
 
 
 def test_checkpoint_is_usable_by_the_conditioned_extractor(trained):

@@ -12,6 +12,9 @@ Data sources (``data.sources``, a list; each entry has a ``kind``):
 * ``depth`` — any dataset with depth maps and poses (``dataset: 7scenes:ROOT/SCENE``); pairs by
   covisibility.
 * ``homography`` — random homographies of the photos of an image folder (no geometry needed).
+* ``multiview`` — real image pairs with ground-truth cameras but no depth (``dataset: strecha:DIR``):
+  LighterGlue candidates on the cached keypoints, kept when the true epipolar geometry agrees
+  (:func:`~semcond_core.training.groundtruth.epipolar_matches`).
 
 Each source has a ``split``: ``train``, ``val`` (validation only) or ``auto`` (``data.val_fraction`` of
 its groups — scenes or source photos — go to validation).
@@ -32,6 +35,7 @@ from ..errors import InputError
 SPLITS = ("train", "val", "auto")
 DEVICES = ("cpu", "cuda", "auto")
 PRECISIONS = ("fp32", "bf16")
+SELECTS = ("calibrated_precision", "precision", "loss")
 
 
 @dataclass(frozen=True)
@@ -92,8 +96,21 @@ class HomographySource:
     split: str = "auto"
 
 
-SOURCES: dict[str, type] = {"synthetic": SyntheticSource, "depth": DepthSource, "homography": HomographySource}
-Source = typing.Union[SyntheticSource, DepthSource, HomographySource]
+@dataclass(frozen=True)
+class MultiviewSource:
+    kind: str = "multiview"
+    dataset: str = ""                  # KIND:PATH with ground-truth cameras (no depth needed), e.g. strecha:DIR
+    frames: str = "all"
+    max_gap: int = 3                   # pairs of frames i, i + g for g = 1 .. max_gap (in dataset order)
+    long_edge: int = 640               # images are resized to this long edge first (intrinsics scaled)
+    epipolar_px: float = 1.0           # candidate kept when its symmetric epipolar distance is below this
+    matcher_min_conf: float = 0.1      # LighterGlue's match filter for the candidates
+    split: str = "auto"                # groups are pairs
+
+
+SOURCES: dict[str, type] = {"synthetic": SyntheticSource, "depth": DepthSource, "homography": HomographySource,
+                            "multiview": MultiviewSource}
+Source = typing.Union[SyntheticSource, DepthSource, HomographySource, MultiviewSource]
 
 
 @dataclass(frozen=True)
@@ -118,11 +135,14 @@ class ModelConfig:
     heads: int = 1
     mlp_ratio: int = 2
     dropout: float = 0.0
+    init: str = "identity"             # see ReasoningModule.reset_to_identity; "default" = PyTorch's init
 
 
 @dataclass(frozen=True)
 class LossSettings:
     temperature: float = 0.1
+    dustbin: float | None = None       # C_f level of a "no match" bin (see loss.dustbin_nll); None = plain
+    negative_weight: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -139,6 +159,9 @@ class OptimConfig:
     log_every: int = 10
     val_every: int = 250
     val_max_pairs: int = 64
+    # checkpoint_best.pt: highest val MNN precision at the calibrated min_score ("calibrated_precision"),
+    # without a threshold ("precision"), or lowest val "loss"
+    select: str = "calibrated_precision"
 
 
 @dataclass(frozen=True)
@@ -172,6 +195,9 @@ def validate(cfg: TrainConfig) -> None:
     _check(t.device in DEVICES or str(t.device).startswith("cuda:"), "train.device", t.device,
            f"must be one of {', '.join(DEVICES)} (or cuda:N)")
     _check(t.precision in PRECISIONS, "train.precision", t.precision, f"must be one of {', '.join(PRECISIONS)}")
+    _check(t.select in SELECTS, "train.select", t.select, f"must be one of {', '.join(SELECTS)}")
+    from ..reasoning import INITS
+    _check(cfg.model.init in INITS, "model.init", cfg.model.init, f"must be one of {', '.join(INITS)}")
     for k in ("checkpoint_every", "log_every", "val_every", "val_max_pairs"):
         _check(getattr(t, k) >= 1, f"train.{k}", getattr(t, k), "must be ≥ 1")
     _check(d.top_k >= 1, "data.top_k", d.top_k, "must be ≥ 1")
@@ -184,6 +210,9 @@ def validate(cfg: TrainConfig) -> None:
     _check(d.depth_tol > 0, "data.depth_tol", d.depth_tol, "must be > 0")
     _check(0 <= d.val_fraction < 1, "data.val_fraction", d.val_fraction, "must be in [0, 1)")
     _check(cfg.loss.temperature > 0, "loss.temperature", cfg.loss.temperature, "must be > 0")
+    _check(cfg.loss.dustbin is None or -1 <= cfg.loss.dustbin <= 1, "loss.dustbin", cfg.loss.dustbin,
+           "must be null or a C_f level in [-1, 1]")
+    _check(cfg.loss.negative_weight >= 0, "loss.negative_weight", cfg.loss.negative_weight, "must be ≥ 0")
     _check(cfg.model.dim % cfg.model.heads == 0, "model.dim", cfg.model.dim, "must be divisible by model.heads")
     for i, s in enumerate(d.sources):
         where = f"data.sources[{i}]"
@@ -196,6 +225,12 @@ def validate(cfg: TrainConfig) -> None:
             _check(len(s.seeds) >= 1, f"{where}.seeds", s.seeds, "needs at least one seed")
         if isinstance(s, DepthSource):
             _check(bool(s.dataset), f"{where}.dataset", s.dataset, "is required (KIND:PATH with depth and poses)")
+        if isinstance(s, MultiviewSource):
+            _check(bool(s.dataset), f"{where}.dataset", s.dataset, "is required (KIND:PATH with ground-truth cameras)")
+            _check(s.max_gap >= 1, f"{where}.max_gap", s.max_gap, "must be ≥ 1")
+            _check(s.long_edge >= 64, f"{where}.long_edge", s.long_edge, "must be ≥ 64")
+            _check(s.epipolar_px > 0, f"{where}.epipolar_px", s.epipolar_px, "must be > 0")
+            _check(0 <= s.matcher_min_conf < 1, f"{where}.matcher_min_conf", s.matcher_min_conf, "must be in [0, 1)")
         if isinstance(s, HomographySource):
             _check(bool(s.images), f"{where}.images", s.images, "is required (a folder of photos)")
             _check(s.pairs_per_image >= 1, f"{where}.pairs_per_image", s.pairs_per_image, "must be ≥ 1")
@@ -256,7 +291,7 @@ def resolve_paths(cfg: TrainConfig, base: Path) -> TrainConfig:
     for s in cfg.data.sources:
         if isinstance(s, HomographySource):
             s = replace(s, images=res(s.images))
-        elif isinstance(s, DepthSource):
+        elif isinstance(s, (DepthSource, MultiviewSource)):
             s = replace(s, dataset=res_spec(s.dataset))
         sources.append(s)
     data = replace(cfg.data, cache_dir=res(cfg.data.cache_dir), sources=tuple(sources))
@@ -358,5 +393,5 @@ def _plain(obj: Any) -> Any:
 
 
 __all__ = ["TrainConfig", "DataConfig", "ModelConfig", "LossSettings", "OptimConfig", "SyntheticSource",
-           "DepthSource", "HomographySource", "HomographyParams", "PhotometricParams", "SOURCES",
+           "DepthSource", "HomographySource", "MultiviewSource", "HomographyParams", "PhotometricParams", "SOURCES",
            "load_config", "config_from_dict", "resolve_paths"]

@@ -9,6 +9,12 @@ Two sources of geometry:
   By default the check is run both ways (image 1 → image 0 as well) and the reprojection distance of a
   candidate pair is the larger of the two (SuperGlue / glue-factory style).
 * **homography** (:func:`homography_matches`): ``H`` maps image-0 pixels to image-1 pixels.
+* **cameras only** (:func:`epipolar_matches`, multi-view images without depth such as Strecha):
+  candidate pairs from an independent matcher are kept when they satisfy the ground-truth epipolar
+  geometry (symmetric point-to-line distance below ``px_thresh`` pixels, triangulated point in front of
+  both cameras); a keypoint is a sure negative when no keypoint of the other image lies within
+  ``neg_thresh`` pixels of its epipolar line (its correspondence, wherever it is on the line, is then
+  not a keypoint); everything else is ignored.
 
 A pair ``(i, j)`` is a match when ``i`` and ``j`` are each other's nearest neighbour in that distance
 and the distance is strictly below ``px_thresh`` (3 px). A keypoint is *unmatched* (a sure negative)
@@ -255,6 +261,77 @@ def homography_matches(kpts0: np.ndarray, kpts1: np.ndarray, H: np.ndarray, px_t
     bwd = _pairwise(kpts0, np.where(vis1[:, None], w10, np.nan))
     return _mutual_nearest(np.maximum(dist, bwd) if symmetric else dist, px_thresh, neg_thresh, ~vis0, ~vis1,
                            _far(dist, 1, neg_thresh), _far(bwd, 0, neg_thresh))
+
+
+def _skew(t: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+
+
+def fundamental_matrix(K0: np.ndarray, K1: np.ndarray, T_0to1: np.ndarray) -> np.ndarray:
+    """``F`` with ``x1ᵀ F x0 = 0`` for pixels (homogeneous) of a 3-D point seen by both cameras."""
+    T = np.asarray(T_0to1, dtype=np.float64)
+    E = _skew(T[:3, 3]) @ T[:3, :3]
+    return np.linalg.inv(np.asarray(K1, np.float64)).T @ E @ np.linalg.inv(np.asarray(K0, np.float64))
+
+
+def _homog(pts: np.ndarray) -> np.ndarray:
+    return np.concatenate([pts, np.ones((len(pts), 1))], axis=1)
+
+
+def _line_distances(lines: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """(len(lines), len(pts)) distances in pixels of points to lines ``a x + b y + c = 0``."""
+    norm = np.linalg.norm(lines[:, :2], axis=1, keepdims=True)
+    return np.abs(lines @ _homog(pts).T) / np.maximum(norm, 1e-12)
+
+
+def _in_front(x0: np.ndarray, x1: np.ndarray, K0: np.ndarray, K1: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Midpoint triangulation of normalised rays: True where the point has positive depth in both cameras."""
+    r0 = (np.linalg.inv(K0) @ _homog(x0).T).T                  # rays in camera 0
+    r1 = (T[:3, :3].T @ (np.linalg.inv(K1) @ _homog(x1).T)).T  # camera-1 rays in camera-0 coordinates
+    c1 = -T[:3, :3].T @ T[:3, 3]                               # camera-1 centre in camera 0
+    # solve s r0 − u r1 = c1 (least squares) per pair
+    a, b, c = (r0 * r0).sum(1), (r0 * r1).sum(1), (r1 * r1).sum(1)
+    d, e = (r0 * c1).sum(1), (r1 * c1).sum(1)
+    den = a * c - b * b
+    ok = np.abs(den) > 1e-12
+    s = np.where(ok, (d * c - b * e) / np.where(ok, den, 1.0), -1.0)
+    u = np.where(ok, (d * b - a * e) / np.where(ok, den, 1.0), -1.0)
+    return ok & (s > 0) & (u > 0)
+
+
+def epipolar_matches(kpts0: np.ndarray, kpts1: np.ndarray, candidates: np.ndarray, K0: np.ndarray,
+                     K1: np.ndarray, T_0to1: np.ndarray, px_thresh: float = 1.0,
+                     neg_thresh: float = 5.0) -> GroundTruth:
+    """Ground truth from cameras only: the ``candidates`` (M, 2) index pairs (one-to-one, e.g. from a
+    strong two-view matcher) consistent with the true epipolar geometry, and sure negatives (see the
+    module doc). ``T_0to1`` is cam1_from_cam0 (4×4)."""
+    kpts0 = np.asarray(kpts0, dtype=np.float64).reshape(-1, 2)
+    kpts1 = np.asarray(kpts1, dtype=np.float64).reshape(-1, 2)
+    cand = np.asarray(candidates, dtype=np.int64).reshape(-1, 2)
+    K0, K1, T = (np.asarray(x, dtype=np.float64) for x in (K0, K1, T_0to1))
+    n0, n1 = len(kpts0), len(kpts1)
+    if n0 == 0 or n1 == 0:
+        return GroundTruth(np.zeros((0, 2), np.int64), np.full(n0, n1 == 0), np.full(n1, n0 == 0))
+    F = fundamental_matrix(K0, K1, T)
+    lines1 = _homog(kpts0) @ F.T       # epipolar lines in image 1 of image-0 keypoints
+    lines0 = _homog(kpts1) @ F         # epipolar lines in image 0 of image-1 keypoints
+    if len(cand):
+        i, j = cand[:, 0], cand[:, 1]
+        d1 = np.abs((lines1[i] * _homog(kpts1[j])).sum(1)) / np.maximum(np.linalg.norm(lines1[i, :2], axis=1), 1e-12)
+        d0 = np.abs((lines0[j] * _homog(kpts0[i])).sum(1)) / np.maximum(np.linalg.norm(lines0[j, :2], axis=1), 1e-12)
+        keep = (np.maximum(d0, d1) < px_thresh) & _in_front(kpts0[i], kpts1[j], K0, K1, T)
+        # one-to-one: drop every candidate whose keypoint appears twice
+        keep &= (np.bincount(i, minlength=n0)[i] == 1) & (np.bincount(j, minlength=n1)[j] == 1)
+        matches = cand[keep]
+    else:
+        matches = np.zeros((0, 2), np.int64)
+    matched0 = np.zeros(n0, bool)
+    matched0[matches[:, 0]] = True
+    matched1 = np.zeros(n1, bool)
+    matched1[matches[:, 1]] = True
+    far0 = _line_distances(lines1, kpts1).min(axis=1) > neg_thresh
+    far1 = _line_distances(lines0, kpts0).min(axis=1) > neg_thresh
+    return GroundTruth(matches, ~matched0 & far0, ~matched1 & far1)
 
 
 # ----------------------------------------------------------------------------------- covisibility

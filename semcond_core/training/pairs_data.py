@@ -13,7 +13,9 @@ Cache layout (``CACHE_DIR/pairs-<key>.h5``; ``key`` hashes everything that chang
                   attrs image0, image1, group, source (index into data.sources), kind
 
 Sources: depth + pose pairs (synthetic scenes generated into ``CACHE_DIR/scenes``, or any dataset with
-depth) chosen by covisibility, and random homographies of photos with photometric augmentation.
+depth) chosen by covisibility, random homographies of photos with photometric augmentation, and real
+multi-view pairs with ground-truth cameras (LighterGlue candidates checked against the true epipolar
+geometry).
 A cache is written under ``*.partial`` and renamed when complete, so an interrupted build never leaves a
 cache that looks finished.
 """
@@ -34,8 +36,8 @@ import torch
 
 from ..errors import DatasetError, InputError
 from . import groundtruth as gt
-from .config import (DepthSource, HomographyParams, HomographySource, PhotometricParams, SyntheticSource,
-                     TrainConfig)
+from .config import (DepthSource, HomographyParams, HomographySource, MultiviewSource, PhotometricParams,
+                     SyntheticSource, TrainConfig)
 
 log = logging.getLogger(__name__)
 
@@ -333,6 +335,43 @@ def _fill_homography(w: _Writer, cfg: TrainConfig, src: HomographySource, source
     bar.close()
 
 
+def _fill_multiview(w: _Writer, cfg: TrainConfig, src: MultiviewSource, source: int, progress: bool,
+                    device: str | None) -> None:
+    from ..datasets import load_dataset
+    from ..methods import LighterGlueMethod
+
+    ds = load_dataset(src.dataset, src.frames)
+    frames = [im for im in ds.images if im.cam_from_world is not None]
+    if len(frames) < 2:
+        raise DatasetError(f"multiview source {src.dataset}: fewer than two frames with ground-truth cameras")
+    scene = Path(str(ds.root)).name
+    glue = LighterGlueMethod(max_keypoints=cfg.data.top_k, min_conf=src.matcher_min_conf,
+                             device=device or cfg.train.device)
+    pairs = [(i, i + g) for g in range(1, src.max_gap + 1) for i in range(len(frames) - g)]
+    keys: dict[int, tuple[str, Any, np.ndarray]] = {}
+    bar = _progress(len(pairs), f"multiview {scene}", progress)
+    for i, j in pairs:
+        for k in (i, j):
+            if k not in keys:
+                fr = frames[k]
+                if fr.camera.has_distortion:
+                    raise DatasetError(f"frame {fr.name}: multiview pairs need undistorted (pinhole) images")
+                image = fr.load_image()
+                small = resize_long_edge(image, src.long_edge)
+                sx, sy = small.shape[1] / image.shape[1], small.shape[0] / image.shape[0]
+                key, feats = w.add_image(small, f"{scene}/{fr.name}")
+                keys[k] = (key, feats, fr.camera.scaled(sx, sy).K)
+        (k0, f0, K0), (k1, f1, K1) = keys[i], keys[j]
+        m = glue.match(f0, f1)
+        cand = np.stack([m.idx0, m.idx1], axis=1) if len(m) else np.zeros((0, 2), np.int64)
+        T = gt.relative_pose(frames[i].cam_from_world.matrix, frames[j].cam_from_world.matrix)
+        res = gt.epipolar_matches(f0.keypoints, f1.keypoints, cand, K0, K1, T, px_thresh=src.epipolar_px,
+                                  neg_thresh=cfg.data.neg_thresh)
+        w.add_pair(k0, k1, res, f"{scene}/{i}-{j}", source, "multiview")
+        bar.update(1)
+    bar.close()
+
+
 def build_pair_cache(cfg: TrainConfig, progress: bool = True, device: str | None = None,
                      rebuild: bool = False) -> CacheInfo:
     """Build (or reuse) the pair cache for ``cfg``; returns its :class:`CacheInfo`."""
@@ -375,6 +414,8 @@ def build_pair_cache(cfg: TrainConfig, progress: bool = True, device: str | None
                             progress)
             elif isinstance(src, HomographySource):
                 _fill_homography(w, cfg, src, si, progress)
+            elif isinstance(src, MultiviewSource):
+                _fill_multiview(w, cfg, src, si, progress, device)
             else:  # pragma: no cover - config validation prevents this
                 raise InputError(f"unknown source {src!r}")
         if w.n_pairs == 0:

@@ -8,7 +8,7 @@
    mutual nearest neighbours against the GT); every ``checkpoint_every`` steps ``OUT/checkpoint.pt``
    (a :func:`~semcond_core.checkpoint.save_checkpoint` file with the extractor/backbone identity, what
    ``--checkpoint`` takes) and ``OUT/train_state.pt`` (optimiser, step, RNG states, full weights) are
-   written; the lowest validation loss is kept as ``OUT/checkpoint_best.pt``;
+   written; the best validation score (``train.select``: MNN precision or loss; step 0 included) is kept as ``OUT/checkpoint_best.pt``;
 4. at the end: ``OUT/loss_curve.png`` and ``OUT/report.json``.
 
 ``--resume`` continues from ``OUT/train_state.pt``: same weights, optimiser moments, step and batch
@@ -35,7 +35,8 @@ from ..checkpoint import save_checkpoint
 from ..errors import CheckpointError, InputError
 from ..reasoning import ReasoningConfig, ReasoningModule
 from .config import TrainConfig, load_config
-from .loss import DualSoftmaxLoss, LossConfig, match_counts, mutual_nearest, precision_recall, product_similarity
+from .loss import (DualSoftmaxLoss, LossConfig, calibrate_min_score, match_counts, mutual_nearest, precision_recall,
+                   predicted_scores, product_similarity)
 from .pairs_data import CacheInfo, PairDataset, batches, build_pair_cache, collate, pair_table, split_pairs
 
 log = logging.getLogger(__name__)
@@ -50,7 +51,7 @@ _RESUMABLE = ("steps", "checkpoint_every", "log_every", "val_every", "threads")
 class TrainReport:
     out_dir: str
     checkpoint: str               # last checkpoint (save_checkpoint format)
-    best_checkpoint: str | None   # lowest validation loss
+    best_checkpoint: str | None   # best validation score (train.select)
     log: str
     plot: str | None
     start_step: int
@@ -67,7 +68,8 @@ class TrainReport:
     cache_build_seconds: float
     cache_seconds_per_pair: float
     seconds: float
-    seconds_per_step: float
+    seconds_per_step: float | None    # None when this call trained no step (e.g. a finished --resume)
+    best: dict | None = None          # checkpoint_best.pt: step, min_score and its validation figures
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -110,14 +112,22 @@ def forward_pair(model: ReasoningModule, batch: dict[str, torch.Tensor], precisi
 
 @torch.no_grad()
 def evaluate(model: ReasoningModule | None, dataset: PairDataset, criterion: DualSoftmaxLoss,
-             device: torch.device, precision: str, batch_size: int, max_pairs: int) -> dict[str, Any]:
+             device: torch.device, precision: str, batch_size: int, max_pairs: int,
+             target_correct: int | None = None) -> dict[str, Any]:
     """Validation loss per layer and product-MNN precision/recall of the last layer (``model=None``:
-    the raw, L2-normalised input descriptors — no loss)."""
+    the raw, L2-normalised input descriptors — no loss).
+
+    With ``target_correct`` (the raw descriptors' correct MNN count on the same pairs) the match-time
+    threshold ``val_min_score`` on ``C_f`` is calibrated (:func:`calibrate_min_score`: the most precise
+    threshold keeping at least that many correct matches) and the precision / recall / counts at it are
+    reported as ``val_*_at_min_score``."""
     n = min(len(dataset), max_pairs)
     # an evenly spaced subset, so that every validation source is represented
     chosen = np.unique(np.linspace(0, len(dataset) - 1, n).round().astype(int)).tolist() if n else []
     n = len(chosen)
     counts = {"correct": 0, "predicted": 0, "gt": 0}
+    scores: list[torch.Tensor] = []
+    corrects: list[torch.Tensor] = []
     layer_sums, total_matches = None, 0.0
     was_training = model.training if model is not None else False
     if model is not None:
@@ -131,23 +141,57 @@ def evaluate(model: ReasoningModule | None, dataset: PairDataset, criterion: Dua
                     nt(batch["desc_t1"], dim=-1), nt(batch["desc_s1"], dim=-1))
         else:
             l0, l1 = forward_pair(model, batch, precision)
-            out = criterion(l0, l1, batch["matches0"], m0, m1)
+            out = criterion(l0, l1, batch["matches0"], m0, m1, batch["matches1"])
             k = float(out["n_matches"])
             layer_sums = out["layers"] * k if layer_sums is None else layer_sums + out["layers"] * k
             total_matches += k
             last = (l0[-1][0], l0[-1][1], l1[-1][0], l1[-1][1])
-        pred = mutual_nearest(product_similarity(*last), m0, m1)
+        sim = product_similarity(*last)
+        pred = mutual_nearest(sim, m0, m1)
         for key, v in match_counts(pred, batch["matches0"]).items():
             counts[key] += v
+        sc, ok = predicted_scores(sim, pred, batch["matches0"])
+        scores.append(sc.cpu())
+        corrects.append(ok.cpu())
     if model is not None and was_training:
         model.train()
     p, r = precision_recall(counts)
     res: dict[str, Any] = {"val_precision": p, "val_recall": r, "val_pairs": n, **{f"val_{k}": v for k, v in counts.items()}}
+    if target_correct is not None and scores:
+        sc, ok = torch.cat(scores), torch.cat(corrects)
+        t = calibrate_min_score(sc, ok, int(target_correct))
+        kept = sc >= t if t is not None else torch.ones_like(ok)
+        c_at, p_at = int((ok & kept).sum()), int(kept.sum())
+        res.update({"val_min_score": t, "val_correct_at_min_score": c_at, "val_predicted_at_min_score": p_at,
+                    "val_precision_at_min_score": c_at / p_at if p_at else 0.0,
+                    "val_recall_at_min_score": c_at / counts["gt"] if counts["gt"] else 0.0})
     if layer_sums is not None:
         layers = (layer_sums / max(total_matches, 1.0)).tolist()
         res["val_loss"] = float(np.mean(layers))
         res["val_layers"] = layers
     return res
+
+
+def _best_summary(path: Path) -> dict | None:
+    if not path.is_file():
+        return None
+    from ..checkpoint import read_checkpoint
+
+    extra = read_checkpoint(path)["extra"]
+    keys = ("step", "min_score", "val_precision", "val_recall", "val_precision_at_min_score",
+            "val_recall_at_min_score", "val_correct_at_min_score", "val_loss")
+    return {k: extra.get(k) for k in keys}
+
+
+def _selection_score(val: dict | None, select: str) -> float | None:
+    """Lower is better: the validation loss, or minus the last layer's product-MNN precision (at the
+    calibrated ``min_score`` for ``calibrated_precision``)."""
+    if not val:
+        return None
+    if select == "loss":
+        return val.get("val_loss")
+    key = "val_precision_at_min_score" if select == "calibrated_precision" else "val_precision"
+    return -float(val[key]) if key in val else None
 
 
 def _rng_state() -> dict:
@@ -207,6 +251,10 @@ def plot_curves(rows: list[dict], path: Path) -> Path | None:
     if va:
         ax.plot([r["step"] for r in va], [r["val_precision"] for r in va], "o-", label="precision (MNN)")
         ax.plot([r["step"] for r in va], [r["val_recall"] for r in va], "s-", label="recall (MNN)")
+        cal = [r for r in va if "val_precision_at_min_score" in r]
+        if cal:
+            ax.plot([r["step"] for r in cal], [r["val_precision_at_min_score"] for r in cal], "^-", c="C2",
+                    label="precision at the calibrated min_score\n(as many correct matches as raw)")
     raw = [r for r in rows if r.get("type") == "raw"]
     if raw:
         ax.axhline(raw[-1]["val_precision"], ls="--", c="C0", alpha=0.6, label="precision, raw descriptors")
@@ -265,7 +313,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Trai
     rcfg = ReasoningConfig(texture_dim=cache.texture_dim, semantic_dim=cache.semantic_dim, **asdict(cfg.model))
     model = ReasoningModule(rcfg).to(device)
     optim = torch.optim.Adam(model.parameters(), lr=tc.lr)
-    criterion = DualSoftmaxLoss(LossConfig(temperature=cfg.loss.temperature))
+    criterion = DualSoftmaxLoss(LossConfig(temperature=cfg.loss.temperature, dustbin=cfg.loss.dustbin,
+                                           negative_weight=cfg.loss.negative_weight))
     start_step, best_val = 0, math.inf
     if state is not None:
         model.load_state_dict(state["model"])
@@ -283,27 +332,38 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Trai
         with open(log_path, "a") as f:
             f.write(json.dumps(row) + "\n")
 
-    if ds_val is not None and not any(r.get("type") == "raw" for r in rows):
+    raw_rows = [r for r in rows if r.get("type") == "raw"]
+    if ds_val is not None and not raw_rows:
         raw = evaluate(None, ds_val, criterion, device, tc.precision, tc.batch_size, tc.val_max_pairs)
         write_row({"type": "raw", "step": 0, **raw})
+        raw_rows = [raw]
         log.info("raw descriptors on val: precision %.3f recall %.3f", raw["val_precision"], raw["val_recall"])
+    target = int(raw_rows[-1]["val_correct"]) if raw_rows else None
 
-    if ds_val is not None and start_step == 0:
-        val0 = evaluate(model, ds_val, criterion, device, tc.precision, tc.batch_size, tc.val_max_pairs)
-        write_row({"type": "val", "step": 0, **val0})
+    def validate_now() -> dict:
+        return evaluate(model, ds_val, criterion, device, tc.precision, tc.batch_size, tc.val_max_pairs, target)
+
 
     def save(step: int, val: dict | None) -> None:
         nonlocal best_val
         extra = {"step": step, "cache_key": cache.key, "config": cfg.to_dict(), **(val or {})}
+        if val and val.get("val_min_score") is not None:
+            extra["min_score"] = float(val["val_min_score"])  # the matcher's default threshold (methods.py)
         save_checkpoint(ckpt_path, model, identity, extra=extra)
-        if val is not None and "val_loss" in val and val["val_loss"] < best_val:
-            best_val = val["val_loss"]
+        score = _selection_score(val, tc.select)
+        if score is not None and score < best_val:
+            best_val = score
             save_checkpoint(best_path, model, identity, extra=extra)
         tmp = state_path.with_name(state_path.name + ".tmp")
         torch.save({"format": STATE_FORMAT, "version": STATE_VERSION, "step": step, "settings": _settings_hash(cfg),
                     "model": model.state_dict(), "optimizer": optim.state_dict(), "rng": _rng_state(),
                     "best_val": best_val}, tmp)
         tmp.replace(state_path)
+
+    if ds_val is not None and start_step == 0:
+        val0 = validate_now()
+        write_row({"type": "val", "step": 0, **val0})
+        save(0, val0)  # the initial weights compete for checkpoint_best.pt too
 
     from tqdm import tqdm
 
@@ -318,7 +378,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Trai
     for step in range(start_step + 1, tc.steps + 1):
         batch = _to(collate([ds_train[i] for i in next(stream)]), device)
         l0, l1 = forward_pair(model, batch, tc.precision)
-        res = criterion(l0, l1, batch["matches0"], batch["mask0"], batch["mask1"])
+        res = criterion(l0, l1, batch["matches0"], batch["mask0"], batch["mask1"], batch["matches1"])
         optim.zero_grad(set_to_none=True)
         res["total"].backward()
         if tc.grad_clip > 0:
@@ -338,11 +398,12 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Trai
             window = []
         val = None
         if ds_val is not None and (step % tc.val_every == 0 or step == tc.steps):
-            val = evaluate(model, ds_val, criterion, device, tc.precision, tc.batch_size, tc.val_max_pairs)
+            val = validate_now()
             write_row({"type": "val", "step": step, **val})
             last_val = val
-            log.info("step %d: val loss %.4f precision %.3f recall %.3f", step, val["val_loss"],
-                     val["val_precision"], val["val_recall"])
+            log.info("step %d: val loss %.4f precision %.3f recall %.3f (at min_score %s: precision %.3f)",
+                     step, val["val_loss"], val["val_precision"], val["val_recall"], val.get("val_min_score"),
+                     val.get("val_precision_at_min_score", float("nan")))
         if step % tc.checkpoint_every == 0 or step == tc.steps:
             save(step, val)
     bar.close()
@@ -366,7 +427,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Trai
         raw_val_recall=raws[-1]["val_recall"] if raws else None,
         n_train_pairs=len(train_idx), n_val_pairs=len(val_idx), cache=str(cache.path),
         cache_build_seconds=cache.build_seconds, cache_seconds_per_pair=cache.seconds_per_pair,
-        seconds=time.perf_counter() - t_start, seconds_per_step=loop_s / n_done if n_done else float("nan"))
+        seconds=time.perf_counter() - t_start, seconds_per_step=loop_s / n_done if n_done else None,
+        best=_best_summary(best_path))
     (out / "report.json").write_text(json.dumps(report.to_dict(), indent=1) + "\n")
     ds_train.close()
     if ds_val is not None:
@@ -378,8 +440,8 @@ def cli_train(args: argparse.Namespace) -> int:
     """``semcond train CONFIG [--resume]``."""
     cfg = load_config(args.config)
     report = train(cfg, resume=bool(getattr(args, "resume", False)))
-    log.info("trained %d steps (%.2f s/step): train loss %.4f, val loss %s, val precision/recall %s/%s "
-             "(raw descriptors %s/%s); checkpoint %s", report.steps - report.start_step, report.seconds_per_step,
+    log.info("trained %d steps (%s s/step): train loss %.4f, val loss %s, val precision/recall %s/%s "
+             "(raw descriptors %s/%s); checkpoint %s", report.steps - report.start_step, _fmt(report.seconds_per_step),
              report.train_loss, _fmt(report.val_loss), _fmt(report.val_precision), _fmt(report.val_recall),
              _fmt(report.raw_val_precision), _fmt(report.raw_val_recall), report.checkpoint)
     return 0
