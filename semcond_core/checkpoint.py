@@ -50,11 +50,11 @@ def input_identity(extractor: Any, semantic: Any) -> dict:
 
 def _identity_of(obj: Any, dim_attr: str) -> dict:
     if isinstance(obj, Mapping):
-        return _plain(obj)
+        return plain_data(obj)
     ident = dict(obj.identity())
     if getattr(obj, dim_attr, None) is not None:
         ident.setdefault(dim_attr, int(getattr(obj, dim_attr)))
-    return _plain(ident)
+    return plain_data(ident)
 
 
 def file_sha256(path: str | os.PathLike, length: int | None = 16) -> str:
@@ -80,8 +80,8 @@ def save_checkpoint(path: str | os.PathLike, module: ReasoningModule, identity: 
         "format": FORMAT,
         "version": VERSION,
         "config": asdict(module.config),
-        "identity": _plain(identity),
-        "extra": _plain(extra or {}),
+        "identity": plain_data(identity),
+        "extra": plain_data(extra or {}),
         "state_dict": state,
     }
     path = Path(path)
@@ -199,12 +199,12 @@ def _norm(v: Any) -> Any:
     return v
 
 
-def _plain(obj: Any) -> Any:
+def plain_data(obj: Any) -> Any:
     """Dicts/lists of str/int/float/bool/None only, so weights_only loading accepts it."""
     if isinstance(obj, Mapping):
-        return {str(k): _plain(v) for k, v in obj.items()}
+        return {str(k): plain_data(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
+        return [plain_data(v) for v in obj]
     if obj is None or isinstance(obj, (str, bool, int, float)):
         return obj
     if isinstance(obj, torch.Tensor) and obj.numel() == 1:

@@ -37,6 +37,7 @@ from semcond_core.datasets.bag import (
     open_reader,
     pose_from_ros,
     pose_to_ros_fields,
+    require_image_topic,
     resolve_bag_path,
     stamp_to_ns,
     typestore,
@@ -195,9 +196,7 @@ def summarize_bag(path: str | Path, require_ground_truth: bool = True) -> BagSum
     reader = open_reader(bag)
     try:
         topics = find_topics(reader)
-        if topics.image is None:
-            raise DatasetError(f"bag {bag} has no sensor_msgs/msg/Image or CompressedImage topic; "
-                               f"its topics: {topics.describe()}")
+        require_image_topic(bag, topics)
         if require_ground_truth and topics.ground_truth is None:
             raise DatasetError(f"bag {bag} has no ground truth ({GT_TOPIC}, geometry_msgs/msg/PoseStamped) to score "
                                f"against; its topics: {topics.describe()} (write one with `semcond bag write`)")

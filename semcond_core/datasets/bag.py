@@ -289,6 +289,13 @@ def find_topics(reader: Any, image_topic: str | None = None) -> BagTopics:
     return BagTopics(image, image_type, cinfo, gt, all_topics)
 
 
+def require_image_topic(bag: Path, topics: BagTopics) -> None:
+    """Raise :class:`DatasetError` naming the bag's topics when it has no image topic."""
+    if topics.image is None:
+        raise DatasetError(f"bag {bag} has no sensor_msgs/msg/Image or CompressedImage topic; "
+                           f"its topics: {topics.describe()}")
+
+
 def open_reader(path: str | Path) -> Any:
     """An opened ``rosbags`` reader; errors become :class:`DatasetError` naming the bag."""
     from rosbags.rosbag2 import Reader
@@ -348,9 +355,7 @@ def load_bag(path: str, frames: str = "all") -> "Dataset":
     reader = open_reader(bag)
     try:
         topics = find_topics(reader)
-        if topics.image is None:
-            raise DatasetError(f"bag {bag} has no sensor_msgs/msg/Image or CompressedImage topic; "
-                               f"its topics: {topics.describe()}")
+        require_image_topic(bag, topics)
         if topics.camera_info is None:
             raise DatasetError(f"bag {bag} has no sensor_msgs/msg/CameraInfo topic, so the images have no "
                                f"intrinsics; its topics: {topics.describe()}")

@@ -181,7 +181,9 @@ class TrainConfig:
         validate(self)
 
     def to_dict(self) -> dict:
-        return _plain(asdict(self))
+        from ..checkpoint import plain_data
+
+        return plain_data(asdict(self))
 
 
 # ------------------------------------------------------------------------------------------- checks
@@ -382,14 +384,6 @@ def _convert(tp: Any, v: Any, where: str) -> Any:
             raise InputError(f"training config: {where} must be a string, got {v!r}")
         return v
     return v
-
-
-def _plain(obj: Any) -> Any:
-    if isinstance(obj, Mapping):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    return obj
 
 
 __all__ = ["TrainConfig", "DataConfig", "ModelConfig", "LossSettings", "OptimConfig", "SyntheticSource",
