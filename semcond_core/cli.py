@@ -35,7 +35,7 @@ def _add_extraction_args(p: argparse.ArgumentParser, method: bool = True) -> Non
                    help="semantic backbone: efficientnet_lite0 (default) | dinov2_vits14")
     p.add_argument("--semantic-weights", default=None,
                    help="local path (or URL, downloaded only because you asked) of backbone weights, e.g. DINOv2")
-    p.add_argument("--checkpoint", default=None, help="reasoning checkpoint (default: the packaged one)")
+    p.add_argument("--checkpoint", default=None, help="reasoning checkpoint (default: the packaged one when shipped, else the weight-free variant)")
     p.add_argument("--no-reasoning", action="store_true",
                    help="conditioned method without the learned reasoning module (raw descriptors)")
     p.add_argument("--min-score", default="auto",

@@ -7,11 +7,13 @@ Per image (DESIGN.md "The method", steps 1–3):
    keypoints (bicubic) and the map is pooled into the global (retrieval) descriptor;
 3. *reasoning*: the trained module turns both into L2-normalised 256-d ``desc_texture``/``desc_semantic``.
 
-Reasoning policy: the untrained module is never used silently. ``reasoning=True`` needs a checkpoint —
-``config.checkpoint`` or the packaged ``semcond_core/weights/reasoning_<extractor>_<semantic>.pt`` — and
-raises :class:`CheckpointError` when there is none. ``reasoning=False`` ("raw") returns the L2-normalised
-raw descriptors (texture: the base extractor's size, semantic: the backbone's channels); the product
-similarity ``(D_t D_tᵀ) ⊙ (D_s D_sᵀ)`` works on those as well.
+Reasoning policy (:func:`resolve_reasoning`): the untrained module is never used silently.
+``reasoning=None`` (the default, "best available") uses ``config.checkpoint`` when given, else the packaged
+``semcond_core/weights/reasoning_<extractor>_<semantic>.pt`` when one is shipped, else the weight-free
+variant — logged once at INFO, never an error. ``reasoning=True`` insists on a checkpoint and raises
+:class:`CheckpointError` when there is none. ``reasoning=False`` ("raw", ``--no-reasoning``) returns the
+L2-normalised raw descriptors (texture: the base extractor's size, semantic: the backbone's channels); the
+product similarity ``(D_t D_tᵀ) ⊙ (D_s D_sᵀ)`` works on those as well.
 
 A keypoint whose raw descriptors are not finite is dropped before reasoning (one NaN key would poison
 every attention row). An image without any intensity variation yields no features.
@@ -53,7 +55,8 @@ class ConditionedConfig:
     semantic_weights: str | None = None
     semantic_options: dict = field(default_factory=dict)
     checkpoint: str | None = None       # None: the packaged default for (extractor, semantic)
-    reasoning: bool = True              # False: raw (L2-normalised) descriptors, no learned module
+    reasoning: bool | None = None       # None: best available (resolve_reasoning); True: a checkpoint is
+                                        # required; False: raw (L2-normalised) descriptors, no learned module
     device: str = "auto"                # cpu | cuda | cuda:N | auto
     precision: str = "fp32"             # fp32 | bf16 | fp16 (fp16 on CUDA only)
 
@@ -127,6 +130,41 @@ def default_checkpoint(extractor: str, semantic: str) -> Path | None:
     return path if path.is_file() else None
 
 
+_LOGGED_DEFAULTS: set[tuple[str, str, str]] = set()
+
+
+def resolve_reasoning(extractor: str, semantic: str, checkpoint: str | None,
+                      reasoning: bool | None) -> tuple[bool, str | None]:
+    """(use reasoning?, checkpoint path) for the requested policy (module doc).
+
+    ``None`` = best available: the explicit ``checkpoint``, else the packaged one, else the weight-free
+    variant (logged once per process at INFO). ``True`` without any checkpoint raises
+    :class:`CheckpointError`; ``False`` never loads one (an explicit ``checkpoint`` is then an error)."""
+    if reasoning is False:
+        if checkpoint:
+            raise CheckpointError(f"--checkpoint {checkpoint} and --no-reasoning contradict each other: pass one")
+        return False, None
+    if checkpoint:
+        return True, str(checkpoint)
+    packaged = default_checkpoint(extractor, semantic)
+    if packaged is not None:
+        choice, found = (True, str(packaged))
+    elif reasoning:
+        raise CheckpointError(f"no reasoning checkpoint for ({extractor}, {semantic}): "
+                              "pass --checkpoint PATH or --no-reasoning")
+    else:
+        choice, found = (False, None)
+    key = (extractor, semantic, found or "")
+    if key not in _LOGGED_DEFAULTS:
+        _LOGGED_DEFAULTS.add(key)
+        if found:
+            log.info("conditioned method: packaged reasoning checkpoint %s for (%s, %s)", found, extractor, semantic)
+        else:
+            log.info("conditioned method: no packaged reasoning checkpoint for (%s, %s), using the weight-free "
+                     "variant (raw descriptors; --checkpoint PATH to use a trained module)", extractor, semantic)
+    return choice, found
+
+
 def _normalize(x: torch.Tensor) -> torch.Tensor:
     return F.normalize(x.float(), dim=-1)
 
@@ -141,13 +179,9 @@ class ConditionedExtractor:
         self.config = config
         self.device = resolve_device(config.device)
         self.precision = resolve_precision(config.precision, self.device)
-        path = None
-        if config.reasoning:  # fail before loading any network
-            path = Path(config.checkpoint) if config.checkpoint else default_checkpoint(config.extractor,
-                                                                                     config.semantic)
-            if path is None:
-                raise CheckpointError(f"no reasoning checkpoint for ({config.extractor}, {config.semantic}): "
-                                      "pass --checkpoint PATH or --no-reasoning")
+        use, found = resolve_reasoning(config.extractor, config.semantic, config.checkpoint, config.reasoning)
+        path = Path(found) if use and found else None
+        if path is not None:  # fail before loading any network
             if not path.is_file():
                 raise CheckpointError(f"reasoning checkpoint {path} does not exist "
                                       "(pass an existing file to --checkpoint, or --no-reasoning)")

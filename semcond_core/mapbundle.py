@@ -91,7 +91,7 @@ class MethodSettings:
     semantic: str = "efficientnet_lite0"
     semantic_weights: str | None = None
     checkpoint: str | None = None
-    reasoning: bool = True
+    reasoning: bool | None = None            # None: best available (conditioned.resolve_reasoning)
     min_score: float | str | None = "auto"   # conditioned matching threshold on C_f (methods.resolve_min_score)
 
     def to_dict(self) -> dict:

@@ -496,10 +496,14 @@ def _abs_if_file(p: str | None) -> str | None:
 
 def settings_from_args(args) -> MethodSettings:
     """The ``--method/--max-keypoints/--semantic/--semantic-weights/--checkpoint/--no-reasoning/--min-score`` args."""
+    checkpoint, reasoning = _abs_if_file(args.checkpoint), False if args.no_reasoning else None
+    if args.method == "conditioned":  # the map records what was chosen: the node follows the map
+        from .conditioned import resolve_reasoning
+
+        reasoning, checkpoint = resolve_reasoning("xfeat", args.semantic, checkpoint, reasoning)
     return MethodSettings(name=args.method, max_keypoints=int(args.max_keypoints), semantic=args.semantic,
-                          semantic_weights=_abs_if_file(args.semantic_weights),
-                          checkpoint=_abs_if_file(args.checkpoint), reasoning=not bool(args.no_reasoning),
-                          min_score=getattr(args, "min_score", "auto"))
+                          semantic_weights=_abs_if_file(args.semantic_weights), checkpoint=checkpoint,
+                          reasoning=reasoning, min_score=getattr(args, "min_score", "auto"))
 
 
 def cli_map_build(args) -> int:

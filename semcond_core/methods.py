@@ -81,7 +81,7 @@ class ConditionedMethod:
     name = "conditioned"
 
     def __init__(self, max_keypoints: int = 2048, semantic: str = "efficientnet_lite0",
-                 semantic_weights: str | None = None, checkpoint: str | None = None, reasoning: bool = True,
+                 semantic_weights: str | None = None, checkpoint: str | None = None, reasoning: bool | None = None,
                  device: str = "auto", precision: str = "fp32", min_score: float | str | None = "auto") -> None:
         from .matching import MatcherConfig
 
@@ -368,7 +368,7 @@ METHODS: dict[str, Callable[..., Method]] = {
 
 
 def build_method(name: str, max_keypoints: int = 2048, semantic: str = "efficientnet_lite0",
-                 semantic_weights: str | None = None, checkpoint: str | None = None, reasoning: bool = True,
+                 semantic_weights: str | None = None, checkpoint: str | None = None, reasoning: bool | None = None,
                  device: str = "auto", precision: str = "fp32", min_score: float | str | None = "auto") -> Method:
     """Instantiate the method ``name`` (see the module doc). ``checkpoint``/``reasoning``/``min_score`` only
     concern ``conditioned``; ``semantic`` also selects the global-descriptor backbone of the other methods."""

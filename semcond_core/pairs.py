@@ -498,7 +498,7 @@ def cli_pairs(args) -> int:
         raise DatasetError(f"images folder {args.images_dir} does not exist")
     method = build_method(args.method, max_keypoints=args.max_keypoints, semantic=args.semantic,
                           semantic_weights=args.semantic_weights, checkpoint=args.checkpoint,
-                          reasoning=not args.no_reasoning, device=args.device, precision=args.precision,
+                          reasoning=False if args.no_reasoning else None, device=args.device, precision=args.precision,
                           min_score=args.min_score)
     report = evaluate_pairs(pairs, args.images_dir, method, resize=resize, progress=True)
     sys.stdout.write(report.format_table() + "\n")

@@ -23,15 +23,12 @@ DEMO_SEMANTIC = "efficientnet_lite0"
 
 
 def _settings():
-    from semcond_core.conditioned import default_checkpoint
+    from semcond_core.conditioned import resolve_reasoning
     from semcond_core.mapbundle import MethodSettings
 
-    ckpt = default_checkpoint("xfeat", DEMO_SEMANTIC)
-    if ckpt is None:
-        log.info("no packaged reasoning checkpoint for (xfeat, %s): the demo runs the conditioned method "
-                 "without reasoning (--no-reasoning)", DEMO_SEMANTIC)
+    reasoning, ckpt = resolve_reasoning("xfeat", DEMO_SEMANTIC, None, None)  # best available, logged
     return MethodSettings(name="conditioned", max_keypoints=DEMO_MAX_KEYPOINTS, semantic=DEMO_SEMANTIC,
-                          reasoning=ckpt is not None)
+                          checkpoint=ckpt, reasoning=reasoning)
 
 
 def _split(scene: str):

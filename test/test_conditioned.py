@@ -9,7 +9,7 @@ import torch
 
 from semcond_core.checkpoint import file_sha256, input_identity, save_checkpoint
 from semcond_core.conditioned import (ConditionedConfig, ConditionedExtractor, default_checkpoint,
-                                      resolve_precision)
+                                      resolve_precision, resolve_reasoning)
 from semcond_core.errors import CheckpointError, InputError
 from semcond_core.reasoning import ReasoningConfig, ReasoningModule
 
@@ -231,9 +231,12 @@ def test_fp16_on_cpu_falls_back_to_bf16(caplog):
 
 def test_checkpoint_policy(tmp_path, raw):
     packaged = default_checkpoint("xfeat", "efficientnet_lite0")
-    if packaged is None:  # no checkpoint ships as the default (README, Training): reasoning says what to do
+    if packaged is None:  # no checkpoint ships as the default (README, Training)
+        # the default is the best available: the weight-free variant, never an error
+        assert ConditionedExtractor(_config()).reasoning is None
+        # insisting on reasoning without any checkpoint says what to do
         with pytest.raises(CheckpointError) as err:
-            ConditionedExtractor(_config())
+            ConditionedExtractor(_config(reasoning=True))
         assert str(err.value) == ("no reasoning checkpoint for (xfeat, efficientnet_lite0): "
                                   "pass --checkpoint PATH or --no-reasoning")
     else:  # a packaged checkpoint must be what the default configuration loads
@@ -254,3 +257,29 @@ def test_checkpoint_policy(tmp_path, raw):
     (tmp_path / "junk.pt").write_bytes(b"\x00" * 100)
     with pytest.raises(CheckpointError, match="junk.pt"):
         ConditionedExtractor(_config(checkpoint=str(tmp_path / "junk.pt")))
+
+
+def test_resolve_reasoning_best_available(tmp_path, monkeypatch, caplog):
+    import semcond_core.conditioned as conditioned
+
+    monkeypatch.setattr(conditioned, "_LOGGED_DEFAULTS", set())
+    monkeypatch.setattr(conditioned, "default_checkpoint", lambda extractor, semantic: None)
+    with caplog.at_level("INFO", logger="semcond_core.conditioned"):
+        assert resolve_reasoning("xfeat", "efficientnet_lite0", None, None) == (False, None)
+        assert resolve_reasoning("xfeat", "efficientnet_lite0", None, None) == (False, None)
+    assert caplog.text.count("weight-free variant") == 1  # logged once, at INFO
+    with pytest.raises(CheckpointError, match="--no-reasoning"):
+        resolve_reasoning("xfeat", "efficientnet_lite0", None, True)
+    assert resolve_reasoning("xfeat", "efficientnet_lite0", "my.pt", None) == (True, "my.pt")
+    assert resolve_reasoning("xfeat", "efficientnet_lite0", None, False) == (False, None)
+    with pytest.raises(CheckpointError, match="contradict"):
+        resolve_reasoning("xfeat", "efficientnet_lite0", "my.pt", False)
+    # a packaged checkpoint, when shipped, is what the default picks (True or None alike)
+    shipped = tmp_path / "reasoning_xfeat_efficientnet_lite0.pt"
+    shipped.write_bytes(b"x")
+    monkeypatch.setattr(conditioned, "default_checkpoint", lambda extractor, semantic: shipped)
+    caplog.clear()
+    with caplog.at_level("INFO", logger="semcond_core.conditioned"):
+        assert resolve_reasoning("xfeat", "efficientnet_lite0", None, None) == (True, str(shipped))
+        assert resolve_reasoning("xfeat", "efficientnet_lite0", None, True) == (True, str(shipped))
+    assert caplog.text.count("packaged reasoning checkpoint") == 1

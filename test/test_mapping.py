@@ -468,3 +468,22 @@ def test_cli_map_build_bad_pairs(capsys):
 
     assert main(["map", "build", "synthetic:small", "--out", "/nonexistent/x", "--pairs", "bogus=3"]) == 2
     assert "invalid --pairs" in capsys.readouterr().err
+
+
+def test_cli_map_build_default_method_needs_no_flags(synthetic_small, synthetic_cache, tmp_path, monkeypatch,
+                                                     capsys):
+    """The documented first command, default method and no other flag, builds a map (issue #13)."""
+    from semcond_core.cli import main
+    from semcond_core.conditioned import default_checkpoint
+    from semcond_core.mapbundle import read_map_yaml
+
+    monkeypatch.setenv("SEMCOND_CACHE", str(synthetic_cache))  # the scene synthetic_small generated
+    out = tmp_path / "m"
+    assert main(["map", "build", "synthetic:small", "--frames", "every=2", "--out", str(out)]) == 0
+    assert "map " in capsys.readouterr().out
+    settings = read_map_yaml(out)["settings"]
+    packaged = default_checkpoint("xfeat", "efficientnet_lite0")
+    # the map records what the default chose, so the node and `localize` follow the map
+    assert settings["name"] == "conditioned"
+    assert settings["reasoning"] is (packaged is not None)
+    assert settings["checkpoint"] == (str(packaged) if packaged else None)
