@@ -34,8 +34,8 @@ FORMAT = "semcond-reasoning"
 VERSION = 1
 # identity section -> keys compared on load (a key absent from both sides is not compared)
 IDENTITY_KEYS: dict[str, tuple[str, ...]] = {
-    "extractor": ("name", "descriptor_dim"),
-    "semantic": ("name", "layers", "out_dim"),
+    "extractor": ("name", "descriptor_dim", "padding"),   # padding absent = "zeros" (padding.py)
+    "semantic": ("name", "layers", "out_dim", "padding"),
 }
 
 

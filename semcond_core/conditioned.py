@@ -40,6 +40,9 @@ from .types import Features
 log = logging.getLogger(__name__)
 
 PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+#: border padding of both CNNs in conditioned features: reflection removes the position bias of zero
+#: padding (padding.py; measured in benchmarks/bench_position_bias.py, README "Position bias")
+DEFAULT_BORDER_PADDING = "reflect"
 _FLAT_RANGE = 0.5 / 255.0
 
 
@@ -59,6 +62,8 @@ class ConditionedConfig:
                                         # required; False: raw (L2-normalised) descriptors, no learned module
     device: str = "auto"                # cpu | cuda | cuda:N | auto
     precision: str = "fp32"             # fp32 | bf16 | fp16 (fp16 on CUDA only)
+    border_padding: str | None = None   # CNN border padding (padding.py); None: DEFAULT_BORDER_PADDING, or
+                                        # what a reasoning checkpoint was trained with
 
 
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
@@ -165,6 +170,19 @@ def resolve_reasoning(extractor: str, semantic: str, checkpoint: str | None,
     return choice, found
 
 
+def _with_padding(options: dict, cls: Any, padding: str | None, trained_on: dict | None, section: str) -> dict:
+    """``options`` plus the border padding for a network that takes one (explicit options win): the
+    requested one, else what the reasoning checkpoint's inputs had (absent = "zeros"), else the default."""
+    opts = dict(options)
+    if cls is None or not getattr(cls, "pads_borders", False) or "padding" in opts:
+        return opts
+    if padding is None:
+        padding = ((trained_on.get(section) or {}).get("padding", "zeros") if trained_on is not None
+                   else DEFAULT_BORDER_PADDING)
+    opts["padding"] = padding
+    return opts
+
+
 def _normalize(x: torch.Tensor) -> torch.Tensor:
     return F.normalize(x.float(), dim=-1)
 
@@ -185,9 +203,17 @@ class ConditionedExtractor:
             if not path.is_file():
                 raise CheckpointError(f"reasoning checkpoint {path} does not exist "
                                       "(pass an existing file to --checkpoint, or --no-reasoning)")
-        self.extractor = build_extractor(config.extractor, **dict(config.extractor_options)).to(self.device).eval()
-        self.backbone = build_backbone(config.semantic, weights=config.semantic_weights,
-                                       **dict(config.semantic_options)).to(self.device).eval()
+        from .checkpoint import read_checkpoint
+        from .extract import EXTRACTORS
+        from .semantic import BACKBONES
+
+        trained_on = read_checkpoint(path)["identity"] if path is not None else None
+        ext_opts = _with_padding(config.extractor_options, EXTRACTORS.get(config.extractor), config.border_padding,
+                                 trained_on, "extractor")
+        sem_opts = _with_padding(config.semantic_options, BACKBONES.get(config.semantic), config.border_padding,
+                                 trained_on, "semantic")
+        self.extractor = build_extractor(config.extractor, **ext_opts).to(self.device).eval()
+        self.backbone = build_backbone(config.semantic, weights=config.semantic_weights, **sem_opts).to(self.device).eval()
         self.reasoning = None
         self.checkpoint_path: Path | None = None
         self.checkpoint_sha256 = "none"

@@ -55,6 +55,8 @@ class BaseExtractor(torch.nn.Module):
 
     name: ClassVar[str] = "base"
     descriptor_dim: int = 0
+    #: True when the network takes a ``padding`` option (:mod:`semcond_core.padding`)
+    pads_borders: ClassVar[bool] = False
 
     def forward(self, images: torch.Tensor) -> list[KeypointSet]:  # pragma: no cover - interface
         raise NotImplementedError

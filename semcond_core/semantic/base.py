@@ -24,6 +24,8 @@ class SemanticBackbone(torch.nn.Module):
 
     name: ClassVar[str] = "base"
     out_dim: int = 0
+    #: True when the network takes a ``padding`` option (:mod:`semcond_core.padding`)
+    pads_borders: ClassVar[bool] = False
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:  # pragma: no cover - interface
         raise NotImplementedError

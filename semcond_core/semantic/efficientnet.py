@@ -64,6 +64,7 @@ import torch.nn.functional as F
 from ..errors import CheckpointError, InputError
 from ..extract.base import file_sha256
 from ..imageio import check_batch
+from ..padding import set_border_padding
 from .base import IMAGENET_MEAN, IMAGENET_STD, SemanticBackbone, normalize_mean_std, resize_image
 
 log = logging.getLogger(__name__)
@@ -87,9 +88,10 @@ def default_weights() -> Path:
 
 class EfficientNetLite0Backbone(SemanticBackbone):
     name: ClassVar[str] = "efficientnet_lite0"
+    pads_borders: ClassVar[bool] = True
 
     def __init__(self, weights: str | Path | None = None, layers: Sequence[str] = ("block_4", "block_10"),
-                 long_edge: int | None = None, normalization: str = "imagenet"):
+                 long_edge: int | None = None, normalization: str = "imagenet", padding: str = "zeros"):
         super().__init__()
         from efficientnet_lite_pytorch import EfficientNet
 
@@ -117,13 +119,16 @@ class EfficientNetLite0Backbone(SemanticBackbone):
             net.load_state_dict(state, strict=True)
         except (RuntimeError, KeyError, ValueError, OSError) as err:
             raise CheckpointError(f"{self.weights_path} is not an EfficientNet-Lite0 checkpoint: {err}") from err
+        self.padding = padding
+        set_border_padding(net, padding)  # "zeros" = TF "SAME" zero padding, as trained (padding.py)
         self.net = net  # the whole classifier is kept (for classify()); forward runs only the prefix it needs
         self._last = max(LAYERS[n][0] for n in self.layers)
         self.eval().requires_grad_(False)
 
     def identity(self) -> dict[str, Any]:
         return {"name": self.name, "layers": list(self.layers), "long_edge": self.long_edge,
-                "normalization": self.normalization, "weights_sha256": file_sha256(str(self.weights_path))}
+                "normalization": self.normalization, "weights_sha256": file_sha256(str(self.weights_path)),
+                **({"padding": self.padding} if self.padding != "zeros" else {})}
 
     def network_size(self, H: int, W: int) -> tuple[int, int]:
         """The (h, w) the image is resized to before the network: multiples of 32."""
