@@ -130,9 +130,12 @@ class GlobalDescriber:
     """Global (retrieval) descriptor of a whole image: a semantic backbone's map, pooled."""
 
     def __init__(self, semantic: str, semantic_weights: str | None, device: torch.device, precision: str) -> None:
-        from .semantic import build_backbone
+        from .conditioned import DEFAULT_BORDER_PADDING
+        from .semantic import BACKBONES, build_backbone
 
-        self.backbone = build_backbone(semantic, weights=semantic_weights).to(device).eval()
+        # the same border padding as the conditioned method's backbone, so retrieval is the same for all methods
+        opts = {"padding": DEFAULT_BORDER_PADDING} if getattr(BACKBONES.get(semantic), "pads_borders", False) else {}
+        self.backbone = build_backbone(semantic, weights=semantic_weights, **opts).to(device).eval()
         self.device, self.precision = device, precision
 
     @torch.inference_mode()

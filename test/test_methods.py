@@ -37,7 +37,8 @@ def random_checkpoint(tmp_path_factory):
     from semcond_core.extract import build_extractor
     from semcond_core.semantic import build_backbone
 
-    ext, bb = build_extractor("xfeat"), build_backbone("efficientnet_lite0")
+    # trained (here: saved) on the default conditioned inputs, reflection-padded (semcond_core/padding.py)
+    ext, bb = build_extractor("xfeat", padding="reflect"), build_backbone("efficientnet_lite0", padding="reflect")
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("ckpt") / "reasoning.pt"
     save_checkpoint(path, ReasoningModule(ReasoningConfig(ext.descriptor_dim, bb.out_dim, layers=2, init="default")),
