@@ -1,7 +1,8 @@
 """The ``semcond`` command. Subcommand handlers live next to the code they drive and are imported
 lazily (``module:function``), so ``semcond --help`` is instant and a broken optional part cannot
 break the others. Every handler takes the parsed ``argparse.Namespace`` and returns an exit code.
-A :class:`~semcond_core.errors.SemcondError` (or a missing file) becomes one line on stderr, exit 2.
+A :class:`~semcond_core.errors.SemcondError` (or a missing file) becomes one line on stderr, exit 2;
+so does any other exception (last-resort handler: ``semcond -v`` adds the traceback).
 """
 from __future__ import annotations
 
@@ -150,6 +151,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("semcond: interrupted", file=sys.stderr)
         return 130
+    except Exception as err:  # last resort: one line, the traceback only when asked for
+        return report_unexpected(err, args.verbose)
+
+
+def report_unexpected(err: BaseException, verbose: bool) -> int:
+    """An exception nothing else handled: one line on stderr (plus the traceback with ``-v``), exit 2."""
+    if verbose:
+        log.error("unexpected error", exc_info=err)
+    one_line = " ".join(str(err).split()) or "(no message)"
+    hint = "" if verbose else " (rerun with `semcond -v ...` for the traceback)"
+    print(f"semcond: error: unexpected {type(err).__name__}: {one_line[:500]}{hint}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ from .colmap_glue import (camera_to_pycolmap, pose_from_rigid3d, pose_to_rigid3d
                           quiet_colmap)
 from .colmap_glue import camera_from_pycolmap as _camera_from_pycolmap
 from .errors import MapError
+from .map_integrity import file_records, read_text_utf8, verify_files  # noqa: F401 (file_records re-exported)
 from .types import Camera, Features, Pose
 
 log = logging.getLogger(__name__)
@@ -302,12 +303,14 @@ def read_map_yaml(map_dir: Path) -> dict:
     import yaml
 
     p = map_dir / MAP_YAML
+    if p.is_dir():
+        raise MapError(f"{p} is a directory, not a map file; the map is damaged — rebuild it")
     if not p.is_file():
         hint = (" (the build was interrupted: rerun `semcond map build` with the same --out to resume)"
                 if (map_dir / FEATURES).exists() else "")
         raise MapError(f"{map_dir} is not a semcond map: {MAP_YAML} is missing{hint}")
     try:
-        meta = yaml.safe_load(p.read_text())
+        meta = yaml.safe_load(read_text_utf8(p))
     except yaml.YAMLError as err:
         raise MapError(f"{p} is not valid YAML: {err}") from None
     if not isinstance(meta, dict):
@@ -371,6 +374,10 @@ class MapBundle:
         With ``expected_identity`` (a method's :meth:`identity`), a map built with other features is
         refused (``ignore_identity_keys`` are not compared)."""
         path = Path(path).expanduser()
+        if path.is_file():
+            hint = f"; pass its directory {path.parent}" if path.name == MAP_YAML else ""
+            raise MapError(f"map {path} is a file, not a map directory (a map is the directory `semcond map "
+                           f"build --out` wrote, holding {MAP_YAML}){hint}")
         if not path.is_dir():
             raise MapError(f"map directory {path} does not exist (build one with `semcond map build`)")
         meta = read_map_yaml(path)
@@ -379,7 +386,7 @@ class MapBundle:
                 raise MapError(f"map {path} is incomplete: {req} is missing; rebuild it with `semcond map build`")
         if expected_identity is not None:
             check_identity(meta["identity"], expected_identity, path, ignore_identity_keys)
-        check_file_sizes(path, meta.get("files") or {})
+        verify_files(path, meta.get("files"), MAP_YAML)  # before any parser reads the files
         rec = _read_reconstruction(path / SFM_DIR)
         store = FeatureStore(path / FEATURES, "r")
         if store.identity is not None and identity_sha(store.identity) != meta["identity_sha"]:
@@ -547,26 +554,6 @@ def check_identity(map_identity: Mapping[str, Any], identity: Mapping[str, Any],
                        f"(map identity {identity_sha(map_identity)} vs method {identity_sha(identity)}; "
                        f"differing: {details}). Localize with the map's own settings, or rebuild the map "
                        "with this method")
-
-
-def file_sizes(map_dir: Path) -> dict[str, int]:
-    """Sizes of the bundle's files (``map.yaml`` records them; loading compares)."""
-    map_dir = Path(map_dir)
-    files = [map_dir / DATABASE, map_dir / FEATURES] + sorted((map_dir / SFM_DIR).glob("*.bin"))
-    return {f.relative_to(map_dir).as_posix(): int(f.stat().st_size) for f in files if f.is_file()}
-
-
-def check_file_sizes(map_dir: Path, expected: Mapping[str, int]) -> None:
-    """Refuse a bundle whose files are missing or not the size ``map.yaml`` recorded (a cheap guard
-    against truncated copies, before any parser sees them)."""
-    for rel, size in expected.items():
-        f = Path(map_dir) / rel
-        if not f.is_file():
-            raise MapError(f"map {map_dir} is incomplete: {rel} is missing; rebuild it with `semcond map build`")
-        got = f.stat().st_size
-        if got != int(size):
-            raise MapError(f"map {map_dir}: {rel} has {got} bytes but {MAP_YAML} recorded {int(size)}: the file "
-                           "is truncated or was modified — copy the map again or rebuild it")
 
 
 def _read_reconstruction(sfm_dir: Path):

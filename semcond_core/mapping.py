@@ -21,7 +21,7 @@ import numpy as np
 
 from .errors import DatasetError, InputError, MapError
 from .mapbundle import (DATABASE, FEATURES, FORMAT, MAP_YAML, SFM_DIR, VERSION, FeatureStore, MapBundle,
-                        MethodSettings, camera_to_pycolmap, file_sizes, identity_diff, identity_sha, pose_to_rigid3d,
+                        MethodSettings, camera_to_pycolmap, file_records, identity_diff, identity_sha, pose_to_rigid3d,
                         quiet_colmap, write_map_yaml)
 from .retrieval import retrieve, tiny_image_descriptor
 from .types import Camera, Features, Matches, Pose
@@ -476,7 +476,7 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
                    "mean_reprojection_error": round(report.mean_reprojection_error, 4),
                    "pairs": len(pairs), "verified_pairs": len(verified), "verified_matches": n_inl},
     }
-    meta["files"] = file_sizes(out)
+    meta["files"] = file_records(out)  # sizes + SHA-256, verified at load
     write_map_yaml(out / MAP_YAML, meta)
     log.info("map %s: %d/%d images, %d points, track length %.2f, reprojection error %.2f px (%s, %.1f s)",
              out, num_reg, len(images), report.num_points, report.mean_track_length,

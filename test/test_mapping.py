@@ -212,6 +212,13 @@ def test_map_yaml(smap):
     assert MethodSettings.from_dict(meta["settings"]) == smap.settings
     assert meta["counts"]["images"] == 20 and meta["counts"]["points"] == smap.report.num_points
     assert meta["cameras"][0]["model"] == "PINHOLE" and meta["cameras"][0]["params"] == [525.0, 525.0, 319.5, 239.5]
+    import hashlib
+
+    files = meta["files"]
+    assert {"database.db", "features.h5", "sfm/cameras.bin", "sfm/images.bin", "sfm/points3D.bin"} <= set(files)
+    for rel, rec in files.items():
+        data = (smap.path / rel).read_bytes()
+        assert rec == {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}, rel
 
 
 def test_bundle_round_trip(smap):
@@ -364,11 +371,43 @@ def _edit_identity(d: Path) -> None:
 
 
 def _forget_sizes(d: Path) -> None:
+    """A map.yaml as older semcond versions wrote it: no file records at all."""
     import yaml
 
     meta = yaml.safe_load((d / MAP_YAML).read_text())
     del meta["files"]
     (d / MAP_YAML).write_text(yaml.safe_dump(meta))
+
+
+def _sizes_only(d: Path) -> None:
+    """A map.yaml as the previous format wrote it: file sizes, no content hashes."""
+    import yaml
+
+    meta = yaml.safe_load((d / MAP_YAML).read_text())
+    meta["files"] = {k: v["bytes"] for k, v in meta["files"].items()}
+    (d / MAP_YAML).write_text(yaml.safe_dump(meta))
+
+
+def _rerecord(d: Path) -> None:
+    """Record the damaged files' own sizes and hashes, so the damage reaches the parsers and the
+    consistency checks behind the integrity check (a map whose records were regenerated after damage)."""
+    import yaml
+
+    from semcond_core.map_integrity import file_records
+
+    meta = yaml.safe_load((d / MAP_YAML).read_text())
+    meta["files"] = file_records(d)
+    (d / MAP_YAML).write_text(yaml.safe_dump(meta))
+
+
+def _garbage(p: Path, seed: int = 0) -> None:
+    """Same size, random content (what a bad copy or a disk error can leave behind)."""
+    p.write_bytes(np.random.default_rng(seed).integers(0, 256, os.path.getsize(p), dtype=np.uint8).tobytes())
+
+
+def _latin1_comment(d: Path) -> None:
+    with open(d / MAP_YAML, "ab") as f:
+        f.write(b"# caf\xe9 au lait\n")
 
 
 def _zero_tail(p: Path, n: int = 16) -> None:
@@ -389,14 +428,27 @@ DAMAGES = {
     "features.h5 truncated": (lambda d: _truncate(d / FEATURES), r"features.h5 has \d+ bytes .* truncated"),
     "points3D.bin truncated": (lambda d: _truncate(d / "sfm" / "points3D.bin"), r"points3D.bin has \d+ bytes"),
     "images.bin truncated": (lambda d: _truncate(d / "sfm" / "images.bin"), r"images.bin has \d+ bytes"),
-    # ... and, without the record (or with same-size damage), by the parsers and consistency checks
-    "features.h5 truncated, sizes unknown": (lambda d: (_forget_sizes(d), _truncate(d / FEATURES)),
-                                             "features.h5 is not a readable HDF5 file"),
-    "images.bin truncated, sizes unknown": (lambda d: (_forget_sizes(d), _truncate(d / "sfm" / "images.bin")),
-                                            "cannot read the COLMAP model .* truncated or corrupt"),
+    # same-size damage by the SHA-256 it records, or the file magic, still before any parser
+    "points3D.bin same-size garbage": (lambda d: _garbage(d / "sfm" / "points3D.bin"),
+                                       "points3D.bin does not match the SHA-256"),
     "cameras.bin params overwritten": (lambda d: _zero_tail(d / "sfm" / "cameras.bin"),
-                                       "camera 1 in sfm/cameras.bin .* differs from map.yaml"),
-    "image features missing": (lambda d: (_forget_sizes(d), _drop_image(d)), "frame-000003"),
+                                       "cameras.bin does not match the SHA-256"),
+    "database.db random bytes": (lambda d: _garbage(d / "database.db"), "database.db is not an SQLite database"),
+    "features.h5 random bytes": (lambda d: _garbage(d / FEATURES), "features.h5 is not an HDF5 file"),
+    "map.yaml not UTF-8": (_latin1_comment, r"map.yaml is not UTF-8 text \(byte 0xe9 at offset \d+, line \d+\)"),
+    "map.yaml binary garbage": (lambda d: _garbage(d / MAP_YAML), "map.yaml is not UTF-8 text"),
+    "map.yaml is a directory": (lambda d: ((d / MAP_YAML).unlink(), (d / MAP_YAML).mkdir()), "is a directory"),
+    # maps from before content hashes: refused with a rebuild message
+    "no file records (old map)": (_forget_sizes, "built by an older semcond: .* no content hashes.*semcond map build"),
+    "sizes only (old map)": (_sizes_only, "built by an older semcond"),
+    # records regenerated after the damage: the parsers and consistency checks behind still refuse it
+    "features.h5 truncated, re-recorded": (lambda d: (_truncate(d / FEATURES), _rerecord(d)),
+                                           "features.h5 is not a readable HDF5 file"),
+    "images.bin truncated, re-recorded": (lambda d: (_truncate(d / "sfm" / "images.bin"), _rerecord(d)),
+                                          "cannot read the COLMAP model .* truncated or corrupt"),
+    "cameras.bin overwritten, re-recorded": (lambda d: (_zero_tail(d / "sfm" / "cameras.bin"), _rerecord(d)),
+                                             "camera 1 in sfm/cameras.bin .* differs from map.yaml"),
+    "image features missing": (lambda d: (_drop_image(d), _rerecord(d)), "frame-000003"),
 }
 
 
@@ -414,6 +466,9 @@ def test_damaged_map_refused(smap, tmp_path, damage):
 def test_missing_map_dir(tmp_path):
     with pytest.raises(MapError, match="does not exist"):
         MapBundle.load(tmp_path / "nope")
+    (tmp_path / "file").write_text("not a map")
+    with pytest.raises(MapError, match="is a file, not a map directory"):
+        MapBundle.load(tmp_path / "file")
     (tmp_path / "empty").mkdir()
     with pytest.raises(MapError, match="map.yaml is missing"):
         MapBundle.load(tmp_path / "empty")
