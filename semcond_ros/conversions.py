@@ -25,8 +25,10 @@ import numpy as np
 from semcond_core.datasets.bag import (  # noqa: F401  (re-exported API)
     ENCODINGS,
     MAX_IMAGE_SIDE,
+    MAX_PIXELS,
     ConversionError,
     camera_from_info,
+    check_image_size,
     compressed_to_bgr8,
     image_to_numpy,
     pose_from_ros,
@@ -77,9 +79,7 @@ def image_msg_to_bgr(msg: Any) -> np.ndarray:
         raise ConversionError("encoding", f"unsupported image encoding {enc!r}; supported: {', '.join(ENCODINGS)} "
                                           "(others need cv_bridge from a ROS install)")
     width, height, step = int(msg.width), int(msg.height), int(msg.step)
-    if width <= 0 or height <= 0 or width > MAX_IMAGE_SIDE or height > MAX_IMAGE_SIDE:
-        raise ConversionError("empty" if width <= 0 or height <= 0 else "too_large",
-                              f"{enc} image has an invalid size {width}x{height}")
+    check_image_size(width, height, f"{enc} image")
     if len(msg.data) != step * height:
         raise ConversionError("data_length", f"{enc} image {width}x{height}: data has {len(msg.data)} bytes, "
                                              f"expected step·height = {step * height}")

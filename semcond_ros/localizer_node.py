@@ -56,6 +56,10 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "publish_tf": (True, "broadcast TF map→camera when tf2_ros is available"),
     "warmup": (True, "run one extraction on a blank image at start-up (first-call overhead)"),
     "num_threads": (0, "torch CPU threads; 0 = torch's default"),
+    "max_image_side": (0, "frames with a longer side are shrunk to it before extraction (intrinsics scaled "
+                          "exactly); 0 = the map images' long side"),
+    "max_principal_point_offset": (0.25, "camera_info whose principal point is farther than this fraction of "
+                                         "the image side from the centre is refused (0.5 = anywhere inside)"),
 }
 
 USAGE = f"""usage: localizer [--help] --ros-args -p map:=MAP_DIR [-p NAME:=VALUE ...]
@@ -79,9 +83,10 @@ class Frame:
     stamp: Any                 # builtin_interfaces/Time of the image
     stamp_ns: int
     frame_id: str
-    image: np.ndarray          # uint8 BGR or grey
+    image: np.ndarray          # uint8 BGR or grey, at the processing size (frame_policy)
     received: float            # time.monotonic() at receipt
     key: tuple                 # feature-cache key
+    original_size: tuple[int, int] = (0, 0)  # (width, height) as received, before shrinking
 
 
 @dataclass
@@ -159,7 +164,10 @@ def _make_node_class():
     from sensor_msgs.msg import CameraInfo, CompressedImage, Image
     from std_srvs.srv import Trigger
 
+    from semcond_core import frame_policy
+    from semcond_core.camera_check import CameraCheckConfig, CameraSelector
     from semcond_core.errors import MapError, SemcondError
+    from semcond_core.log_throttle import KeyedThrottle
 
     from . import conversions as conv
 
@@ -193,6 +201,14 @@ def _make_node_class():
             except SemcondError as err:
                 raise StartupError(f"cannot start the localizer with map {p['map']}: {err}") from None
             self.map_camera = _map_camera(self.localizer)
+            if int(p["max_image_side"]) < 0:
+                raise StartupError(f"parameter max_image_side must be ≥ 0, got {p['max_image_side']}")
+            self.max_side = frame_policy.processing_side(getattr(_bundle(self.localizer), "cameras", None) or
+                                                         ([self.map_camera] if self.map_camera else []),
+                                                         int(p["max_image_side"]))
+            self.cameras = CameraSelector(self.map_camera, CameraCheckConfig(
+                max_principal_offset=float(p["max_principal_point_offset"])))
+            self.throttle = KeyedThrottle(5.0)  # per (input, reason): every kind is logged at least once
             self.stats = Stats()
             self.queue: deque[Frame] = deque(maxlen=int(p["queue_size"]))
             self.cond = threading.Condition()
@@ -200,8 +216,6 @@ def _make_node_class():
             self.features = LRU(int(p["feature_cache_size"]))
             self.prior_lock = threading.Lock()
             self.prior = None
-            self.camera = None  # from camera_info
-            self._scaled_camera: tuple | None = None
             self._warned_map_camera = False
             self._last_accept = 0.0
             self._last_diag = (time.monotonic(), 0, 0)
@@ -256,24 +270,29 @@ def _make_node_class():
                 self.get_logger().warning(f"warm-up extraction failed: {err}")
 
         # ---------------------------------------------------------------- callbacks (executor thread)
-        def _malformed(self, what: str, err: Exception) -> None:
+        def _malformed(self, what: str, err: Exception, action: str = "dropping") -> None:
             reason = getattr(err, "reason", type(err).__name__)
             self.stats.count_malformed(reason)
-            self.get_logger().warning(f"dropping malformed {what} ({reason}): {err}", throttle_duration_sec=5.0)
+            suppressed = self.throttle.allow((what, reason))
+            if suppressed is not None:
+                self.get_logger().warning(f"{action} malformed {what} ({reason}): {err}"
+                                          f"{KeyedThrottle.suffix(suppressed)}")
 
         def _on_camera_info(self, msg) -> None:
             try:
-                self.camera = self._conv.camera_from_info(msg)
+                self.cameras.offer(self._conv.camera_from_info(msg))
             except Exception as err:
                 with self.stats.lock:
                     self.stats.camera_info_malformed += 1
                 self._malformed("camera_info", err)
 
         def _on_image(self, msg) -> None:
-            self._accept(msg, self._conv.image_msg_to_bgr, "image")
+            self._accept(msg, lambda m: frame_policy.prepare_image_message(m, self.max_side, conv.image_msg_to_bgr),
+                         "image")
 
         def _on_compressed(self, msg) -> None:
-            self._accept(msg, self._conv.compressed_msg_to_bgr, "compressed image")
+            self._accept(msg, lambda m: frame_policy.prepare_decoded(conv.compressed_msg_to_bgr(m), self.max_side),
+                         "compressed image")
 
         def _accept(self, msg, convert, what: str) -> None:
             now = time.monotonic()
@@ -285,14 +304,16 @@ def _make_node_class():
                     self.stats.rate_skipped += 1
                 return
             try:
-                image = convert(msg)
+                prepared = convert(msg)  # shrunk to the processing size; huge frames refused unread
             except Exception as err:
                 self._malformed(what, err)
                 return
             self._last_accept = now
             stamp_ns = self._conv.stamp_to_ns(msg.header.stamp)
+            image = prepared.image
             frame = Frame(msg.header.stamp, stamp_ns, msg.header.frame_id, image, now,
-                          (stamp_ns, msg.header.frame_id, image.shape))
+                          (stamp_ns, msg.header.frame_id, image.shape, prepared.original_size),
+                          prepared.original_size)
             with self.cond:
                 if len(self.queue) == self.queue.maxlen:
                     with self.stats.lock:
@@ -310,25 +331,20 @@ def _make_node_class():
             return response
 
         # ---------------------------------------------------------------- worker thread
-        def _camera_for(self, image: np.ndarray):
-            h, w = image.shape[:2]
-            cam = self.camera
-            if cam is None:
-                cam = self.map_camera
-                if cam is None:
-                    raise conv.ConversionError("no_camera", "no camera_info received and the map has no camera")
-                if not self._warned_map_camera:
-                    self._warned_map_camera = True
-                    self.get_logger().info("no camera_info received yet: using the map's camera intrinsics")
-            if (cam.width, cam.height) == (w, h):
-                return cam
-            sx, sy = w / cam.width, h / cam.height
-            if abs(sx - sy) > 0.01 * max(sx, sy):
-                raise conv.ConversionError("size_mismatch", f"image is {w}x{h} but the camera is "
-                                                            f"{cam.width}x{cam.height} (different aspect ratio)")
-            if self._scaled_camera is None or self._scaled_camera[0] != (cam, w, h):
-                self._scaled_camera = ((cam, w, h), cam.scaled(sx, sy))
-            return self._scaled_camera[1]
+        def _camera_for(self, frame: Frame):
+            """(camera at the frame's processing size, note): the CameraInfo checked against the image as
+            received (refusals counted), then scaled exactly like the frame was shrunk."""
+            w, h = frame.original_size if frame.original_size[0] > 0 else frame.image.shape[1::-1]
+            choice = self.cameras.select(int(w), int(h))
+            if choice.refused is not None:
+                with self.stats.lock:
+                    self.stats.camera_info_malformed += 1
+                self._malformed("camera_info", choice.refused, action="refusing")
+            if choice.source == "map" and self.cameras.current is None and not self._warned_map_camera:
+                self._warned_map_camera = True
+                self.get_logger().info("no camera_info received yet: using the map's camera intrinsics")
+            camera = frame_policy.PreparedFrame(frame.image, (int(w), int(h))).camera(choice.camera)
+            return camera, choice.note
 
         def _work(self) -> None:
             while not self.stop_event.is_set():
@@ -344,13 +360,15 @@ def _make_node_class():
                     with self.stats.lock:
                         self.stats.errors += 1
                         self.stats.last_reason = f"error: {err}"
-                    self.get_logger().error(f"localization failed with an exception: {type(err).__name__}: {err}",
-                                            throttle_duration_sec=5.0)
+                    suppressed = self.throttle.allow(("worker", type(err).__name__))
+                    if suppressed is not None:
+                        self.get_logger().error(f"localization failed with an exception: {type(err).__name__}: "
+                                                f"{err}{KeyedThrottle.suffix(suppressed)}")
                     self._publish_status(frame, None, f"error: {type(err).__name__}: {err}", {}, float("nan"))
 
         def _process(self, frame: Frame) -> None:
             try:
-                camera = self._camera_for(frame.image)
+                camera, camera_note = self._camera_for(frame)
             except conv.ConversionError as err:
                 self._malformed("image", err)
                 self._publish_status(frame, None, f"malformed: {err}", {}, float("nan"))
@@ -390,6 +408,8 @@ def _make_node_class():
                 s.processed += 1
                 s.last_success = bool(result.success)
                 s.last_reason = result.reason or ("localized" if result.success else "not localized")
+                if camera_note:
+                    s.last_reason = f"{camera_note}; {s.last_reason}"
                 if result.success:
                     s.localized += 1
                 else:
@@ -479,6 +499,26 @@ def _startup_error(message: str) -> int:
     return 2
 
 
+DEBUG_HINT = "run with --ros-args --log-level debug for the traceback"
+
+
+def _debug_requested(argv: Sequence[str]) -> bool:
+    """``--ros-args --log-level debug`` (or ``NAME:=debug``) among the arguments."""
+    args = list(argv)
+    return any(a == "--log-level" and i + 1 < len(args) and args[i + 1].lower().split(":=")[-1] == "debug"
+               for i, a in enumerate(args))
+
+
+def _unexpected(err: BaseException, argv: Sequence[str], what: str) -> str:
+    """One line for an exception nothing else handled (the traceback on stderr only when debug is on)."""
+    if _debug_requested(argv):
+        import traceback
+
+        traceback.print_exception(err, file=sys.stderr)
+    detail = " ".join(str(err).split()) or "(no message)"
+    return f"unexpected {type(err).__name__} {what}: {detail[:500]} ({DEBUG_HINT})"
+
+
 def _wants_help(argv: Sequence[str]) -> bool:
     user = list(argv[1:])
     if "--ros-args" in user:
@@ -534,18 +574,28 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _startup_error(str(err))
         except (ParameterException, NameValidationException) as err:
             return _startup_error(f"invalid parameter or topic name: {type(err).__name__}: {err}")
+        except Exception as err:  # last resort: one line, never a traceback (unless debug logging is on)
+            return _startup_error(_unexpected(err, argv, "while starting"))
         install()
         starting[0] = False
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
+            try:
+                executor.spin_once(timeout_sec=0.1)
+            except Exception as err:  # a callback raised: one line (throttled per kind), keep running
+                with node.stats.lock:
+                    node.stats.errors += 1
+                if node.throttle.allow(("callback", type(err).__name__)) is not None:
+                    node.get_logger().error(_unexpected(err, argv, "in a callback"))
             if not node.worker.is_alive():
                 node.get_logger().error("the localization worker stopped unexpectedly; exiting")
                 code = 1
                 break
     except KeyboardInterrupt:
         pass
+    except Exception as err:  # last resort (e.g. a broken install failing an import): one line, exit 2
+        code = _startup_error(_unexpected(err, argv, "in the localizer"))
     finally:
         if node is not None:
             try:

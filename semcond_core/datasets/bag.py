@@ -37,6 +37,9 @@ DEFAULT_IMAGE_TOPIC = "/camera/image_raw"
 DEFAULT_CAMERA_INFO_TOPIC = "/camera/camera_info"
 
 MAX_IMAGE_SIDE = 16384
+#: hard bound on the pixels of any frame (50 MP, e.g. 8192×6104): larger ones are refused before
+#: anything is allocated for them (frames up to it are shrunk to the processing size first)
+MAX_PIXELS = 50_000_000
 
 
 class ConversionError(InputError):
@@ -64,12 +67,16 @@ ENCODINGS: dict[str, tuple[np.dtype, int, str]] = {
 }
 
 
-def _check_size(width: int, height: int, what: str) -> None:
+def check_image_size(width: int, height: int, what: str) -> None:
+    """Refuse zero sizes, sides above :data:`MAX_IMAGE_SIDE` and more than :data:`MAX_PIXELS` pixels."""
     if width <= 0 or height <= 0:
         raise ConversionError("empty", f"{what} has zero size ({width}x{height})")
     if width > MAX_IMAGE_SIDE or height > MAX_IMAGE_SIDE:
         raise ConversionError("too_large", f"{what} is {width}x{height} pixels; sides above {MAX_IMAGE_SIDE} "
                                            "are refused as corrupt")
+    if width * height > MAX_PIXELS:
+        raise ConversionError("too_large", f"{what} is {width}x{height} = {width * height / 1e6:.1f} MP; frames "
+                                           f"above {MAX_PIXELS / 1e6:.0f} MP are refused (send a smaller image)")
 
 
 def image_to_numpy(msg: Any) -> np.ndarray:
@@ -86,7 +93,7 @@ def image_to_numpy(msg: Any) -> np.ndarray:
         raise ConversionError("encoding", f"unsupported image encoding {enc!r}; supported: {', '.join(ENCODINGS)}")
     dtype, channels, _ = ENCODINGS[enc]
     width, height, step = int(msg.width), int(msg.height), int(msg.step)
-    _check_size(width, height, f"{enc} image")
+    check_image_size(width, height, f"{enc} image")
     row_bytes = width * channels * dtype.itemsize
     if step < row_bytes:
         raise ConversionError("step", f"{enc} image: step {step} is smaller than width·bytes per pixel = {row_bytes}")
@@ -140,11 +147,16 @@ def compressed_to_bgr8(msg: Any) -> np.ndarray:
     fmt = str(getattr(msg, "format", "")) or "unknown format"
     if buf.size == 0:
         raise ConversionError("empty", f"compressed image ({fmt}) has no data")
+    from ..image_header import compressed_image_size
+
+    declared = compressed_image_size(buf)  # JPEG/PNG header: refuse a huge image before decoding it
+    if declared is not None:
+        check_image_size(declared[0], declared[1], f"compressed image ({fmt})")
     img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
     if img is None or img.size == 0:
         raise ConversionError("decode", f"cannot decode compressed image ({fmt}, {buf.size} bytes): "
                                         "truncated or not an image")
-    _check_size(int(img.shape[1]), int(img.shape[0]), f"compressed image ({fmt})")
+    check_image_size(int(img.shape[1]), int(img.shape[0]), f"compressed image ({fmt})")
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[..., 0]
     if img.ndim == 2:
@@ -163,7 +175,7 @@ def camera_from_info(msg: Any) -> Camera:
     PINHOLE one; other distortion models (and k3 ≠ 0) raise :class:`ConversionError`.
     """
     width, height = int(msg.width), int(msg.height)
-    _check_size(width, height, "camera_info")
+    check_image_size(width, height, "camera_info")
     K = np.asarray(list(msg.k), dtype=np.float64)
     if K.size != 9 or not np.all(np.isfinite(K)):
         raise ConversionError("camera_info", "camera_info K must be 9 finite numbers")

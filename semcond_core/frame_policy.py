@@ -1,0 +1,103 @@
+"""Processing-size policy for query frames: bounded time and memory whatever size a camera sends.
+
+A frame whose long side exceeds the *processing side* — the ``max_image_side`` setting, or by default
+the long side of the map's images — is shrunk (``cv2.INTER_AREA``) to it before anything else runs,
+so a 12 MP camera costs what a map-sized frame costs. The intrinsics follow exactly: the frame is
+resized by ``sx = w'/w`` and ``sy = h'/h`` (rounded sizes, so the two may differ slightly) with the
+pixel-centre convention ``c' = (c + 0.5)·s − 0.5`` of both ``cv2.resize`` and
+:meth:`~semcond_core.types.Camera.scaled`. Shrinking works on the message's own pixels (a zero-copy
+view, native channel order), so the full-resolution frame is never copied.
+
+Frames above the hard bound (:data:`~semcond_core.datasets.bag.MAX_PIXELS` pixels, or a side above
+:data:`~semcond_core.datasets.bag.MAX_IMAGE_SIDE`) are refused by the size checks of the decoders,
+before anything is allocated for them.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from .datasets.bag import ENCODINGS, MAX_IMAGE_SIDE, MAX_PIXELS, check_image_size, image_to_numpy, to_bgr8  # noqa: F401
+from .types import Camera
+
+
+@dataclass(frozen=True)
+class PreparedFrame:
+    """A frame ready for extraction: ``image`` (uint8 BGR or grey) and the size the camera sent."""
+
+    image: np.ndarray
+    original_size: tuple[int, int]   # (width, height) as received
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return int(self.image.shape[1]), int(self.image.shape[0])
+
+    @property
+    def resized(self) -> bool:
+        return self.size != self.original_size
+
+    def camera(self, camera_at_original: Camera) -> Camera:
+        """The camera of ``image``, from the camera of the frame as received (exact scaling)."""
+        (w, h), (nw, nh) = self.original_size, self.size
+        if (camera_at_original.width, camera_at_original.height) != (w, h):
+            raise ValueError(f"camera is {camera_at_original.width}x{camera_at_original.height}, "
+                             f"the frame was {w}x{h}")
+        return camera_at_original if (nw, nh) == (w, h) else camera_at_original.scaled(nw / w, nh / h)
+
+
+def processing_side(map_cameras: Iterable[Camera], max_image_side: int = 0) -> int:
+    """The long side frames are shrunk to: ``max_image_side`` when > 0, else the map images' longest side
+    (0 = no limit when neither is known)."""
+    if int(max_image_side) > 0:
+        return int(max_image_side)
+    sides = [max(int(c.width), int(c.height)) for c in map_cameras]
+    return max(sides) if sides else 0
+
+
+def processing_size(width: int, height: int, max_side: int) -> tuple[int, int]:
+    """(w', h') of a ``width``×``height`` frame whose long side is brought down to ``max_side`` (never up)."""
+    long_side = max(width, height)
+    if max_side <= 0 or long_side <= max_side:
+        return int(width), int(height)
+    s = max_side / long_side
+    return max(1, round(width * s)), max(1, round(height * s))
+
+
+def shrink(arr: np.ndarray, max_side: int) -> np.ndarray:
+    """``arr`` (H, W[, C], uint8/uint16, any row stride) with its long side brought down to ``max_side``
+    (area interpolation); ``arr`` itself when it is small enough."""
+    import cv2
+
+    h, w = arr.shape[:2]
+    nw, nh = processing_size(w, h, max_side)
+    if (nw, nh) == (w, h):
+        return arr
+    if arr.strides[-1] != arr.itemsize or (arr.ndim == 3 and arr.strides[1] != arr.itemsize * arr.shape[2]):
+        arr = np.ascontiguousarray(arr)  # cv2 needs packed pixels; rows may be padded
+    return cv2.resize(arr, (nw, nh), interpolation=cv2.INTER_AREA)
+
+
+def prepare(arr: np.ndarray, order: str, max_side: int) -> PreparedFrame:
+    """Shrink (in the source channel order, before any copy) then convert to uint8 BGR / grey."""
+    h, w = arr.shape[:2]
+    return PreparedFrame(to_bgr8(shrink(arr, max_side), order), (int(w), int(h)))
+
+
+def prepare_image_message(msg: Any, max_side: int, fallback: Callable[[Any], np.ndarray]) -> PreparedFrame:
+    """``sensor_msgs/Image`` (any object with its fields) → :class:`PreparedFrame`.
+
+    Encodings of :data:`ENCODINGS` are read as a view of the message's buffer and shrunk there; others
+    go through ``fallback`` (e.g. cv_bridge), after the size bound is checked."""
+    enc = str(msg.encoding)
+    if enc in ENCODINGS:
+        return prepare(image_to_numpy(msg), ENCODINGS[enc][2], max_side)
+    check_image_size(int(msg.width), int(msg.height), f"{enc} image")
+    return prepare_decoded(fallback(msg), max_side)
+
+
+def prepare_decoded(image: np.ndarray, max_side: int) -> PreparedFrame:
+    """An already decoded uint8 BGR / grey image (compressed input, cv_bridge) → :class:`PreparedFrame`."""
+    order = "mono" if image.ndim == 2 else "bgr"
+    return prepare(image, order, max_side)
