@@ -36,6 +36,7 @@ bench: setup
 	$(VENV)/bin/semcond bench latency --json benchmarks/results/latency.json --plot benchmarks/results/latency.png
 	$(VENV)/bin/semcond bench pairs --json benchmarks/results/pairs.json
 	$(VENV)/bin/semcond bench sfm --json benchmarks/results/sfm.json --plot benchmarks/results/sfm.png
+	$(VENV)/bin/semcond bench hostile --json benchmarks/results/hostile.json --plot benchmarks/results/hostile.png
 
 clean:
 	rm -rf $(VENV) build install log $(OUT)

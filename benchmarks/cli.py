@@ -12,6 +12,7 @@ BENCHMARKS: dict[str, str] = {
     "latency": "benchmarks.bench_latency:run",
     "sfm": "benchmarks.bench_sfm:run",
     "pairs": "benchmarks.bench_pairs:run",
+    "hostile": "benchmarks.bench_hostile:run",
 }
 
 

@@ -118,7 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_handler("semcond_core.checkpoint:cli_export"))
 
     p = sub.add_parser("bench", help="benchmarks (JSON + optional PNG)")
-    p.add_argument("which", choices=("matching", "latency", "sfm", "pairs"))
+    p.add_argument("which", choices=("matching", "latency", "sfm", "pairs", "hostile"))
     p.add_argument("--json", required=True)
     p.add_argument("--plot", default=None)
     p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")

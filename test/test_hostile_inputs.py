@@ -274,7 +274,9 @@ def test_unexpected_startup_error_traceback_only_with_debug(map_dir, tmp_path):
     out = subprocess.run([sys.executable, "-m", "semcond_ros.localizer_node", "--ros-args", "-p", f"map:={d}",
                           "--log-level", "debug"], capture_output=True, text=True, timeout=120, env=ros_utils.ros_env())
     assert out.returncode == 2
-    assert "Traceback" in out.stderr and out.stderr.strip().splitlines()[-1].startswith("localizer: error:")
+    assert "Traceback" in out.stderr and "invalid literal for int()" in out.stderr
+    errors = [ln for ln in out.stderr.splitlines() if ln.startswith("localizer: error:")]
+    assert len(errors) == 1 and "unexpected ValueError" in errors[0], out.stderr[-2000:]
 
 
 @pytest.mark.parametrize("case", ["points3D.bin same-size garbage", "database.db random bytes",
