@@ -11,7 +11,7 @@
   (640×480) frame of the same run; the node's peak RSS (``VmHWM``) at the end. A frame above the bound
   is refused from its header fields: its refusal is timed in this process.
 * **maps**: each corrupt map of the issue (copies of the same map, damaged) is given to the node and to
-  ``semcond localize``; wall time to exit and peak RSS of the process (``wait4``), exit code and the
+  ``semcond localize``; wall time to exit and peak RSS of the process (``VmHWM``, polled), exit code and the
   number of stderr lines. Baseline of the same run: the node loading the intact map up to "ready".
 """
 from __future__ import annotations
@@ -43,26 +43,30 @@ SCENE = "synthetic:small"
 KEYPOINTS = 1024
 
 
-def _wait_rusage(proc: subprocess.Popen, timeout: float) -> tuple[int, float]:
-    """(exit code, peak RSS MiB) of a child, via wait4 (killed after ``timeout`` s)."""
-    deadline = time.monotonic() + timeout
-    while True:
-        pid, status, ru = os.wait4(proc.pid, os.WNOHANG)
-        if pid == proc.pid:
-            proc.returncode = os.waitstatus_to_exitcode(status)
-            return proc.returncode, ru.ru_maxrss / 1024.0
+def _wait_peak_rss(proc: subprocess.Popen, timeout: float) -> tuple[int, float]:
+    """(exit code, peak RSS MiB) of a child: its ``VmHWM`` polled every 5 ms until it exits (``wait4``'s
+    ``ru_maxrss`` would report the parent's RSS copied at fork), killed after ``timeout`` s."""
+    from benchmarks.bench_latency import vm_status_mb
+
+    deadline, peak = time.monotonic() + timeout, 0.0
+    while proc.poll() is None:
+        peak = max(peak, vm_status_mb(proc.pid).get("VmHWM", 0.0))
         if time.monotonic() > deadline:
             proc.kill()
-        time.sleep(0.01)
+        time.sleep(0.005)
+    return int(proc.returncode), peak
 
 
 def _run_measured(argv: list[str], env: dict[str, str], timeout: float = 120.0) -> dict[str, Any]:
     t0 = time.monotonic()
-    proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    code, rss = _wait_rusage(proc, timeout)
-    err = proc.stderr.read() if proc.stderr else ""
+    with tempfile.TemporaryFile("w+") as err_file:
+        proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=err_file, text=True)
+        code, rss = _wait_peak_rss(proc, timeout)
+        seconds = time.monotonic() - t0
+        err_file.seek(0)
+        err = err_file.read()
     lines = [ln for ln in err.splitlines() if ln.strip()]
-    return {"exit_code": code, "seconds": round(time.monotonic() - t0, 3), "peak_rss_mb": round(rss, 1),
+    return {"exit_code": code, "seconds": round(seconds, 3), "peak_rss_mb": round(rss, 1),
             "stderr_lines": len(lines), "traceback": "Traceback" in err, "message": lines[-1] if lines else ""}
 
 
@@ -85,7 +89,7 @@ def _damages() -> dict[str, Any]:
         "map.yaml binary garbage": lambda d: (garbage(d / "map.yaml"), d)[1],
         "map path is a file": lambda d: d / "map.yaml",
         "map without hashes (old)": lambda d: (edit(d, lambda m: m.pop("files")), d)[1],
-        "settings edited (unexpected error)":
+        "settings of the wrong type":
             lambda d: (edit(d, lambda m: m["settings"].__setitem__("max_keypoints", "many")), d)[1],
     }
 

@@ -71,7 +71,8 @@ class CameraChoice:
     def note(self) -> str:
         if self.refused is None:
             return ""
-        return f"camera_info refused ({self.refused.reason}), using the {self.source.replace('_', ' ')} camera"
+        using = "the last good camera_info" if self.source == "camera_info" else "the map's camera"
+        return f"camera_info refused ({self.refused.reason}), using {using}"
 
 
 class CameraSelector:

@@ -5,7 +5,8 @@ the long side of the map's images — is shrunk (``cv2.INTER_AREA``) to it befor
 so a 12 MP camera costs what a map-sized frame costs. The intrinsics follow exactly: the frame is
 resized by ``sx = w'/w`` and ``sy = h'/h`` (rounded sizes, so the two may differ slightly) with the
 pixel-centre convention ``c' = (c + 0.5)·s − 0.5`` of both ``cv2.resize`` and
-:meth:`~semcond_core.types.Camera.scaled`. Shrinking works on the message's own pixels (a zero-copy
+:meth:`~semcond_core.types.Camera.scaled` (large reductions first drop < k right/bottom edge pixels so
+that k×k blocks can be averaged fast; that crop keeps K, see :func:`shrink`). Shrinking works on the message's own pixels (a zero-copy
 view, native channel order), so the full-resolution frame is never copied.
 
 Frames above the hard bound (:data:`~semcond_core.datasets.bag.MAX_PIXELS` pixels, or a side above
@@ -14,7 +15,7 @@ before anything is allocated for them.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable, Iterable
 
 import numpy as np
@@ -25,10 +26,12 @@ from .types import Camera
 
 @dataclass(frozen=True)
 class PreparedFrame:
-    """A frame ready for extraction: ``image`` (uint8 BGR or grey) and the size the camera sent."""
+    """A frame ready for extraction: ``image`` (uint8 BGR or grey) and how it was made from the frame
+    the camera sent: the top-left ``used_size`` region of the ``original_size`` frame, resized."""
 
     image: np.ndarray
-    original_size: tuple[int, int]   # (width, height) as received
+    original_size: tuple[int, int]          # (width, height) as received
+    used_size: tuple[int, int] | None = None  # (width, height) of the top-left region resized; None = all
 
     @property
     def size(self) -> tuple[int, int]:
@@ -39,12 +42,15 @@ class PreparedFrame:
         return self.size != self.original_size
 
     def camera(self, camera_at_original: Camera) -> Camera:
-        """The camera of ``image``, from the camera of the frame as received (exact scaling)."""
+        """The camera of ``image``, from the camera of the frame as received (exact: cropping the right
+        and bottom edges keeps K, resizing scales it with the pixel-centre convention)."""
         (w, h), (nw, nh) = self.original_size, self.size
         if (camera_at_original.width, camera_at_original.height) != (w, h):
             raise ValueError(f"camera is {camera_at_original.width}x{camera_at_original.height}, "
                              f"the frame was {w}x{h}")
-        return camera_at_original if (nw, nh) == (w, h) else camera_at_original.scaled(nw / w, nh / h)
+        uw, uh = self.used_size or (w, h)
+        cam = camera_at_original if (uw, uh) == (w, h) else replace(camera_at_original, width=uw, height=uh)
+        return cam if (nw, nh) == (uw, uh) else cam.scaled(nw / uw, nh / uh)
 
 
 def processing_side(map_cameras: Iterable[Camera], max_image_side: int = 0) -> int:
@@ -65,24 +71,37 @@ def processing_size(width: int, height: int, max_side: int) -> tuple[int, int]:
     return max(1, round(width * s)), max(1, round(height * s))
 
 
-def shrink(arr: np.ndarray, max_side: int) -> np.ndarray:
-    """``arr`` (H, W[, C], uint8/uint16, any row stride) with its long side brought down to ``max_side``
-    (area interpolation); ``arr`` itself when it is small enough."""
+def shrink(arr: np.ndarray, max_side: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """``arr`` (H, W[, C], uint8/uint16, any row stride) with its long side brought down to ``max_side``,
+    and the (width, height) of the top-left region it was made from.
+
+    Area interpolation. A large reduction first averages k×k blocks (k = the integer part of the
+    reduction; OpenCV's fast path, ~10× cheaper than a fractional area resize of a 48 MP frame) on the
+    region whose sides are multiples of k — at most k − 1 columns and rows, less than one output pixel,
+    are dropped on the right and bottom edges, which keeps K — then resizes the small result."""
     import cv2
 
     h, w = arr.shape[:2]
-    nw, nh = processing_size(w, h, max_side)
-    if (nw, nh) == (w, h):
-        return arr
+    if processing_size(w, h, max_side) == (w, h):
+        return arr, (int(w), int(h))
     if arr.strides[-1] != arr.itemsize or (arr.ndim == 3 and arr.strides[1] != arr.itemsize * arr.shape[2]):
         arr = np.ascontiguousarray(arr)  # cv2 needs packed pixels; rows may be padded
-    return cv2.resize(arr, (nw, nh), interpolation=cv2.INTER_AREA)
+    used = (int(w), int(h))
+    k = max(w, h) // max_side
+    if k >= 2:
+        used = ((w // k) * k, (h // k) * k)
+        arr = cv2.resize(arr[:used[1], :used[0]], (used[0] // k, used[1] // k), interpolation=cv2.INTER_AREA)
+    nw, nh = processing_size(arr.shape[1], arr.shape[0], max_side)
+    if (nw, nh) != (arr.shape[1], arr.shape[0]):
+        arr = cv2.resize(arr, (nw, nh), interpolation=cv2.INTER_AREA)
+    return arr, used
 
 
 def prepare(arr: np.ndarray, order: str, max_side: int) -> PreparedFrame:
     """Shrink (in the source channel order, before any copy) then convert to uint8 BGR / grey."""
     h, w = arr.shape[:2]
-    return PreparedFrame(to_bgr8(shrink(arr, max_side), order), (int(w), int(h)))
+    small, used = shrink(arr, max_side)
+    return PreparedFrame(to_bgr8(small, order), (int(w), int(h)), None if used == (w, h) else used)
 
 
 def prepare_image_message(msg: Any, max_side: int, fallback: Callable[[Any], np.ndarray]) -> PreparedFrame:

@@ -3,10 +3,12 @@
 One shared throttle (what rclpy's ``throttle_duration_sec`` gives per call site) hides every kind but
 the first in a burst of different problems. :class:`KeyedThrottle` keeps one window per key: the first
 occurrence of a key is always let through, later ones at most once per ``period_s``, with the number
-suppressed since the last line.
+suppressed since the last line. :func:`message_kind` turns a message into a key part that tells kinds
+apart (``'foo'`` vs ``'yuv422'`` encodings) but not mere numbers (sizes, offsets).
 """
 from __future__ import annotations
 
+import re
 import threading
 import time
 from typing import Callable, Hashable
@@ -41,3 +43,9 @@ class KeyedThrottle:
     @staticmethod
     def suffix(suppressed: int) -> str:
         return f" ({suppressed} more like this since the last report)" if suppressed else ""
+
+
+def message_kind(text: str, length: int = 80) -> str:
+    """``text`` with every number replaced by ``#``, cut to ``length``: the same kind of problem with
+    other sizes gives the same key, another encoding or model name another one."""
+    return re.sub(r"\d+(\.\d+)?", "#", str(text))[:length]

@@ -104,3 +104,26 @@ def read_text_utf8(path: Path) -> str:
         raise MapError(f"{path} is not UTF-8 text (byte 0x{data[err.start]:02x} at offset {err.start}, line {line}); "
                        "the file is corrupt or was edited with another encoding — restore it or rebuild the map") \
             from None
+
+
+#: map.yaml ``settings`` entries and the types they must have (checked before anything is built from them)
+SETTINGS_TYPES: dict[str, tuple[type, ...]] = {
+    "name": (str,), "max_keypoints": (int,), "semantic": (str,), "semantic_weights": (str, type(None)),
+    "checkpoint": (str, type(None)), "reasoning": (bool,), "min_score": (int, float, str, type(None)),
+}
+
+
+def check_settings(settings: Any, where: Path) -> None:
+    """Raise :class:`MapError` when ``settings`` is not a mapping of the known entries with their types
+    (an edited or damaged map.yaml would otherwise fail deep inside the method's construction)."""
+    if not isinstance(settings, Mapping):
+        raise MapError(f"{where}: 'settings' is not a mapping; the file is damaged — rebuild the map")
+    for key, types in SETTINGS_TYPES.items():
+        if key not in settings:
+            continue
+        value = settings[key]
+        ok = isinstance(value, types) and not (isinstance(value, bool) and bool not in types)
+        if not ok:
+            names = " or ".join("null" if t is type(None) else t.__name__ for t in types)
+            raise MapError(f"{where}: settings.{key} is {value!r}, expected {names}; the file was edited or damaged "
+                           "— rebuild the map")

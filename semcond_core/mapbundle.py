@@ -31,7 +31,7 @@ from .colmap_glue import (camera_to_pycolmap, pose_from_rigid3d, pose_to_rigid3d
                           quiet_colmap)
 from .colmap_glue import camera_from_pycolmap as _camera_from_pycolmap
 from .errors import MapError
-from .map_integrity import file_records, read_text_utf8, verify_files  # noqa: F401 (file_records re-exported)
+from .map_integrity import check_settings, file_records, read_text_utf8, verify_files  # noqa: F401 (file_records re-exported)
 from .types import Camera, Features, Pose
 
 log = logging.getLogger(__name__)
@@ -323,6 +323,7 @@ def read_map_yaml(map_dir: Path) -> dict:
     for key in ("identity", "identity_sha", "settings"):
         if key not in meta:
             raise MapError(f"{p} lacks the {key!r} entry; the file is damaged — rebuild the map")
+    check_settings(meta["settings"], p)
     if identity_sha(meta["identity"]) != meta["identity_sha"]:
         raise MapError(f"{p}: identity_sha does not match the identity it describes; the file was edited "
                        "or damaged — rebuild the map")

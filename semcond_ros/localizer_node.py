@@ -19,7 +19,13 @@ Topics (relative names, so namespaces and remaps work):
   stamped with the image stamp: level OK = localized, WARN = not, with reason, inliers and timings);
   ``/diagnostics`` once per second; TF map → camera when ``tf2_ros`` is importable.
 
-Exit codes: 0 after SIGINT/SIGTERM, 2 when the map is missing or unusable (one line on stderr).
+Exit codes: 0 after SIGINT/SIGTERM, 2 when the map is missing or unusable (one line on stderr), also for
+an unexpected exception at start-up (one line; ``--ros-args --log-level debug`` adds the traceback).
+
+Hostile inputs: frames are shrunk to the processing size before extraction and frames above the hard
+bound refused unread (:mod:`semcond_core.frame_policy`); CameraInfo is checked against the images
+(:mod:`semcond_core.camera_check`); problems are logged per input and reason
+(:mod:`semcond_core.log_throttle`).
 """
 from __future__ import annotations
 
@@ -167,7 +173,7 @@ def _make_node_class():
     from semcond_core import frame_policy
     from semcond_core.camera_check import CameraCheckConfig, CameraSelector
     from semcond_core.errors import MapError, SemcondError
-    from semcond_core.log_throttle import KeyedThrottle
+    from semcond_core.log_throttle import KeyedThrottle, message_kind
 
     from . import conversions as conv
 
@@ -273,7 +279,7 @@ def _make_node_class():
         def _malformed(self, what: str, err: Exception, action: str = "dropping") -> None:
             reason = getattr(err, "reason", type(err).__name__)
             self.stats.count_malformed(reason)
-            suppressed = self.throttle.allow((what, reason))
+            suppressed = self.throttle.allow((what, reason, message_kind(str(err))))
             if suppressed is not None:
                 self.get_logger().warning(f"{action} malformed {what} ({reason}): {err}"
                                           f"{KeyedThrottle.suffix(suppressed)}")

@@ -15,7 +15,7 @@ from semcond_core import frame_policy as fp
 from semcond_core.camera_check import CameraCheckConfig, CameraSelector, camera_for_image, check_intrinsics
 from semcond_core.datasets.bag import MAX_PIXELS, ConversionError, compressed_to_bgr8
 from semcond_core.image_header import compressed_image_size, jpeg_size, png_size
-from semcond_core.log_throttle import KeyedThrottle
+from semcond_core.log_throttle import KeyedThrottle, message_kind
 from semcond_core.types import Camera, Pose
 
 
@@ -41,17 +41,22 @@ def test_processing_size_and_side():
     assert fp.processing_side([]) == 0
 
 
-def test_shrink_keeps_geometry_exact():
-    """A bright dot at a known sub-pixel position lands where the scaled camera projects it."""
-    cam = Camera("PINHOLE", 3200, 2400, (2600.0, 2610.0, 1601.3, 1198.7))
+@pytest.mark.parametrize("size", [(3200, 2400), (3207, 2405), (1000, 750), (700, 500)])
+def test_shrink_keeps_geometry_exact(size):
+    """A bright dot at a known sub-pixel position lands where the shrunk frame's camera projects it —
+    for exact block factors, sizes that are not multiples of the factor (edge crop) and small reductions.
+    (Without the half-pixel term of the scaling, the dot would be ~0.45 px off.)"""
+    W, H = size
+    cam = Camera("PINHOLE", W, H, (0.81 * W, 0.82 * W, W / 2 + 1.3, H / 2 - 1.3))
     point = np.array([[0.31, -0.17, 2.0]])
     u, v = cam.project(point)[0]
-    yy, xx = np.mgrid[0:2400, 0:3200]
-    img = np.clip(255 * np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * 12.0 ** 2)), 0, 255).astype(np.uint8)
+    yy, xx = np.mgrid[0:H, 0:W]
+    sigma = 4.0 * W / 320
+    img = np.clip(255 * np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * sigma ** 2)), 0, 255).astype(np.uint8)
     frame = fp.prepare(img, "mono", 320)
-    assert frame.size == (320, 240) and frame.original_size == (3200, 2400) and frame.resized
+    assert max(frame.size) == 320 and frame.original_size == (W, H) and frame.resized
     small = frame.camera(cam)
-    assert (small.width, small.height) == (320, 240)
+    assert (small.width, small.height) == frame.size
     w = frame.image.astype(np.float64)
     cy, cx = (np.indices(w.shape) * w).reshape(2, -1).sum(1) / w.sum()
     np.testing.assert_allclose([cx, cy], small.project(point)[0], atol=0.05)
@@ -59,6 +64,7 @@ def test_shrink_keeps_geometry_exact():
     bgr = np.repeat(img[..., None], 3, axis=2)
     frame2 = fp.prepare_image_message(_msg(bgr, "bgr8", pad=5), 320, fallback=None)
     np.testing.assert_array_equal(frame2.image[..., 1], frame.image)
+    assert frame2.camera(cam) == small
 
 
 @pytest.mark.parametrize("encoding", ["mono8", "bgr8", "rgb8", "bgra8", "rgba8", "mono16"])
@@ -189,3 +195,9 @@ def test_keyed_throttle_logs_every_key_once_then_rate_limits():
     for k in range(10):
         assert small.allow(k) == 0
     assert len(small._last) == 2
+
+
+def test_message_kind_separates_kinds_not_sizes():
+    assert message_kind("bgr8 image 640x480: data has 12 bytes") == message_kind("bgr8 image 20x1: data has 7 bytes")
+    assert message_kind("unsupported image encoding 'foo'") != message_kind("unsupported image encoding 'yuv422'")
+    assert len(message_kind("x" * 500)) == 80

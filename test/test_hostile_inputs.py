@@ -191,6 +191,7 @@ def test_every_malformed_kind_is_counted_and_logged(io, test_frames):
         ("image", "empty"): (io.pub_image, _raw_image(b"", "bgr8", 0, 0, 0)),
         ("image", "too_large"): (io.pub_image, _raw_image(b"", "mono8", 8000, 7000, 8000)),  # 56 MP, no data
         ("image", "encoding"): (io.pub_image, _raw_image(good, "foo", w, h, w * 3)),
+        ("image", "encoding", "yuv422"): (io.pub_image, _raw_image(good, "yuv422", w, h, w * 2)),
         ("compressed image", "decode"): (io.pub_compressed, CompressedImage(format="jpeg", data=b"\xff\xd8\xff x")),
         ("compressed image", "too_large"): (io.pub_compressed, CompressedImage(format="png", data=bytes(bomb))),
         ("camera_info", "distortion_model"): (io.pub_info, fisheye),
@@ -205,11 +206,14 @@ def test_every_malformed_kind_is_counted_and_logged(io, test_frames):
         pub.publish(m)
         assert io.wait_diag(lambda d: int(d["malformed"]) >= n0 + k, timeout=30) is not None, (k, io.last_diag())
     d = io.last_diag()
-    for _, reason in sends:
+    for _, reason, *_ in sends:
         assert _diag_count(d, f"malformed_{reason}") >= 1, (reason, d)
     text = io.proc.log_text()
-    for what, reason in sends:
+    for what, reason, *_ in sends:
         assert f"malformed {what} ({reason})" in text, (what, reason)
+    # kinds that share a reason are told apart too (the issue: 'foo', yuv422 and equidistant were never logged)
+    for kind in ("'foo'", "'yuv422'", "'equidistant'"):
+        assert kind in text, kind
     ns = _answer(io, image, conv.camera_to_info_msg(frame.camera))
     assert _values(io, ns)["localized"] == "true"
 
@@ -239,11 +243,13 @@ CORRUPT = {
     "map path is a file": (lambda d: d / "map.yaml", "is a file, not a map directory"),
     "map without content hashes": (lambda d: (_edit_yaml(d, lambda m: m.pop("files")), d)[1],
                                    "built by an older semcond"),
-    # an edit no check anticipates: the last-resort handler makes it one line with the debug hint
-    "settings edited (unexpected error)": (
+    "settings of the wrong type": (
         lambda d: (_edit_yaml(d, lambda m: m["settings"].__setitem__("max_keypoints", "many")), d)[1],
-        "unexpected ValueError"),
+        "settings.max_keypoints is 'many', expected int"),
 }
+
+#: a broken install (a module that fails to import), for the last-resort handlers of both entry points
+BROKEN = "import sys; sys.modules['semcond_core.localization'] = None; "
 
 
 def _one_error_line(stderr: str, prefix: str) -> str:
@@ -263,25 +269,27 @@ def test_corrupt_map_node_exits_2_with_one_line(case, map_dir, tmp_path):
     assert out.returncode == 2, out.stderr
     line = _one_error_line(out.stderr, "localizer: error:")
     assert CORRUPT[case][1] in line and "Traceback" not in out.stdout + out.stderr
-    if case.startswith("settings"):
-        assert "--log-level debug" in line
 
 
-def test_unexpected_startup_error_traceback_only_with_debug(map_dir, tmp_path):
-    d = tmp_path / "map"
-    shutil.copytree(map_dir, d)
-    CORRUPT["settings edited (unexpected error)"][0](d)
-    out = subprocess.run([sys.executable, "-m", "semcond_ros.localizer_node", "--ros-args", "-p", f"map:={d}",
-                          "--log-level", "debug"], capture_output=True, text=True, timeout=120, env=ros_utils.ros_env())
-    assert out.returncode == 2
-    assert "Traceback" in out.stderr and "invalid literal for int()" in out.stderr
+@pytest.mark.parametrize("debug", [False, True])
+def test_unexpected_error_is_one_line_with_the_debug_hint(debug, map_dir):
+    """The node's last-resort handler on a real unexpected exception (an import failing as in a broken
+    install): one error line with the hint, exit 2; the traceback only with --log-level debug."""
+    argv = ["--ros-args", "-p", f"map:={map_dir}"] + (["--log-level", "debug"] if debug else [])
+    out = subprocess.run([sys.executable, "-c", BROKEN + "from semcond_ros.localizer_node import main; "
+                          "sys.exit(main(sys.argv))", *argv], capture_output=True, text=True, timeout=120,
+                         env=ros_utils.ros_env())
+    assert out.returncode == 2, out.stderr
     errors = [ln for ln in out.stderr.splitlines() if ln.startswith("localizer: error:")]
-    assert len(errors) == 1 and "unexpected ValueError" in errors[0], out.stderr[-2000:]
+    assert len(errors) == 1 and "unexpected ModuleNotFoundError" in errors[0], out.stderr[-2000:]
+    assert "--ros-args --log-level debug" in errors[0]
+    assert ("Traceback" in out.stderr) == debug
+    if not debug:
+        _one_error_line(out.stderr, "localizer: error:")
 
 
 @pytest.mark.parametrize("case", ["points3D.bin same-size garbage", "database.db random bytes",
-                                  "map.yaml with a Latin-1 byte", "map path is a file",
-                                  "settings edited (unexpected error)"])
+                                  "map.yaml with a Latin-1 byte", "map path is a file", "settings of the wrong type"])
 def test_corrupt_map_cli_exits_2_with_one_line(case, map_dir, tmp_path):
     d = tmp_path / "map"
     shutil.copytree(map_dir, d)
@@ -291,9 +299,16 @@ def test_corrupt_map_cli_exits_2_with_one_line(case, map_dir, tmp_path):
     assert out.returncode == 2, out.stderr
     line = _one_error_line(out.stderr, "semcond: error:")
     assert CORRUPT[case][1] in line
-    if case.startswith("settings"):
-        assert "semcond -v" in line
-        verbose = subprocess.run([sys.executable, "-m", "semcond_core.cli", "-v", "localize", str(target),
-                                  "synthetic:x", "--results", str(tmp_path / "r.txt")],
-                                 capture_output=True, text=True, timeout=120)
-        assert verbose.returncode == 2 and "Traceback" in verbose.stderr
+
+
+@pytest.mark.parametrize("verbose", [False, True])
+def test_cli_unexpected_error_is_one_line_with_the_hint(verbose, map_dir, tmp_path):
+    argv = (["-v"] if verbose else []) + ["localize", str(map_dir), "synthetic:x", "--results", str(tmp_path / "r")]
+    out = subprocess.run([sys.executable, "-c", BROKEN + "from semcond_core.cli import main; sys.exit(main(sys.argv[1:]))",
+                          *argv], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stderr
+    errors = [ln for ln in out.stderr.splitlines() if ln.startswith("semcond: error:")]
+    assert len(errors) == 1 and "unexpected ModuleNotFoundError" in errors[0], out.stderr
+    assert ("Traceback" in out.stderr) == verbose
+    if not verbose:
+        assert "semcond -v" in errors[0] and len(out.stderr.strip().splitlines()) == 1

@@ -438,6 +438,8 @@ DAMAGES = {
     "map.yaml not UTF-8": (_latin1_comment, r"map.yaml is not UTF-8 text \(byte 0xe9 at offset \d+, line \d+\)"),
     "map.yaml binary garbage": (lambda d: _garbage(d / MAP_YAML), "map.yaml is not UTF-8 text"),
     "map.yaml is a directory": (lambda d: ((d / MAP_YAML).unlink(), (d / MAP_YAML).mkdir()), "is a directory"),
+    "settings of the wrong type": (_set_yaml("settings", {"name": "conditioned", "max_keypoints": "many"}),
+                                   r"settings.max_keypoints is 'many', expected int"),
     # maps from before content hashes: refused with a rebuild message
     "no file records (old map)": (_forget_sizes, "built by an older semcond: .* no content hashes.*semcond map build"),
     "sizes only (old map)": (_sizes_only, "built by an older semcond"),
