@@ -5,7 +5,7 @@
 * **frames**: one node (``python -m semcond_ros.localizer_node``, loopback DDS, reliable QoS,
   ``num_threads`` 2) on the 640×480 ``synthetic:small`` map (1024 keypoints, cached like ``bench
   latency``); a test frame is upscaled to each size in :data:`FRAME_SIZES` (up to the 50 MP hard
-  bound) with its CameraInfo scaled to match, and sent with ack pacing, sizes round-robin so machine
+  bound; raw Image, and CompressedImage JPEG) with its CameraInfo scaled to match, and sent with ack pacing, sizes round-robin so machine
   load hits every size alike. Per size: end-to-end latency (publish → answer), the node's own latency
   (receipt → answer, its ``~/frame_status``), localized count, pose error; ratios to the map-sized
   (640×480) frame of the same run; the node's peak RSS (``VmHWM``) at the end. A frame above the bound
@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 #: (width, height, encoding): the map's size first (the baseline), then larger, up to the hard bound
 FRAME_SIZES: tuple[tuple[int, int, str], ...] = (
     (640, 480, "bgr8"), (1280, 960, "bgr8"), (4000, 3000, "bgr8"), (4000, 3000, "mono8"),
-    (8000, 6000, "mono8"), (8160, 6120, "mono8"),
+    (8000, 6000, "mono8"), (8160, 6120, "mono8"), (4000, 3000, "jpeg"), (8000, 6000, "jpeg"),
 )
 SCENE = "synthetic:small"
 KEYPOINTS = 1024
@@ -138,11 +138,27 @@ def _frame(image: np.ndarray, width: int, height: int, encoding: str) -> np.ndar
     return cv2.cvtColor(big, cv2.COLOR_BGR2GRAY) if encoding == "mono8" else big
 
 
+def _message(image: np.ndarray, encoding: str, ns: int):
+    """sensor_msgs/Image, or CompressedImage (JPEG, quality 90) for ``jpeg``."""
+    from semcond_ros import conversions as conv
+
+    if encoding != "jpeg":
+        return conv.numpy_to_image_msg(image, stamp_ns=ns, frame_id="camera")
+    import cv2
+    from sensor_msgs.msg import CompressedImage
+
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    msg = CompressedImage(format="jpeg", data=buf.tobytes())
+    msg.header.stamp.sec, msg.header.stamp.nanosec = conv.ns_to_stamp_fields(ns)
+    msg.header.frame_id = "camera"
+    return msg
+
+
 def measure_frames(map_dir: Path, frames: list, passes: int, domain_id: int) -> dict[str, Any]:
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseStamped
     from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from sensor_msgs.msg import CameraInfo, Image
+    from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
     from semcond_core.evaluation import pose_error
     from semcond_ros import conversions as conv
@@ -151,9 +167,11 @@ def measure_frames(map_dir: Path, frames: list, passes: int, domain_id: int) -> 
     from benchmarks.bench_latency import vm_status_mb
 
     client = RosClient("bench_hostile", domain_id=domain_id)
-    proc = LocalizerProcess(map_dir, params={"qos": "reliable", "num_threads": 2}, domain_id=domain_id).start()
+    proc = LocalizerProcess(map_dir, params={"qos": "reliable", "num_threads": 2,
+                                             "compressed_topic": "image/compressed"}, domain_id=domain_id).start()
     qos = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
     pub_image = client.node.create_publisher(Image, proc.topic("image"), qos)
+    pub_jpeg = client.node.create_publisher(CompressedImage, proc.topic("image/compressed"), qos)
     pub_info = client.node.create_publisher(CameraInfo, proc.topic("camera_info"), qos)
     status: dict[int, tuple[dict, float]] = {}
     poses: dict[int, Any] = {}
@@ -161,6 +179,7 @@ def measure_frames(map_dir: Path, frames: list, passes: int, domain_id: int) -> 
     client.node.create_subscription(DiagnosticArray, f"{proc.node_name}/frame_status", lambda m: status.__setitem__(
         key(m), ({kv.key: kv.value for kv in m.status[0].values}, time.monotonic())), 50)
     client.node.create_subscription(PoseStamped, proc.topic("pose"), lambda m: poses.__setitem__(key(m), m), 50)
+    rss_map_sized = math.nan
     rows: dict[str, dict[str, list]] = {f"{w}x{h} {e}": {"e2e": [], "node": [], "err_m": [], "ok": []}
                                         for w, h, e in FRAME_SIZES}
     ns = 1_770_000_000 * 10**9
@@ -172,14 +191,16 @@ def measure_frames(map_dir: Path, frames: list, passes: int, domain_id: int) -> 
                     ns += 50_000_000
                     big = _frame(image, w, h, enc)
                     cam = frame.camera.scaled(w / frame.camera.width, h / frame.camera.height)
-                    msg = conv.numpy_to_image_msg(big, stamp_ns=ns, frame_id="camera")
+                    msg = _message(big, enc, ns)
                     del big
                     pub_info.publish(conv.camera_to_info_msg(cam, ns, "camera"))
                     t0 = time.monotonic()
-                    pub_image.publish(msg)
+                    (pub_jpeg if enc == "jpeg" else pub_image).publish(msg)
                     del msg
                     ok = client.wait_for(lambda: ns in status, 120, abort=lambda: not proc.alive)
                     if p == 0:
+                        if k == 0 and (w, h, enc) == FRAME_SIZES[0]:
+                            rss_map_sized = vm_status_mb(proc.pid).get("VmHWM", math.nan)
                         continue
                     row = rows[f"{w}x{h} {enc}"]
                     if not ok:
@@ -208,7 +229,8 @@ def measure_frames(map_dir: Path, frames: list, passes: int, domain_id: int) -> 
                      "e2e_p50_ms": round(e2e, 1), "node_p50_ms": round(node, 1),
                      "e2e_ratio": round(e2e / b_e2e, 2), "node_ratio": round(node / b_node, 2),
                      "median_error_m": round(float(np.median(r["err_m"])), 5) if r["err_m"] else None}
-    return {"sizes": out, "node_peak_rss_mb": round(mem.get("VmHWM", math.nan), 1), "node_exit_code": code,
+    return {"sizes": out, "node_peak_rss_mb": round(mem.get("VmHWM", math.nan), 1),
+            "node_peak_rss_mb_after_first_map_sized_frame": round(rss_map_sized, 1), "node_exit_code": code,
             "tracebacks_in_node_log": text.count("Traceback")}
 
 

@@ -20,7 +20,9 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
-from .datasets.bag import ENCODINGS, MAX_IMAGE_SIDE, MAX_PIXELS, check_image_size, image_to_numpy, to_bgr8  # noqa: F401
+from .datasets.bag import (ENCODINGS, MAX_IMAGE_SIDE, MAX_PIXELS, check_image_size, compressed_to_bgr8,  # noqa: F401
+                           image_to_numpy, to_bgr8)
+from .image_header import compressed_image_size, jpeg_size
 from .types import Camera
 
 
@@ -120,3 +122,26 @@ def prepare_decoded(image: np.ndarray, max_side: int) -> PreparedFrame:
     """An already decoded uint8 BGR / grey image (compressed input, cv_bridge) → :class:`PreparedFrame`."""
     order = "mono" if image.ndim == 2 else "bgr"
     return prepare(image, order, max_side)
+
+
+def prepare_compressed(msg: Any, max_side: int) -> PreparedFrame:
+    """``sensor_msgs/CompressedImage`` → :class:`PreparedFrame`. The header's size is checked against the
+    hard bound before decoding; a JPEG much larger than the processing side is decoded at 1/2, 1/4 or 1/8
+    of its size (scaled DCT: a fraction of the time and memory of a full decode), cropped to whole
+    f×f blocks (keeps K), then shrunk like any frame."""
+    data = msg.data
+    buf = data.reshape(-1).view(np.uint8) if isinstance(data, np.ndarray) else np.frombuffer(data, dtype=np.uint8)
+    size = compressed_image_size(buf)
+    f = 1
+    if size is not None and max_side > 0 and jpeg_size(bytes(buf[:1 << 20])) is not None:
+        check_image_size(size[0], size[1], f"compressed image ({getattr(msg, 'format', '')})")
+        f = next((k for k in (8, 4, 2) if max(size) // k >= max_side), 1)
+    if f == 1:
+        return prepare_decoded(compressed_to_bgr8(msg), max_side)
+    w, h = size
+    img = compressed_to_bgr8(msg, reduce=f)
+    if img.shape[1] < w // f or img.shape[0] < h // f:  # not what the header said: decode it plainly
+        return prepare_decoded(compressed_to_bgr8(msg), max_side)
+    img = img[: h // f, : w // f]
+    small, (uw, uh) = shrink(img, max_side)
+    return PreparedFrame(to_bgr8(small, "bgr"), (int(w), int(h)), (uw * f, uh * f))

@@ -299,6 +299,16 @@ def write_map_yaml(path: str | Path, meta: Mapping[str, Any]) -> None:
     os.replace(tmp, path)
 
 
+def check_map_dir(path: Path) -> None:
+    """Raise :class:`MapError` unless ``path`` is an existing directory (with the right message for a file)."""
+    if path.is_file():
+        hint = f"; pass its directory {path.parent}" if path.name == MAP_YAML else ""
+        raise MapError(f"map {path} is a file, not a map directory (a map is the directory `semcond map "
+                       f"build --out` wrote, holding {MAP_YAML}){hint}")
+    if not path.is_dir():
+        raise MapError(f"map directory {path} does not exist (build one with `semcond map build`)")
+
+
 def read_map_yaml(map_dir: Path) -> dict:
     import yaml
 
@@ -375,12 +385,7 @@ class MapBundle:
         With ``expected_identity`` (a method's :meth:`identity`), a map built with other features is
         refused (``ignore_identity_keys`` are not compared)."""
         path = Path(path).expanduser()
-        if path.is_file():
-            hint = f"; pass its directory {path.parent}" if path.name == MAP_YAML else ""
-            raise MapError(f"map {path} is a file, not a map directory (a map is the directory `semcond map "
-                           f"build --out` wrote, holding {MAP_YAML}){hint}")
-        if not path.is_dir():
-            raise MapError(f"map directory {path} does not exist (build one with `semcond map build`)")
+        check_map_dir(path)
         meta = read_map_yaml(path)
         for req in REQUIRED:
             if not (path / req).exists():

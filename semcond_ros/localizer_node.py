@@ -297,8 +297,7 @@ def _make_node_class():
                          "image")
 
         def _on_compressed(self, msg) -> None:
-            self._accept(msg, lambda m: frame_policy.prepare_decoded(conv.compressed_msg_to_bgr(m), self.max_side),
-                         "compressed image")
+            self._accept(msg, lambda m: frame_policy.prepare_compressed(m, self.max_side), "compressed image")
 
         def _accept(self, msg, convert, what: str) -> None:
             now = time.monotonic()

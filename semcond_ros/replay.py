@@ -25,7 +25,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from semcond_core.errors import InputError, MapError, SemcondError
+from semcond_core.errors import InputError, SemcondError
 from semcond_core.types import Pose
 
 from .bag import BagSummary, stream_bag, summarize_bag
@@ -146,11 +146,10 @@ class ReplayResult:
 
 
 def _check_map(map_dir: str) -> None:
-    from semcond_core.mapbundle import read_map_yaml
+    from semcond_core.mapbundle import check_map_dir, read_map_yaml
 
     p = Path(map_dir).expanduser()
-    if not p.is_dir():
-        raise MapError(f"map directory {p} does not exist (build one with `semcond map build`)")
+    check_map_dir(p)
     read_map_yaml(p)
 
 

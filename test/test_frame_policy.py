@@ -201,3 +201,24 @@ def test_message_kind_separates_kinds_not_sizes():
     assert message_kind("bgr8 image 640x480: data has 12 bytes") == message_kind("bgr8 image 20x1: data has 7 bytes")
     assert message_kind("unsupported image encoding 'foo'") != message_kind("unsupported image encoding 'yuv422'")
     assert len(message_kind("x" * 500)) == 80
+
+
+@pytest.mark.parametrize("size", [(3200, 2400), (3205, 2403), (900, 700)])
+def test_large_jpeg_decoded_reduced_with_exact_intrinsics(size):
+    """A JPEG several times the processing side is decoded at 1/8, 1/4 or 1/2 (scaled DCT), cropped to
+    whole blocks, shrunk: the dot still lands where the resulting camera projects it."""
+    W, H = size
+    cam = Camera("PINHOLE", W, H, (0.8 * W, 0.8 * W, W / 2 - 2.7, H / 2 + 3.1))
+    point = np.array([[-0.21, 0.13, 2.0]])
+    u, v = cam.project(point)[0]
+    yy, xx = np.mgrid[0:H, 0:W]
+    sigma = 4.0 * W / 320
+    img = np.clip(255 * np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * sigma ** 2)), 0, 255).astype(np.uint8)
+    ok, jpg = cv2.imencode(".jpg", np.repeat(img[..., None], 3, axis=2), [cv2.IMWRITE_JPEG_QUALITY, 98])
+    frame = fp.prepare_compressed(SimpleNamespace(format="jpeg", data=jpg.tobytes()), 320)
+    assert frame.original_size == (W, H) and max(frame.size) == 320
+    assert frame.used_size is not None  # the reduced decode was used
+    small = frame.camera(cam)
+    w = frame.image[..., 1].astype(np.float64)
+    cy, cx = (np.indices(w.shape) * w).reshape(2, -1).sum(1) / w.sum()
+    np.testing.assert_allclose([cx, cy], small.project(point)[0], atol=0.1)

@@ -138,8 +138,11 @@ def image_to_bgr8(msg: Any) -> np.ndarray:
     return to_bgr8(arr, ENCODINGS[str(msg.encoding)][2])
 
 
-def compressed_to_bgr8(msg: Any) -> np.ndarray:
-    """``sensor_msgs/CompressedImage`` (JPEG/PNG/...) → uint8 BGR ``(H, W, 3)`` or grey ``(H, W)``."""
+def compressed_to_bgr8(msg: Any, reduce: int = 1) -> np.ndarray:
+    """``sensor_msgs/CompressedImage`` (JPEG/PNG/...) → uint8 BGR ``(H, W, 3)`` or grey ``(H, W)``.
+
+    ``reduce`` (2, 4 or 8) decodes at that fraction of the size (JPEG's scaled DCT: output pixel i
+    covers input pixels [i·f, (i+1)·f), ceil(W/f) wide; always BGR; EXIF orientation ignored, as at full size)."""
     import cv2
 
     data = msg.data
@@ -152,7 +155,10 @@ def compressed_to_bgr8(msg: Any) -> np.ndarray:
     declared = compressed_image_size(buf)  # JPEG/PNG header: refuse a huge image before decoding it
     if declared is not None:
         check_image_size(declared[0], declared[1], f"compressed image ({fmt})")
-    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    flags = cv2.IMREAD_UNCHANGED if reduce == 1 else \
+        {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[reduce] | \
+        cv2.IMREAD_IGNORE_ORIENTATION
+    img = cv2.imdecode(buf, flags)
     if img is None or img.size == 0:
         raise ConversionError("decode", f"cannot decode compressed image ({fmt}, {buf.size} bytes): "
                                         "truncated or not an image")
