@@ -22,7 +22,7 @@ import numpy as np
 
 from .datasets.bag import (ENCODINGS, MAX_IMAGE_SIDE, MAX_PIXELS, check_image_size, compressed_to_bgr8,  # noqa: F401
                            image_to_numpy, to_bgr8)
-from .image_header import compressed_image_size, jpeg_size
+from .image_header import compressed_image_size
 from .types import Camera
 
 
@@ -133,7 +133,7 @@ def prepare_compressed(msg: Any, max_side: int) -> PreparedFrame:
     buf = data.reshape(-1).view(np.uint8) if isinstance(data, np.ndarray) else np.frombuffer(data, dtype=np.uint8)
     size = compressed_image_size(buf)
     f = 1
-    if size is not None and max_side > 0 and jpeg_size(bytes(buf[:1 << 20])) is not None:
+    if size is not None and max_side > 0 and bytes(buf[:2]) == b"\xff\xd8":  # a JPEG with a readable header
         check_image_size(size[0], size[1], f"compressed image ({getattr(msg, 'format', '')})")
         f = next((k for k in (8, 4, 2) if max(size) // k >= max_side), 1)
     if f == 1:

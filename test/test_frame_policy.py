@@ -16,7 +16,7 @@ from semcond_core.camera_check import CameraCheckConfig, CameraSelector, camera_
 from semcond_core.datasets.bag import MAX_PIXELS, ConversionError, compressed_to_bgr8
 from semcond_core.image_header import compressed_image_size, jpeg_size, png_size
 from semcond_core.log_throttle import KeyedThrottle, message_kind
-from semcond_core.types import Camera, Pose
+from semcond_core.types import Camera
 
 
 def _msg(arr: np.ndarray, encoding: str, pad: int = 0):
@@ -177,7 +177,7 @@ def test_wrong_k_would_give_a_wrong_pose():
     640×480) projects the same scene points more than 100 px away from the true K."""
     pts = np.random.default_rng(3).uniform([-1, -1, 2], [1, 1, 4], (50, 3))
     true_k, wrong_k = _camera(), _camera(640, 480, 1050.0, 639.5, 479.5)
-    d = np.linalg.norm(true_k.project(pts) - wrong_k.project(Pose.identity().transform(pts)), axis=1)
+    d = np.linalg.norm(true_k.project(pts) - wrong_k.project(pts), axis=1)
     assert np.median(d) > 100
 
 
