@@ -21,3 +21,5 @@
     publish_tf: true
     warmup: true
     num_threads: 0             # torch CPU threads; 0 = default
+    max_image_side: 0          # longer frames are shrunk to it (K scaled exactly); 0 = the map images' long side
+    max_principal_point_offset: 0.25  # camera_info whose principal point is farther from the centre (fraction of the side) is refused
