@@ -65,14 +65,17 @@ class CameraChoice:
 
     camera: Camera                      # at the image's size
     source: str                         # "camera_info" | "map"
-    refused: ConversionError | None = None
+    refused: ConversionError | None = None   # refused now, against this image (count it)
+    latest_refused: str = ""            # reason the latest CameraInfo was refused when offered (counted then)
 
     @property
     def note(self) -> str:
-        if self.refused is None:
-            return ""
         using = "the last good camera_info" if self.source == "camera_info" else "the map's camera"
-        return f"camera_info refused ({self.refused.reason}), using {using}"
+        if self.refused is not None:
+            return f"camera_info refused ({self.refused.reason}), using {using}"
+        if self.latest_refused:
+            return f"latest camera_info refused ({self.latest_refused}), using {using}"
+        return ""
 
 
 class CameraSelector:
@@ -90,6 +93,7 @@ class CameraSelector:
         self._lock = threading.Lock()
         self._pending: Camera | None = None
         self._good: Camera | None = None
+        self._offer_refused = ""
 
     @property
     def current(self) -> Camera | None:
@@ -97,14 +101,20 @@ class CameraSelector:
             return self._good
 
     def offer(self, camera: Camera) -> None:
-        check_intrinsics(camera, self.config)
+        try:
+            check_intrinsics(camera, self.config)
+        except ConversionError as err:
+            with self._lock:
+                self._offer_refused = err.reason
+            raise
         with self._lock:
+            self._offer_refused = ""
             self._pending = None if camera == self._good else camera
 
     def select(self, width: int, height: int) -> CameraChoice:
         with self._lock:
             pending, self._pending = self._pending, None
-            good = self._good
+            good, latest_refused = self._good, self._offer_refused
         refused: ConversionError | None = None
         if pending is not None:
             try:
@@ -118,7 +128,8 @@ class CameraSelector:
             if cam is None:
                 continue
             try:
-                return CameraChoice(camera_for_image(cam, width, height, self.config), source, refused)
+                return CameraChoice(camera_for_image(cam, width, height, self.config), source, refused,
+                                    latest_refused)
             except ConversionError:
                 continue
         have = pending or good or self.map_camera

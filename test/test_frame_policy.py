@@ -166,10 +166,15 @@ def test_camera_selector_blames_the_camera_info_not_the_images():
     with pytest.raises(ConversionError) as err:
         sel.select(640, 100)
     assert err.value.reason == "size_mismatch"
-    # inconsistent intrinsics are refused when offered
+    # inconsistent intrinsics are refused when offered; frames say so until a good one comes
     with pytest.raises(ConversionError):
         sel.offer(_camera(640, 480, 1050.0, 639.5, 479.5))
     assert sel.current == mine
+    choice = sel.select(640, 480)
+    assert choice.camera == mine and choice.refused is None
+    assert choice.note == "latest camera_info refused (principal_point), using the last good camera_info"
+    sel.offer(mine)
+    assert sel.select(640, 480).note == ""
 
 
 def test_wrong_k_would_give_a_wrong_pose():

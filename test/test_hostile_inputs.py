@@ -104,11 +104,12 @@ def test_wrong_k_is_refused_counted_and_never_used(io, test_frames):
     n0, ci0 = _diag_count(d0, "malformed_principal_point"), _diag_count(d0, "camera_info_malformed")
     wrong = Camera("PINHOLE", cam.width, cam.height, (2 * cam.params[0], 2 * cam.params[1],
                                                       2 * cam.params[2] + 0.5, 2 * cam.params[3] + 0.5))
-    ns = stamp()
-    ns = _answer(io, image, _info(wrong, ns), ns)
-    d = _wait_count(io, "malformed_principal_point", n0 + 1)
+    io.pub_info.publish(_info(wrong, stamp()))
+    d = _wait_count(io, "malformed_principal_point", n0 + 1)  # refused on arrival, counted
     assert _diag_count(d, "camera_info_malformed") >= ci0 + 1
+    ns = _answer(io, image, None)
     assert _values(io, ns)["localized"] == "true", io.status[ns].message
+    assert "latest camera_info refused (principal_point), using the map's camera" in io.status[ns].message
     assert io.client.wait_for(lambda: ns in io.poses, 10)
     t, r = pose_error(conv.pose_from_ros(io.poses[ns].pose), frame.cam_from_world)
     assert t < 0.05 and r < 1.0, (t, r)  # the map's (true) camera was used, not the wrong K
