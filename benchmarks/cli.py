@@ -13,6 +13,7 @@ BENCHMARKS: dict[str, str] = {
     "sfm": "benchmarks.bench_sfm:run",
     "pairs": "benchmarks.bench_pairs:run",
     "position-bias": "benchmarks.bench_position_bias:run",
+    "hostile": "benchmarks.bench_hostile:run",
 }
 
 
