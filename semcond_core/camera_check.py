@@ -4,9 +4,13 @@ A CameraInfo is first checked on its own (:func:`check_intrinsics`: principal po
 declared image, plausible focal lengths), then — when the next image arrives — against that image
 (:func:`camera_for_image`: same size, or the same aspect ratio and then scaled exactly). One that
 fails is refused with a reason (``principal_point``, ``focal``, ``camera_info_size``) and the previous
-good one — or the map's camera — stays in use (:class:`CameraSelector`). So the blame lands on the
-CameraInfo, not on the images, and a pose computed with intrinsics that do not fit the image is
-never produced.
+good one stays in use (:class:`CameraSelector`). So the blame lands on the CameraInfo, not on the
+images, and a pose computed with intrinsics that do not fit the image is never produced.
+
+The map's camera is used only while no CameraInfo has arrived at all. Once the camera's own CameraInfo
+has been refused and no earlier one was good, the camera on this topic is evidently not described by
+anything we can trust — it may not be the map's camera — so its frames are refused
+(``camera_info_refused``) rather than localized with a guess: a pose we publish must be right.
 """
 from __future__ import annotations
 
@@ -94,6 +98,7 @@ class CameraSelector:
         self._pending: Camera | None = None
         self._good: Camera | None = None
         self._offer_refused = ""
+        self._distrust = ""   # why the last refused CameraInfo was refused, until one is good
 
     @property
     def current(self) -> Camera | None:
@@ -105,7 +110,7 @@ class CameraSelector:
             check_intrinsics(camera, self.config)
         except ConversionError as err:
             with self._lock:
-                self._offer_refused = err.reason
+                self._offer_refused = self._distrust = err.reason
             raise
         with self._lock:
             self._offer_refused = ""
@@ -120,10 +125,19 @@ class CameraSelector:
             try:
                 cam = camera_for_image(pending, width, height, self.config)
                 with self._lock:
-                    self._good = pending
+                    self._good, self._distrust = pending, ""
                 return CameraChoice(cam, "camera_info")
             except ConversionError as err:
                 refused = err
+                with self._lock:
+                    self._distrust = err.reason
+        with self._lock:
+            reason = self._distrust
+        if good is None and reason:
+            raise ConversionError("camera_info_refused",
+                                  f"the camera_info was refused ({reason}) and no earlier one was good: not "
+                                  "localizing with the map's camera, which may not be this camera's; publish a "
+                                  "camera_info that fits the images")
         for source, cam in (("camera_info", good), ("map", self.map_camera)):
             if cam is None:
                 continue

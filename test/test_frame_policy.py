@@ -147,19 +147,22 @@ def test_camera_selector_blames_the_camera_info_not_the_images():
     # nothing received: the map's camera
     choice = sel.select(640, 480)
     assert choice.camera == map_cam and choice.source == "map" and choice.refused is None
-    # another aspect ratio: refused at the next image, the map's camera kept
+    # another aspect ratio and nothing good before it: this camera is not described by anything we can
+    # trust (it may not be the map's camera), so its frames are refused, at every image until a good one
     sel.offer(_camera(640, 640))
-    choice = sel.select(640, 480)
-    assert choice.source == "map" and choice.refused.reason == "camera_info_size"
-    assert "camera_info refused (camera_info_size)" in choice.note
-    assert sel.select(640, 480).refused is None  # counted once, not at every image
+    for _ in range(2):
+        with pytest.raises(ConversionError) as err:
+            sel.select(640, 480)
+        assert err.value.reason == "camera_info_refused" and "camera_info_size" in str(err.value)
     # a good one (other focal) becomes current when an image fits it, and stays in use
     mine = _camera(f=600.0)
     sel.offer(mine)
     assert sel.select(640, 480).camera == mine and sel.current == mine
     sel.offer(_camera(640, 640))
     choice = sel.select(640, 480)
-    assert choice.camera == mine and choice.source == "camera_info" and choice.refused is not None
+    assert choice.camera == mine and choice.source == "camera_info" and choice.refused.reason == "camera_info_size"
+    assert "camera_info refused (camera_info_size)" in choice.note
+    assert sel.select(640, 480).refused is None  # counted once, not at every image
     # a resized image scales the current camera exactly
     assert sel.select(320, 240).camera == mine.scaled(0.5, 0.5)
     # an image that nothing fits is the image's fault
@@ -175,6 +178,13 @@ def test_camera_selector_blames_the_camera_info_not_the_images():
     assert choice.note == "latest camera_info refused (principal_point), using the last good camera_info"
     sel.offer(mine)
     assert sel.select(640, 480).note == ""
+    # the same wrong K on a fresh node (nothing good yet): refused, never the map's camera instead
+    fresh = CameraSelector(map_cam)
+    with pytest.raises(ConversionError):
+        fresh.offer(_camera(640, 480, 1050.0, 639.5, 479.5))
+    with pytest.raises(ConversionError) as err:
+        fresh.select(640, 480)
+    assert err.value.reason == "camera_info_refused" and "principal_point" in str(err.value)
 
 
 def test_wrong_k_would_give_a_wrong_pose():

@@ -96,8 +96,10 @@ def _info(camera: Camera, ns: int):
 def test_wrong_k_is_refused_counted_and_never_used(io, test_frames):
     """The issue's case 3 at this map's scale: CameraInfo declaring the image size but carrying the K of
     a camera with twice the resolution (principal point at the image corner). Before, the next frame
-    came back localized metres off; now the CameraInfo is refused (principal_point) and the frame is
-    localized with the map's camera — never with the wrong K."""
+    came back localized metres off; now the CameraInfo is refused (principal_point) and, no good
+    CameraInfo having come before it, the frame is refused (camera_info_refused) and counted — neither
+    the wrong K nor the map's camera (which may not be this camera's) is used. (First test of the
+    module: the node has seen no CameraInfo yet.)"""
     frame, image = test_frames[0]
     cam = frame.camera
     d0 = io.wait_diag(lambda d: True, timeout=10)
@@ -108,17 +110,23 @@ def test_wrong_k_is_refused_counted_and_never_used(io, test_frames):
     d = _wait_count(io, "malformed_principal_point", n0 + 1)  # refused on arrival, counted
     assert _diag_count(d, "camera_info_malformed") >= ci0 + 1
     ns = _answer(io, image, None)
+    assert _values(io, ns)["localized"] == "false", io.status[ns].message
+    assert "camera_info was refused (principal_point)" in io.status[ns].message
+    _wait_count(io, "malformed_camera_info_refused", 1)
+    assert not io.client.wait_for(lambda: ns in io.poses, 2)  # nothing published
+    assert "principal point" in io.proc.log_text()
+    # a good CameraInfo restores localization
+    ns = _answer(io, image, _info(cam, stamp()))
     assert _values(io, ns)["localized"] == "true", io.status[ns].message
-    assert "latest camera_info refused (principal_point), using the map's camera" in io.status[ns].message
     assert io.client.wait_for(lambda: ns in io.poses, 10)
     t, r = pose_error(conv.pose_from_ros(io.poses[ns].pose), frame.cam_from_world)
-    assert t < 0.05 and r < 1.0, (t, r)  # the map's (true) camera was used, not the wrong K
-    assert "principal point" in io.proc.log_text()
+    assert t < 0.05 and r < 1.0, (t, r)
 
 
 def test_camera_info_of_another_aspect_ratio_is_blamed_not_the_images(io, test_frames):
     """The issue's case 4: a CameraInfo with another aspect ratio than the images. It is refused as
-    camera_info_size (once), the map's / last good camera stays in use, no image is dropped."""
+    camera_info_size (once), the last good camera stays in use, no image is dropped. (Runs after the
+    wrong-K test, which ended with a good CameraInfo.)"""
     frame, image = test_frames[1]
     cam = frame.camera
     d0 = io.wait_diag(lambda d: True, timeout=10)
