@@ -78,6 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dataset", help="KIND:PATH with ground-truth poses")
     p.add_argument("--frames", default="all", help=FRAMES_HELP)
     p.add_argument("--json", default=None, help="write metrics JSON here")
+    p.add_argument("--covariance", default=None,
+                   help="published covariances (default: RESULTS.cov when `semcond localize` wrote one)")
     p.set_defaults(func=_handler("semcond_core.evaluation:cli_evaluate"))
 
     p_bag = sub.add_parser("bag", help="ROS 2 bags").add_subparsers(dest="bag_command", required=True)

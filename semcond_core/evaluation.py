@@ -29,6 +29,11 @@ log = logging.getLogger(__name__)
 THRESHOLDS: tuple[tuple[float, float], ...] = (
     (0.01, 1), (0.02, 2), (0.03, 3), (0.05, 5), (0.25, 2), (0.5, 5), (5.0, 10))
 
+#: a localized query further off than this (metres, degrees) is a *wrong pose*
+WRONG_POSE: tuple[float, float] = (0.5, 5.0)
+#: chi²₃(0.997): a position error inside the 3σ ellipsoid has NEES ≤ this
+NEES_3SIGMA: float = 14.2
+
 
 def recall_key(t_m: float, r_deg: float) -> str:
     """JSON key of a threshold pair, e.g. ``"0.05m,5deg"``."""
@@ -58,6 +63,31 @@ def _finite_or_none(x: float) -> float | None:
     return None if not math.isfinite(x) else float(x)
 
 
+def position_nees(est: Pose, gt: Pose, covariance: np.ndarray) -> float:
+    """Normalised estimation error squared of the camera centre, ``eᵀ Σ⁻¹ e`` with ``e = c_est − c_gt``.
+
+    ``covariance`` is the published 6×6 (ROS order, position first) or its 3×3 position block, in the
+    map frame. A singular or non-finite covariance gives ``inf`` (it claims certainty it cannot have).
+    """
+    cov = np.asarray(covariance, dtype=np.float64)
+    if cov.shape == (6, 6):
+        cov = cov[:3, :3]
+    if cov.shape != (3, 3):
+        raise InputError(f"position covariance must be 3x3 or 6x6, got {cov.shape}")
+    if not np.all(np.isfinite(cov)):
+        return math.inf
+    e = est.center - gt.center
+    try:
+        return float(e @ np.linalg.solve(0.5 * (cov + cov.T), e))
+    except np.linalg.LinAlgError:
+        return math.inf
+
+
+def is_wrong_pose(t_err: float, r_err: float) -> bool:
+    """A *localized* query off by more than :data:`WRONG_POSE` (0.5 m or 5°)."""
+    return math.isfinite(t_err) and math.isfinite(r_err) and (t_err > WRONG_POSE[0] or r_err > WRONG_POSE[1])
+
+
 @dataclass(frozen=True)
 class LocalizationMetrics:
     """hloc-style metrics over all queries (unlocalized = infinite error).
@@ -65,6 +95,11 @@ class LocalizationMetrics:
     ``recall`` maps :func:`recall_key` strings to the fraction (0..1) of queries within both
     thresholds. ``errors`` holds (name, translation m, rotation deg) per query, ``inf`` when the
     query was not localized. Medians can be ``inf`` (when at least half the queries failed).
+
+    Wrong poses: ``wrong_count`` localized queries more than 0.5 m or 5° off, ``wrong_fraction`` =
+    that count over *all* queries. Covariance honesty (only when covariances were given):
+    ``nees`` per query (name → position NEES, localized queries with a covariance),
+    ``nees_median`` and ``within_3sigma_fraction`` (share of those with NEES ≤ 14.2); None without.
     """
 
     num_queries: int
@@ -73,20 +108,49 @@ class LocalizationMetrics:
     median_rotation_deg: float
     recall: dict[str, float]
     errors: tuple[tuple[str, float, float], ...] = field(repr=False)
+    wrong_count: int = 0
+    wrong_fraction: float = 0.0
+    nees: dict[str, float] = field(default_factory=dict, repr=False)
+    nees_median: float | None = None
+    within_3sigma_fraction: float | None = None
+    reasons: dict[str, str] = field(default_factory=dict, repr=False)
+
+    @property
+    def wrong_names(self) -> tuple[str, ...]:
+        return tuple(n for n, t, r in self.errors if is_wrong_pose(t, r))
 
     def to_json(self) -> dict:
         """JSON-ready dict. Infinite values (medians, per-query errors of failed queries) become ``null``."""
+        def query(n: str, t: float, r: float) -> dict:
+            q = {"name": n, "translation_m": _finite_or_none(t), "rotation_deg": _finite_or_none(r),
+                 "localized": math.isfinite(t) and math.isfinite(r), "wrong": is_wrong_pose(t, r)}
+            if n in self.nees:
+                q["nees"] = _finite_or_none(self.nees[n])
+            if n in self.reasons:
+                q["reason"] = self.reasons[n]
+            return q
+
         return {
             "num_queries": self.num_queries,
             "localized_fraction": self.localized_fraction,
             "median_translation_m": _finite_or_none(self.median_translation_m),
             "median_rotation_deg": _finite_or_none(self.median_rotation_deg),
             "recall": dict(self.recall),
-            "per_query": [
-                {"name": n, "translation_m": _finite_or_none(t), "rotation_deg": _finite_or_none(r),
-                 "localized": math.isfinite(t) and math.isfinite(r)}
-                for n, t, r in self.errors],
+            "wrong_fraction": self.wrong_fraction,
+            "wrong_count": self.wrong_count,
+            "wrong_names": list(self.wrong_names),
+            "nees_median": None if self.nees_median is None else _finite_or_none(self.nees_median),
+            "within_3sigma_fraction": self.within_3sigma_fraction,
+            "per_query": [query(n, t, r) for n, t, r in self.errors],
         }
+
+    def honesty_line(self) -> str:
+        """One line for captions: wrong poses and covariance honesty."""
+        s = f"wrong poses {self.wrong_count}/{self.num_queries}"
+        if self.within_3sigma_fraction is not None:
+            med = "inf" if not math.isfinite(self.nees_median) else f"{self.nees_median:.2f}"
+            s += f", NEES median {med}, within 3σ {100 * self.within_3sigma_fraction:.0f} %"
+        return s
 
     def format_table(self) -> str:
         """A small human-readable table: counts, medians, and recall per threshold in %."""
@@ -103,6 +167,14 @@ class LocalizationMetrics:
             key = recall_key(t, r)
             label = f"within {t * 100:g} cm, {r:g} deg" if t < 1 else f"within {t:g} m, {r:g} deg"
             rows.append((label, f"{100 * self.recall[key]:.1f} %"))
+        rows.append(("wrong poses (> 0.5 m or 5 deg)",
+                     f"{self.wrong_count} = {100 * self.wrong_fraction:.1f} %"))
+        if self.within_3sigma_fraction is not None:
+            med = self.nees_median
+            rows.append(("position NEES median", f"{med:.2f}" if math.isfinite(med) else "inf"))
+            rows.append(("within 3 sigma (NEES <= 14.2)", f"{100 * self.within_3sigma_fraction:.1f} %"))
+        else:
+            rows.append(("covariance honesty", "n/a (no covariances)"))
         width = max(len(k) for k, _ in rows)
         vwidth = max(len(v) for _, v in rows)
         rule = "-" * (width + 3 + vwidth)
@@ -110,12 +182,15 @@ class LocalizationMetrics:
 
 
 def evaluate_localization(estimates: Mapping[str, Pose | None],
-                          ground_truth: Mapping[str, Pose]) -> LocalizationMetrics:
+                          ground_truth: Mapping[str, Pose],
+                          covariances: Mapping[str, np.ndarray] | None = None,
+                          reasons: Mapping[str, str] | None = None) -> LocalizationMetrics:
     """Score ``estimates`` against ``ground_truth`` (both name → cam_from_world).
 
     Every ground-truth name is a query. A name missing from ``estimates`` or mapped to ``None``
     counts as not localized (infinite translation and rotation error). Estimates for names without
-    ground truth are ignored (logged).
+    ground truth are ignored (logged). ``covariances`` (name → published 6×6 or 3×3 position
+    covariance) enables the NEES figures; ``reasons`` (name → why not localized) go to ``per_query``.
     """
     if not ground_truth:
         raise InputError("no ground-truth poses to evaluate against")
@@ -132,6 +207,14 @@ def evaluate_localization(estimates: Mapping[str, Pose | None],
     et = np.array([e[1] for e in errors])
     er = np.array([e[2] for e in errors])
     recall = {recall_key(t, r): float(np.mean((et <= t) & (er <= r))) for t, r in THRESHOLDS}
+    wrong = sum(is_wrong_pose(t, r) for _, t, r in errors)
+    nees: dict[str, float] = {}
+    if covariances is not None:
+        for name, gt in ground_truth.items():
+            est = estimates.get(name)
+            if est is not None and covariances.get(name) is not None:
+                nees[name] = position_nees(est, gt, covariances[name])
+    vals = np.array(list(nees.values()), dtype=np.float64)
     return LocalizationMetrics(
         num_queries=len(errors),
         localized_fraction=float(np.mean(np.isfinite(et))),
@@ -139,6 +222,12 @@ def evaluate_localization(estimates: Mapping[str, Pose | None],
         median_rotation_deg=float(np.median(er)),
         recall=recall,
         errors=tuple(errors),
+        wrong_count=int(wrong),
+        wrong_fraction=float(wrong / len(errors)),
+        nees=nees,
+        nees_median=float(np.median(vals)) if vals.size else None,
+        within_3sigma_fraction=float(np.mean(vals <= NEES_3SIGMA)) if vals.size else None,
+        reasons={n: str(r) for n, r in (reasons or {}).items() if n in ground_truth},
     )
 
 
@@ -216,9 +305,14 @@ def cli_evaluate(args) -> int:
     import sys
 
     from .datasets import load_dataset
-    from .results_io import read_results
+    from .results_io import covariance_path, failures_path, read_covariances, read_failures, read_results
 
     estimates = read_results(args.results)
+    cov_file = getattr(args, "covariance", None) or covariance_path(args.results)
+    covariances = read_covariances(cov_file) if Path(cov_file).is_file() else None
+    if getattr(args, "covariance", None) and covariances is None:
+        raise DatasetError(f"covariance file {cov_file} does not exist")
+    reasons = read_failures(failures_path(args.results)) if failures_path(args.results).is_file() else None
     dataset = load_dataset(args.dataset, args.frames)
     gt = {im.name: im.cam_from_world for im in dataset.images if im.cam_from_world is not None}
     if not gt:
@@ -228,7 +322,7 @@ def cli_evaluate(args) -> int:
             f"none of the {len(estimates)} names in {args.results} are images of {args.dataset!r} "
             f"(frames {args.frames!r}): e.g. {next(iter(estimates))!r} vs {next(iter(gt))!r}; "
             "check the dataset and --frames used for localization")
-    metrics = evaluate_localization(estimates, gt)
+    metrics = evaluate_localization(estimates, gt, covariances, reasons)
     sys.stdout.write(metrics.format_table() + "\n")
     if args.json:
         out = metrics.to_json()

@@ -343,7 +343,7 @@ def cli_localize(args) -> int:
 
     from .datasets import load_dataset
     from .evaluation import evaluate_localization
-    from .results_io import write_results
+    from .results_io import covariance_path, failures_path, write_covariances, write_failures, write_results
 
     config = LocalizerConfig(retrieval_k=args.retrieval_k, ransac_max_error=args.ransac_max_error,
                              min_inliers=args.min_inliers, max_keypoints=args.max_keypoints,
@@ -351,6 +351,7 @@ def cli_localize(args) -> int:
     loc = Localizer.from_map(args.map, config)
     dataset = load_dataset(args.dataset, args.frames)
     poses: dict[str, Pose] = {}
+    covs: dict[str, np.ndarray] = {}
     failed: list[tuple[str, str]] = []
     totals: list[float] = []
     for im in tqdm(dataset.images, desc="localize", unit="img"):
@@ -358,10 +359,14 @@ def cli_localize(args) -> int:
         totals.append(res.timings_ms.get("total", 0.0))
         if res.success:
             poses[im.name] = res.pose
+            if res.covariance is not None:
+                covs[im.name] = res.covariance
         else:
             failed.append((im.name, res.reason))
             log.debug("%s not localized: %s", im.name, res.reason)
     write_results(args.results, poses)
+    write_covariances(covariance_path(args.results), covs)
+    write_failures(failures_path(args.results), dict(failed))
     n = len(dataset.images)
     if failed:
         log.warning("%d/%d frames not localized (not written to %s), e.g. %s: %s", len(failed), n,
@@ -370,7 +375,7 @@ def cli_localize(args) -> int:
                      f"(median {np.median(totals):.0f} ms per frame); results: {args.results}\n")
     gt = {im.name: im.cam_from_world for im in dataset.images if im.cam_from_world is not None}
     if gt and len(gt) == n:
-        sys.stdout.write(evaluate_localization(poses, gt).format_table() + "\n")
+        sys.stdout.write(evaluate_localization(poses, gt, covs, dict(failed)).format_table() + "\n")
     if not poses:
         raise DatasetError(f"none of the {n} frames of {args.dataset!r} could be localized against {args.map}: "
                            "does the dataset show the mapped scene, with the right intrinsics?")

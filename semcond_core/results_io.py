@@ -71,3 +71,58 @@ def read_results(path: str | Path) -> dict[str, Pose]:
                 raise DatasetError(f"{where}: image {name!r} appears twice")
             poses[name] = Pose.from_qt(vals[:4], vals[4:])
     return poses
+
+
+# ------------------------------------------------------------------ sidecars written next to a results file
+# ``RESULTS.cov``: ``name c00 c01 … c55`` — the published 6×6 covariance (ROS order x y z rx ry rz of
+# world_from_camera, map frame), row-major. ``RESULTS.failures``: ``name reason…`` for every frame that
+# was not localized. Both are optional; hloc tools ignore them.
+
+def covariance_path(results: str | Path) -> Path:
+    return Path(str(results) + ".cov")
+
+
+def failures_path(results: str | Path) -> Path:
+    return Path(str(results) + ".failures")
+
+
+def write_covariances(path: str | Path, covariances: Mapping[str, np.ndarray]) -> None:
+    """Write name → 6×6 covariance, one row per image (see the section comment)."""
+    lines = []
+    for name, cov in covariances.items():
+        c = np.asarray(cov, dtype=np.float64)
+        if c.shape != (6, 6):
+            raise InputError(f"covariance of {name!r} must be 6x6, got {c.shape}")
+        lines.append(" ".join([name, *(repr(float(v)) for v in c.ravel())]))
+    Path(path).write_text("\n".join(lines) + ("\n" if lines else ""))
+
+
+def read_covariances(path: str | Path) -> dict[str, np.ndarray]:
+    """Read a ``.cov`` sidecar; a malformed line is a :class:`DatasetError` naming file and line."""
+    out: dict[str, np.ndarray] = {}
+    with Path(path).open() as f:
+        for lineno, raw in enumerate(f, start=1):
+            fields = raw.split()
+            if not fields or fields[0].startswith("#"):
+                continue
+            if len(fields) != 37:
+                raise DatasetError(f"{path}:{lineno}: expected 'name' + 36 covariance values, got {len(fields)} fields")
+            try:
+                out[fields[0]] = np.array([float(v) for v in fields[1:]], dtype=np.float64).reshape(6, 6)
+            except ValueError:
+                raise DatasetError(f"{path}:{lineno}: non-numeric covariance value") from None
+    return out
+
+
+def write_failures(path: str | Path, reasons: Mapping[str, str]) -> None:
+    lines = [f"{name} {' '.join(str(r).split()) or 'not localized'}" for name, r in reasons.items()]
+    Path(path).write_text("\n".join(lines) + ("\n" if lines else ""))
+
+
+def read_failures(path: str | Path) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for raw in Path(path).read_text().splitlines():
+        name, _, reason = raw.strip().partition(" ")
+        if name and not name.startswith("#"):
+            out[name] = reason
+    return out
