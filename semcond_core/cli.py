@@ -97,6 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", default="ack", help="replay pacing: ack (wait for the node) | recorded | HZ")
     p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for one answer in ack mode")
     p.add_argument("--max-keypoints", type=int, default=None)
+    p.add_argument("--no-gate", action="store_true",
+                   help="node without the motion gate (frames of a bag that are not a continuous trajectory)")
     p.set_defaults(func=_handler("semcond_ros.replay:cli_bag_eval"))
 
     p = sub.add_parser("pairs", help="relative pose AUC on image pairs (SuperGlue/LoFTR pairs format)")

@@ -29,6 +29,7 @@ from .errors import DatasetError, InputError
 from .mapbundle import MapBundle, camera_to_pycolmap, pose_from_rigid3d
 from .retrieval import prior_candidates, retrieve, tiny_image_descriptor
 from .types import Camera, Features, LocalizationResult, Pose
+from .verification import ImageMatches, VerificationConfig, Verifier, filter_distinctive, merge_best
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +51,7 @@ class LocalizerConfig:
     fallback_to_retrieval: bool = True  # a prior that fails → try global retrieval
     covariance: str = "jacobian"     # jacobian | pycolmap | none
     ransac_seed: int = 0             # fixed seed: the same query gives the same pose
+    verification: VerificationConfig = VerificationConfig()  # checks before a pose is returned (verification.py)
 
 
 class Localizer:
@@ -68,6 +70,7 @@ class Localizer:
         import pycolmap
 
         self._refine_options = pycolmap.AbsolutePoseRefinementOptions()
+        self.verifier = Verifier(config.verification)
 
     @classmethod
     def from_map(cls, map_dir: str | Path, config: LocalizerConfig = LocalizerConfig()) -> "Localizer":
@@ -150,42 +153,83 @@ class Localizer:
         timings["total"] = (time.perf_counter() - t0) * 1e3
         return LocalizationResult(False, None, int(num_inliers), int(num_matches), None, timings, retrieved, reason)
 
-    def correspondences(self, features: Features, candidates: Sequence[int]) -> tuple[np.ndarray, np.ndarray,
-                                                                                        np.ndarray]:
-        """Match the query against map images ``candidates`` → (query keypoint idx, point3D id, score),
-        one row per query keypoint (the best-scoring 3D point when several matched)."""
+    def image_matches(self, features: Features, candidates: Sequence[int], ratio: bool = False) -> list[ImageMatches]:
+        """Match the query against map images ``candidates``: per image, the matches with a 3D point
+        (and, with ``ratio``, each match's second-best/best similarity, see ``second_best_scores``)."""
+        from .matching import second_best_scores
+
         cands = [int(c) for c in candidates]
         refs = [self.bundle.features(j) for j in cands]
         matches = self.method.match_many(features, refs)
-        q_idx, p_ids, scores = [], [], []
-        for j, m in zip(cands, matches):
+        out = []
+        for j, ref, m in zip(cands, refs, matches):
             if len(m) == 0:
                 continue
             pids = self.bundle.point3D_ids(j)[np.asarray(m.idx1, np.int64)]
             ok = pids >= 0
-            q_idx.append(np.asarray(m.idx0, np.int64)[ok])
-            p_ids.append(pids[ok])
-            scores.append(np.asarray(m.scores, np.float32)[ok])
-        if not q_idx:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32)
-        q = np.concatenate(q_idx)
-        p = np.concatenate(p_ids)
-        s = np.concatenate(scores)
-        order = np.lexsort((-s, q))            # by query keypoint, best score first
-        q, p, s = q[order], p[order], s[order]
-        first = np.r_[True, q[1:] != q[:-1]]
-        return q[first], p[first], s[first]
+            sc = np.asarray(m.scores, np.float32)
+            r = None
+            if ratio:
+                r = second_best_scores(features, ref, m, self.config.verification.ratio_exclude_px)[ok]
+                r = np.where(sc[ok] > 0, np.maximum(r, 0) / np.maximum(sc[ok], 1e-12), 1.0).astype(np.float32)
+            out.append(ImageMatches(j, np.asarray(m.idx0, np.int64)[ok], pids[ok], sc[ok], r))
+        return out
 
-    def _attempt(self, features: Features, camera: Camera, candidates: np.ndarray, timings: dict,
-                 t0: float) -> LocalizationResult:
+    def correspondences(self, features: Features, candidates: Sequence[int]) -> tuple[np.ndarray, np.ndarray,
+                                                                                        np.ndarray]:
+        """Match the query against map images ``candidates`` → (query keypoint idx, point3D id, score),
+        one row per query keypoint (the best-scoring 3D point when several matched)."""
+        return merge_best(self.image_matches(features, candidates))[:3]
+
+    def _solve(self, p2d: np.ndarray, p3d: np.ndarray, camera: Camera, want_cov: bool = False,
+               refine: bool | None = None, max_trials: int | None = None) -> dict | None:
+        """PnP RANSAC (+ refinement) with the configured options; pycolmap's dict or None."""
         import pycolmap
 
         cfg = self.config
+        est = pycolmap.AbsolutePoseEstimationOptions()
+        est.ransac.max_error = float(cfg.ransac_max_error)
+        est.ransac.random_seed = int(cfg.ransac_seed)
+        if max_trials is not None:
+            est.ransac.max_num_trials = int(max_trials)
+        cam = self._colmap_camera(camera)
+        if cfg.refine if refine is None else refine:
+            return pycolmap.estimate_and_refine_absolute_pose(p2d + 0.5, p3d, cam, est, self._refine_options,
+                                                              return_covariance=want_cov)
+        return pycolmap.estimate_absolute_pose(p2d + 0.5, p3d, cam, est)
+
+    def _solve_pose(self, p2d: np.ndarray, p3d: np.ndarray, camera: Camera,
+                    final: bool = True) -> tuple[Pose, np.ndarray] | None:
+        """(pose, inlier mask) or None; ``final=False`` (a hypothesis): no refinement, capped RANSAC."""
+        if len(p2d) < 4:
+            return None
+        ret = self._solve(p2d, p3d, camera) if final else self._solve(
+            p2d, p3d, camera, refine=False, max_trials=self.config.verification.hypothesis_max_trials)
+        if ret is None:
+            return None
+        try:
+            return pose_from_rigid3d(ret["cam_from_world"]), np.asarray(ret["inlier_mask"], bool).ravel()
+        except ValueError:
+            return None
+
+    def _attempt(self, features: Features, camera: Camera, candidates: np.ndarray, timings: dict,
+                 t0: float) -> LocalizationResult:
+        cfg = self.config
+        vcfg = cfg.verification
         names = tuple(self.bundle.names[int(i)] for i in candidates)
         if len(candidates) == 0:
             return self._fail("no map image to match against", 0, 0, timings, t0, names)
         t = time.perf_counter()
-        q, pids, _ = self.correspondences(features, candidates)
+        groups = self.image_matches(features, candidates, ratio=vcfg.enabled and vcfg.max_ratio is not None)
+        if vcfg.enabled:
+            n_all = sum(len(g.q) for g in groups)
+            groups = filter_distinctive(groups, vcfg.max_ratio)
+            n_kept = sum(len(g.q) for g in groups)
+            if n_all >= max(cfg.min_inliers, 4) > n_kept:
+                timings["matching"] += (time.perf_counter() - t) * 1e3
+                return self._fail(f"low_distinctiveness: {n_kept} of {n_all} 2D-3D matches pass the ratio test "
+                                  f"(second/best C_f <= {vcfg.max_ratio:g})", n_all, 0, timings, t0, names)
+        q, pids, _ = merge_best(groups)[:3]
         timings["matching"] += (time.perf_counter() - t) * 1e3
         n = len(q)
         if n < max(cfg.min_inliers, 4):
@@ -193,16 +237,8 @@ class Localizer:
         t = time.perf_counter()
         p2d = features.keypoints[q].astype(np.float64)
         p3d = self.bundle.points_xyz(pids)
-        est = pycolmap.AbsolutePoseEstimationOptions()
-        est.ransac.max_error = float(cfg.ransac_max_error)
-        est.ransac.random_seed = int(cfg.ransac_seed)
-        cam = self._colmap_camera(camera)
         want_cov = cfg.covariance == "pycolmap"
-        if cfg.refine:
-            ret = pycolmap.estimate_and_refine_absolute_pose(p2d + 0.5, p3d, cam, est, self._refine_options,
-                                                             return_covariance=want_cov)
-        else:
-            ret = pycolmap.estimate_absolute_pose(p2d + 0.5, p3d, cam, est)
+        ret = self._solve(p2d, p3d, camera, want_cov)
         if ret is None:
             timings["pnp"] += (time.perf_counter() - t) * 1e3
             return self._fail(f"PnP RANSAC found no pose from {n} 2D-3D matches", n, 0, timings, t0, names)
@@ -213,6 +249,29 @@ class Localizer:
             return self._fail("PnP returned a non-finite pose", n, 0, timings, t0, names)
         inl = np.asarray(ret["inlier_mask"], bool).ravel()
         n_inl = int(inl.sum())
+        timings["pnp"] += (time.perf_counter() - t) * 1e3
+        factor = 1.0
+        if vcfg.enabled:
+            t = time.perf_counter()
+            verdict = self.verifier.verify(groups, features.keypoints, camera, self.bundle.points_xyz,
+                                           lambda a, b, final: self._solve_pose(a, b, camera, final), pose,
+                                           self._shared_points)
+            if verdict.accepted and verdict.q is not None:   # another hypothesis won: its own solution
+                pose, q = verdict.pose, verdict.q
+                p2d, p3d = features.keypoints[q].astype(np.float64), self.bundle.points_xyz(verdict.pids)
+                inl = np.ones(len(q), bool)
+                n_inl = len(q)
+                want_cov = False
+            if verdict.accepted:
+                reason = self.verifier.sanity(pose, p2d[inl], p3d[inl], camera)
+                verdict_reason = reason
+            else:
+                verdict_reason = verdict.reason
+            timings["verify"] = (time.perf_counter() - t) * 1e3
+            if verdict_reason:
+                return self._fail(verdict_reason, n, n_inl, timings, t0, names)
+            factor = verdict.covariance_factor
+        t = time.perf_counter()
         reason = self._sanity(pose, p3d[inl], n, n_inl)
         if reason:
             timings["pnp"] += (time.perf_counter() - t) * 1e3
@@ -225,9 +284,13 @@ class Localizer:
             else:
                 cov = pose_covariance(pose, p2d[inl], p3d[inl], camera,
                                       loss_scale=self._refine_options.loss_function_scale if cfg.refine else None)
+            cov = cov * factor
         timings["pnp"] += (time.perf_counter() - t) * 1e3
         timings["total"] = (time.perf_counter() - t0) * 1e3
         return LocalizationResult(True, pose, n_inl, n, cov, dict(timings), names, "")
+
+    def _shared_points(self, i: int) -> dict[int, int]:
+        return dict(self.bundle.covisibility(int(i)))
 
     def _sanity(self, pose: Pose, inlier_xyz: np.ndarray, n: int, n_inl: int) -> str:
         cfg = self.config

@@ -787,3 +787,31 @@ def match_one_to_many(q: Features, refs: Sequence[Features], config: MatcherConf
         for k, m in zip(live, _run(A_list, [Bs[k] for k in live], config)):
             out[k] = m
     return out
+
+
+def second_best_scores(q: Features, ref: Features, matches: Matches, exclude_px: float = 0.0) -> np.ndarray:
+    """Distinctiveness of each match: the second-best similarity of its query keypoint over ``ref``.
+
+    For match ``k`` (query keypoint ``idx0[k]`` → ref keypoint ``idx1[k]``) this is the largest
+    similarity of that query row to any *other* ref keypoint, excluding those within ``exclude_px``
+    pixels of the matched one (the same image structure). The product similarity ``C_f`` is used when
+    both sides have semantic descriptors, else the texture one. Computed exactly (float32) on the
+    matched rows only: (M × N_ref) per image. ``-inf`` where the ref has no other keypoint.
+    """
+    m = len(matches)
+    if m == 0:
+        return np.zeros(0, np.float32)
+    i0 = torch.from_numpy(np.asarray(matches.idx0, np.int64))
+    i1 = np.asarray(matches.idx1, np.int64)
+    C = (torch.from_numpy(np.ascontiguousarray(q.desc_texture)).float()[i0]
+         @ torch.from_numpy(np.ascontiguousarray(ref.desc_texture)).float().T)
+    if q.desc_semantic.shape[1] and ref.desc_semantic.shape[1]:
+        C *= (torch.from_numpy(np.ascontiguousarray(q.desc_semantic)).float()[i0]
+              @ torch.from_numpy(np.ascontiguousarray(ref.desc_semantic)).float().T)
+    C = C.numpy()
+    C[np.arange(m), i1] = -np.inf
+    if exclude_px > 0:
+        kp = np.asarray(ref.keypoints, np.float32)
+        d2 = ((kp[None, :, :] - kp[i1][:, None, :]) ** 2).sum(-1)
+        C[d2 <= float(exclude_px) ** 2] = -np.inf
+    return C.max(axis=1).astype(np.float32)

@@ -28,7 +28,7 @@ import sys
 import threading
 import time
 from collections import OrderedDict, deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Sequence
 
 import numpy as np
@@ -56,6 +56,11 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "publish_tf": (True, "broadcast TF map→camera when tf2_ros is available"),
     "warmup": (True, "run one extraction on a blank image at start-up (first-call overhead)"),
     "num_threads": (0, "torch CPU threads; 0 = torch's default"),
+    "verify": (True, "verify every pose before publishing (competing hypotheses; refusals are failures)"),
+    "gate": (True, "hold back poses inconsistent with the last published one and the time elapsed"),
+    "max_speed_mps": (2.0, "gate: fastest plausible camera motion, metres per second"),
+    "max_angular_dps": (120.0, "gate: fastest plausible camera rotation, degrees per second"),
+    "confirm_frames": (3, "gate: consecutive mutually consistent held poses that confirm a relocation"),
 }
 
 USAGE = f"""usage: localizer [--help] --ros-args -p map:=MAP_DIR [-p NAME:=VALUE ...]
@@ -104,11 +109,22 @@ class Stats:
     stage_ms: dict[str, deque] = field(default_factory=dict)
     last_reason: str = ""
     last_success: bool = False
+    refused_by_kind: dict[str, int] = field(default_factory=dict)   # verification refusals (verification.py)
+    gate_held: int = 0
+    gate_relocated: int = 0
 
     def count_malformed(self, reason: str) -> None:
         with self.lock:
             self.malformed += 1
             self.malformed_by_reason[reason] = self.malformed_by_reason.get(reason, 0) + 1
+
+
+def refusal_kind(reason: str) -> str:
+    """The verification refusal kind a failure reason starts with (``ambiguous``, …), or ''."""
+    from semcond_core.verification import REFUSAL_KINDS
+
+    head = (reason or "").split(":", 1)[0].strip()
+    return head if head in REFUSAL_KINDS else ""
 
 
 def percentile(values: Sequence[float], q: float) -> float:
@@ -181,13 +197,21 @@ def _make_node_class():
 
                 torch.set_num_threads(int(p["num_threads"]))
             try:
+                from semcond_core.gating import GateConfig, PoseGate
                 from semcond_core.localization import Localizer, LocalizerConfig
+                from semcond_core.verification import VerificationConfig
 
                 cfg = LocalizerConfig(retrieval_k=int(p["retrieval_k"]), ransac_max_error=float(p["ransac_max_error"]),
                                       min_inliers=int(p["min_inliers"]),
                                       max_keypoints=int(p["max_keypoints"]) or None,
-                                      device=str(p["device"]), precision=str(p["precision"]))
+                                      device=str(p["device"]), precision=str(p["precision"]),
+                                      verification=VerificationConfig(enabled=bool(p["verify"])))
+                self.gate = PoseGate(GateConfig(enabled=bool(p["gate"]), max_speed_mps=float(p["max_speed_mps"]),
+                                                max_angular_dps=float(p["max_angular_dps"]),
+                                                confirm_frames=int(p["confirm_frames"])))
                 self.localizer = Localizer.from_map(p["map"], cfg)
+            except ValueError as err:
+                raise StartupError(f"invalid gating parameter: {err}") from None
             except MapError as err:
                 raise StartupError(str(err)) from None
             except SemcondError as err:
@@ -304,6 +328,7 @@ def _make_node_class():
             with self.prior_lock:
                 had = self.prior is not None
                 self.prior = None
+                self.gate.reset()
             response.success = True
             response.message = "tracking prior cleared" if had else "no tracking prior was set"
             self.get_logger().info(f"relocalize: {response.message}")
@@ -374,6 +399,7 @@ def _make_node_class():
                 result = loc.localize(frame.image, camera, prior)
             for k, v in (result.timings_ms or {}).items():
                 timings.setdefault(k, float(v))
+            result, gate_state = self._gated(result, frame)
             if result.success and result.pose is not None:
                 frame_id = self.params["map_frame"]
                 self.pub_pose.publish(conv.pose_stamped_msg(result.pose, frame_id, frame.stamp))
@@ -394,13 +420,29 @@ def _make_node_class():
                     s.localized += 1
                 else:
                     s.failed += 1
+                    kind = refusal_kind(result.reason)
+                    if kind:
+                        s.refused_by_kind[kind] = s.refused_by_kind.get(kind, 0) + 1
+                s.gate_held += gate_state == "held"
+                s.gate_relocated += gate_state == "relocated"
                 s.latencies_ms.append(latency)
                 s.inliers.append(int(result.num_inliers))
                 for k, v in timings.items():
                     s.stage_ms.setdefault(k, deque(maxlen=50)).append(v)
-            self._publish_status(frame, result, s.last_reason, timings, latency)
+            self._publish_status(frame, result, s.last_reason, timings, latency, gate_state)
 
-        def _publish_status(self, frame: Frame, result, reason: str, timings: dict, latency_ms: float) -> None:
+        def _gated(self, result, frame: Frame):
+            """Motion gate (semcond_core.gating): a held pose becomes a failure with the gate's reason."""
+            if not (result.success and result.pose is not None):
+                return result, ""
+            with self.prior_lock:
+                decision = self.gate.update(result.pose, frame.stamp_ns * 1e-9)
+            if decision.publish:
+                return (replace(result, reason=decision.reason) if decision.reason else result), decision.state
+            return replace(result, success=False, pose=None, covariance=None, reason=decision.reason), decision.state
+
+        def _publish_status(self, frame: Frame, result, reason: str, timings: dict, latency_ms: float,
+                            gate_state: str = "") -> None:
             DiagnosticArray, DiagnosticStatus, KeyValue = self._msgs
             ok = bool(result is not None and result.success)
             values = [KeyValue(key="localized", value=str(ok).lower()),
@@ -408,6 +450,11 @@ def _make_node_class():
             if result is not None:
                 values += [KeyValue(key="num_inliers", value=str(int(result.num_inliers))),
                            KeyValue(key="num_matches", value=str(int(result.num_matches)))]
+            if gate_state:
+                values.append(KeyValue(key="gate", value=gate_state))
+            kind = refusal_kind(reason) if not ok else ""
+            if kind:
+                values.append(KeyValue(key="refusal", value=kind))
             values += [KeyValue(key=f"time_{k}_ms", value=f"{v:.2f}") for k, v in timings.items()]
             status = DiagnosticStatus(level=DiagnosticStatus.OK if ok else DiagnosticStatus.WARN,
                                       name=f"{self.get_fully_qualified_name()}: frame", message=reason[:200],
@@ -440,6 +487,8 @@ def _make_node_class():
                     "feature_cache": len(self.features),
                 }
                 vals.update({f"malformed_{k}": v for k, v in sorted(s.malformed_by_reason.items())})
+                vals.update({"gate_held": s.gate_held, "gate_relocated": s.gate_relocated})
+                vals.update({f"refused_{k}": v for k, v in sorted(s.refused_by_kind.items())})
                 vals.update({f"time_{k}_ms": f"{np.mean(v):.2f}" for k, v in sorted(s.stage_ms.items())})
                 if s.errors and not s.last_success:
                     level, message = DiagnosticStatus.ERROR, f"localization raised errors: {s.last_reason}"

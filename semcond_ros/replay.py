@@ -77,6 +77,8 @@ class ReplayResult:
     node_latencies_ms: list[float] = field(default_factory=list)
     sent_stamps: list[int] = field(default_factory=list)
     estimates: dict[int, Pose] = field(default_factory=dict)
+    covariances: dict[int, np.ndarray] = field(default_factory=dict)   # published 6×6 (pose_with_covariance)
+    reasons: dict[int, str] = field(default_factory=dict)              # frame status message of unlocalized frames
     ground_truth: dict[int, Pose] = field(default_factory=dict)
     metrics: Any = None                   # LocalizationMetrics | None
     error: str | None = None
@@ -102,7 +104,9 @@ class ReplayResult:
             self.metrics = None
             return
         est = {stamp_name(ns): p for ns, p in self.estimates.items()}
-        self.metrics = evaluate_localization(est, gt)
+        cov = {stamp_name(ns): c for ns, c in self.covariances.items()}
+        why = {stamp_name(ns): r for ns, r in self.reasons.items()}
+        self.metrics = evaluate_localization(est, gt, cov, why)
 
     def to_json(self) -> dict:
         def pct(v, q):
@@ -158,7 +162,7 @@ def run_replay(config: ReplayConfig) -> ReplayResult:
     """Replay ``config.bag`` through a fresh localizer node. Bad input (bag, map, rate) raises
     :class:`SemcondError` before the node starts; a node that dies mid-replay ends the replay with
     ``result.error`` set and what was measured so far kept."""
-    from geometry_msgs.msg import PoseStamped
+    from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import CameraInfo, CompressedImage, Image
@@ -186,6 +190,8 @@ def run_replay(config: ReplayConfig) -> ReplayResult:
     client = None
     poses: dict[int, tuple[Pose, float]] = {}
     status: dict[int, tuple[bool, float, float]] = {}  # stamp → (localized, node latency ms, receipt time)
+    covs: dict[int, np.ndarray] = {}
+    reasons: dict[int, str] = {}
     sent: dict[int, float] = {}                          # stamp → publish time
 
     def on_pose(msg) -> None:
@@ -194,11 +200,16 @@ def run_replay(config: ReplayConfig) -> ReplayResult:
         except Exception as err:  # a broken pose message is the node's bug; count it as not localized
             log.warning("ignoring an invalid pose message: %s", err)
 
+    def on_pose_cov(msg) -> None:
+        covs[stamp_to_ns(msg.header.stamp)] = np.asarray(msg.pose.covariance, np.float64).reshape(6, 6)
+
     def on_status(msg) -> None:
         if not msg.status:
             return
         st = msg.status[0]
         vals = {kv.key: kv.value for kv in st.values}
+        if vals.get("localized") != "true":
+            reasons[stamp_to_ns(msg.header.stamp)] = st.message
         try:
             lat = float(vals.get("latency_ms", "nan"))
         except ValueError:
@@ -216,6 +227,8 @@ def run_replay(config: ReplayConfig) -> ReplayResult:
             pub_img = node.create_publisher(Image, proc.topic("image"), qos)
         pub_info = node.create_publisher(CameraInfo, proc.topic("camera_info"), qos)
         node.create_subscription(PoseStamped, proc.topic("pose"), on_pose, QoSProfile(depth=50))
+        node.create_subscription(PoseWithCovarianceStamped, proc.topic("pose_with_covariance"), on_pose_cov,
+                                 QoSProfile(depth=50))
         node.create_subscription(DiagnosticArray, f"{proc.node_name}/frame_status", on_status, QoSProfile(depth=50))
         try:
             wait_until_ready(client, proc, pub_img, timeout=config.startup_timeout)
@@ -276,6 +289,8 @@ def run_replay(config: ReplayConfig) -> ReplayResult:
     result.frames_answered = len(answered)
     result.estimates = {ns: p for ns, (p, _) in poses.items() if ns in sent_set}
     result.poses_received = len(result.estimates)
+    result.covariances = {ns: c for ns, c in covs.items() if ns in result.estimates}
+    result.reasons = {ns: r for ns, r in reasons.items() if ns in sent_set}
     result.frames_localized = sum(1 for v in answered.values() if v[0])
     for ns, (_, lat, t_status) in answered.items():
         t_answer = poses[ns][1] if ns in poses else t_status
@@ -347,6 +362,8 @@ def plot_replay(result: ReplayResult, path: str | Path) -> Path:
         ax.set_ylabel("fraction of frames")
         ax.set_title(f"{title} CDF ({len(v)}/{len(errs)} localized)")
         ax.grid(True, alpha=0.3)
+    if result.metrics is not None:
+        fig.suptitle(result.metrics.honesty_line(), fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -365,8 +382,9 @@ def write_outputs(result: ReplayResult, json_path: str | None, plot_path: str | 
 def cli_bag_eval(args) -> int:
     """``semcond bag eval BAG --map MAP [--json OUT] [--plot PNG] [--rate ack|recorded|HZ]``."""
     node_log = str(Path(args.json).with_suffix(".node.log")) if args.json else None
+    params = {"gate": False} if getattr(args, "no_gate", False) else {}
     cfg = ReplayConfig(bag=args.bag, map_dir=args.map, rate=args.rate, timeout=float(args.timeout),
-                       max_keypoints=args.max_keypoints, node_log=node_log)
+                       max_keypoints=args.max_keypoints, node_log=node_log, node_params=params)
     result = run_replay(cfg)
     write_outputs(result, args.json, args.plot)
     print(result.format_summary())

@@ -254,3 +254,79 @@ def test_cli_evaluate_errors_are_one_line(tmp_path, capsys, fake_dataset):
     res.write_text("other/name.png 1 0 0 0 0 0 0\n")
     assert main(["evaluate", str(res), "synthetic:x"]) == 2
     assert "none of the 1 names" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- wrong poses + covariance honesty
+
+
+def honesty_case():
+    gt = {f"q{i}": GT for i in range(5)}
+    cov = np.diag([0.01, 0.04, 0.09, 1e-4, 1e-4, 1e-4])      # σ = 10, 20, 30 cm in x, y, z
+    est = {
+        "q0": perturbed(0.1, 0.0, direction=(1, 0, 0)),      # 1σ in x: NEES 1
+        "q1": perturbed(0.6, 0.0, direction=(0, 1, 0)),      # wrong (0.6 m > 0.5 m), 3σ in y: NEES 9
+        "q2": perturbed(0.03, 6.0, direction=(0, 0, 1)),     # wrong (6° > 5°), NEES 0.01
+        "q3": perturbed(0.2, 0.0, direction=(1, 0, 0)),      # 2σ ... but its covariance claims σ 2 cm: NEES 100
+        # q4 not localized: counts in wrong_fraction's denominator, never in NEES
+    }
+    covs = {"q0": cov, "q1": cov, "q2": cov[:3, :3], "q3": np.diag([4e-4] * 3)}
+    return est, gt, covs
+
+
+def test_wrong_fraction_and_nees_by_hand():
+    est, gt, covs = honesty_case()
+    m = ev.evaluate_localization(est, gt, covs, {"q4": "ambiguous: 2 hypotheses"})
+    assert m.wrong_count == 2 and m.wrong_fraction == pytest.approx(2 / 5)
+    assert set(m.wrong_names) == {"q1", "q2"}
+    assert m.nees["q0"] == pytest.approx(1.0)
+    assert m.nees["q1"] == pytest.approx(9.0)
+    assert m.nees["q2"] == pytest.approx(0.03 ** 2 / 0.09)
+    assert m.nees["q3"] == pytest.approx(0.04 / 4e-4)
+    assert "q4" not in m.nees
+    # sorted 0.01, 1, 9, 100 → median (1 + 9) / 2; 3 of 4 within chi²₃(0.997) = 14.2
+    assert m.nees_median == pytest.approx(5.0)
+    assert m.within_3sigma_fraction == pytest.approx(0.75)
+    j = m.to_json()
+    for key in ("wrong_fraction", "wrong_count", "nees_median", "within_3sigma_fraction"):
+        assert key in j
+    q = {d["name"]: d for d in j["per_query"]}
+    assert q["q1"]["wrong"] and q["q2"]["wrong"] and not q["q0"]["wrong"] and not q["q4"]["wrong"]
+    assert q["q4"]["reason"].startswith("ambiguous") and q["q3"]["nees"] == pytest.approx(100.0)
+    table = m.format_table()
+    assert "2 = 40.0 %" in table and "75.0 %" in table and "5.00" in table
+    assert "wrong poses 2/5" in m.honesty_line() and "within 3σ 75 %" in m.honesty_line()
+
+
+def test_nees_degenerate_and_absent_covariances():
+    est, gt, _ = honesty_case()
+    assert ev.position_nees(est["q0"], GT, np.zeros((3, 3))) == math.inf
+    assert ev.position_nees(est["q0"], GT, np.full((3, 3), np.nan)) == math.inf
+    with pytest.raises(InputError):
+        ev.position_nees(est["q0"], GT, np.eye(2))
+    m = ev.evaluate_localization(est, gt)
+    assert m.nees_median is None and m.within_3sigma_fraction is None and m.wrong_count == 2
+    assert "n/a" in m.format_table()
+    assert json.loads(json.dumps(m.to_json()))["within_3sigma_fraction"] is None
+
+
+def test_cli_evaluate_reads_covariance_sidecar(tmp_path, capsys, fake_dataset):
+    from semcond_core.cli import main
+    from semcond_core.results_io import covariance_path, failures_path, write_covariances, write_failures
+
+    est, _, covs = honesty_case()
+    res = tmp_path / "res.txt"
+    write_results(res, est)
+    full = {n: (c if c.shape == (6, 6) else np.pad(c, ((0, 3), (0, 3))) + np.diag([0, 0, 0, 1, 1, 1]))
+            for n, c in covs.items()}
+    write_covariances(covariance_path(res), full)
+    write_failures(failures_path(res), {"q4": "ambiguous: tie"})
+    out = tmp_path / "m.json"
+    assert main(["evaluate", str(res), "synthetic:x", "--json", str(out)]) == 0
+    j = json.loads(out.read_text())
+    assert j["wrong_count"] == 2 and j["within_3sigma_fraction"] == pytest.approx(0.75)
+    assert {d["name"]: d for d in j["per_query"]}["q4"]["reason"] == "ambiguous: tie"
+    assert "within 3 sigma" in capsys.readouterr().out
+    (tmp_path / "bad.cov").write_text("q0 1 2 3\n")
+    assert main(["evaluate", str(res), "synthetic:x", "--covariance", str(tmp_path / "bad.cov")]) == 2
+    assert "bad.cov:1" in capsys.readouterr().err
+    assert main(["evaluate", str(res), "synthetic:x", "--covariance", str(tmp_path / "none.cov")]) == 2

@@ -45,7 +45,7 @@ EPS = 1e-6
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 PRESETS: dict[str, dict] = {
     "small": {"n_map": 20, "n_test": 10},
-    # repeated structure: identical posters/panels along every wall and identical floor tiles
+    # repeated structure: identical posters along every wall, three distinct boxes
     "repeated": {"n_map": 40, "n_test": 24, "repeated": True, "n_boxes": 3, "n_cylinders": 0},
     "repeated-small": {"n_map": 24, "n_test": 12, "repeated": True, "n_boxes": 3, "n_cylinders": 0},
 }
@@ -62,8 +62,9 @@ class SyntheticConfig:
     room: tuple[float, float, float] = (6.0, 5.0, 3.0)
     n_boxes: int = 10
     n_cylinders: int = 2
-    #: walls, floor and ceiling made of identical repeated panels (see :func:`_repeated_surface`), so that
-    #: several places look the same locally; only the few objects and faint wall noise tell them apart
+    #: all four walls made of one identical repeated panel (a framed poster every ``repeat_period`` m, see
+    #: :func:`_repeated_surface`), so that several places look the same locally; the floor, the ceiling
+    #: and a few objects tell them apart
     repeated: bool = False
     repeat_period: float = 1.0      # metres between identical panels
 
@@ -300,22 +301,17 @@ def _ceiling(rng, h: int, w: int) -> np.ndarray:
     return img
 
 
-def _repeated_surface(rng, noise_rng, h: int, w: int, kind: str, hue: float, period: float) -> np.ndarray:
-    """A surface tiled along u with one identical ``period``-metre panel (a framed poster on a wall, a
-    patterned tile on the floor/ceiling), plus faint unique noise so only fine texture differs."""
+def _repeated_wall(rng, noise_rng, h: int, w: int, hue: float, period: float) -> np.ndarray:
+    """A wall tiled along u with one identical ``period``-metre panel (a framed poster and a skirting
+    board), plus faint unique noise (from ``noise_rng``) so that only fine texture differs."""
     pw = max(8, int(round(period / TEXEL)))
-    if kind == "wall":
-        tile = np.empty((h, pw, 3), np.float32)
-        tile[:] = _hsv(hue, 0.15, 0.8)
-        ph, pwid = int(1.2 / TEXEL), int(0.7 * pw)
-        y0, x0 = int(1.0 / TEXEL), (pw - pwid) // 2
-        tile[y0 - 6:y0 + ph + 6, x0 - 6:x0 + pwid + 6] = _hsv(hue + 0.5, 0.3, 0.2)
-        tile[y0:y0 + ph, x0:x0 + pwid] = _pattern(rng, ph, pwid, "blobs", _palette(rng, hue + 0.3))
-        skirting = int(0.1 / TEXEL)
-        tile[h - skirting:] = _hsv(hue + 0.5, 0.3, 0.35)
-    else:
-        tile = _pattern(rng, min(h, pw), pw, "checker" if kind == "floor" else "dots", _palette(rng, hue))
-        tile = np.tile(tile, (int(np.ceil(h / tile.shape[0])), 1, 1))[:h]
+    tile = np.empty((h, pw, 3), np.float32)
+    tile[:] = _hsv(hue, 0.15, 0.8)
+    ph, pwid = min(int(1.2 / TEXEL), h // 2), int(0.7 * pw)
+    y0, x0 = min(int(1.0 / TEXEL), h // 4), (pw - pwid) // 2
+    tile[max(0, y0 - 6):y0 + ph + 6, max(0, x0 - 6):x0 + pwid + 6] = _hsv(hue + 0.5, 0.3, 0.2)
+    tile[y0:y0 + ph, x0:x0 + pwid] = _pattern(rng, ph, pwid, "blobs", _palette(rng, hue + 0.3))
+    tile[h - int(0.1 / TEXEL):] = _hsv(hue + 0.5, 0.3, 0.35)
     img = np.tile(tile, (1, int(np.ceil(w / pw)), 1))[:, :w]
     return np.ascontiguousarray(img + 0.02 * _noise(noise_rng, h, w, 40.0), dtype=np.float32)
 
@@ -694,14 +690,11 @@ def build_scene(config: SyntheticConfig = SyntheticConfig()) -> SyntheticScene:
     tex_ids = []
     names = ["wall x=0", f"wall x={lx:g}", "wall y=0", f"wall y={ly:g}", "floor", "ceiling"]
     dims = [(ly, lz), (ly, lz), (lx, lz), (lx, lz), (lx, ly), (lx, ly)]
-    rep_rng = np.random.default_rng([config.seed, 7]) if config.repeated else None
     for i, (du, dv) in enumerate(dims):
         h, w = int(np.ceil(dv / TEXEL)), int(np.ceil(du / TEXEL))
-        if rep_rng is not None:
-            kind = "wall" if i < 4 else ("floor" if i == 4 else "ceiling")
-            panel_rng = np.random.default_rng([config.seed, 7, 0 if i < 4 else i])  # one poster for all walls
-            img = _repeated_surface(panel_rng, np.random.default_rng([config.seed, 8, i]), h, w, kind,
-                                    wall_hue if i < 4 else rep_rng.random(), config.repeat_period)
+        if config.repeated and i < 4:   # the same poster rng for every wall: identical panels everywhere
+            img = _repeated_wall(np.random.default_rng([config.seed, 7]), np.random.default_rng([config.seed, 8, i]),
+                                 h, w, wall_hue, config.repeat_period)
         elif i < 4:
             img = _wall(rng, h, w, wall_hue + 0.08 * (i - 1.5))
         elif i == 4:

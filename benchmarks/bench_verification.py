@@ -1,0 +1,137 @@
+"""Verification stages, measured: wrong poses, localized fraction, accuracy, NEES and latency per stage.
+
+``python -m benchmarks.bench_verification --scene NAME=MAP_DATASET@MAP_FRAMES@QUERY_FRAMES ... --json OUT``
+builds each map once (``--work DIR``, reused), extracts every query once, then localizes the cached
+query features with each variant of :class:`~semcond_core.verification.VerificationConfig` in the same
+run (round-robin per query, so machine load hits all variants alike). ``today`` is verification off —
+the localizer before issue #11. Latency is the ``localize_features`` time (retrieval → matching →
+PnP → verification) plus the shared extraction time, so ratios are end-to-end per query.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+
+from semcond_core.verification import VerificationConfig
+
+from .common import load_average, peak_rss_mb
+
+log = logging.getLogger(__name__)
+
+VARIANTS: dict[str, VerificationConfig] = {
+    "today": VerificationConfig(enabled=False),
+    "ratio0.9": VerificationConfig(hypotheses=False, max_ratio=0.9),
+    "hypotheses": VerificationConfig(),
+    "hypotheses+ratio0.9": VerificationConfig(max_ratio=0.9),
+    "hypotheses+sanity": VerificationConfig(min_spread=0.25, max_view_angle_deg=60.0),
+    "default": VerificationConfig(),
+}
+
+
+def _build_map(dataset: str, frames: str, out: Path, method: str, max_keypoints: int) -> None:
+    if (out / "map.yaml").is_file():
+        return
+    from semcond_core.cli import main
+    args = ["map", "build", dataset, "--frames", frames, "--out", str(out), "--method", method,
+            "--max-keypoints", str(max_keypoints)]
+    if method == "conditioned":
+        args.append("--no-reasoning")
+    if main(args) != 0:
+        raise RuntimeError(f"map build failed for {dataset}")
+
+
+def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
+              variants: dict[str, VerificationConfig]) -> dict:
+    from semcond_core.datasets import load_dataset
+    from semcond_core.evaluation import evaluate_localization
+    from semcond_core.localization import Localizer, LocalizerConfig
+
+    dataset, map_frames, query_frames = spec.split("@")
+    map_dir = work / f"{name}-{method}-{max_keypoints}"
+    _build_map(dataset, map_frames, map_dir, method, max_keypoints)
+    base = Localizer.from_map(map_dir, LocalizerConfig())
+    locs = {k: Localizer(base.bundle, base.method, replace(base.config, verification=v)) for k, v in variants.items()}
+    queries = load_dataset(dataset, query_frames).images
+    gt = {im.name: im.cam_from_world for im in queries}
+    est: dict[str, dict] = {k: {} for k in variants}
+    cov: dict[str, dict] = {k: {} for k in variants}
+    why: dict[str, dict] = {k: {} for k in variants}
+    ms: dict[str, list] = {k: [] for k in variants}
+    stage: dict[str, list] = {k: [] for k in variants}
+    extract_ms = []
+    for im in queries:
+        t = time.perf_counter()
+        feats = base.extract(im.load_image())
+        extract_ms.append((time.perf_counter() - t) * 1e3)
+        for k, loc in locs.items():
+            t = time.perf_counter()
+            res = loc.localize_features(feats, im.camera)
+            ms[k].append((time.perf_counter() - t) * 1e3)
+            stage[k].append(res.timings_ms.get("verify", 0.0))
+            if res.success:
+                est[k][im.name] = res.pose
+                cov[k][im.name] = res.covariance
+            else:
+                why[k][im.name] = res.reason
+    out = {"dataset": dataset, "map_frames": map_frames, "query_frames": query_frames, "method": method,
+           "max_keypoints": max_keypoints, "queries": len(queries),
+           "extract_ms_median": float(np.median(extract_ms)), "variants": {}}
+    e0 = float(np.median(extract_ms))
+    base_total = float(np.median(np.asarray(ms["today"]) + np.asarray(extract_ms))) if "today" in ms else None
+    for k in variants:
+        m = evaluate_localization(est[k], gt, cov[k], why[k])
+        j = m.to_json()
+        total = float(np.median(np.asarray(ms[k]) + np.asarray(extract_ms)))
+        nees_ok = [m.nees[n] for n, t, r in m.errors if n in m.nees and n not in m.wrong_names]
+        out["variants"][k] = {
+            "config": asdict(variants[k]),
+            "localized_fraction": j["localized_fraction"], "wrong_fraction": j["wrong_fraction"],
+            "wrong_count": j["wrong_count"], "wrong_names": j["wrong_names"],
+            "median_translation_m": j["median_translation_m"], "median_rotation_deg": j["median_rotation_deg"],
+            "recall_5cm_5deg": j["recall"]["0.05m,5deg"], "nees_median": j["nees_median"],
+            "within_3sigma_fraction": j["within_3sigma_fraction"],
+            "nees_correct_p50_p90": [float(np.percentile(nees_ok, q)) for q in (50, 90)] if nees_ok else None,
+            "localize_ms_median": float(np.median(ms[k])), "verify_ms_median": float(np.median(stage[k])),
+            "total_ms_median": total, "latency_ratio_vs_today": total / base_total if base_total else None,
+            "refusals": sorted({r.split(":")[0] for r in why[k].values()}),
+            "failed": why[k],
+        }
+        log.info("%s %-22s localized %.3f wrong %d within3σ %s median %.2f cm  total %.0f ms (extract %.0f)",
+                 name, k, j["localized_fraction"], j["wrong_count"], j["within_3sigma_fraction"],
+                 100 * (j["median_translation_m"] or np.inf), total, e0)
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scene", action="append", required=True, help="NAME=DATASET@MAP_FRAMES@QUERY_FRAMES")
+    p.add_argument("--work", default="out/bench_verification", help="map cache directory")
+    p.add_argument("--method", default="conditioned")
+    p.add_argument("--max-keypoints", type=int, default=1024)
+    p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--json", required=True)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    variants = {k: VARIANTS[k] for k in args.variants.split(",")}
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    result = {"load_average_start": load_average(), "scenes": {}}
+    for sc in args.scene:
+        name, spec = sc.split("=", 1)
+        result["scenes"][name] = run_scene(name, spec, work, args.method, args.max_keypoints, variants)
+        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+    result["load_average_end"] = load_average()
+    result["peak_rss_mb"] = peak_rss_mb()
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

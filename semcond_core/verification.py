@@ -1,0 +1,277 @@
+"""Verification of a localization before it is published: no confidently wrong pose.
+
+Repeated structure (identical posters, windows, shelves) makes a query keypoint match several map
+points equally well; merging all retrieved images' matches then mixes places and PnP may lock onto
+the wrong one with many inliers. The stages here, each switchable in :class:`VerificationConfig`:
+
+* **distinctiveness** — ``second-best / best`` product similarity ``C_f`` of each matched query
+  keypoint within its map image (:func:`semcond_core.matching.second_best_scores`); matches above
+  ``max_ratio`` are dropped as near-ties. Off by default: measured, it removes mostly good matches.
+* **competing hypotheses** — the retrieved map images are grouped by covisibility (map images sharing
+  3D points); PnP runs per group and on all matches merged; every hypothesis is scored on *all*
+  candidate correspondences (a keypoint counts when any of its candidate 3D points reprojects within
+  ``support_px``). The best wins only when every disagreeing hypothesis (more than ``agree_m`` /
+  ``agree_deg`` away) has less than ``1/min_margin`` of its support; else the query is refused as
+  ``ambiguous``. The winner is re-solved on its own consistent correspondences.
+* **geometric sanity** of the winner — inlier spread over the image (``min_spread``, share of a
+  4×4 grid of cells holding an inlier), median reprojection residual (``max_median_residual_px``),
+  and viewing-direction consistency with the map images whose points are inliers
+  (``max_view_angle_deg``).
+* **honest covariance** — the Jacobian covariance of the final refinement times ``covariance_scale``
+  (calibrated on the dev scenes, README), further inflated by the runner-up's pull: when a
+  disagreeing hypothesis has support ``s2`` against the winner's ``s1`` the covariance grows by
+  ``1 + ambiguity_inflation · s2 / s1``.
+
+A refusal is ``Verdict(accepted=False, reason=...)`` whose ``reason`` starts with one of
+:data:`REFUSAL_KINDS`; the localizer turns it into a failed ``LocalizationResult``.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .types import Camera, Pose
+
+log = logging.getLogger(__name__)
+
+#: the first word of every refusal reason (counted per kind in the node's diagnostics)
+REFUSAL_KINDS = ("ambiguous", "low_distinctiveness", "low_spread", "high_residual", "view_direction")
+
+
+@dataclass(frozen=True)
+class VerificationConfig:
+    enabled: bool = True
+    # distinctiveness (ratio test on C_f within each map image)
+    max_ratio: float | None = None        # drop matches with second-best/best above this; None = off
+    ratio_exclude_px: float = 4.0         # second best ignores ref keypoints this close to the best one
+    # competing hypotheses
+    hypotheses: bool = True
+    min_group_shared: int = 15            # map images sharing ≥ this many 3D points are one group
+    min_group_matches: int = 12           # a group needs this many 2D–3D matches for its own PnP
+    hypothesis_max_trials: int = 2000     # RANSAC trials of a group's PnP (no refinement: it is only scored)
+    support_px: float = 6.0               # reprojection error for a keypoint to support a hypothesis
+    agree_m: float = 0.25                 # hypotheses closer than this (and agree_deg) agree
+    agree_deg: float = 5.0
+    min_margin: float = 1.5               # winner support / best disagreeing support, else ambiguous
+    # geometric sanity
+    min_spread: float = 0.0               # share of 4×4 image cells holding an inlier; 0 = off
+    max_median_residual_px: float | None = None
+    max_view_angle_deg: float | None = None
+    # covariance
+    covariance_scale: float = 1.0
+    ambiguity_inflation: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.min_margin < 1.0:
+            raise ValueError(f"VerificationConfig.min_margin must be ≥ 1, got {self.min_margin}")
+        if self.covariance_scale <= 0:
+            raise ValueError(f"VerificationConfig.covariance_scale must be > 0, got {self.covariance_scale}")
+        if self.max_ratio is not None and not 0 < self.max_ratio <= 1:
+            raise ValueError(f"VerificationConfig.max_ratio must be in (0, 1], got {self.max_ratio}")
+
+
+@dataclass(frozen=True)
+class ImageMatches:
+    """2D–3D candidates from one retrieved map image."""
+
+    image: int              # map image index
+    q: np.ndarray           # (M,) query keypoint indices
+    pids: np.ndarray        # (M,) point3D ids
+    scores: np.ndarray      # (M,) C_f of the match
+    ratio: np.ndarray | None = None  # (M,) second-best / best C_f (None when not computed)
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    pose: Pose
+    support: int                           # query keypoints consistent with the pose (all candidates)
+    source: str                            # "merged" or "group:<map image indices>"
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """Outcome of :meth:`Verifier.verify`. ``pose``/``p2d``/``p3d`` are the winner and its inliers."""
+
+    accepted: bool
+    reason: str = ""
+    pose: Pose | None = None
+    q: np.ndarray | None = None          # winner's consistent correspondences (query kp idx, point ids)
+    pids: np.ndarray | None = None
+    covariance_factor: float = 1.0
+    winner_support: int = 0
+    runner_up_support: int = 0
+    num_hypotheses: int = 0
+    stats: dict[str, float] = field(default_factory=dict)
+
+
+def merge_best(groups: Sequence[ImageMatches]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One row per query keypoint over all groups: the best-scoring candidate (query idx, point id, score)."""
+    groups = [g for g in groups if len(g.q)]
+    if not groups:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32)
+    q = np.concatenate([g.q for g in groups])
+    p = np.concatenate([g.pids for g in groups])
+    s = np.concatenate([g.scores for g in groups])
+    order = np.lexsort((-s, q))            # by query keypoint, best score first
+    q, p, s = q[order], p[order], s[order]
+    first = np.r_[True, q[1:] != q[:-1]]
+    return q[first], p[first], s[first]
+
+
+def filter_distinctive(groups: Sequence[ImageMatches], max_ratio: float | None) -> list[ImageMatches]:
+    """Drop matches whose second-best/best ratio exceeds ``max_ratio`` (near-ties)."""
+    if max_ratio is None:
+        return list(groups)
+    out = []
+    for g in groups:
+        if g.ratio is None:
+            out.append(g)
+            continue
+        keep = g.ratio <= max_ratio
+        out.append(ImageMatches(g.image, g.q[keep], g.pids[keep], g.scores[keep], g.ratio[keep]))
+    return out
+
+
+def pose_distance(a: Pose, b: Pose) -> tuple[float, float]:
+    """(camera-centre distance m, rotation angle deg) between two cam_from_world poses."""
+    R = a.R @ b.R.T
+    s = np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return float(np.linalg.norm(a.center - b.center)), math.degrees(math.atan2(s, np.trace(R) - 1.0))
+
+
+def reprojection_errors(pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Camera) -> np.ndarray:
+    """Pixel reprojection error per point; ``inf`` for points behind the camera."""
+    pc = pose.transform(p3d)
+    err = np.full(len(p2d), np.inf)
+    front = pc[:, 2] > 1e-6
+    if np.any(front):
+        err[front] = np.linalg.norm(camera.project(pc[front]) - p2d[front], axis=1)
+    return err
+
+
+def group_images(images: Sequence[int], shared: Callable[[int], dict[int, int]], min_shared: int) -> list[list[int]]:
+    """Connected components of ``images`` linked when they share ≥ ``min_shared`` 3D points."""
+    images = [int(i) for i in images]
+    parent = {i: i for i in images}
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    members = set(images)
+    for i in images:
+        for j, n in shared(i).items():
+            if j in members and n >= min_shared:
+                parent[find(i)] = find(j)
+    comps: dict[int, list[int]] = {}
+    for i in images:
+        comps.setdefault(find(i), []).append(i)
+    return list(comps.values())
+
+
+def spread(p2d: np.ndarray, camera: Camera, cells: int = 4) -> float:
+    """Share of a ``cells``×``cells`` grid over the image that holds at least one of ``p2d``."""
+    if len(p2d) == 0:
+        return 0.0
+    cx = np.clip((p2d[:, 0] / camera.width * cells).astype(int), 0, cells - 1)
+    cy = np.clip((p2d[:, 1] / camera.height * cells).astype(int), 0, cells - 1)
+    return float(len(np.unique(cy * cells + cx)) / cells ** 2)
+
+
+class Verifier:
+    """Runs the stages of :class:`VerificationConfig` on one query's candidate correspondences.
+
+    ``solve(p2d, p3d, final)`` is the caller's PnP → ``(pose, inlier mask)`` or None, so the hypotheses
+    use the localizer's estimator; ``final=False`` for a hypothesis (cheap), True for the winner's re-solve.
+    """
+
+    def __init__(self, config: VerificationConfig = VerificationConfig()) -> None:
+        self.config = config
+
+    def verify(self, groups: Sequence[ImageMatches], keypoints: np.ndarray, camera: Camera,
+               points_xyz: Callable[[np.ndarray], np.ndarray],
+               solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
+               merged_pose: Pose, shared: Callable[[int], dict[int, int]]) -> Verdict:
+        """Score the merged pose and one PnP hypothesis per covisibility group of the retrieved images
+        on all candidate correspondences; accept the best only with a clear margin (see module doc)."""
+        cfg = self.config
+        groups = [g for g in groups if len(g.q)]
+        all_q = np.concatenate([g.q for g in groups]) if groups else np.zeros(0, np.int64)
+        all_p = np.concatenate([g.pids for g in groups]) if groups else np.zeros(0, np.int64)
+        all_2d = keypoints[all_q].astype(np.float64)
+        all_3d = points_xyz(all_p)
+
+        def support(pose: Pose) -> tuple[int, np.ndarray]:
+            err = reprojection_errors(pose, all_2d, all_3d, camera)
+            ok = err <= cfg.support_px
+            return int(len(np.unique(all_q[ok]))), err
+
+        hyps = [Hypothesis(merged_pose, support(merged_pose)[0], "merged")]
+        if cfg.hypotheses:
+            by_image = {g.image: g for g in groups}
+            for comp in group_images(list(by_image), shared, cfg.min_group_shared):
+                q, p = merge_best([by_image[i] for i in comp])[:2]
+                if len(q) < cfg.min_group_matches:
+                    continue
+                ret = solve(keypoints[q].astype(np.float64), points_xyz(p), False)
+                if ret is None:
+                    continue
+                hyps.append(Hypothesis(ret[0], support(ret[0])[0], "group:" + ",".join(map(str, sorted(comp)))))
+        hyps.sort(key=lambda h: -h.support)
+        win = hyps[0]
+        rival = next((h for h in hyps[1:] if not self._agree(h.pose, win.pose)), None)
+        s2 = rival.support if rival is not None else 0
+        stats = {"hypotheses": float(len(hyps)), "winner_support": float(win.support), "runner_up_support": float(s2)}
+        common = dict(winner_support=win.support, runner_up_support=s2, num_hypotheses=len(hyps), stats=stats)
+        if rival is not None and win.support < cfg.min_margin * s2:
+            return Verdict(False, f"ambiguous: {len(hyps)} pose hypotheses, best {win.support} vs competing "
+                                  f"{s2} supporting keypoints (margin < {cfg.min_margin:g})", **common)
+        # the winner's own correspondences: per keypoint its best-fitting candidate
+        pose = win.pose
+        if win.source != "merged":
+            _, err = support(pose)
+            ok = err <= cfg.support_px
+            order = np.lexsort((err[ok], all_q[ok]))
+            qq, pp = all_q[ok][order], all_p[ok][order]
+            first = np.r_[True, qq[1:] != qq[:-1]] if len(qq) else np.zeros(0, bool)
+            qq, pp = qq[first], pp[first]
+            ret = solve(keypoints[qq].astype(np.float64), points_xyz(pp), True) if len(qq) >= 4 else None
+            if ret is None:
+                return Verdict(False, "ambiguous: the winning hypothesis does not re-solve", **common)
+            pose, inl = ret
+            q_w, p_w = qq[inl], pp[inl]
+        else:
+            q_w = p_w = None
+        factor = cfg.covariance_scale * (1.0 + cfg.ambiguity_inflation * s2 / max(win.support, 1))
+        return Verdict(True, "", pose, q_w, p_w, factor, **common)
+
+    def _agree(self, a: Pose, b: Pose) -> bool:
+        dt, dr = pose_distance(a, b)
+        return dt <= self.config.agree_m and dr <= self.config.agree_deg
+
+    def sanity(self, pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Camera,
+               map_dirs: np.ndarray | None = None) -> str:
+        """Geometric sanity of an accepted pose on its inliers; '' when fine, else a refusal reason."""
+        cfg = self.config
+        if cfg.min_spread > 0:
+            sp = spread(p2d, camera)
+            if sp < cfg.min_spread:
+                return f"low_spread: inliers cover {sp:.2f} of the image grid (< {cfg.min_spread:g})"
+        if cfg.max_median_residual_px is not None:
+            med = float(np.median(reprojection_errors(pose, p2d, p3d, camera)))
+            if med > cfg.max_median_residual_px:
+                return f"high_residual: median reprojection error {med:.2f} px > {cfg.max_median_residual_px:g}"
+        if cfg.max_view_angle_deg is not None and map_dirs is not None and len(map_dirs):
+            d = pose.R[2]
+            ang = np.degrees(np.arccos(np.clip(map_dirs @ d, -1, 1)))
+            med = float(np.median(ang))
+            if med > cfg.max_view_angle_deg:
+                return (f"view_direction: median angle {med:.0f} deg to the viewing directions of the map images "
+                        f"that saw the inliers (> {cfg.max_view_angle_deg:g})")
+        return ""
