@@ -26,7 +26,7 @@ def test_consistent_track_is_published_and_planted_wrong_frame_is_held():
     assert g.update(at(0.05), 0.1).state == "consistent"          # 0.05 m in 0.1 s ≤ 0.2 m
     d = g.update(at(4.0, 3.0), 0.2)                                # a frame from the other side of the room
     assert not d.publish and d.state == "held" and d.pending == 1
-    assert d.reason.startswith("held: inconsistent with the tracking prior") and "moved 4.93 m" in d.reason
+    assert d.reason.startswith("held: inconsistent with the tracking prior") and "moved 4.96 m" in d.reason
     assert np.allclose(g.prior.center, [0.05, 0, 1])              # the prior is untouched
     d = g.update(at(0.15), 0.3)                                    # the track goes on: 0.1 m in 0.2 s
     assert d.publish and d.state == "consistent" and d.pending == 0
