@@ -23,6 +23,10 @@ from semcond_ros.bag import T0_NS, read_bag_messages, summarize_bag, write_bag  
 IMAGE_TOPIC, INFO_TOPIC = "/camera/image_raw", "/camera/camera_info"
 
 
+#: the test frames are not a continuous trajectory (~1 m / 60° apart at 4 Hz): no motion gate
+NO_GATE = {"gate": False}
+
+
 @pytest.fixture(scope="module")
 def frames():
     return ros_utils.scene("test")
@@ -154,6 +158,7 @@ def test_replay_ack_scores_every_frame(bags, frames, map_dir, tmp_path):
     from semcond_ros.replay import ReplayConfig, run_replay, write_outputs
 
     res = run_replay(ReplayConfig(bag=str(bags["mcap"]), map_dir=str(map_dir), rate="ack", domain_id=DOMAIN_ID,
+                                  node_params=NO_GATE,
                                   progress=False))
     assert res.ok, res.error
     assert res.node_exit_code == 0
@@ -183,7 +188,7 @@ def test_replay_fixed_rate_counts_drops_and_node_death(bags, frames, map_dir, tm
     the node mid-replay ends it with a clear error and keeps what was measured."""
     from semcond_ros.replay import ReplayConfig, run_replay, write_outputs
 
-    res = run_replay(ReplayConfig(bag=str(bags["db3"]), map_dir=str(map_dir), rate="20", timeout=60,
+    res = run_replay(ReplayConfig(bag=str(bags["db3"]), map_dir=str(map_dir), rate="20", timeout=60, node_params=NO_GATE,
                                   domain_id=DOMAIN_ID, progress=False))
     assert res.ok, res.error
     assert res.frames_sent == len(frames)
@@ -196,7 +201,7 @@ def test_replay_fixed_rate_counts_drops_and_node_death(bags, frames, map_dir, tm
         if i == 1:
             os.kill(proc.pid, signal.SIGKILL)
 
-    res = run_replay(ReplayConfig(bag=str(bags["mcap"]), map_dir=str(map_dir), rate="ack", timeout=60,
+    res = run_replay(ReplayConfig(bag=str(bags["mcap"]), map_dir=str(map_dir), rate="ack", timeout=60, node_params=NO_GATE,
                                   domain_id=DOMAIN_ID, progress=False, on_frame=kill_after_two))
     assert not res.ok and "died" in res.error
     assert res.node_exit_code == -signal.SIGKILL
@@ -252,6 +257,7 @@ def test_replay_over_a_real_strecha_scene(shared_data, tmp_path):
     queries = load_dataset(scene, "odd")
     bag = write_bag(queries, tmp_path / "odd.mcap", rate_hz=2.0, progress=False)
     res = run_replay(ReplayConfig(bag=str(bag), map_dir=str(tmp_path / "map"), rate="ack", domain_id=DOMAIN_ID,
+                                  node_params=NO_GATE,
                                   progress=False))
     assert res.ok, res.error
     assert res.frames_sent == len(queries) and res.frames_answered == len(queries)

@@ -46,7 +46,7 @@ def client():
 @pytest.fixture(scope="module")
 def io(map_dir, client):
     proc = LocalizerProcess(map_dir, params={"qos": "reliable", "compressed_topic": "image/compressed",
-                                             "num_threads": 2},
+                                             "num_threads": 2, "gate": False},  # frames are not a trajectory
                             domain_id=DOMAIN_ID).start()
     io = NodeIO(client, proc, compressed="image/compressed")
     try:
@@ -312,7 +312,7 @@ def test_flood_30hz_60s_bounded_memory_and_responsive(map_dir, client, test_fram
     RSS swings by ~100 MB within one extraction, so memory is compared as the median of frequent samples
     over the first and the last 15 s of the 60 s, measured after a warm-up that fills the feature cache.
     """
-    proc = LocalizerProcess(map_dir, params={"num_threads": 2, "feature_cache_size": 8},
+    proc = LocalizerProcess(map_dir, params={"num_threads": 2, "feature_cache_size": 8, "gate": False},
                             domain_id=DOMAIN_ID).start()  # default QoS (sensor_data, best effort)
     io = NodeIO(client, proc)
     try:
