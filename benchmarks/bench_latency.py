@@ -80,6 +80,7 @@ class LatencyConfig:
     threads: int = THREADS
     cache_dir: str | None = None
     progress: bool = True
+    verify_baseline: bool = True     # also fp32 nodes with verification off (the pre-#11 localizer), same run
 
 
 @dataclass(frozen=True)
@@ -87,10 +88,11 @@ class NodeConfig:
     keypoints: int
     precision: str
     map_dir: str
+    verify: bool = True              # node parameter ``verify`` (pose verification before publishing)
 
     @property
     def label(self) -> str:
-        return f"{self.keypoints}kp-{self.precision}"
+        return f"{self.keypoints}kp-{self.precision}" + ("" if self.verify else "-noverify")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -227,6 +229,7 @@ def _frame_row(io: _NodeIO, stamps: Sequence[int], gts: dict[int, Any]) -> dict[
     return {
         "keypoints": io.config.keypoints,
         "precision": io.config.precision,
+        "verify": io.config.verify,
         "p50_ms": round(t.median_ms, 2) if t else None,
         "p95_ms": round(t.p95_ms, 2) if t else None,
         "mean_ms": round(t.mean_ms, 2) if t else None,
@@ -279,7 +282,8 @@ def measure_nodes(configs: Sequence[NodeConfig], frames: Sequence[tuple[Any, np.
     try:
         for c in configs:
             params = {"precision": c.precision, "max_keypoints": c.keypoints, "device": "cpu",
-                      "qos": "reliable", "num_threads": int(threads), "publish_tf": False}
+                      "qos": "reliable", "num_threads": int(threads), "publish_tf": False,
+                      "verify": c.verify, "gate": False}   # test frames are not a trajectory
             ios.append(_NodeIO(c, LocalizerProcess(c.map_dir, params=params, domain_id=domain_id).start()))
         client = RosClient("semcond_bench_latency", domain_id=domain_id)
         node = client.node
@@ -381,10 +385,11 @@ class InProcessStages:
 
     def __init__(self, configs: Sequence[NodeConfig], reasoning_estimate: bool = False) -> None:
         from semcond_core.localization import Localizer, LocalizerConfig
+        from semcond_core.verification import VerificationConfig
 
-        self.locs = {c.label: Localizer.from_map(c.map_dir, LocalizerConfig(device="cpu", precision=c.precision,
-                                                                            max_keypoints=c.keypoints))
-                     for c in configs}
+        self.locs = {c.label: Localizer.from_map(c.map_dir, LocalizerConfig(
+            device="cpu", precision=c.precision, max_keypoints=c.keypoints,
+            verification=VerificationConfig(enabled=c.verify))) for c in configs}
         self.precision = {c.label: c.precision for c in configs}
         self.samples: dict[str, dict[str, list[float]]] = {k: {} for k in self.locs}
         self._random_reasoning = None
@@ -458,6 +463,19 @@ def measure_inprocess(configs: Sequence[NodeConfig], frames: Sequence[tuple[Any,
 # ----------------------------------------------------------------------------------------------
 # report
 # ----------------------------------------------------------------------------------------------
+def verification_cost(rows: Sequence[dict]) -> list[dict]:
+    """Per keypoint count (fp32): p50 with verification / p50 without, same run (issue #11: ≤ 1.1)."""
+    by = {(r["keypoints"], r["verify"]): r for r in rows if r["precision"] == "fp32"}
+    out = []
+    for (kp, verify), r in sorted(by.items()):
+        base = by.get((kp, False))
+        if verify and base is not None and r["p50_ms"] and base["p50_ms"]:
+            out.append({"keypoints": kp, "p50_ms_verify": r["p50_ms"], "p50_ms_noverify": base["p50_ms"],
+                        "ratio": round(r["p50_ms"] / base["p50_ms"], 4),
+                        "localized_verify": r["localized"], "localized_noverify": base["localized"]})
+    return out
+
+
 def compare_precisions(rows: Sequence[dict]) -> list[dict]:
     """fp32 vs bf16 at each keypoint count: latency ratio, localized frames, median errors, and the
     per-frame difference between the two estimates' errors."""
@@ -530,6 +548,8 @@ def run_benchmark(config: LatencyConfig = LatencyConfig()) -> dict[str, Any]:
     for kp in config.keypoints:
         maps[kp] = ensure_map(config.scene, kp, config.cache_dir, progress=config.progress)
     configs = [NodeConfig(kp, p, str(maps[kp])) for kp in config.keypoints for p in config.precisions]
+    if config.verify_baseline:
+        configs += [NodeConfig(kp, "fp32", str(maps[kp]), verify=False) for kp in config.keypoints]
     t_nodes = time.perf_counter()
     rows = measure_nodes(configs, frames, passes=config.passes, warmup_frames=config.warmup_frames,
                          timeout_s=config.timeout_s, startup_timeout_s=config.startup_timeout_s,
@@ -555,8 +575,9 @@ def run_benchmark(config: LatencyConfig = LatencyConfig()) -> dict[str, Any]:
         "warmup_frames": config.warmup_frames,
         "maps": {str(kp): str(p) for kp, p in maps.items()},
         "results": rows,
-        "precision_comparison": compare_precisions(rows),
-        "target": target_check(rows, estimates),
+        "precision_comparison": compare_precisions([r for r in rows if r["verify"]]),
+        "verification_cost": verification_cost(rows),
+        "target": target_check([r for r in rows if r["verify"]], estimates),
         "notes": {
             "stages_ms": "medians of the node's per-frame ~/frame_status timings (total = localization after "
                          "extraction: retrieval + matching + pnp + bookkeeping)",

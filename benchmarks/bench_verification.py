@@ -27,9 +27,10 @@ log = logging.getLogger(__name__)
 VARIANTS: dict[str, VerificationConfig] = {
     "today": VerificationConfig(enabled=False),
     "ratio0.9": VerificationConfig(hypotheses=False, max_ratio=0.9),
-    "hypotheses": VerificationConfig(),
-    "hypotheses+ratio0.9": VerificationConfig(max_ratio=0.9),
-    "hypotheses+sanity": VerificationConfig(min_spread=0.25, max_view_angle_deg=60.0),
+    "hypotheses": VerificationConfig(covariance_scale=1.0),
+    "hypotheses+ratio0.9": VerificationConfig(max_ratio=0.9, covariance_scale=1.0),
+    "hypotheses+sanity": VerificationConfig(min_spread=0.25, max_view_angle_deg=60.0, covariance_scale=1.0),
+    "margin1.3": VerificationConfig(min_margin=1.3),
     "default": VerificationConfig(),
 }
 

@@ -11,8 +11,9 @@ the wrong one with many inliers. The stages here, each switchable in :class:`Ver
   3D points); PnP runs per group and on all matches merged; every hypothesis is scored on *all*
   candidate correspondences (a keypoint counts when any of its candidate 3D points reprojects within
   ``support_px``). The best wins only when every disagreeing hypothesis (more than ``agree_m`` /
-  ``agree_deg`` away) has less than ``1/min_margin`` of its support; else the query is refused as
-  ``ambiguous``. The winner is re-solved on its own consistent correspondences.
+  ``agree_deg`` away and sharing less than ``agree_overlap`` of its consistent correspondences — the
+  scale-free test for maps without metric scale) has less than ``1/min_margin`` of its support; else
+  the query is refused as ``ambiguous``. The winner is re-solved on its own consistent correspondences.
 * **geometric sanity** of the winner — inlier spread over the image (``min_spread``, share of a
   4×4 grid of cells holding an inlier), median reprojection residual (``max_median_residual_px``),
   and viewing-direction consistency with the map images whose points are inliers
@@ -56,13 +57,14 @@ class VerificationConfig:
     support_px: float = 6.0               # reprojection error for a keypoint to support a hypothesis
     agree_m: float = 0.25                 # hypotheses closer than this (and agree_deg) agree
     agree_deg: float = 5.0
+    agree_overlap: float = 0.5            # … or share this fraction of their consistent correspondences
     min_margin: float = 1.5               # winner support / best disagreeing support, else ambiguous
     # geometric sanity
     min_spread: float = 0.0               # share of 4×4 image cells holding an inlier; 0 = off
     max_median_residual_px: float | None = None
     max_view_angle_deg: float | None = None
     # covariance
-    covariance_scale: float = 1.0
+    covariance_scale: float = 2.5         # measured: median correct-pose NEES 3.4 / 6.1 / 3.9 (rep / fern / beer) at 1
     ambiguity_inflation: float = 0.0
 
     def __post_init__(self) -> None:
@@ -90,6 +92,7 @@ class Hypothesis:
     pose: Pose
     support: int                           # query keypoints consistent with the pose (all candidates)
     source: str                            # "merged" or "group:<map image indices>"
+    rows: frozenset = frozenset()          # the consistent candidate correspondences (row indices)
 
 
 @dataclass(frozen=True)
@@ -212,7 +215,11 @@ class Verifier:
             ok = err <= cfg.support_px
             return int(len(np.unique(all_q[ok]))), err
 
-        hyps = [Hypothesis(merged_pose, support(merged_pose)[0], "merged")]
+        def hypothesis(pose: Pose, source: str) -> Hypothesis:
+            n, err = support(pose)
+            return Hypothesis(pose, n, source, frozenset(np.flatnonzero(err <= cfg.support_px).tolist()))
+
+        hyps = [hypothesis(merged_pose, "merged")]
         if cfg.hypotheses:
             by_image = {g.image: g for g in groups}
             for comp in group_images(list(by_image), shared, cfg.min_group_shared):
@@ -222,10 +229,10 @@ class Verifier:
                 ret = solve(keypoints[q].astype(np.float64), points_xyz(p), False)
                 if ret is None:
                     continue
-                hyps.append(Hypothesis(ret[0], support(ret[0])[0], "group:" + ",".join(map(str, sorted(comp)))))
+                hyps.append(hypothesis(ret[0], "group:" + ",".join(map(str, sorted(comp)))))
         hyps.sort(key=lambda h: -h.support)
         win = hyps[0]
-        rival = next((h for h in hyps[1:] if not self._agree(h.pose, win.pose)), None)
+        rival = next((h for h in hyps[1:] if not self._agree(h, win)), None)
         s2 = rival.support if rival is not None else 0
         stats = {"hypotheses": float(len(hyps)), "winner_support": float(win.support), "runner_up_support": float(s2)}
         common = dict(winner_support=win.support, runner_up_support=s2, num_hypotheses=len(hyps), stats=stats)
@@ -251,9 +258,14 @@ class Verifier:
         factor = cfg.covariance_scale * (1.0 + cfg.ambiguity_inflation * s2 / max(win.support, 1))
         return Verdict(True, "", pose, q_w, p_w, factor, **common)
 
-    def _agree(self, a: Pose, b: Pose) -> bool:
-        dt, dr = pose_distance(a, b)
-        return dt <= self.config.agree_m and dr <= self.config.agree_deg
+    def _agree(self, a: Hypothesis, b: Hypothesis) -> bool:
+        """Two hypotheses agree when their poses are close (metric maps) or, whatever the map's scale,
+        when most of the weaker one's consistent correspondences (keypoint *and* 3D point) are shared."""
+        dt, dr = pose_distance(a.pose, b.pose)
+        if dt <= self.config.agree_m and dr <= self.config.agree_deg:
+            return True
+        small = min(len(a.rows), len(b.rows))
+        return small > 0 and len(a.rows & b.rows) >= self.config.agree_overlap * small
 
     def sanity(self, pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Camera,
                map_dirs: np.ndarray | None = None) -> str:

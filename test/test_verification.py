@@ -1,0 +1,131 @@
+"""Verification before publishing (semcond_core.verification): the parts by hand, then the real pipeline
+on the repeated-structure synthetic scene, where the localizer without verification publishes wrong poses."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from semcond_core.types import Camera, Features, Matches, Pose
+from semcond_core.verification import (REFUSAL_KINDS, ImageMatches, VerificationConfig, filter_distinctive,
+                                       group_images, merge_best, pose_distance, reprojection_errors, spread)
+
+
+def test_merge_best_keeps_the_best_candidate_per_keypoint():
+    a = ImageMatches(0, np.array([1, 2, 3]), np.array([10, 20, 30]), np.array([0.5, 0.9, 0.4], np.float32))
+    b = ImageMatches(1, np.array([2, 3, 4]), np.array([21, 31, 41]), np.array([0.8, 0.6, 0.7], np.float32))
+    q, p, s = merge_best([a, b])
+    assert q.tolist() == [1, 2, 3, 4] and p.tolist() == [10, 20, 31, 41]
+    assert np.allclose(s, [0.5, 0.9, 0.6, 0.7])
+    assert len(merge_best([])[0]) == 0
+
+
+def test_filter_distinctive_drops_near_ties_only_when_asked():
+    g = ImageMatches(0, np.arange(4), np.arange(4), np.ones(4, np.float32), np.array([0.5, 0.95, 0.9, 1.0]))
+    assert len(filter_distinctive([g], None)[0].q) == 4
+    assert filter_distinctive([g], 0.9)[0].q.tolist() == [0, 2]
+
+
+def test_group_images_connected_components():
+    shared = {0: {1: 40, 2: 3}, 1: {0: 40, 3: 20}, 2: {0: 3}, 3: {1: 20}, 4: {}}
+    comps = sorted(sorted(c) for c in group_images([0, 1, 2, 3, 4], lambda i: shared[i], 15))
+    assert comps == [[0, 1, 3], [2], [4]]
+
+
+def test_pose_distance_reprojection_and_spread_by_hand():
+    cam = Camera("PINHOLE", 100, 80, (50.0, 50.0, 50.0, 40.0))
+    a = Pose(np.eye(3), np.zeros(3))
+    b = Pose(np.eye(3), np.array([0.0, 0.0, -2.0]))        # centre at z = +2
+    assert pose_distance(a, b) == pytest.approx((2.0, 0.0))
+    X = np.array([[0.0, 0.0, 1.0], [0.2, 0.0, 1.0], [0.0, 0.0, -1.0]])
+    err = reprojection_errors(a, np.array([[50.0, 40.0], [61.0, 40.0], [0.0, 0.0]]), X, cam)
+    assert err[0] == pytest.approx(0.0) and err[1] == pytest.approx(1.0) and err[2] == np.inf
+    assert spread(np.array([[1.0, 1.0], [99.0, 79.0]]), cam) == pytest.approx(2 / 16)
+
+
+def test_second_best_scores_match_brute_force():
+    from semcond_core.matching import second_best_scores
+
+    rng = np.random.default_rng(0)
+
+    def feats(n):
+        t = rng.standard_normal((n, 8)).astype(np.float32)
+        s = rng.standard_normal((n, 4)).astype(np.float32)
+        t /= np.linalg.norm(t, axis=1, keepdims=True)
+        s /= np.linalg.norm(s, axis=1, keepdims=True)
+        return Features(rng.uniform(0, 50, (n, 2)).astype(np.float32), np.ones(n, np.float32), t, s, (50, 50))
+
+    q, r = feats(6), feats(9)
+    m = Matches(np.array([0, 3, 5]), np.array([2, 7, 0]), np.zeros(3, np.float32))
+    C = (q.desc_texture @ r.desc_texture.T) * (q.desc_semantic @ r.desc_semantic.T)
+    for k, (i, j) in enumerate(zip(m.idx0, m.idx1)):
+        row = C[i].copy()
+        row[j] = -np.inf
+        assert second_best_scores(q, r, m)[k] == pytest.approx(row.max(), abs=1e-5)
+        far = np.linalg.norm(r.keypoints - r.keypoints[j], axis=1) > 10.0
+        assert second_best_scores(q, r, m, exclude_px=10.0)[k] == pytest.approx(
+            np.where(far, C[i], -np.inf).max(), abs=1e-5)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError):
+        VerificationConfig(min_margin=0.9)
+    with pytest.raises(ValueError):
+        VerificationConfig(covariance_scale=0)
+    with pytest.raises(ValueError):
+        VerificationConfig(max_ratio=1.5)
+
+
+# ------------------------------------------------------------------------------------------- real pipeline
+
+@pytest.fixture(scope="module")
+def repeated_scene(tmp_path_factory):
+    """Map of the ``repeated`` preset's mapping frames (identical posters along every wall) + its queries."""
+    import torch
+
+    from semcond_core.datasets.synthetic import load_synthetic
+    from semcond_core.localization import Localizer, LocalizerConfig
+    from semcond_core.mapbundle import MethodSettings
+    from semcond_core.mapping import MapBuildConfig, build_map
+
+    torch.set_num_threads(2)
+    cache = tmp_path_factory.mktemp("semcond_cache") / "synthetic"
+    train, test = load_synthetic("repeated", "train", cache=cache), load_synthetic("repeated", "test", cache=cache)
+    out = tmp_path_factory.mktemp("repeated_map") / "map"
+    settings = MethodSettings(name="conditioned", max_keypoints=1024, reasoning=False)
+    build_map(train, out, settings.build(device="cpu"), MapBuildConfig(settings=settings, progress=False))
+    loc = Localizer.from_map(out, LocalizerConfig(device="cpu"))
+    feats = {im.name: loc.extract(im.load_image()) for im in test}
+    yield loc, test, feats
+    loc.bundle.close()
+
+
+def _run(loc, test, feats, verification: VerificationConfig):
+    from semcond_core.evaluation import evaluate_localization
+    from semcond_core.localization import Localizer
+
+    loc = Localizer(loc.bundle, loc.method, replace(loc.config, verification=verification))
+    est, cov, why = {}, {}, {}
+    for im in test:
+        r = loc.localize_features(feats[im.name], im.camera)
+        if r.success:
+            est[im.name], cov[im.name] = r.pose, r.covariance
+        else:
+            why[im.name] = r.reason
+    return evaluate_localization(est, {im.name: im.cam_from_world for im in test}, cov, why)
+
+
+def test_repeated_scene_without_verification_publishes_wrong_poses(repeated_scene):
+    m = _run(*repeated_scene, VerificationConfig(enabled=False))
+    assert m.localized_fraction == 1.0 and m.wrong_count >= 2       # measured: 3 of 24, ~1 m off, confident
+    assert m.within_3sigma_fraction < 0.9
+
+
+def test_repeated_scene_with_verification_has_no_wrong_pose(repeated_scene):
+    m = _run(*repeated_scene, VerificationConfig())
+    assert m.wrong_count == 0
+    assert m.localized_fraction >= 0.6                                 # measured: 17 of 24
+    assert m.within_3sigma_fraction >= 0.9 and m.recall["0.05m,5deg"] == m.localized_fraction
+    assert m.reasons and all(r.split(":")[0] in REFUSAL_KINDS for r in m.reasons.values())
+    assert all(r.startswith("ambiguous: ") for r in m.reasons.values())
