@@ -6,8 +6,10 @@ script, or ``python -m semcond_ros.localizer_node``); ``localizer --help`` lists
 Data flow: the image callback only converts the message (zero-copy for bgr8/mono8) and stores it as
 the latest frame (a bounded queue that drops the oldest frame, counted); a worker thread extracts
 features (recent frames' features stay in a small LRU cache), localizes against the map with the
-last successful pose as the tracking prior, and publishes. The ``relocalize`` service
-(std_srvs/Trigger) forgets the prior.
+last published pose as the tracking prior, verifies the pose (``semcond_core.verification``; a refusal
+is a failure with its reason) and gates it against that prior and the time elapsed
+(``semcond_core.gating``: an implausible jump is held back until ``confirm_frames`` consistent frames
+confirm it), and publishes. The ``relocalize`` service (std_srvs/Trigger) forgets the prior.
 
 Topics (relative names, so namespaces and remaps work):
 
