@@ -465,7 +465,7 @@ def measure_inprocess(configs: Sequence[NodeConfig], frames: Sequence[tuple[Any,
 # ----------------------------------------------------------------------------------------------
 def verification_cost(rows: Sequence[dict]) -> list[dict]:
     """Per keypoint count (fp32): p50 with verification / p50 without, same run (issue #11: ≤ 1.1)."""
-    by = {(r["keypoints"], r["verify"]): r for r in rows if r["precision"] == "fp32"}
+    by = {(r["keypoints"], r.get("verify", True)): r for r in rows if r["precision"] == "fp32"}
     out = []
     for (kp, verify), r in sorted(by.items()):
         base = by.get((kp, False))
@@ -575,9 +575,9 @@ def run_benchmark(config: LatencyConfig = LatencyConfig()) -> dict[str, Any]:
         "warmup_frames": config.warmup_frames,
         "maps": {str(kp): str(p) for kp, p in maps.items()},
         "results": rows,
-        "precision_comparison": compare_precisions([r for r in rows if r["verify"]]),
+        "precision_comparison": compare_precisions([r for r in rows if r.get("verify", True)]),
         "verification_cost": verification_cost(rows),
-        "target": target_check([r for r in rows if r["verify"]], estimates),
+        "target": target_check([r for r in rows if r.get("verify", True)], estimates),
         "notes": {
             "stages_ms": "medians of the node's per-frame ~/frame_status timings (total = localization after "
                          "extraction: retrieval + matching + pnp + bookkeeping)",

@@ -151,3 +151,15 @@ def test_latency_node_tiny(tmp_path):
                "target": bl.target_check(rows)}
     back = json.loads(write_json(tmp_path / "latency.json", payload).read_text())
     assert back["results"][0]["keypoints"] == 256 and "stages_ms" in back["results"][0]
+
+
+def test_verification_cost_pairs_fp32_rows_of_the_same_run():
+    from benchmarks import bench_latency as bl
+
+    rows = [dict(_row(1024, "fp32", 330.0, 3, [0.01] * 3), verify=True),
+            dict(_row(1024, "fp32", 300.0, 3, [0.01] * 3), verify=False),
+            dict(_row(1024, "bf16", 200.0, 3, [0.01] * 3), verify=True),
+            dict(_row(2048, "fp32", 500.0, 3, [0.01] * 3), verify=True)]   # no baseline: not reported
+    cost = bl.verification_cost(rows)
+    assert [c["keypoints"] for c in cost] == [1024] and cost[0]["ratio"] == pytest.approx(1.1)
+    assert bl.NodeConfig(1024, "fp32", "m", verify=False).label == "1024kp-fp32-noverify"
