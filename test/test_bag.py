@@ -188,7 +188,8 @@ def test_replay_fixed_rate_counts_drops_and_node_death(bags, frames, map_dir, tm
     the node mid-replay ends it with a clear error and keeps what was measured."""
     from semcond_ros.replay import ReplayConfig, run_replay, write_outputs
 
-    res = run_replay(ReplayConfig(bag=str(bags["db3"]), map_dir=str(map_dir), rate="20", timeout=60, node_params=NO_GATE,
+    res = run_replay(ReplayConfig(bag=str(bags["db3"]), map_dir=str(map_dir), rate="20", timeout=60,
+                                  node_params=NO_GATE,
                                   domain_id=DOMAIN_ID, progress=False))
     assert res.ok, res.error
     assert res.frames_sent == len(frames)
@@ -201,7 +202,8 @@ def test_replay_fixed_rate_counts_drops_and_node_death(bags, frames, map_dir, tm
         if i == 1:
             os.kill(proc.pid, signal.SIGKILL)
 
-    res = run_replay(ReplayConfig(bag=str(bags["mcap"]), map_dir=str(map_dir), rate="ack", timeout=60, node_params=NO_GATE,
+    res = run_replay(ReplayConfig(bag=str(bags["mcap"]), map_dir=str(map_dir), rate="ack", timeout=60,
+                                  node_params=NO_GATE,
                                   domain_id=DOMAIN_ID, progress=False, on_frame=kill_after_two))
     assert not res.ok and "died" in res.error
     assert res.node_exit_code == -signal.SIGKILL
