@@ -222,7 +222,8 @@ class Verifier:
         hyps = [hypothesis(merged_pose, "merged")]
         if cfg.hypotheses:
             by_image = {g.image: g for g in groups}
-            for comp in group_images(list(by_image), shared, cfg.min_group_shared):
+            comps = group_images(list(by_image), shared, cfg.min_group_shared)
+            for comp in comps if len(comps) > 1 else []:      # one group = the merged hypothesis already
                 q, p = merge_best([by_image[i] for i in comp])[:2]
                 if len(q) < cfg.min_group_matches:
                     continue
