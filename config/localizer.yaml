@@ -21,3 +21,8 @@
     publish_tf: true
     warmup: true
     num_threads: 0             # torch CPU threads; 0 = default
+    verify: true               # verify every pose before publishing (refusals are failures with a reason)
+    gate: true                 # hold back poses inconsistent with the last published one and the time elapsed
+    max_speed_mps: 2.0         # gate: fastest plausible camera motion (hand-held / wheeled robot)
+    max_angular_dps: 120.0     # gate: fastest plausible rotation
+    confirm_frames: 3          # gate: consistent held poses that confirm a relocation
