@@ -23,3 +23,8 @@
     num_threads: 0             # torch CPU threads; 0 = default
     max_image_side: 0          # longer frames are shrunk to it (K scaled exactly); 0 = the map images' long side
     max_principal_point_offset: 0.25  # camera_info whose principal point is farther from the centre (fraction of the side) is refused
+    verify: true               # verify every pose before publishing (refusals are failures with a reason)
+    gate: true                 # hold back poses inconsistent with the last published one and the time elapsed
+    max_speed_mps: 2.0         # gate: fastest plausible camera motion (hand-held / wheeled robot)
+    max_angular_dps: 120.0     # gate: fastest plausible rotation
+    confirm_frames: 3          # gate: consistent held poses that confirm a relocation

@@ -79,6 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dataset", help="KIND:PATH with ground-truth poses")
     p.add_argument("--frames", default="all", help=FRAMES_HELP)
     p.add_argument("--json", default=None, help="write metrics JSON here")
+    p.add_argument("--covariance", default=None,
+                   help="published covariances (default: RESULTS.cov when `semcond localize` wrote one)")
     p.set_defaults(func=_handler("semcond_core.evaluation:cli_evaluate"))
 
     p_bag = sub.add_parser("bag", help="ROS 2 bags").add_subparsers(dest="bag_command", required=True)
@@ -96,6 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", default="ack", help="replay pacing: ack (wait for the node) | recorded | HZ")
     p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for one answer in ack mode")
     p.add_argument("--max-keypoints", type=int, default=None)
+    p.add_argument("--no-gate", action="store_true",
+                   help="node without the motion gate (frames of a bag that are not a continuous trajectory)")
     p.set_defaults(func=_handler("semcond_ros.replay:cli_bag_eval"))
 
     p = sub.add_parser("pairs", help="relative pose AUC on image pairs (SuperGlue/LoFTR pairs format)")

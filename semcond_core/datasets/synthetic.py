@@ -43,7 +43,12 @@ TEXEL = 0.005          # metres per texel at mip level 0
 MIP_LEVELS = 5
 EPS = 1e-6
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-PRESETS: dict[str, dict] = {"small": {"n_map": 20, "n_test": 10}}
+PRESETS: dict[str, dict] = {
+    "small": {"n_map": 20, "n_test": 10},
+    # repeated structure: identical posters along every wall, three distinct boxes
+    "repeated": {"n_map": 40, "n_test": 24, "repeated": True, "n_boxes": 3, "n_cylinders": 0},
+    "repeated-small": {"n_map": 24, "n_test": 12, "repeated": True, "n_boxes": 3, "n_cylinders": 0},
+}
 
 
 @dataclass(frozen=True)
@@ -57,6 +62,11 @@ class SyntheticConfig:
     room: tuple[float, float, float] = (6.0, 5.0, 3.0)
     n_boxes: int = 10
     n_cylinders: int = 2
+    #: all four walls made of one identical repeated panel (a framed poster every ``repeat_period`` m, see
+    #: :func:`_repeated_surface`), so that several places look the same locally; the floor, the ceiling
+    #: and a few objects tell them apart
+    repeated: bool = False
+    repeat_period: float = 1.0      # metres between identical panels
 
     def __post_init__(self) -> None:
         if self.n_map < 1 or self.n_test < 0 or self.width < 16 or self.height < 16:
@@ -70,7 +80,11 @@ class SyntheticConfig:
         return Camera("PINHOLE", self.width, self.height, (f, f, (self.width - 1) / 2, (self.height - 1) / 2))
 
     def to_json(self) -> str:
-        return json.dumps({"generator_version": GENERATOR_VERSION, "config": asdict(self)}, sort_keys=True)
+        cfg = asdict(self)
+        if not self.repeated:   # the default scene keeps its identity (and its cache) from before the option
+            cfg.pop("repeated")
+            cfg.pop("repeat_period")
+        return json.dumps({"generator_version": GENERATOR_VERSION, "config": cfg}, sort_keys=True)
 
 
 def config_for_name(name: str) -> SyntheticConfig:
@@ -285,6 +299,21 @@ def _ceiling(rng, h: int, w: int) -> np.ndarray:
         cv2.rectangle(img, (x, y), (x + 110, y + 110), (0.4, 0.4, 0.4), 3)
     _text(img, rng, 20, np.array([0.3, 0.3, 0.3], np.float32))
     return img
+
+
+def _repeated_wall(rng, noise_rng, h: int, w: int, hue: float, period: float) -> np.ndarray:
+    """A wall tiled along u with one identical ``period``-metre panel (a framed poster and a skirting
+    board), plus faint unique noise (from ``noise_rng``) so that only fine texture differs."""
+    pw = max(8, int(round(period / TEXEL)))
+    tile = np.empty((h, pw, 3), np.float32)
+    tile[:] = _hsv(hue, 0.15, 0.8)
+    ph, pwid = min(int(1.2 / TEXEL), h // 2), int(0.7 * pw)
+    y0, x0 = min(int(1.0 / TEXEL), h // 4), (pw - pwid) // 2
+    tile[max(0, y0 - 6):y0 + ph + 6, max(0, x0 - 6):x0 + pwid + 6] = _hsv(hue + 0.5, 0.3, 0.2)
+    tile[y0:y0 + ph, x0:x0 + pwid] = _pattern(rng, ph, pwid, "blobs", _palette(rng, hue + 0.3))
+    tile[h - int(0.1 / TEXEL):] = _hsv(hue + 0.5, 0.3, 0.35)
+    img = np.tile(tile, (1, int(np.ceil(w / pw)), 1))[:, :w]
+    return np.ascontiguousarray(img + 0.02 * _noise(noise_rng, h, w, 40.0), dtype=np.float32)
 
 
 @dataclass
@@ -663,7 +692,10 @@ def build_scene(config: SyntheticConfig = SyntheticConfig()) -> SyntheticScene:
     dims = [(ly, lz), (ly, lz), (lx, lz), (lx, lz), (lx, ly), (lx, ly)]
     for i, (du, dv) in enumerate(dims):
         h, w = int(np.ceil(dv / TEXEL)), int(np.ceil(du / TEXEL))
-        if i < 4:
+        if config.repeated and i < 4:   # the same poster rng for every wall: identical panels everywhere
+            img = _repeated_wall(np.random.default_rng([config.seed, 7]), np.random.default_rng([config.seed, 8, i]),
+                                 h, w, wall_hue, config.repeat_period)
+        elif i < 4:
             img = _wall(rng, h, w, wall_hue + 0.08 * (i - 1.5))
         elif i == 4:
             img = _floor(rng, h, w)
