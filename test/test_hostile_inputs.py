@@ -53,7 +53,7 @@ def test_frames():
 def io(map_dir):
     client = RosClient("test_hostile_client", domain_id=DOMAIN_ID)
     proc = LocalizerProcess(map_dir, params={"qos": "reliable", "compressed_topic": "image/compressed",
-                                             "num_threads": 2}, domain_id=DOMAIN_ID).start()
+                                             "num_threads": 2, "gate": False}, domain_id=DOMAIN_ID).start()
     io = NodeIO(client, proc, compressed="image/compressed")
     try:
         io.wait_ready()
