@@ -57,8 +57,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output map directory")
     p.add_argument("--frames", default="all", help=FRAMES_HELP)
     p.add_argument("--pairs", default="auto", help="pair selection: auto | all | retrieval=K | sequential=K")
+    p.add_argument("--camera-model", default="SIMPLE_RADIAL", choices=("SIMPLE_RADIAL", "RADIAL"),
+                   help="model of intrinsics estimated by SfM (images without intrinsics.txt/calibration)")
+    p.add_argument("--camera-per-image", action="store_true",
+                   help="estimate one camera per image (default: one per image size)")
     _add_extraction_args(p)
     p.set_defaults(func=_handler("semcond_core.mapping:cli_map_build"))
+    p = p_map.add_parser("align", help="move an SfM map into the frame of known poses (similarity)")
+    p.add_argument("map", help="map directory (rewritten in place)")
+    p.add_argument("--to", required=True, help="KIND:PATH with poses of (some of) the map's images, same names")
+    p.add_argument("--frames", default="all", help=FRAMES_HELP)
+    p.set_defaults(func=_handler("semcond_core.alignment:cli_map_align"))
 
     p = sub.add_parser("localize", help="localize dataset frames against a map; writes hloc results")
     p.add_argument("map", help="map directory")
@@ -117,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_handler("semcond_core.checkpoint:cli_export"))
 
     p = sub.add_parser("bench", help="benchmarks (JSON + optional PNG)")
-    p.add_argument("which", choices=("matching", "latency", "sfm", "pairs"))
+    p.add_argument("which", choices=("matching", "latency", "sfm", "pairs", "sfm-accuracy"))
     p.add_argument("--json", required=True)
     p.add_argument("--plot", default=None)
     p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")

@@ -19,11 +19,13 @@ from typing import Sequence
 
 import numpy as np
 
+from .alignment import FRAME_ALIGNED, FRAME_DATASET, FRAME_UP_TO_SCALE, frame_record, umeyama  # noqa: F401
 from .errors import DatasetError, InputError, MapError
 from .mapbundle import (DATABASE, FEATURES, FORMAT, MAP_YAML, SFM_DIR, VERSION, FeatureStore, MapBundle,
                         MethodSettings, camera_to_pycolmap, file_sizes, identity_diff, identity_sha, pose_to_rigid3d,
                         quiet_colmap, write_map_yaml)
 from .retrieval import retrieve, tiny_image_descriptor
+from .sfm_cameras import camera_ids_for, camera_summary, colmap_prior_cameras, describe_camera, refined_cameras
 from .types import Camera, Features, Matches, Pose
 
 log = logging.getLogger(__name__)
@@ -54,10 +56,16 @@ class MapBuildConfig:
     ransac_max_error: float = 4.0        # px, two-view geometry when poses are unknown
     min_verified_matches: int = 15       # a pair with fewer inliers is dropped
     min_inlier_ratio: float = 0.1        # ... and so is one where fewer than this fraction of matches verify
+    sfm_min_inlier_ratio: float = 0.3    # the same without known poses: MNN matches of two images that do not
+                                         # overlap fit some F at 4 px ~15-20 % of the time (measured), and SfM
+                                         # fails when such pairs outnumber the real ones
     use_known_poses: bool = True         # False: run SfM even when the dataset has poses
     align_sfm: bool = True               # SfM map of a dataset with (some) poses: similarity-align it to them
     keep_two_view_tracks: bool = True    # triangulate points seen in two images only
     extract_colors: bool = True
+    camera_model: str = "SIMPLE_RADIAL"  # model of cameras estimated from a prior (SIMPLE_RADIAL | RADIAL)
+    per_image_cameras: bool = False      # prior cameras: one per image instead of one per image size
+    refine_intrinsics: bool = True       # prior cameras: refine focal + distortion in bundle adjustment
     feature_cache_size: int = 256        # images whose descriptors are kept in RAM while matching
     progress: bool = True
 
@@ -77,6 +85,8 @@ class MapBuildReport:
     num_extracted: int              # images extracted in this run
     num_cached: int                 # images whose features came from the cache
     timings_s: dict[str, float] = field(default_factory=dict)
+    cameras: tuple[dict, ...] = ()  # the map's cameras (refined when estimated), see sfm_cameras.camera_summary
+    frame: str = FRAME_DATASET      # dataset | aligned | up_to_scale (alignment.py)
 
     def to_dict(self) -> dict:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -170,51 +180,20 @@ def _two_view_from_poses(matches: np.ndarray, cam0: Camera, cam1: Camera, pose0:
 
 # ------------------------------------------------------------------------------------------- build
 
-def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Least-squares similarity (s, R, t) with ``dst ≈ s R src + t`` (Umeyama 1991), N×3 inputs."""
-    src = np.asarray(src, np.float64)
-    dst = np.asarray(dst, np.float64)
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    a, b = src - mu_s, dst - mu_d
-    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
-    D = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        D[2, 2] = -1
-    R = U @ D @ Vt
-    var = np.mean(np.sum(a ** 2, axis=1))
-    s = float(np.trace(np.diag(S) @ D) / max(var, 1e-300))
-    return s, R, mu_d - s * R @ mu_s
+def _align_to_known_poses(rec, dataset):
+    """Move an SfM reconstruction into the dataset's frame (similarity fitted on camera centres).
+    Returns the fit, or None (the map stays up to scale) when fewer than 3 registered images have poses."""
+    from .alignment import align_reconstruction
 
-
-def _align_to_known_poses(rec, dataset) -> None:
-    """Move an SfM reconstruction into the dataset's frame (similarity fitted on camera centres)."""
-    import pycolmap
-
-    src, dst = [], []
-    for _, im in rec.images.items():
-        if im.has_pose and im.name in dataset and dataset.by_name(im.name).cam_from_world is not None:
-            src.append(np.asarray(im.projection_center(), np.float64))
-            dst.append(dataset.by_name(im.name).cam_from_world.center)
-    if len(src) < 3:
+    try:
+        fit = align_reconstruction(rec, dataset)
+    except InputError as err:
         if dataset.images and any(im.cam_from_world is not None for im in dataset.images):
-            log.warning("only %d registered images have known poses: the SfM map stays in its own frame", len(src))
-        return
-    s, R, t = umeyama(np.array(src), np.array(dst))
-    rec.transform(pycolmap.Sim3d(s, pycolmap.Rotation3d(R), t))
-    moved = np.array([np.asarray(im.projection_center()) for _, im in rec.images.items()
-                      if im.has_pose and im.name in dataset and dataset.by_name(im.name).cam_from_world is not None])
-    rms = float(np.sqrt(np.mean(np.sum((moved - np.array(dst)) ** 2, axis=1))))
-    log.info("SfM map aligned to %d known camera centres (scale %.4g, RMS %.3g m)", len(src), s, rms)
-
-
-def _camera_ids(cameras: Sequence[Camera]) -> tuple[list[Camera], list[int]]:
-    uniq: dict[Camera, int] = {}
-    ids = []
-    for c in cameras:
-        if c not in uniq:
-            uniq[c] = len(uniq) + 1
-        ids.append(uniq[c])
-    return list(uniq), ids
+            log.warning("the SfM map stays in its own frame (up to scale): %s", err)
+        return None
+    log.info("SfM map aligned to %d known camera centres (scale %.4g, RMS %.3g)", fit.num_images,
+             fit.similarity.scale, fit.rms)
+    return fit
 
 
 def _image_root(dataset) -> Path | None:
@@ -327,13 +306,12 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
 
         # ---- geometric verification
         t = time.perf_counter()
-        known = config.use_known_poses and dataset.has_poses
-        cams, cam_ids = _camera_ids([im.camera for im in images])
-        col_cams = []
-        for cid, c in enumerate(cams, start=1):
-            cc = camera_to_pycolmap(c, cid)
-            cc.has_prior_focal_length = True
-            col_cams.append(cc)
+        estimate = any(im.camera_prior is not None for im in images)
+        known = config.use_known_poses and dataset.has_poses and not estimate
+        if estimate and config.use_known_poses and dataset.has_poses:
+            log.info("intrinsics are not calibrated: running SfM (refining them) and aligning it to the poses")
+        cams, cam_ids = camera_ids_for(images, config.camera_model, config.per_image_cameras)
+        col_cams = colmap_prior_cameras(cams)
         verified: dict[tuple[int, int], object] = {}
         from tqdm import tqdm
 
@@ -357,7 +335,7 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
                     col_cams[cam_ids[i] - 1], kps[i].astype(np.float64) + 0.5,
                     col_cams[cam_ids[j] - 1], kps[j].astype(np.float64) + 0.5,
                     mm.astype(np.uint32), opts)
-                if len(tvg.inlier_matches) >= max(config.min_verified_matches, config.min_inlier_ratio * len(mm)):
+                if len(tvg.inlier_matches) >= max(config.min_verified_matches, config.sfm_min_inlier_ratio * len(mm)):
                     verified[(i, j)] = tvg
         n_inl = int(sum(len(v.inlier_matches) for v in verified.values()))
         log.info("%d/%d pairs verified (%d inlier matches)", len(verified), len(pairs), n_inl)
@@ -391,6 +369,7 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
 
         # ---- reconstruction
         t = time.perf_counter()
+        fit = None
         sfm = out / SFM_DIR
         if sfm.exists():
             shutil.rmtree(sfm)
@@ -399,9 +378,12 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
         opts = pycolmap.IncrementalPipelineOptions()
         opts.extract_colors = bool(config.extract_colors and image_root is not None)
         opts.triangulation.ignore_two_view_tracks = not config.keep_two_view_tracks
-        opts.ba_refine_focal_length = False
+        refine = bool(estimate and config.refine_intrinsics)
+        opts.ba_refine_focal_length = refine
         opts.ba_refine_principal_point = False
-        opts.ba_refine_extra_params = False
+        opts.ba_refine_extra_params = refine
+        opts.mapper.abs_pose_refine_focal_length = refine
+        opts.mapper.abs_pose_refine_extra_params = refine
         image_dir = str(image_root) if image_root is not None else str(out)
         if known:
             rec = pycolmap.Reconstruction()
@@ -430,8 +412,7 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
             rec = max(recs.values(), key=lambda r: r.num_reg_images())
             shutil.rmtree(tmp)
             mode = "sfm"
-            if config.align_sfm:
-                _align_to_known_poses(rec, dataset)
+            fit = _align_to_known_poses(rec, dataset) if config.align_sfm else None
         rec.write(str(sfm))
         timings["reconstruct"] = time.perf_counter() - t
         if rec.num_points3D() == 0:
@@ -451,12 +432,20 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
         store.close()
 
     num_reg = sum(1 for _, im in rec.images.items() if im.has_pose)
+    map_cams = refined_cameras(rec, cams)
+    if mode == "triangulation":
+        frame = frame_record(FRAME_DATASET)
+    else:
+        frame = frame_record(FRAME_ALIGNED, fit, f"{dataset.kind}:{dataset.root}") if fit is not None \
+            else frame_record(FRAME_UP_TO_SCALE)
+    summaries = tuple(camera_summary(cid, c, cams[cid - 1]) for cid, c in map_cams.items())
     report = MapBuildReport(
         out_dir=out, mode=mode, num_images=len(images), num_registered=num_reg,
         num_points=int(rec.num_points3D()), mean_track_length=float(rec.compute_mean_track_length()),
         mean_reprojection_error=float(rec.compute_mean_reprojection_error()),
         num_pairs=len(pairs), num_verified_pairs=len(verified), num_verified_matches=n_inl,
-        num_extracted=n_extracted, num_cached=n_cached, timings_s=timings)
+        num_extracted=n_extracted, num_cached=n_cached, timings_s=timings, cameras=summaries,
+        frame=frame["kind"])
     timings["total"] = time.perf_counter() - t_start
     meta = {
         "format": FORMAT,
@@ -470,7 +459,8 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
                   "min_verified_matches": config.min_verified_matches,
                   "min_inlier_ratio": config.min_inlier_ratio,
                   "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")},
-        "cameras": [dict(id=cid, **c.to_dict()) for cid, c in enumerate(cams, start=1)],
+        "cameras": list(summaries),
+        "frame": frame,
         "counts": {"images": num_reg, "dataset_images": len(images), "points": report.num_points,
                    "mean_track_length": round(report.mean_track_length, 4),
                    "mean_reprojection_error": round(report.mean_reprojection_error, 4),
@@ -510,7 +500,9 @@ def cli_map_build(args) -> int:
     dataset = load_dataset(args.dataset, args.frames)
     settings = settings_from_args(args)
     method = settings.build(device=args.device, precision=args.precision)
-    config = MapBuildConfig(settings=settings, pairs=args.pairs)
+    config = MapBuildConfig(settings=settings, pairs=args.pairs,
+                            camera_model=getattr(args, "camera_model", "SIMPLE_RADIAL"),
+                            per_image_cameras=bool(getattr(args, "camera_per_image", False)))
     report = build_map(dataset, args.out, method, config)
     import sys
 
@@ -519,4 +511,9 @@ def cli_map_build(args) -> int:
         f"mean track length {report.mean_track_length:.2f}, mean reprojection error "
         f"{report.mean_reprojection_error:.2f} px ({report.mode}; {report.num_verified_pairs}/{report.num_pairs} "
         f"pairs verified; {report.num_extracted} images extracted, {report.num_cached} from cache)\n")
+    for cam in report.cameras:
+        sys.stdout.write(f"camera {describe_camera(cam)}\n")
+    if report.frame == FRAME_UP_TO_SCALE:
+        sys.stdout.write("frame: up to scale (SfM without known poses); give it one with "
+                         "`semcond map align MAP --to DATASET_WITH_POSES`\n")
     return 0

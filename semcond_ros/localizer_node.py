@@ -149,6 +149,17 @@ def _map_camera(localizer: Any):
     return cam
 
 
+def _map_frame(localizer: Any) -> str:
+    """What frame/units the map's poses are in (``up to scale ...`` for an SfM map that was not aligned)."""
+    from semcond_core.alignment import describe_frame
+
+    for attr in ("map", "bundle", "map_bundle"):
+        meta = getattr(getattr(localizer, attr, None), "meta", None)
+        if isinstance(meta, dict):
+            return describe_frame(meta)
+    return "unknown"
+
+
 def _make_node_class():
     """Build the Node subclass (imports rclpy only when the node is actually run)."""
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -193,6 +204,9 @@ def _make_node_class():
             except SemcondError as err:
                 raise StartupError(f"cannot start the localizer with map {p['map']}: {err}") from None
             self.map_camera = _map_camera(self.localizer)
+            self.map_frame = _map_frame(self.localizer)
+            if self.map_frame.startswith("up to scale"):
+                self.get_logger().warning(f"map {p['map']} is {self.map_frame}; `semcond map align` gives it a frame")
             self.stats = Stats()
             self.queue: deque[Frame] = deque(maxlen=int(p["queue_size"]))
             self.cond = threading.Condition()
@@ -438,6 +452,7 @@ def _make_node_class():
                     "camera_info_malformed": s.camera_info_malformed,
                     "inliers_mean": f"{np.mean(s.inliers):.1f}" if s.inliers else "nan",
                     "feature_cache": len(self.features),
+                    "map_frame": self.map_frame,
                 }
                 vals.update({f"malformed_{k}": v for k, v in sorted(s.malformed_by_reason.items())})
                 vals.update({f"time_{k}_ms": f"{np.mean(v):.2f}" for k, v in sorted(s.stage_ms.items())})

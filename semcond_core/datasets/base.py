@@ -6,12 +6,15 @@ import logging
 import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Iterator, Mapping, Sequence
+from typing import TYPE_CHECKING, Iterator, Mapping, Sequence
 
 import numpy as np
 
 from ..errors import DatasetError
 from ..types import Camera, Pose
+
+if TYPE_CHECKING:
+    from ..camera_priors import CameraPrior
 
 log = logging.getLogger(__name__)
 
@@ -31,6 +34,8 @@ class PosedImage:
     image_path: Path | None
     depth_path: Path | None = None
     depth_scale: float = 0.001  # metres per depth unit
+    #: None: ``camera`` is a calibration (kept fixed); else a starting point refined by SfM
+    camera_prior: CameraPrior | None = None
 
     def load_image(self) -> np.ndarray:
         """BGR uint8 (H, W, 3)."""

@@ -1,23 +1,19 @@
 """A folder of images without poses (e.g. for SfM). Camera from ``DIR/intrinsics.txt``
-(``fx fy cx cy width height``), else a guess fx = fy = 1.2·max(W, H) at the image centre."""
+(``fx fy cx cy width height``, kept fixed), else a prior per image (:mod:`semcond_core.camera_priors`:
+EXIF focal length when present, otherwise 1.2·max(W, H) at the image centre) that SfM refines."""
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from pathlib import Path
 
+from ..camera_priors import SOURCE_DEFAULT, default_camera, prior_camera
 from ..errors import DatasetError
-from ..types import Camera
 from .base import Dataset, PosedImage, finish, image_size, read_intrinsics_file, require_dir
 
 log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
-GUESS_FOCAL_FACTOR = 1.2
-
-
-def guess_camera(width: int, height: int) -> Camera:
-    f = GUESS_FOCAL_FACTOR * max(width, height)
-    return Camera("PINHOLE", width, height, (f, f, (width - 1) / 2, (height - 1) / 2))
 
 
 def load_folder(path: str | Path, frames: str = "all") -> Dataset:
@@ -28,22 +24,23 @@ def load_folder(path: str | Path, frames: str = "all") -> Dataset:
         raise DatasetError(f"folder dataset {root}: no images ({', '.join(IMAGE_SUFFIXES)})")
     intr = root / "intrinsics.txt"
     fixed = read_intrinsics_file(intr) if intr.is_file() else None
-    guessed: set[tuple[int, int]] = set()
-    stubs = [PosedImage(p.name, guess_camera(1, 1), None, p) for p in files]
+    stubs = [PosedImage(p.name, default_camera(1, 1), None, p) for p in files]
     selected = finish("folder", root, stubs, frames)
     images = []
+    sources: Counter[str] = Counter()
     for im in selected:
         w, h = image_size(im.image_path)
         if fixed is not None:
             if (fixed.width, fixed.height) != (w, h):
                 raise DatasetError(f"{intr} says {fixed.width}x{fixed.height} but {im.image_path} is {w}x{h}")
-            cam = fixed
+            images.append(PosedImage(im.name, fixed, None, im.image_path))
         else:
-            cam = guess_camera(w, h)
-            guessed.add((w, h))
-        images.append(PosedImage(im.name, cam, None, im.image_path))
-    if guessed:
-        log.warning("folder %s has no intrinsics.txt: guessing fx = fy = %.1f·max(W, H) for %s; "
-                    "add 'fx fy cx cy width height' to %s for real intrinsics",
-                    root, GUESS_FOCAL_FACTOR, ", ".join(f"{w}x{h}" for w, h in sorted(guessed)), intr)
+            prior = prior_camera(im.image_path, w, h)
+            sources[prior.source] += 1
+            images.append(PosedImage(im.name, prior.camera, None, im.image_path, camera_prior=prior))
+    if sources:
+        log.warning("folder %s has no intrinsics.txt: intrinsics are estimated by SfM from a prior "
+                    "(%s); add 'fx fy cx cy width height' to %s to fix them instead",
+                    root, ", ".join(f"{n} images: {s if s != SOURCE_DEFAULT else 'f = 1.2·max(W, H)'}"
+                                    for s, n in sorted(sources.items())), intr)
     return Dataset("folder", root, tuple(images))

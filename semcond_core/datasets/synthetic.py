@@ -43,7 +43,8 @@ TEXEL = 0.005          # metres per texel at mip level 0
 MIP_LEVELS = 5
 EPS = 1e-6
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-PRESETS: dict[str, dict] = {"small": {"n_map": 20, "n_test": 10}}
+PRESETS: dict[str, dict] = {"small": {"n_map": 20, "n_test": 10},
+                            "sfm": {"n_map": 36, "n_test": 0}}   # dense loop for SfM without intrinsics
 
 
 @dataclass(frozen=True)

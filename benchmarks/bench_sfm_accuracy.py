@@ -1,0 +1,187 @@
+"""SfM from images alone, proved against ground truth (``semcond bench sfm-accuracy --json OUT``).
+
+For every scene: the ground-truth intrinsics and poses are withheld
+(:func:`~semcond_core.camera_priors.withhold_calibration`: EXIF focal when the JPEG has one — none of the
+scenes here does — else 1.2·max(W, H), SIMPLE_RADIAL, one camera per image size), the map is built by
+incremental SfM with the focal length and distortion refined in bundle adjustment, and the result is
+aligned to the ground-truth camera centres by a similarity (Umeyama). Reported per scene:
+
+* ``registered_fraction``: registered images / images;
+* ``centre_error_median|max`` in scene units and ``..._frac`` as a fraction of the *trajectory radius*
+  (median distance of the ground-truth camera centres from their centroid);
+* ``rotation_error_median|max_deg`` after alignment;
+* ``focal_error_median|max``: |f_estimated / f_gt − 1| over the registered images (f_gt = mean of fx, fy).
+
+Scenes (``../shared/data``): the six dev scenes in ``scenes/`` and Strecha fountain-P11 / Herz-Jesus-P25.
+Large scenes are subsampled with ``every=K`` (the JSON and README say which) to fit a shared 2-core CPU.
+The conditioned method without reasoning at 1024 keypoints builds every map. Targets (issue #16):
+median centre error ≤ 1 % of the radius, focal within 3 %, ≥ 95 % registered.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.bench_sfm import shared_data
+from benchmarks.common import load_average, machine_info, measure_peak_rss, passive_omp_wait, set_threads, write_json
+
+log = logging.getLogger(__name__)
+
+MAX_KEYPOINTS = 1024
+TARGET_CENTRE_FRAC = 0.01
+TARGET_FOCAL = 0.03
+TARGET_REGISTERED = 0.95
+
+
+@dataclass(frozen=True)
+class Scene:
+    name: str
+    spec: str      # KIND:relative path under shared data
+    frames: str    # subsampling (every=K) or all
+    pairs: str = "auto"
+
+
+SCENES: tuple[Scene, ...] = (
+    Scene("bundler-kermit", "colmap:scenes/bundler-kermit", "all"),
+    Scene("fountain-P11", "strecha:strecha/fountain-P11", "all"),
+    Scene("llff-fern", "colmap:scenes/llff-fern", "all"),
+    Scene("Herz-Jesus-P25", "strecha:strecha/Herz-Jesus-P25", "all", "sequential=6"),
+    Scene("ngp-kangaroo", "colmap:scenes/ngp-kangaroo", "every=2"),
+    Scene("nerf-beer", "colmap:scenes/nerf-beer", "every=4", "sequential=5"),
+    Scene("nerf-bird", "colmap:scenes/nerf-bird", "every=8", "sequential=5"),
+    Scene("statue-of-liberty", "colmap:scenes/statue-of-liberty", "every=6"),
+)
+
+
+@dataclass(frozen=True)
+class SfmAccuracy:
+    """Accuracy of one SfM map against the ground truth (see the module doc)."""
+
+    num_images: int
+    num_registered: int
+    trajectory_radius: float
+    centre_error_median: float
+    centre_error_max: float
+    rotation_error_median_deg: float
+    rotation_error_max_deg: float
+    focal_error_median: float
+    focal_error_max: float
+    scale: float
+
+    @property
+    def registered_fraction(self) -> float:
+        return self.num_registered / max(self.num_images, 1)
+
+    def to_dict(self) -> dict:
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        r = max(self.trajectory_radius, 1e-300)
+        d.update(registered_fraction=self.registered_fraction,
+                 centre_error_median_frac=self.centre_error_median / r,
+                 centre_error_max_frac=self.centre_error_max / r)
+        d["targets_met"] = {
+            "centre_median_le_1pct_radius": bool(self.centre_error_median / r <= TARGET_CENTRE_FRAC),
+            "focal_within_3pct": bool(self.focal_error_max <= TARGET_FOCAL),
+            "registered_ge_95pct": bool(self.registered_fraction >= TARGET_REGISTERED)}
+        return d
+
+
+def trajectory_radius(centres: np.ndarray) -> float:
+    """Median distance of camera centres from their centroid."""
+    c = np.asarray(centres, np.float64).reshape(-1, 3)
+    return float(np.median(np.linalg.norm(c - c.mean(0), axis=1)))
+
+
+def sfm_accuracy(rec, gt) -> SfmAccuracy:
+    """Align ``rec`` (pycolmap reconstruction, not modified) to ``gt``'s poses and score it."""
+    from semcond_core.alignment import fit_similarity, matching_centres
+    from semcond_core.colmap_glue import camera_from_pycolmap, pose_from_rigid3d
+    from semcond_core.evaluation import pose_error
+
+    names, src, dst = matching_centres(rec, gt)
+    fit = fit_similarity(src, dst)
+    by_name = {im.name: im for _, im in rec.images.items()}
+    c_err, r_err, f_err = [], [], []
+    for name in names:
+        im = by_name[name]
+        cfw = im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world
+        pose = fit.similarity.transform_pose(pose_from_rigid3d(cfw))
+        truth = gt.by_name(name)
+        dt, dr = pose_error(pose, truth.cam_from_world)
+        c_err.append(dt)
+        r_err.append(dr)
+        K_est = camera_from_pycolmap(rec.cameras[im.camera_id]).K
+        K_gt = truth.camera.K
+        f_err.append(abs(0.5 * (K_est[0, 0] + K_est[1, 1]) / (0.5 * (K_gt[0, 0] + K_gt[1, 1])) - 1.0))
+    all_gt = np.array([im.cam_from_world.center for im in gt.images])
+    return SfmAccuracy(len(gt.images), len(names), trajectory_radius(all_gt), float(np.median(c_err)),
+                       float(np.max(c_err)), float(np.median(r_err)), float(np.max(r_err)),
+                       float(np.median(f_err)), float(np.max(f_err)), fit.similarity.scale)
+
+
+def run_scene(scene: Scene, root: Path, work: Path) -> dict:
+    import pycolmap
+
+    from semcond_core.camera_priors import withhold_calibration
+    from semcond_core.datasets import load_dataset
+    from semcond_core.mapbundle import MethodSettings
+    from semcond_core.mapping import MapBuildConfig, build_map
+
+    kind, _, rel = scene.spec.partition(":")
+    gt = load_dataset(f"{kind}:{root / rel}", scene.frames)
+    ds = withhold_calibration(gt)
+    settings = MethodSettings(name="conditioned", max_keypoints=MAX_KEYPOINTS, reasoning=False)
+    method = settings.build(device="cpu")
+    out = work / scene.name
+    t0 = time.perf_counter()
+    holder: dict = {}
+    mem = measure_peak_rss(lambda: holder.update(report=build_map(
+        ds, out, method, MapBuildConfig(settings=settings, pairs=scene.pairs, progress=False))))
+    wall = time.perf_counter() - t0
+    report = holder["report"]
+    rec = pycolmap.Reconstruction(str(out / "sfm"))
+    acc = sfm_accuracy(rec, gt)
+    res = {"scene": scene.name, "dataset": scene.spec, "frames": scene.frames, "pairs": scene.pairs,
+           "accuracy": acc.to_dict(), "build_s": round(wall, 1), "timings_s": report.timings_s,
+           "cameras": list(report.cameras), "gt_focal": [float(np.mean(np.diag(im.camera.K)[:2]))
+                                                         for im in gt.images[:1]],
+           "num_points": report.num_points, "mean_reprojection_error": report.mean_reprojection_error,
+           "load_avg": load_average(), **mem}
+    a = res["accuracy"]
+    log.info("%s: %d/%d registered, centre error median %.2f %% / max %.2f %% of radius, rotation %.2f°, "
+             "focal error median %.2f %% / max %.2f %% (%.0f s)", scene.name, acc.num_registered, acc.num_images,
+             100 * a["centre_error_median_frac"], 100 * a["centre_error_max_frac"], acc.rotation_error_median_deg,
+             100 * acc.focal_error_median, 100 * acc.focal_error_max, wall)
+    return res
+
+
+def run(args: argparse.Namespace) -> int:
+    from semcond_core.errors import SemcondError
+
+    passive_omp_wait()
+    set_threads(2)
+    root = shared_data()
+    if not root.is_dir():
+        raise SemcondError(f"shared data folder {root} not found (set SEMCOND_SHARED_DATA)")
+    wanted = getattr(args, "scenes", None)
+    scenes = [s for s in SCENES if not wanted or s.name in wanted.split(",")]
+    if getattr(args, "quick", False):
+        scenes = scenes[:1]
+    results = []
+    with tempfile.TemporaryDirectory(prefix="sfm_accuracy_") as tmp:
+        for scene in scenes:
+            try:
+                results.append(run_scene(scene, root, Path(tmp)))
+            except SemcondError as err:
+                log.warning("%s failed: %s", scene.name, err)
+                results.append({"scene": scene.name, "dataset": scene.spec, "frames": scene.frames,
+                                "error": str(err), "load_avg": load_average()})
+            write_json(args.json, {"benchmark": "sfm-accuracy", "method": "conditioned, no reasoning",
+                                   "max_keypoints": MAX_KEYPOINTS, "results": results,
+                                   "machine": machine_info()})
+    return 0

@@ -1,0 +1,212 @@
+"""Similarity alignment of an SfM map to known poses, and the map's frame record.
+
+SfM has no scale and no absolute frame: a map built from images alone is *up to scale*. A similarity
+``X' = s·R·X + t`` fitted (Umeyama 1991) from the registered camera centres to known centres of the same
+images (ground truth, motion capture, odometry, surveyed positions) moves the map into that frame.
+:func:`align_map` rewrites a built map bundle (``semcond map align MAP --to DATASET``); ``map.yaml`` records
+the frame in its ``frame`` entry:
+
+* ``dataset``: triangulated with the dataset's own poses (their frame and units);
+* ``aligned``: SfM, then a similarity to known poses (``similarity``: scale, R, t; ``fit``: residuals);
+* ``up_to_scale``: SfM in its own arbitrary frame and unit.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from .errors import InputError, MapError
+from .types import Pose
+
+log = logging.getLogger(__name__)
+
+FRAME_DATASET = "dataset"
+FRAME_ALIGNED = "aligned"
+FRAME_UP_TO_SCALE = "up_to_scale"
+MIN_ALIGN_IMAGES = 3
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Least-squares similarity (s, R, t) with ``dst ≈ s R src + t`` (Umeyama 1991), N×3 inputs."""
+    src = np.asarray(src, np.float64)
+    dst = np.asarray(dst, np.float64)
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
+    D = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[2, 2] = -1
+    R = U @ D @ Vt
+    var = np.mean(np.sum(a ** 2, axis=1))
+    s = float(np.trace(np.diag(S) @ D) / max(var, 1e-300))
+    return s, R, mu_d - s * R @ mu_s
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """``X' = scale · R · X + t`` (new frame from old)."""
+
+    scale: float
+    R: np.ndarray
+    t: np.ndarray
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        p = np.asarray(points, np.float64).reshape(-1, 3)
+        return self.scale * p @ self.R.T + self.t
+
+    def transform_pose(self, cam_from_world: Pose) -> Pose:
+        """The same camera's ``cam_from_world`` in the new frame (camera coordinates scaled by ``scale``)."""
+        R = cam_from_world.R @ self.R.T
+        return Pose(R, self.scale * cam_from_world.t - R @ self.t)
+
+    def inverse(self) -> "Similarity":
+        Ri = self.R.T
+        return Similarity(1.0 / self.scale, Ri, -Ri @ self.t / self.scale)
+
+    def to_pycolmap(self):
+        import pycolmap
+
+        return pycolmap.Sim3d(float(self.scale), pycolmap.Rotation3d(np.asarray(self.R, np.float64)),
+                              np.asarray(self.t, np.float64))
+
+    def to_dict(self) -> dict:
+        return {"scale": float(self.scale), "R": [[float(v) for v in row] for row in self.R],
+                "t": [float(v) for v in self.t]}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "Similarity":
+        return cls(float(d["scale"]), np.asarray(d["R"], np.float64).reshape(3, 3),
+                   np.asarray(d["t"], np.float64).reshape(3))
+
+
+@dataclass(frozen=True)
+class AlignmentFit:
+    """A fitted similarity and how well the aligned centres agree with the known ones (target units)."""
+
+    similarity: Similarity
+    num_images: int
+    rms: float
+    max_error: float
+    median_error: float
+
+    def to_dict(self) -> dict:
+        return {"num_images": self.num_images, "rms": self.rms, "median_error": self.median_error,
+                "max_error": self.max_error}
+
+
+def fit_similarity(src: np.ndarray, dst: np.ndarray) -> AlignmentFit:
+    """Umeyama similarity from ``src`` to ``dst`` centres (N×3, N ≥ 3, not collinear) and its residuals."""
+    src = np.asarray(src, np.float64).reshape(-1, 3)
+    dst = np.asarray(dst, np.float64).reshape(-1, 3)
+    if len(src) < MIN_ALIGN_IMAGES:
+        raise InputError(f"a similarity needs at least {MIN_ALIGN_IMAGES} camera centres, got {len(src)}")
+    sv = np.linalg.svd(src - src.mean(0), compute_uv=False)
+    if sv[0] <= 0 or sv[1] < 1e-9 * sv[0]:
+        raise InputError("the camera centres are (nearly) collinear: a similarity is not determined by them")
+    s, R, t = umeyama(src, dst)
+    sim = Similarity(s, R, t)
+    err = np.linalg.norm(sim.apply(src) - dst, axis=1)
+    return AlignmentFit(sim, len(src), float(np.sqrt(np.mean(err ** 2))), float(err.max()), float(np.median(err)))
+
+
+def matching_centres(rec, dataset) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """Names, reconstruction centres and known centres of the registered images that ``dataset`` poses."""
+    names, src, dst = [], [], []
+    for _, im in sorted(rec.images.items()):
+        if not im.has_pose or im.name not in dataset:
+            continue
+        known = dataset.by_name(im.name).cam_from_world
+        if known is None:
+            continue
+        names.append(im.name)
+        src.append(np.asarray(im.projection_center(), np.float64))
+        dst.append(known.center)
+    return names, np.array(src).reshape(-1, 3), np.array(dst).reshape(-1, 3)
+
+
+def align_reconstruction(rec, dataset) -> AlignmentFit:
+    """Fit the similarity from ``rec``'s registered centres to ``dataset``'s poses and apply it in place."""
+    names, src, dst = matching_centres(rec, dataset)
+    if len(names) < MIN_ALIGN_IMAGES:
+        raise InputError(f"only {len(names)} registered map images have a known pose in the dataset (by name); "
+                         f"a similarity needs at least {MIN_ALIGN_IMAGES}")
+    fit = fit_similarity(src, dst)
+    rec.transform(fit.similarity.to_pycolmap())
+    return fit
+
+
+def frame_record(kind: str, fit: AlignmentFit | None = None, source: str | None = None) -> dict:
+    """The ``frame`` entry of ``map.yaml``."""
+    d: dict[str, Any] = {"kind": kind}
+    if kind == FRAME_UP_TO_SCALE:
+        d["note"] = "SfM map in its own frame and unit (up to scale); run `semcond map align` to give it one"
+    if fit is not None:
+        d["similarity"] = fit.similarity.to_dict()
+        d["fit"] = fit.to_dict()
+    if source is not None:
+        d["aligned_to"] = source
+        d["aligned_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    return d
+
+
+def frame_kind(meta: Mapping[str, Any]) -> str:
+    """The frame kind of a map's metadata (maps from before this entry: by build mode)."""
+    frame = meta.get("frame")
+    if isinstance(frame, Mapping) and frame.get("kind") in (FRAME_DATASET, FRAME_ALIGNED, FRAME_UP_TO_SCALE):
+        return str(frame["kind"])
+    mode = (meta.get("build") or {}).get("mode")
+    return FRAME_DATASET if mode == "triangulation" else FRAME_UP_TO_SCALE
+
+
+def describe_frame(meta: Mapping[str, Any]) -> str:
+    """One line for logs and diagnostics: what units/frame the map's poses are in."""
+    kind = frame_kind(meta)
+    if kind == FRAME_UP_TO_SCALE:
+        return "up to scale (SfM map, not aligned: poses are in arbitrary units)"
+    if kind == FRAME_ALIGNED:
+        src = (meta.get("frame") or {}).get("aligned_to")
+        return f"aligned to known poses{f' ({src})' if src else ''}"
+    return "the mapping dataset's poses"
+
+
+def align_map(map_dir: str | Path, dataset, source: str | None = None) -> AlignmentFit:
+    """Rewrite the map bundle in ``map_dir`` in the frame of ``dataset``'s poses (same image names)."""
+    from .mapbundle import MAP_YAML, SFM_DIR, _read_reconstruction, file_sizes, read_map_yaml, write_map_yaml
+
+    path = Path(map_dir).expanduser()
+    if not path.is_dir():
+        raise MapError(f"map directory {path} does not exist (build one with `semcond map build`)")
+    meta = read_map_yaml(path)
+    rec = _read_reconstruction(path / SFM_DIR)
+    fit = align_reconstruction(rec, dataset)
+    rec.write(str(path / SFM_DIR))
+    previous = meta.get("frame")
+    meta["frame"] = frame_record(FRAME_ALIGNED, fit, source or f"{dataset.kind}:{dataset.root}")
+    if isinstance(previous, Mapping) and previous.get("kind") == FRAME_ALIGNED:
+        meta["frame"]["previous"] = dict(previous)
+    meta["files"] = file_sizes(path)
+    write_map_yaml(path / MAP_YAML, meta)
+    log.info("map %s aligned to %d known camera centres: scale %.6g, RMS %.4g, max %.4g (target units)",
+             path, fit.num_images, fit.similarity.scale, fit.rms, fit.max_error)
+    return fit
+
+
+def cli_map_align(args) -> int:
+    """``semcond map align MAP --to DATASET [--frames SEL]``."""
+    import sys
+
+    from .datasets import load_dataset
+
+    dataset = load_dataset(args.to, args.frames)
+    if not any(im.cam_from_world is not None for im in dataset.images):
+        raise InputError(f"dataset {args.to} has no poses to align the map to")
+    fit = align_map(args.map, dataset, source=args.to)
+    s = fit.similarity
+    sys.stdout.write(f"map {args.map} aligned to {args.to}: {fit.num_images} images, scale {s.scale:.6g}, "
+                     f"centre residual RMS {fit.rms:.4g} / max {fit.max_error:.4g} (units of {args.to})\n")
+    return 0
