@@ -37,6 +37,7 @@ MAX_KEYPOINTS = 1024
 TARGET_CENTRE_FRAC = 0.01
 TARGET_FOCAL = 0.03
 TARGET_REGISTERED = 0.95
+LOCALIZE_SPEC = "strecha:strecha/fountain-P11"
 
 
 @dataclass(frozen=True)
@@ -99,18 +100,17 @@ def trajectory_radius(centres: np.ndarray) -> float:
 
 def sfm_accuracy(rec, gt) -> SfmAccuracy:
     """Align ``rec`` (pycolmap reconstruction, not modified) to ``gt``'s poses and score it."""
-    from semcond_core.alignment import fit_similarity, matching_centres
-    from semcond_core.colmap_glue import camera_from_pycolmap, pose_from_rigid3d
+    from semcond_core.alignment import fit_to_poses, matching_poses
+    from semcond_core.colmap_glue import camera_from_pycolmap
     from semcond_core.evaluation import pose_error
 
-    names, src, dst = matching_centres(rec, gt)
-    fit = fit_similarity(src, dst)
+    names, src, dst = matching_poses(rec, gt)
+    fit = fit_to_poses(src, dst)
     by_name = {im.name: im for _, im in rec.images.items()}
     c_err, r_err, f_err = [], [], []
-    for name in names:
+    for name, est in zip(names, src):
         im = by_name[name]
-        cfw = im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world
-        pose = fit.similarity.transform_pose(pose_from_rigid3d(cfw))
+        pose = fit.similarity.transform_pose(est)
         truth = gt.by_name(name)
         dt, dr = pose_error(pose, truth.cam_from_world)
         c_err.append(dt)
@@ -124,7 +124,7 @@ def sfm_accuracy(rec, gt) -> SfmAccuracy:
                        float(np.median(f_err)), float(np.max(f_err)), fit.similarity.scale)
 
 
-def run_scene(scene: Scene, root: Path, work: Path) -> dict:
+def run_scene(scene: Scene, root: Path, work: Path, reuse: bool = False) -> dict:
     import pycolmap
 
     from semcond_core.camera_priors import withhold_calibration
@@ -139,25 +139,80 @@ def run_scene(scene: Scene, root: Path, work: Path) -> dict:
     method = settings.build(device="cpu")
     out = work / scene.name
     t0 = time.perf_counter()
-    holder: dict = {}
-    mem = measure_peak_rss(lambda: holder.update(report=build_map(
-        ds, out, method, MapBuildConfig(settings=settings, pairs=scene.pairs, progress=False))))
+    if reuse and (out / "map.yaml").is_file():   # evaluate a map an earlier run of this benchmark built
+        from semcond_core.mapbundle import read_map_yaml
+
+        meta = read_map_yaml(out)
+        build = {"timings_s": meta.get("build_timings_s"), "cameras": meta["cameras"],
+                 "num_points": meta["counts"]["points"],
+                 "mean_reprojection_error": meta["counts"]["mean_reprojection_error"], "reused_map": True}
+        mem: dict = {}
+    else:
+        holder: dict = {}
+        mem = measure_peak_rss(lambda: holder.update(report=build_map(
+            ds, out, method, MapBuildConfig(settings=settings, pairs=scene.pairs, progress=False))))
+        report = holder["report"]
+        build = {"timings_s": report.timings_s, "cameras": list(report.cameras), "num_points": report.num_points,
+                 "mean_reprojection_error": report.mean_reprojection_error}
     wall = time.perf_counter() - t0
-    report = holder["report"]
     rec = pycolmap.Reconstruction(str(out / "sfm"))
     acc = sfm_accuracy(rec, gt)
+    gt_f = [float(np.mean(np.diag(im.camera.K)[:2])) for im in gt.images]
     res = {"scene": scene.name, "dataset": scene.spec, "frames": scene.frames, "pairs": scene.pairs,
-           "accuracy": acc.to_dict(), "build_s": round(wall, 1), "timings_s": report.timings_s,
-           "cameras": list(report.cameras), "gt_focal": [float(np.mean(np.diag(im.camera.K)[:2]))
-                                                         for im in gt.images[:1]],
-           "num_points": report.num_points, "mean_reprojection_error": report.mean_reprojection_error,
-           "load_avg": load_average(), **mem}
+           "accuracy": acc.to_dict(), "build_s": round(wall, 1), **build,
+           "gt_focal_min_max": [min(gt_f), max(gt_f)], "load_avg": load_average(), **mem}
     a = res["accuracy"]
     log.info("%s: %d/%d registered, centre error median %.2f %% / max %.2f %% of radius, rotation %.2f°, "
              "focal error median %.2f %% / max %.2f %% (%.0f s)", scene.name, acc.num_registered, acc.num_images,
              100 * a["centre_error_median_frac"], 100 * a["centre_error_max_frac"], acc.rotation_error_median_deg,
              100 * acc.focal_error_median, 100 * acc.focal_error_max, wall)
     return res
+
+
+def _localize_errors(map_dir: Path, queries) -> dict:
+    from semcond_core.evaluation import pose_error
+    from semcond_core.localization import Localizer, LocalizerConfig
+
+    loc = Localizer.from_map(map_dir, LocalizerConfig(device="cpu"))
+    dts, drs = [], []
+    for im in queries.images:
+        res = loc.localize(im.load_image(), im.camera)
+        dt, dr = pose_error(res.pose, im.cam_from_world) if res.success else (float("inf"), float("inf"))
+        dts.append(dt)
+        drs.append(dr)
+    return {"localized": int(np.isfinite(dts).sum()), "queries": len(dts), "centre_error_median": float(np.median(dts)),
+            "rotation_error_median_deg": float(np.median(drs)), "centre_errors": dts, "rotation_errors_deg": drs}
+
+
+def localization_comparison(root: Path, work: Path, spec: str = LOCALIZE_SPEC) -> dict:
+    """Map = even frames, queries = odd frames: a map triangulated with the ground-truth poses against an
+    SfM map built from the even images alone and then aligned (``map align``) to their poses."""
+    from semcond_core.alignment import align_map
+    from semcond_core.camera_priors import withhold_calibration
+    from semcond_core.datasets import load_dataset
+    from semcond_core.mapbundle import MethodSettings
+    from semcond_core.mapping import MapBuildConfig, build_map
+
+    kind, _, rel = spec.partition(":")
+    mapping = load_dataset(f"{kind}:{root / rel}", "even")
+    queries = load_dataset(f"{kind}:{root / rel}", "odd")
+    settings = MethodSettings(name="conditioned", max_keypoints=MAX_KEYPOINTS, reasoning=False)
+    method = settings.build(device="cpu")
+    cfg = MapBuildConfig(settings=settings, progress=False)
+    build_map(mapping, work / "gt_map", method, cfg)
+    build_map(withhold_calibration(mapping), work / "sfm_map", method, cfg)
+    fit = align_map(work / "sfm_map", mapping, source=f"{spec} even (ground truth)")
+    gt_res = _localize_errors(work / "gt_map", queries)
+    sfm_res = _localize_errors(work / "sfm_map", queries)
+    ratio = sfm_res["centre_error_median"] / max(gt_res["centre_error_median"], 1e-300)
+    ratio_rot = sfm_res["rotation_error_median_deg"] / max(gt_res["rotation_error_median_deg"], 1e-300)
+    log.info("localization %s: GT-pose map %.2f cm / %.3f°, aligned SfM map %.2f cm / %.3f° (ratio %.2f / %.2f)",
+             spec, 100 * gt_res["centre_error_median"], gt_res["rotation_error_median_deg"],
+             100 * sfm_res["centre_error_median"], sfm_res["rotation_error_median_deg"], ratio, ratio_rot)
+    return {"dataset": spec, "map_frames": "even", "query_frames": "odd", "gt_pose_map": gt_res,
+            "aligned_sfm_map": sfm_res, "alignment_fit": fit.to_dict(), "centre_error_ratio": ratio,
+            "rotation_error_ratio": ratio_rot, "target_ratio_le_1_5": bool(ratio <= 1.5 and ratio_rot <= 1.5),
+            "load_avg": load_average()}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -173,15 +228,23 @@ def run(args: argparse.Namespace) -> int:
     if getattr(args, "quick", False):
         scenes = scenes[:1]
     results = []
-    with tempfile.TemporaryDirectory(prefix="sfm_accuracy_") as tmp:
+    localization = None
+    work_arg = getattr(args, "work", None)
+    with tempfile.TemporaryDirectory(prefix="sfm_accuracy_") as tmp_dir:
+        tmp = work_arg or tmp_dir
+        if getattr(args, "localize", True):
+            loc_work = Path(tmp) / "localize"
+            loc_work.mkdir(exist_ok=True)
+            localization = localization_comparison(root, loc_work)
         for scene in scenes:
             try:
-                results.append(run_scene(scene, root, Path(tmp)))
+                results.append(run_scene(scene, root, Path(tmp), reuse=work_arg is not None))
             except SemcondError as err:
                 log.warning("%s failed: %s", scene.name, err)
                 results.append({"scene": scene.name, "dataset": scene.spec, "frames": scene.frames,
                                 "error": str(err), "load_avg": load_average()})
             write_json(args.json, {"benchmark": "sfm-accuracy", "method": "conditioned, no reasoning",
                                    "max_keypoints": MAX_KEYPOINTS, "results": results,
+                                   "localization": localization,
                                    "machine": machine_info()})
     return 0

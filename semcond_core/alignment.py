@@ -99,23 +99,40 @@ class AlignmentFit:
                 "max_error": self.max_error}
 
 
-def fit_similarity(src: np.ndarray, dst: np.ndarray) -> AlignmentFit:
-    """Umeyama similarity from ``src`` to ``dst`` centres (N×3, N ≥ 3, not collinear) and its residuals."""
+def fit_similarity(src: np.ndarray, dst: np.ndarray, src_rotations: np.ndarray | None = None,
+                   dst_rotations: np.ndarray | None = None) -> AlignmentFit:
+    """Umeyama similarity from ``src`` to ``dst`` centres (N×3, N ≥ 3, not collinear) and its residuals.
+
+    With the cameras' rotations (N×3×3 ``cam_from_world``), the camera axes take part too: after a first
+    fit on the centres gives the scale ``s``, the fit is redone on the centres plus, per camera, the three
+    points one trajectory radius ``r`` along its axes (``C + r/s · axis`` ↔ ``C' + r · axis'``). Centres
+    alone leave the rotation about a (nearly) straight trajectory undetermined — on Strecha fountain that
+    left 0.45° of rotation error in every localized pose."""
     src = np.asarray(src, np.float64).reshape(-1, 3)
     dst = np.asarray(dst, np.float64).reshape(-1, 3)
     if len(src) < MIN_ALIGN_IMAGES:
         raise InputError(f"a similarity needs at least {MIN_ALIGN_IMAGES} camera centres, got {len(src)}")
     sv = np.linalg.svd(src - src.mean(0), compute_uv=False)
-    if sv[0] <= 0 or sv[1] < 1e-9 * sv[0]:
+    if sv[0] <= 0 or (sv[1] < 1e-9 * sv[0] and src_rotations is None):
         raise InputError("the camera centres are (nearly) collinear: a similarity is not determined by them")
     s, R, t = umeyama(src, dst)
+    if src_rotations is not None and dst_rotations is not None:
+        r = float(np.median(np.linalg.norm(dst - dst.mean(0), axis=1))) or 1.0
+        Rs = np.asarray(src_rotations, np.float64).reshape(-1, 3, 3)
+        Rd = np.asarray(dst_rotations, np.float64).reshape(-1, 3, 3)
+        aug_src = np.concatenate([src] + [src + (r / s) * Rs[:, k, :] for k in range(3)])
+        aug_dst = np.concatenate([dst] + [dst + r * Rd[:, k, :] for k in range(3)])
+        s, R, t = umeyama(aug_src, aug_dst)
     sim = Similarity(s, R, t)
     err = np.linalg.norm(sim.apply(src) - dst, axis=1)
     return AlignmentFit(sim, len(src), float(np.sqrt(np.mean(err ** 2))), float(err.max()), float(np.median(err)))
 
 
-def matching_centres(rec, dataset) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """Names, reconstruction centres and known centres of the registered images that ``dataset`` poses."""
+def matching_poses(rec, dataset) -> tuple[list[str], list[Pose], list[Pose]]:
+    """Names, reconstruction poses and known poses (``cam_from_world``) of the registered images that
+    ``dataset`` poses."""
+    from .colmap_glue import pose_from_rigid3d
+
     names, src, dst = [], [], []
     for _, im in sorted(rec.images.items()):
         if not im.has_pose or im.name not in dataset:
@@ -123,19 +140,27 @@ def matching_centres(rec, dataset) -> tuple[list[str], np.ndarray, np.ndarray]:
         known = dataset.by_name(im.name).cam_from_world
         if known is None:
             continue
+        cfw = im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world
         names.append(im.name)
-        src.append(np.asarray(im.projection_center(), np.float64))
-        dst.append(known.center)
-    return names, np.array(src).reshape(-1, 3), np.array(dst).reshape(-1, 3)
+        src.append(pose_from_rigid3d(cfw))
+        dst.append(known)
+    return names, src, dst
+
+
+def fit_to_poses(src: list[Pose], dst: list[Pose]) -> AlignmentFit:
+    """:func:`fit_similarity` on the centres and orientations of two lists of the same cameras' poses."""
+    return fit_similarity(np.array([p.center for p in src]).reshape(-1, 3),
+                          np.array([p.center for p in dst]).reshape(-1, 3),
+                          np.array([p.R for p in src]).reshape(-1, 3, 3), np.array([p.R for p in dst]).reshape(-1, 3, 3))
 
 
 def align_reconstruction(rec, dataset) -> AlignmentFit:
-    """Fit the similarity from ``rec``'s registered centres to ``dataset``'s poses and apply it in place."""
-    names, src, dst = matching_centres(rec, dataset)
+    """Fit the similarity from ``rec``'s registered cameras to ``dataset``'s poses and apply it in place."""
+    names, src, dst = matching_poses(rec, dataset)
     if len(names) < MIN_ALIGN_IMAGES:
         raise InputError(f"only {len(names)} registered map images have a known pose in the dataset (by name); "
                          f"a similarity needs at least {MIN_ALIGN_IMAGES}")
-    fit = fit_similarity(src, dst)
+    fit = fit_to_poses(src, dst)
     rec.transform(fit.similarity.to_pycolmap())
     return fit
 

@@ -264,6 +264,7 @@ def test_diagnostics_report_rates_latency_and_stages(io):
         assert key in d, key
     assert float(d["latency_ms_p95"]) >= float(d["latency_ms_p50"]) > 0
     assert int(d["localized"]) >= 1 and float(d["inliers_mean"]) >= 30
+    assert d["map_frame"] == "the mapping dataset's poses"   # an SfM map without `map align` says "up to scale"
 
 
 def test_proportional_image_size_scales_the_camera(io, test_frames):

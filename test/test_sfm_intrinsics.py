@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from semcond_core.alignment import (FRAME_ALIGNED, FRAME_DATASET, FRAME_UP_TO_SCALE, Similarity, align_map,
-                                    describe_frame, fit_similarity, frame_kind, matching_centres, umeyama)
+                                    describe_frame, fit_similarity, fit_to_poses, frame_kind, matching_poses,
+                                    umeyama)
 from semcond_core.camera_priors import (SOURCE_DEFAULT, SOURCE_EXIF_35MM, SOURCE_EXIF_FOCAL_PLANE, exif_focal_px,
                                         prior_camera, withhold_calibration)
 from semcond_core.cli import main as cli_main
@@ -118,6 +119,17 @@ def test_similarity_moves_poses_consistently():
     assert Similarity.from_dict(KNOWN.to_dict()).to_dict() == KNOWN.to_dict()
 
 
+def test_orientations_fix_the_rotation_about_a_straight_trajectory():
+    """Centres on a line leave the roll about it free; the camera axes pin it down."""
+    rng = np.random.default_rng(3)
+    poses = [Pose(_rotation(rng.normal(size=3), 0.3), np.zeros(3)) for _ in range(4)]
+    poses = [Pose(p.R, -p.R @ np.array([float(i), 0.0, 0.0])) for i, p in enumerate(poses)]  # centres on x
+    moved = [KNOWN.transform_pose(p) for p in poses]
+    fit = fit_to_poses(poses, moved)
+    assert fit.similarity.scale == pytest.approx(KNOWN.scale, rel=1e-9)
+    assert np.allclose(fit.similarity.R, KNOWN.R, atol=1e-9) and np.allclose(fit.similarity.t, KNOWN.t, atol=1e-8)
+
+
 def test_fit_refuses_too_few_or_collinear_centres():
     with pytest.raises(InputError, match="at least 3"):
         fit_similarity(np.zeros((2, 3)), np.zeros((2, 3)))
@@ -209,11 +221,12 @@ def test_sfm_without_intrinsics_recovers_focal_and_centres(sfm_loop, tmp_path, m
     assert meta["frame"]["kind"] == FRAME_UP_TO_SCALE
     with MapBundle.load(out) as b:           # the refined camera is what the map (and the node) uses
         assert b.cameras[0].K[0, 0] == pytest.approx(cam["params"][0])
-        _, src, dst = matching_centres(b.reconstruction, gt)
-    radius = float(np.median(np.linalg.norm(dst - dst.mean(0), axis=1)))
-    fit = fit_similarity(src, dst)
-    err = np.linalg.norm(fit.similarity.apply(src) - dst, axis=1)
-    assert np.max(err) <= 0.01 * radius, (np.median(err) / radius, np.max(err) / radius)
+        _, src, dst = matching_poses(b.reconstruction, gt)
+    centres = np.array([p.center for p in dst])
+    radius = float(np.median(np.linalg.norm(centres - centres.mean(0), axis=1)))
+    fit = fit_to_poses(src, dst)
+    err = np.linalg.norm(fit.similarity.apply(np.array([p.center for p in src])) - centres, axis=1)
+    assert np.median(err) <= 0.01 * radius, (np.median(err) / radius, np.max(err) / radius)
 
     # semcond map align: the map moves into the ground-truth frame and says so
     monkeypatch.setenv("SEMCOND_CACHE", str(sfm_loop.root.parent.parent))
