@@ -56,7 +56,7 @@ class MapBuildConfig:
     ransac_max_error: float = 4.0        # px, two-view geometry when poses are unknown
     min_verified_matches: int = 15       # a pair with fewer inliers is dropped
     min_inlier_ratio: float = 0.1        # ... and so is one where fewer than this fraction of matches verify
-    sfm_min_inlier_ratio: float = 0.3    # the same without known poses: MNN matches of two images that do not
+    sfm_min_inlier_ratio: float = 0.3    # the same for SfM with estimated intrinsics: MNN matches of two images that do not
                                          # overlap fit some F at 4 px ~15-20 % of the time (measured), and SfM
                                          # fails when such pairs outnumber the real ones
     use_known_poses: bool = True         # False: run SfM even when the dataset has poses
@@ -335,7 +335,8 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
                     col_cams[cam_ids[i] - 1], kps[i].astype(np.float64) + 0.5,
                     col_cams[cam_ids[j] - 1], kps[j].astype(np.float64) + 0.5,
                     mm.astype(np.uint32), opts)
-                if len(tvg.inlier_matches) >= max(config.min_verified_matches, config.sfm_min_inlier_ratio * len(mm)):
+                ratio = config.sfm_min_inlier_ratio if estimate else config.min_inlier_ratio
+                if len(tvg.inlier_matches) >= max(config.min_verified_matches, ratio * len(mm)):
                     verified[(i, j)] = tvg
         n_inl = int(sum(len(v.inlier_matches) for v in verified.values()))
         log.info("%d/%d pairs verified (%d inlier matches)", len(verified), len(pairs), n_inl)
