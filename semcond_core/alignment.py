@@ -227,6 +227,11 @@ def cli_map_align(args) -> int:
 
     from .datasets import load_dataset
 
+    from .mapbundle import read_map_yaml
+
+    if not Path(args.map).expanduser().is_dir():
+        raise MapError(f"map directory {args.map} does not exist (build one with `semcond map build`)")
+    read_map_yaml(Path(args.map).expanduser())   # a broken map fails before the dataset is loaded
     dataset = load_dataset(args.to, args.frames)
     if not any(im.cam_from_world is not None for im in dataset.images):
         raise InputError(f"dataset {args.to} has no poses to align the map to")
