@@ -14,6 +14,7 @@ BENCHMARKS: dict[str, str] = {
     "pairs": "benchmarks.bench_pairs:run",
     "position-bias": "benchmarks.bench_position_bias:run",
     "hostile": "benchmarks.bench_hostile:run",
+    "sfm-accuracy": "benchmarks.bench_sfm_accuracy:run",
 }
 
 

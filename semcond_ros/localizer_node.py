@@ -178,6 +178,17 @@ def _map_camera(localizer: Any):
     return cam
 
 
+def _map_frame(localizer: Any) -> str:
+    """What frame/units the map's poses are in (``up to scale ...`` for an SfM map that was not aligned)."""
+    from semcond_core.alignment import describe_frame
+
+    for attr in ("map", "bundle", "map_bundle"):
+        meta = getattr(getattr(localizer, attr, None), "meta", None)
+        if isinstance(meta, dict):
+            return describe_frame(meta)
+    return "unknown"
+
+
 def _make_node_class():
     """Build the Node subclass (imports rclpy only when the node is actually run)."""
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -241,6 +252,9 @@ def _make_node_class():
             self.cameras = CameraSelector(self.map_camera, CameraCheckConfig(
                 max_principal_offset=float(p["max_principal_point_offset"])))
             self.throttle = KeyedThrottle(5.0)  # per (input, reason): every kind is logged at least once
+            self.map_frame = _map_frame(self.localizer)
+            if self.map_frame.startswith("up to scale"):
+                self.get_logger().warning(f"map {p['map']} is {self.map_frame}; `semcond map align` gives it a frame")
             self.stats = Stats()
             self.queue: deque[Frame] = deque(maxlen=int(p["queue_size"]))
             self.cond = threading.Condition()
@@ -512,6 +526,7 @@ def _make_node_class():
                     "camera_info_malformed": s.camera_info_malformed,
                     "inliers_mean": f"{np.mean(s.inliers):.1f}" if s.inliers else "nan",
                     "feature_cache": len(self.features),
+                    "map_frame": self.map_frame,
                 }
                 vals.update({f"malformed_{k}": v for k, v in sorted(s.malformed_by_reason.items())})
                 vals.update({"gate_held": s.gate_held, "gate_relocated": s.gate_relocated})
