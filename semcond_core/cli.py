@@ -45,6 +45,17 @@ def _add_extraction_args(p: argparse.ArgumentParser, method: bool = True) -> Non
     p.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"))
 
 
+def add_executor_args(p: argparse.ArgumentParser) -> None:
+    """``--executor local|ray [--ray-address ADDR] [--workers N]`` (see :mod:`semcond_core.executors`)."""
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="where extraction and pair matching run: local (this process, default) | ray")
+    p.add_argument("--ray-address", default=None,
+                   help="ray: a running cluster (HOST:PORT, auto, ray://HOST:10001); default: start a local instance")
+    p.add_argument("--workers", type=int, default=0,
+                   help="ray: map workers, each loading the method once (default: one per CPU of the cluster)")
+    p.add_argument("--gpus-per-worker", type=float, default=0.0, help="ray: GPUs each worker reserves (default 0)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="semcond", description="semcond: semantically conditioned local features for visual localization (maps, localization, ROS 2 replay, benchmarks).")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -58,6 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", default="all", help=FRAMES_HELP)
     p.add_argument("--pairs", default="auto", help="pair selection: auto | all | retrieval=K | sequential=K")
     _add_extraction_args(p)
+    add_executor_args(p)
     p.set_defaults(func=_handler("semcond_core.mapping:cli_map_build"))
 
     p = sub.add_parser("localize", help="localize dataset frames against a map; writes hloc results")

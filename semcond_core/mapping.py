@@ -23,7 +23,7 @@ from .errors import DatasetError, InputError, MapError
 from .mapbundle import (DATABASE, FEATURES, FORMAT, MAP_YAML, SFM_DIR, VERSION, FeatureStore, MapBundle,
                         MethodSettings, camera_to_pycolmap, file_sizes, identity_diff, identity_sha, pose_to_rigid3d,
                         quiet_colmap, write_map_yaml)
-from .retrieval import retrieve, tiny_image_descriptor
+from .retrieval import topk_neighbours
 from .types import Camera, Features, Matches, Pose
 
 log = logging.getLogger(__name__)
@@ -113,8 +113,8 @@ def select_pairs(num_images: int, spec: str, global_descs: np.ndarray | None = N
     def by_retrieval(kk: int) -> None:
         if global_descs is None:
             raise InputError("retrieval pairs need global descriptors")
-        for i in range(n):
-            for j in retrieve(global_descs[i], global_descs, kk, exclude=[i]):
+        for i, row in enumerate(topk_neighbours(global_descs, kk)):  # blocks of queries, no N×N matrix
+            for j in row:
                 pairs.add((min(i, int(j)), max(i, int(j))))
 
     if kind == "all" or (kind == "auto" and n <= config.all_pairs_max_images):
@@ -166,6 +166,33 @@ def _two_view_from_poses(matches: np.ndarray, cam0: Camera, cam1: Camera, pose0:
         config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED, E=E, F=F,
         cam2_from_cam1=pycolmap.Rigid3d(pycolmap.Rotation3d(rel.R), rel.t),
         inlier_matches=np.ascontiguousarray(matches, dtype=np.uint32).reshape(-1, 2))
+
+
+def verify_pair(m: Matches, kp0: np.ndarray, kp1: np.ndarray, cam0: Camera, cam1: Camera, pose0: Pose | None,
+                pose1: Pose | None, known: bool, config: MapBuildConfig):
+    """Two-view geometry (``pycolmap.TwoViewGeometry``) of one pair's matches, or None when the pair fails
+    verification: Sampson distance under the known poses, else COLMAP's two-view estimation."""
+    import pycolmap
+
+    if len(m) < config.min_verified_matches:
+        return None
+    mm = np.stack([m.idx0, m.idx1], 1).astype(np.int64)
+    need = max(config.min_verified_matches, config.min_inlier_ratio * len(mm))
+    if known:
+        err = sampson_error_px(kp0[mm[:, 0]], kp1[mm[:, 1]], cam0, cam1, pose0, pose1)
+        keep = mm[np.nan_to_num(err, nan=np.inf) < config.epipolar_max_error]
+        return _two_view_from_poses(keep, cam0, cam1, pose0, pose1) if len(keep) >= need else None
+    col = []
+    for cid, c in enumerate((cam0, cam1), start=1):
+        cc = camera_to_pycolmap(c, cid)
+        cc.has_prior_focal_length = True
+        col.append(cc)
+    opts = pycolmap.TwoViewGeometryOptions()
+    opts.ransac.max_error = float(config.ransac_max_error)
+    opts.min_num_inliers = int(config.min_verified_matches)
+    tvg = pycolmap.estimate_two_view_geometry(col[0], kp0.astype(np.float64) + 0.5, col[1],
+                                              kp1.astype(np.float64) + 0.5, mm.astype(np.uint32), opts)
+    return tvg if len(tvg.inlier_matches) >= need else None
 
 
 # ------------------------------------------------------------------------------------------- build
@@ -230,24 +257,29 @@ def _image_root(dataset) -> Path | None:
     return Path(roots.pop()) if len(roots) == 1 else None
 
 
-def _extract_all(dataset, store: FeatureStore, method, progress: bool) -> tuple[int, int]:
+def _extract_all(dataset, store: FeatureStore, method, executor, settings: MethodSettings,
+                 progress: bool) -> tuple[int, int]:
+    """Extract the images not yet in ``store`` with ``executor``, storing each result as it arrives (so
+    an interrupted build resumes); a bad image stops the build after the others are stored."""
     from tqdm import tqdm
 
     todo = [im for im in dataset.images if im.name not in store]
     cached = len(dataset.images) - len(todo)
     if cached:
         log.info("features of %d/%d images found in %s (resuming)", cached, len(dataset.images), store.path)
-    for im in tqdm(todo, desc="extract", unit="img", disable=not progress):
-        img = im.load_image()
-        h, w = img.shape[:2]
-        if (w, h) != (im.camera.width, im.camera.height):
-            raise DatasetError(f"image {im.name} is {w}x{h} but its camera is {im.camera.width}x"
-                               f"{im.camera.height}; fix the dataset's intrinsics")
-        feats = method.extract(img)
-        if feats.global_descriptor is None:
-            feats = Features(feats.keypoints, feats.scores, feats.desc_texture, feats.desc_semantic,
-                             feats.image_size, tiny_image_descriptor(img))
-        store.put(im.name, feats)
+    errors: list[str] = []
+    with tqdm(total=len(todo), desc="extract", unit="img", disable=not progress) as bar:
+        for res in executor.extract(todo, method, settings):
+            if res.error is not None:
+                errors.append(res.error)
+                log.error("%s", res.error)
+            else:
+                store.put(res.name, res.features)
+            bar.update(1)
+    if errors:
+        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+        raise DatasetError(f"{errors[0]}{more}; the features of the {len(todo) - len(errors) + cached} other "
+                           f"images are cached in {store.path}: fix or remove the bad file and run again")
     return len(todo), cached
 
 
@@ -269,26 +301,56 @@ class _FeatureCache:
         return f
 
 
-def _match_pairs(pairs: list[tuple[int, int]], feats: _FeatureCache, method,
-                 progress: bool) -> dict[tuple[int, int], Matches]:
+def _match_and_verify(pairs: list[tuple[int, int]], images: Sequence, feats: _FeatureCache, method, executor,
+                      settings: MethodSettings, known: bool, identity: dict, config: MapBuildConfig,
+                      out: Path) -> tuple[dict[tuple[int, int], Matches], dict[tuple[int, int], object]]:
+    """Match + verify ``pairs`` in chunks with ``executor``; results are cached in ``pairs.h5`` per chunk,
+    so an interrupted build does not redo finished pairs."""
     from tqdm import tqdm
 
-    by_first: dict[int, list[int]] = {}
-    for i, j in pairs:
-        by_first.setdefault(i, []).append(j)
-    out: dict[tuple[int, int], Matches] = {}
-    with tqdm(total=len(pairs), desc="match", unit="pair", disable=not progress) as bar:
-        for i, js in by_first.items():
-            q = feats[i]
-            for j, m in zip(js, method.match_many(q, [feats[j] for j in js])):
-                out[(i, j)] = m
-            bar.update(len(js))
-    return out
+    from .executors import chunk_pairs
+    from .executors.work import VerifyContext
+    from .pairstore import PAIRS_FILE, PairStore, context_sha
+
+    names = [im.name for im in images]
+    ctx = context_sha({"identity": identity_sha(identity), "known": known,
+                       "verify": [config.epipolar_max_error, config.ransac_max_error, config.min_verified_matches,
+                                  config.min_inlier_ratio],
+                       "images": [(im.name, im.camera.to_dict(), None if im.cam_from_world is None else
+                                   np.round(im.cam_from_world.matrix, 12).tolist()) for im in images]})
+    with PairStore(out / PAIRS_FILE, ctx) as cache:
+        todo = [p for p in pairs if (names[p[0]], names[p[1]]) not in cache]
+        if len(todo) < len(pairs):
+            log.info("matches of %d/%d pairs found in %s (resuming)", len(pairs) - len(todo), len(pairs), cache.path)
+        context = VerifyContext(known, {k: im.camera for k, im in enumerate(images)},
+                                {k: im.cam_from_world for k, im in enumerate(images)}, config)
+        with tqdm(total=len(todo), desc="match", unit="pair", disable=not config.progress) as bar:
+            for results in executor.match(chunk_pairs(todo, executor.config.chunk_pairs), feats.__getitem__,
+                                          method, settings, context):
+                cache.put_many((names[r.i], names[r.j], r.matches, r.geometry) for r in results)
+                bar.update(len(results))
+        matches: dict[tuple[int, int], Matches] = {}
+        verified: dict[tuple[int, int], object] = {}
+        for i, j in pairs:
+            matches[(i, j)], geom = cache.get(names[i], names[j])
+            if geom is not None:
+                verified[(i, j)] = geom
+    return matches, verified
 
 
-def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = MapBuildConfig()) -> MapBuildReport:
-    """Build a map bundle in ``out_dir`` from ``dataset`` with ``method`` (see the module doc)."""
+def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = MapBuildConfig(),
+              executor=None) -> MapBuildReport:
+    """Build a map bundle in ``out_dir`` from ``dataset`` with ``method`` (see the module doc).
+
+    ``executor`` (:mod:`semcond_core.executors`) runs extraction and pair matching + verification;
+    default: the local one (this process, ``method``). A Ray executor rebuilds the method from
+    ``config.settings`` on its workers, so the two must describe the same method."""
     import pycolmap
+
+    from .executors import build_executor
+
+    if executor is None:
+        executor = build_executor()
 
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
@@ -312,7 +374,7 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
             raise MapError(f"{out / FEATURES} holds features of another method (differing: {diff}); "
                            "use another --out or delete that directory")
         store.set_identity(identity)
-        n_extracted, n_cached = _extract_all(dataset, store, method, config.progress)
+        n_extracted, n_cached = _extract_all(dataset, store, method, executor, config.settings, config.progress)
         kps = [store.keypoints(im.name) for im in images]
         gdescs = np.stack([store.global_descriptor(im.name) for im in images]).astype(np.float32)
         feats = _FeatureCache(store, [im.name for im in images], config.feature_cache_size)
@@ -321,47 +383,23 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
         # ---- pairs and matches
         t = time.perf_counter()
         pairs = select_pairs(len(images), config.pairs, gdescs, config)
+        timings["pairs"] = time.perf_counter() - t
         log.info("matching %d image pairs (%s)", len(pairs), config.pairs)
-        matches = _match_pairs(pairs, feats, method, config.progress)
-        timings["match"] = time.perf_counter() - t
 
-        # ---- geometric verification
+        # ---- matching + geometric verification (cached per pair)
         t = time.perf_counter()
         known = config.use_known_poses and dataset.has_poses
+        matches, verified = _match_and_verify(pairs, images, feats, method, executor, config.settings, known,
+                                              identity, config, out)
         cams, cam_ids = _camera_ids([im.camera for im in images])
         col_cams = []
         for cid, c in enumerate(cams, start=1):
             cc = camera_to_pycolmap(c, cid)
             cc.has_prior_focal_length = True
             col_cams.append(cc)
-        verified: dict[tuple[int, int], object] = {}
-        from tqdm import tqdm
-
-        for (i, j), m in tqdm(matches.items(), desc="verify", unit="pair", disable=not config.progress):
-            if len(m) < config.min_verified_matches:
-                continue
-            mm = np.stack([m.idx0, m.idx1], 1).astype(np.int64)
-            if known:
-                err = sampson_error_px(kps[i][mm[:, 0]], kps[j][mm[:, 1]],
-                                       images[i].camera, images[j].camera,
-                                       images[i].cam_from_world, images[j].cam_from_world)
-                keep = mm[np.nan_to_num(err, nan=np.inf) < config.epipolar_max_error]
-                if len(keep) >= max(config.min_verified_matches, config.min_inlier_ratio * len(mm)):
-                    verified[(i, j)] = _two_view_from_poses(keep, images[i].camera, images[j].camera,
-                                                            images[i].cam_from_world, images[j].cam_from_world)
-            else:
-                opts = pycolmap.TwoViewGeometryOptions()
-                opts.ransac.max_error = float(config.ransac_max_error)
-                opts.min_num_inliers = int(config.min_verified_matches)
-                tvg = pycolmap.estimate_two_view_geometry(
-                    col_cams[cam_ids[i] - 1], kps[i].astype(np.float64) + 0.5,
-                    col_cams[cam_ids[j] - 1], kps[j].astype(np.float64) + 0.5,
-                    mm.astype(np.uint32), opts)
-                if len(tvg.inlier_matches) >= max(config.min_verified_matches, config.min_inlier_ratio * len(mm)):
-                    verified[(i, j)] = tvg
         n_inl = int(sum(len(v.inlier_matches) for v in verified.values()))
         log.info("%d/%d pairs verified (%d inlier matches)", len(verified), len(pairs), n_inl)
-        timings["verify"] = time.perf_counter() - t
+        timings["match"] = time.perf_counter() - t
         if not verified:
             raise MapError(f"no image pair of the dataset has {config.min_verified_matches} geometrically "
                            f"verified matches (and {100 * config.min_inlier_ratio:g} % of its matches; "
@@ -465,7 +503,7 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
         "identity": identity,
         "settings": config.settings.to_dict(),
         "build": {"dataset_kind": dataset.kind, "dataset_root": str(dataset.root), "mode": mode,
-                  "pairs": config.pairs, "epipolar_max_error": config.epipolar_max_error,
+                  "pairs": config.pairs, "executor": executor.name, "epipolar_max_error": config.epipolar_max_error,
                   "ransac_max_error": config.ransac_max_error,
                   "min_verified_matches": config.min_verified_matches,
                   "min_inlier_ratio": config.min_inlier_ratio,
@@ -506,12 +544,19 @@ def cli_map_build(args) -> int:
     """``semcond map build DATASET --out MAPDIR [...]``."""
     from .datasets import load_dataset
 
+    from .executors import build_executor, executor_config_from_args
+
     parse_pairs_spec(args.pairs)  # fail before loading anything
+    exec_config = executor_config_from_args(args)
     dataset = load_dataset(args.dataset, args.frames)
     settings = settings_from_args(args)
     method = settings.build(device=args.device, precision=args.precision)
     config = MapBuildConfig(settings=settings, pairs=args.pairs)
-    report = build_map(dataset, args.out, method, config)
+    executor = build_executor(exec_config)
+    try:
+        report = build_map(dataset, args.out, method, config, executor)
+    finally:
+        executor.close()
     import sys
 
     sys.stdout.write(

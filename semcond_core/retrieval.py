@@ -102,3 +102,27 @@ def tiny_image_descriptor(image_bgr: np.ndarray) -> np.ndarray:
     thumb = cv2.resize(img.astype(np.float32), TINY_SIZE, interpolation=cv2.INTER_AREA).ravel()
     thumb -= thumb.mean()
     return _normalize_rows(thumb[None])[0]
+
+
+def topk_neighbours(descs: np.ndarray, k: int, block_bytes: int = 64 << 20) -> np.ndarray:
+    """(N, min(k, N−1)) indices of each row's ``k`` most similar other rows (cosine), best first.
+
+    Computed in blocks of query rows so that memory stays at ``block_bytes`` of similarities, never an
+    N×N matrix (a 100k-image map: 64 MB per block of 83 queries instead of 80 GB). Ties break toward the lower
+    index.
+    """
+    db = _normalize_rows(descs)
+    n = len(db)
+    k = int(min(max(int(k), 0), n - 1))
+    out = np.zeros((n, max(k, 0)), np.int64)
+    if k == 0:
+        return out
+    rows = max(1, int(block_bytes) // (8 * n))
+    for s in range(0, n, rows):
+        sim = (db[s:s + rows] @ db.T).astype(np.float64)
+        r = np.arange(sim.shape[0])
+        sim[r, s + r] = -np.inf
+        top = np.argpartition(-sim, k - 1, axis=1)[:, :k]
+        order = np.lexsort((top, -np.take_along_axis(sim, top, 1)), axis=1)  # best first, then lower index
+        out[s:s + rows] = np.take_along_axis(top, order, 1)
+    return out
