@@ -53,6 +53,9 @@ def add_executor_args(p: argparse.ArgumentParser) -> None:
                    help="ray: a running cluster (HOST:PORT, auto, ray://HOST:10001); default: start a local instance")
     p.add_argument("--workers", type=int, default=0,
                    help="ray: map workers, each loading the method once (default: one per CPU of the cluster)")
+    p.add_argument("--cpus-per-worker", type=int, default=1,
+                   help="ray: CPUs each worker reserves = its torch threads (default 1; CPU features are "
+                        "bit-identical to a local build run with the same number of threads)")
     p.add_argument("--gpus-per-worker", type=float, default=0.0, help="ray: GPUs each worker reserves (default 0)")
 
 

@@ -77,6 +77,7 @@ class MapBuildReport:
     num_extracted: int              # images extracted in this run
     num_cached: int                 # images whose features came from the cache
     timings_s: dict[str, float] = field(default_factory=dict)
+    num_pairs_cached: int = 0       # pairs whose matches + verification came from pairs.h5
 
     def to_dict(self) -> dict:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -303,7 +304,7 @@ class _FeatureCache:
 
 def _match_and_verify(pairs: list[tuple[int, int]], images: Sequence, feats: _FeatureCache, method, executor,
                       settings: MethodSettings, known: bool, identity: dict, config: MapBuildConfig,
-                      out: Path) -> tuple[dict[tuple[int, int], Matches], dict[tuple[int, int], object]]:
+                      out: Path) -> tuple[dict[tuple[int, int], Matches], dict[tuple[int, int], object], int]:
     """Match + verify ``pairs`` in chunks with ``executor``; results are cached in ``pairs.h5`` per chunk,
     so an interrupted build does not redo finished pairs."""
     from tqdm import tqdm
@@ -335,7 +336,7 @@ def _match_and_verify(pairs: list[tuple[int, int]], images: Sequence, feats: _Fe
             matches[(i, j)], geom = cache.get(names[i], names[j])
             if geom is not None:
                 verified[(i, j)] = geom
-    return matches, verified
+    return matches, verified, len(pairs) - len(todo)
 
 
 def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = MapBuildConfig(),
@@ -389,7 +390,7 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
         # ---- matching + geometric verification (cached per pair)
         t = time.perf_counter()
         known = config.use_known_poses and dataset.has_poses
-        matches, verified = _match_and_verify(pairs, images, feats, method, executor, config.settings, known,
+        matches, verified, n_pairs_cached = _match_and_verify(pairs, images, feats, method, executor, config.settings, known,
                                               identity, config, out)
         cams, cam_ids = _camera_ids([im.camera for im in images])
         col_cams = []
@@ -494,7 +495,7 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
         num_points=int(rec.num_points3D()), mean_track_length=float(rec.compute_mean_track_length()),
         mean_reprojection_error=float(rec.compute_mean_reprojection_error()),
         num_pairs=len(pairs), num_verified_pairs=len(verified), num_verified_matches=n_inl,
-        num_extracted=n_extracted, num_cached=n_cached, timings_s=timings)
+        num_extracted=n_extracted, num_cached=n_cached, timings_s=timings, num_pairs_cached=n_pairs_cached)
     timings["total"] = time.perf_counter() - t_start
     meta = {
         "format": FORMAT,
@@ -563,5 +564,6 @@ def cli_map_build(args) -> int:
         f"map {report.out_dir}: {report.num_registered}/{report.num_images} images, {report.num_points} points, "
         f"mean track length {report.mean_track_length:.2f}, mean reprojection error "
         f"{report.mean_reprojection_error:.2f} px ({report.mode}; {report.num_verified_pairs}/{report.num_pairs} "
-        f"pairs verified; {report.num_extracted} images extracted, {report.num_cached} from cache)\n")
+        f"pairs verified, {report.num_pairs_cached} from cache; {report.num_extracted} images extracted, "
+        f"{report.num_cached} from cache)\n")
     return 0

@@ -27,18 +27,21 @@ __all__ = ["EXECUTORS", "ExecutorConfig", "ExtractionResult", "Executor", "PairC
 
 
 def executor_config_from_args(args) -> ExecutorConfig:
-    """The ``--executor/--ray-address/--workers/--gpus-per-worker`` (+ ``--device/--precision``) arguments."""
+    """The ``--executor/--ray-address/--workers/--cpus-per-worker/--gpus-per-worker`` (+ ``--device/--precision``)
+    arguments."""
     name = getattr(args, "executor", "local") or "local"
     if name not in EXECUTORS:
         raise InputError(f"unknown executor {name!r}; choose one of: {', '.join(EXECUTORS)}")
     workers = int(getattr(args, "workers", 0) or 0)
     gpus = float(getattr(args, "gpus_per_worker", 0.0) or 0.0)
-    if workers < 0 or gpus < 0:
-        raise InputError(f"--workers and --gpus-per-worker must be >= 0, got {workers} and {gpus}")
+    cpus = int(getattr(args, "cpus_per_worker", 1) or 1)
+    if workers < 0 or gpus < 0 or cpus < 1:
+        raise InputError(f"--workers and --gpus-per-worker must be >= 0 and --cpus-per-worker >= 1, got "
+                         f"{workers}, {gpus} and {cpus}")
     address = getattr(args, "ray_address", None)
-    if name != "ray" and (address or workers or gpus):
-        raise InputError("--ray-address, --workers and --gpus-per-worker need --executor ray")
-    return ExecutorConfig(name=name, address=address, workers=workers, gpus_per_worker=gpus,
+    if name != "ray" and (address or workers or gpus or cpus != 1):
+        raise InputError("--ray-address, --workers, --cpus-per-worker and --gpus-per-worker need --executor ray")
+    return ExecutorConfig(name=name, address=address, workers=workers, cpus_per_worker=cpus, gpus_per_worker=gpus,
                           device=getattr(args, "device", "auto"), precision=getattr(args, "precision", "fp32"))
 
 

@@ -26,6 +26,9 @@ class ExecutorConfig:
     ``workers`` workers. ``workers``: map workers (actors; each loads the method once); 0 = one per
     ``cpus_per_worker`` CPUs of the cluster. ``device``/``precision``: how each worker builds the method.
     ``gpus_per_worker`` > 0 asks Ray for GPUs (then use ``device="cuda"`` or ``auto``).
+    ``cpus_per_worker`` is also each worker's torch thread count: torch's CPU kernels round differently
+    (~1e-7) with another thread count, so CPU features are bit-identical to a local build that runs with
+    the same number of threads (``OMP_NUM_THREADS`` / ``torch.set_num_threads``).
     """
 
     name: str = "local"
