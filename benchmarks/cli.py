@@ -12,6 +12,7 @@ BENCHMARKS: dict[str, str] = {
     "latency": "benchmarks.bench_latency:run",
     "sfm": "benchmarks.bench_sfm:run",
     "pairs": "benchmarks.bench_pairs:run",
+    "mapping": "benchmarks.bench_mapping:run",
 }
 
 

@@ -132,13 +132,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_handler("semcond_core.checkpoint:cli_export"))
 
     p = sub.add_parser("bench", help="benchmarks (JSON + optional PNG)")
-    p.add_argument("which", choices=("matching", "latency", "sfm", "pairs"))
+    p.add_argument("which", choices=("matching", "latency", "sfm", "pairs", "mapping"))
     p.add_argument("--json", required=True)
     p.add_argument("--plot", default=None)
     p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
     p.add_argument("--checkpoint", default=None, help="pairs: reasoning checkpoint to evaluate (default: packaged)")
     p.add_argument("--max-keypoints", type=int, default=None,
                    help="pairs: keypoints per image (default 2048)")
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="mapping: local only, or local + Ray with 1..--workers workers on a local Ray instance")
+    p.add_argument("--workers", type=int, default=2, help="mapping: most Ray workers to measure (default 2)")
     p.set_defaults(func=_handler("benchmarks.cli:cli_bench"))
 
     p = sub.add_parser("demo", help="synthetic scene → map → localizer node → bag replay → error table")

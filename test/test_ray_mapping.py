@@ -15,8 +15,9 @@ import sys
 import tempfile
 from pathlib import Path
 
-import numpy as np
 import pytest
+
+from map_compare import assert_same_map
 
 HERE = Path(__file__).resolve().parent
 MAX_KP = 384
@@ -84,41 +85,6 @@ def driver(scene, ray_env, tmp_path_factory) -> tuple[Path, dict]:
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     assert proc.returncode == 0 and lines, f"driver failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}"
     return out, json.loads(lines[-1][len("RESULT "):])
-
-
-def _features(map_dir: Path) -> dict[str, dict[str, np.ndarray]]:
-    import h5py
-
-    out = {}
-    with h5py.File(map_dir / "features.h5", "r") as f:
-        for g in f["images"].values():
-            out[str(g.attrs["name"])] = {k: g[k][()] for k in ("keypoints", "scores", "desc_texture",
-                                                                "desc_semantic", "global_descriptor")}
-    return out
-
-
-def _model(map_dir: Path) -> dict:
-    import pycolmap
-
-    rec = pycolmap.Reconstruction(str(map_dir / "sfm"))
-    poses = {im.name: np.asarray(im.cam_from_world().matrix()) for _, im in rec.images.items() if im.has_pose}
-    pts = np.array(sorted(tuple(p.xyz) for p in rec.points3D.values()))
-    return {"poses": poses, "points": pts}
-
-
-def assert_same_map(a: Path, b: Path) -> None:
-    fa, fb = _features(a), _features(b)
-    assert sorted(fa) == sorted(fb)
-    for name in fa:
-        for key in fa[name]:
-            assert fa[name][key].dtype == fb[name][key].dtype
-            assert np.array_equal(fa[name][key], fb[name][key]), f"{name}: {key} differs"
-    ma, mb = _model(a), _model(b)
-    assert sorted(ma["poses"]) == sorted(mb["poses"])
-    for name in ma["poses"]:
-        assert np.array_equal(ma["poses"][name], mb["poses"][name]), name
-    assert ma["points"].shape == mb["points"].shape
-    assert np.array_equal(ma["points"], mb["points"])
 
 
 def test_ray_runs_on_loopback_only(driver):

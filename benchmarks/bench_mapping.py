@@ -1,0 +1,277 @@
+"""Map building throughput, local vs Ray, and a cost model for large maps.
+
+``semcond bench mapping --executor local|ray [--workers W] --json OUT [--plot PNG] [--quick]`` builds
+the same synthetic scene (:data:`NUM_IMAGES` posed images, 640×480; ``--quick``: 320×240) into fresh
+map folders:
+
+* ``local``: the default executor (this process, :data:`THREADS` torch threads);
+* with ``--executor ray``: also Ray with 1 … W workers (default W = 2; each worker 1 CPU / 1 thread) on
+  one local Ray instance (on this machine run it inside ``unshare -n``, see the README).
+
+Per run: images/s of extraction and pairs/s of matching + verification (stage wall times of
+:class:`~semcond_core.mapping.MapBuildReport`), worker start-up, the map's counts, peak RSS of the driver
+and of each worker. Ray overheads: the round trip of a no-op task (one at a time and pipelined over the
+workers), putting/getting one image's features in the object store, and the driver's per-item cache
+writes. From those, :mod:`benchmarks.mapping_model` fits a cost model on the 1-worker run, checks it on
+the runs with more workers, and predicts 10k / 100k images on W workers. Nothing here asserts a time.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks.common import load_average, machine_info, passive_omp_wait, peak_rss_mb, save_figure, set_threads, write_json
+from benchmarks.mapping_model import CostModel, fit
+
+log = logging.getLogger(__name__)
+
+NUM_IMAGES = 200
+THREADS = 2
+PAIRS = "sequential=5"
+MAX_KEYPOINTS = 1024
+PREDICT_N = (10_000, 100_000)
+PREDICT_W = (1, 2, 4, 8, 16, 32, 64, 128)
+TOPK_N = 10_000
+
+
+def _median_ms(fn, repeats: int) -> float:
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(ts)
+
+
+def _vm_hwm_mb(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return round(float(line.split()[1]) / 1024, 1)
+    except OSError:
+        return None
+    return None
+
+
+def scene(quick: bool):
+    from semcond_core.datasets.sevenscenes import load_7scenes
+    from semcond_core.datasets.synthetic import SyntheticConfig, ensure_synthetic
+
+    w, h = (320, 240) if quick else (640, 480)
+    root = ensure_synthetic(f"bench-mapping-{NUM_IMAGES}-{w}x{h}",
+                            SyntheticConfig(seed=11, n_map=NUM_IMAGES, n_test=0, width=w, height=h))
+    return load_7scenes(root, "all", kind="synthetic"), f"{w}x{h}"
+
+
+def one_build(dataset, settings, method, executor, out: Path) -> dict[str, Any]:
+    from semcond_core.mapping import MapBuildConfig, build_map
+
+    load0 = load_average()
+    t0 = time.perf_counter()
+    report = build_map(dataset, out, method, MapBuildConfig(settings=settings, pairs=PAIRS, progress=False), executor)
+    wall = time.perf_counter() - t0
+    t = report.timings_s
+    return {"load_before": load0, "load_after": load_average(), "wall_s": round(wall, 3),
+            "stages_s": {k: round(v, 4) for k, v in t.items()},
+            "images_per_s": round(report.num_images / t["extract"], 3),
+            "pairs_per_s": round(report.num_pairs / t["match"], 3),
+            "num_images": report.num_images, "num_pairs": report.num_pairs,
+            "num_registered": report.num_registered, "num_points": report.num_points,
+            "num_verified_pairs": report.num_verified_pairs}
+
+
+def driver_costs(dataset, built: Path, tmp: Path) -> dict[str, Any]:
+    """What the driver does alone per item: one image's features into ``features.h5`` and one pair's
+    matches + geometry into ``pairs.h5`` (medians, records taken from the map built in ``built``)."""
+    import h5py
+
+    from semcond_core.mapbundle import FEATURES, FeatureStore
+    from semcond_core.pairstore import PAIRS_FILE, PairStore
+
+    names = [im.name for im in dataset.images]
+    with FeatureStore(built / FEATURES) as store:
+        feats = store.get(names[0])
+    with h5py.File(built / PAIRS_FILE, "r") as f:
+        ctx = str(f.attrs["context_sha"])
+    with PairStore(built / PAIRS_FILE, ctx) as ps:
+        recs = [(names[i], names[i + 1], *ps.get(names[i], names[i + 1])) for i in range(32)]
+    tmp.mkdir(parents=True, exist_ok=True)
+    with FeatureStore(tmp / FEATURES, "a") as s:
+        put_ms = _median_ms(lambda: s.put("x.png", feats), 30)
+    with PairStore(tmp / PAIRS_FILE, "bench") as ps:
+        pair_ms = _median_ms(lambda: ps.put_many(recs), 5) / len(recs)
+    return {"features": feats, "store_put_ms": put_ms, "pair_put_ms": pair_ms}
+
+
+def ray_overheads(executor, settings, features) -> dict[str, float]:
+    ray = executor.ray
+    workers = executor.workers(settings)
+    single = _median_ms(lambda: ray.get(workers[0].pid.remote()), 30)
+    n = 200
+    t0 = time.perf_counter()
+    ray.get([workers[k % len(workers)].pid.remote() for k in range(n)])
+    pipelined = (time.perf_counter() - t0) * 1e3 / n
+    put = _median_ms(lambda: ray.put(features), 20)
+    ref = ray.put(features)
+    get = _median_ms(lambda: ray.get(ref), 20)
+    return {"noop_roundtrip_ms": round(single, 3), "noop_pipelined_ms_per_task": round(pipelined, 3),
+            "put_features_ms": round(put, 3), "get_features_ms": round(get, 3)}
+
+
+def topk_cost(dim: int, n: int) -> dict[str, float]:
+    from semcond_core.retrieval import topk_neighbours
+
+    x = np.random.default_rng(0).standard_normal((n, dim)).astype(np.float32)
+    t0 = time.perf_counter()
+    topk_neighbours(x, 5)
+    return {"n": n, "dim": dim, "seconds": round(time.perf_counter() - t0, 3)}
+
+
+def run_benchmark(executor_name: str, max_workers: int, quick: bool, tmp: Path) -> dict[str, Any]:
+    from semcond_core.executors import ExecutorConfig, build_executor
+    from semcond_core.mapbundle import MethodSettings
+
+    dataset, size = scene(quick)
+    kp = 512 if quick else MAX_KEYPOINTS
+    settings = MethodSettings(name="conditioned", max_keypoints=kp, reasoning=False)
+    method = settings.build(device="cpu")
+    runs: dict[str, dict[str, Any]] = {}
+    log.info("local build of %d images", len(dataset))
+    local = build_executor(ExecutorConfig())
+    runs["local"] = one_build(dataset, settings, method, local, tmp / "local")
+    runs["local"]["driver_peak_rss_mb"] = round(peak_rss_mb(), 1)
+    overheads: dict[str, Any] = {}
+    if executor_name == "ray":
+        base = build_executor(ExecutorConfig(name="ray", workers=max_workers, device="cpu"))
+        try:
+            for w in range(1, max_workers + 1):
+                ex = build_executor(ExecutorConfig(name="ray", workers=w, device="cpu"))
+                t0 = time.perf_counter()
+                ex.workers(settings)
+                startup = time.perf_counter() - t0
+                log.info("ray build with %d worker(s)", w)
+                r = one_build(dataset, settings, method, ex, tmp / f"ray{w}")
+                r["startup_s"] = round(startup, 3)
+                r["worker_peak_rss_mb"] = [_vm_hwm_mb(p) for p in ex.worker_pids()]
+                r["driver_peak_rss_mb"] = round(peak_rss_mb(), 1)
+                runs[f"ray{w}"] = r
+                if w == max_workers:
+                    overheads = ray_overheads(ex, settings, driver_costs(dataset, tmp / "local", tmp / "costs")["features"])
+                ex.close()
+        finally:
+            base.close()
+    costs = driver_costs(dataset, tmp / "local", tmp / "costs")
+    gdim = len(costs["features"].global_descriptor)
+    payload: dict[str, Any] = {
+        "benchmark": "mapping", "executor": executor_name, "image_size": size, "max_keypoints": kp,
+        "pairs": PAIRS, "method": "conditioned (no reasoning), cpu", "local_threads": THREADS,
+        "ray_threads_per_worker": 1, "runs": runs,
+        "driver": {"store_put_ms": round(costs["store_put_ms"], 3), "pair_put_ms": round(costs["pair_put_ms"], 4)},
+        "ray_overheads": overheads, "topk": topk_cost(gdim, 2000 if quick else TOPK_N)}
+    payload.update(analyse(payload))
+    return payload
+
+
+def analyse(p: dict[str, Any]) -> dict[str, Any]:
+    runs = p["runs"]
+    out: dict[str, Any] = {"ratios": {}}
+    for k, r in runs.items():
+        if k != "local":
+            out["ratios"][f"{k}_vs_local"] = {
+                "extract_images_per_s": round(r["images_per_s"] / runs["local"]["images_per_s"], 3),
+                "match_pairs_per_s": round(r["pairs_per_s"] / runs["local"]["pairs_per_s"], 3)}
+    ws = sorted(int(k[3:]) for k in runs if k.startswith("ray"))
+    for w in ws[1:]:
+        out["ratios"][f"ray{w}_vs_ray1"] = {
+            "extract_images_per_s": round(runs[f"ray{w}"]["images_per_s"] / runs["ray1"]["images_per_s"], 3),
+            "match_pairs_per_s": round(runs[f"ray{w}"]["pairs_per_s"] / runs["ray1"]["pairs_per_s"], 3)}
+    if not ws:
+        return out
+    r1, ov, dr = runs["ray1"], p["ray_overheads"], p["driver"]
+    n, pairs = r1["num_images"], r1["num_pairs"]
+    st = r1["stages_s"]
+    s_img = (dr["store_put_ms"] + ov["get_features_ms"] + ov["noop_pipelined_ms_per_task"] / 4) / 1e3
+    imgs_per_chunk = 64 / 5 + 5  # chunk of 64 sequential=5 pairs touches ~18 images
+    s_pair = (dr["pair_put_ms"] + ov["noop_pipelined_ms_per_task"] / 64
+              + ov["put_features_ms"] * imgs_per_chunk / 64) / 1e3
+    model = fit(n, pairs, st["extract"], st["match"], s_img, s_pair, st["database"] + st["reconstruct"],
+                (p["topk"]["n"], p["topk"]["seconds"]), r1["startup_s"])
+    check = {}
+    for w in ws:
+        pred = model.stages(n, w)
+        meas = runs[f"ray{w}"]["stages_s"]
+        check[f"ray{w}"] = {"extract_predicted_s": round(pred["extract"], 2), "extract_measured_s": meas["extract"],
+                            "match_predicted_s": round(pred["match"], 2), "match_measured_s": meas["match"]}
+    pred: dict[str, Any] = {}
+    for big in PREDICT_N:
+        pred[str(big)] = {str(w): {"total_h": round(model.total(big, w) / 3600, 3),
+                                   "speedup": round(model.speedup(big, w), 2),
+                                   "efficiency": round(model.speedup(big, w) / w, 3),
+                                   "distributed_stages_h": round(model.total(big, w, True) / 3600, 3),
+                                   "distributed_speedup": round(model.speedup(big, w, True), 2),
+                                   "distributed_efficiency": round(model.speedup(big, w, True) / w, 3)}
+                          for w in PREDICT_W}
+    out["model"] = {"params": model.to_dict(), "check_on_measured": check, "predictions": pred,
+                    "assumptions": ["workers like this machine's cores (1 thread each), same image size / keypoints",
+                                    "driver-serial costs are additive (not overlapped with the workers)",
+                                    "pairs grow linearly (sequential/retrieval K), P = N * pairs_per_image",
+                                    "database + triangulation grow linearly with N (incremental SfM would not)",
+                                    "retrieval top-k grows as N^2 (measured at topk.n, one core)",
+                                    "a worker's share of the object store / network is not a bottleneck"]}
+    return out
+
+
+def plot(payload: dict[str, Any], path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pred = payload.get("model", {}).get("predictions")
+    if not pred:
+        return
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for n, rows in pred.items():
+        ws = [int(w) for w in rows]
+        ax.plot(ws, [rows[str(w)]["distributed_speedup"] for w in ws], "o-", label=f"N={int(n):,} extract+match")
+        ax.plot(ws, [rows[str(w)]["speedup"] for w in ws], "s--", label=f"N={int(n):,} whole build")
+    ws = [int(w) for w in next(iter(pred.values()))]
+    ax.plot(ws, [0.8 * w for w in ws], "k:", label="0.8·W")
+    runs = payload["runs"]
+    mw = sorted(int(k[3:]) for k in runs if k.startswith("ray"))
+    ax.plot(mw, [runs[f"ray{w}"]["images_per_s"] / runs["ray1"]["images_per_s"] for w in mw], "r*", ms=12,
+            label="measured extraction (200 images)")
+    ax.set_xscale("log", base=2)
+    ax.set_yscale("log", base=2)
+    ax.set_xlabel("workers W")
+    ax.set_ylabel("speed-up vs 1 worker")
+    ax.set_title("map building on Ray: cost model")
+    ax.legend(fontsize=7)
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def run(args: argparse.Namespace) -> int:
+    omp = passive_omp_wait()
+    set_threads(THREADS)
+    executor = getattr(args, "executor", "local") or "local"
+    workers = int(getattr(args, "workers", 0) or 2)
+    with tempfile.TemporaryDirectory(prefix="semcond-bench-mapping-") as tmp:
+        payload = run_benchmark(executor, workers, bool(getattr(args, "quick", False)), Path(tmp))
+    payload["openmp"] = omp
+    payload["quick"] = bool(getattr(args, "quick", False))
+    payload["machine"] = machine_info()
+    write_json(args.json, payload)
+    if getattr(args, "plot", None):
+        plot(payload, args.plot)
+    for k, r in payload["runs"].items():
+        log.info("%s: extract %.2f images/s, match %.1f pairs/s (load %s)", k, r["images_per_s"], r["pairs_per_s"],
+                 r["load_before"])
+    return 0
