@@ -98,6 +98,7 @@ def driver_costs(dataset, built: Path, tmp: Path) -> dict[str, Any]:
     names = [im.name for im in dataset.images]
     with FeatureStore(built / FEATURES) as store:
         feats = store.get(names[0])
+        get_feats_ms = _median_ms(lambda: store.get(names[1]), 30)
     with h5py.File(built / PAIRS_FILE, "r") as f:
         ctx = str(f.attrs["context_sha"])
     with PairStore(built / PAIRS_FILE, ctx) as ps:
@@ -107,7 +108,10 @@ def driver_costs(dataset, built: Path, tmp: Path) -> dict[str, Any]:
         put_ms = _median_ms(lambda: s.put("x.png", feats), 30)
     with PairStore(tmp / PAIRS_FILE, "bench") as ps:
         pair_ms = _median_ms(lambda: ps.put_many(recs), 5) / len(recs)
-    return {"features": feats, "store_put_ms": put_ms, "pair_put_ms": pair_ms}
+    with PairStore(tmp / PAIRS_FILE, "bench") as ps:
+        get_ms = _median_ms(lambda: [ps.get(a, b) for a, b, _, _ in recs], 5) / len(recs)
+    return {"features": feats, "store_put_ms": put_ms, "pair_put_ms": pair_ms, "pair_get_ms": get_ms,
+            "store_get_ms": get_feats_ms}
 
 
 def ray_overheads(executor, settings, features) -> dict[str, float]:
@@ -173,13 +177,15 @@ def run_benchmark(executor_name: str, max_workers: int, quick: bool, tmp: Path) 
         "benchmark": "mapping", "executor": executor_name, "image_size": size, "max_keypoints": kp,
         "pairs": PAIRS, "method": "conditioned (no reasoning), cpu", "local_threads": THREADS,
         "ray_threads_per_worker": 1, "runs": runs,
-        "driver": {"store_put_ms": round(costs["store_put_ms"], 3), "pair_put_ms": round(costs["pair_put_ms"], 4)},
+        "driver": {k: round(costs[k], 4) for k in ("store_put_ms", "store_get_ms", "pair_put_ms", "pair_get_ms")},
         "ray_overheads": overheads, "topk": topk_cost(gdim, 2000 if quick else TOPK_N)}
     payload.update(analyse(payload))
     return payload
 
 
 def analyse(p: dict[str, Any]) -> dict[str, Any]:
+    from semcond_core.executors import ExecutorConfig
+
     runs = p["runs"]
     out: dict[str, Any] = {"ratios": {}}
     for k, r in runs.items():
@@ -197,10 +203,11 @@ def analyse(p: dict[str, Any]) -> dict[str, Any]:
     r1, ov, dr = runs["ray1"], p["ray_overheads"], p["driver"]
     n, pairs = r1["num_images"], r1["num_pairs"]
     st = r1["stages_s"]
-    s_img = (dr["store_put_ms"] + ov["get_features_ms"] + ov["noop_pipelined_ms_per_task"] / 4) / 1e3
-    imgs_per_chunk = 64 / 5 + 5  # chunk of 64 sequential=5 pairs touches ~18 images
-    s_pair = (dr["pair_put_ms"] + ov["noop_pipelined_ms_per_task"] / 64
-              + ov["put_features_ms"] * imgs_per_chunk / 64) / 1e3
+    batch, chunk = ExecutorConfig().extract_batch, ExecutorConfig().chunk_pairs
+    s_img = (dr["store_put_ms"] + ov["get_features_ms"] + ov["noop_pipelined_ms_per_task"] / batch) / 1e3
+    imgs_per_chunk = chunk / r1["num_pairs"] * r1["num_images"] + 5  # a chunk of sequential=5 pairs: ~chunk/5 + 5 images
+    s_pair = (dr["pair_put_ms"] + dr["pair_get_ms"] + ov["noop_pipelined_ms_per_task"] / chunk
+              + (ov["put_features_ms"] + dr["store_get_ms"]) * imgs_per_chunk / chunk) / 1e3
     model = fit(n, pairs, st["extract"], st["match"], s_img, s_pair, st["database"] + st["reconstruct"],
                 (p["topk"]["n"], p["topk"]["seconds"]), r1["startup_s"])
     check = {}

@@ -7,16 +7,15 @@ instance with 2 workers:
 1. ``OUT/ray``: a map during which one worker is SIGKILLed after the first extraction result and
    another after the first matching chunk (both are restarted and their tasks retried);
 2. ``OUT/resume``: a build interrupted after 5 extracted images, resumed, interrupted after the
-   first matching chunk, resumed again;
-3. ``OUT/corrupt``: a build of a copy of the scene with one image overwritten by garbage.
+   first matching chunk, resumed again.
 
-It prints one JSON line with the reports, the pids, the network facts and the error message.
+It prints one JSON line with the reports, the pids and the network facts. (A corrupt image is tested
+through the CLI.)
 """
 from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import socket
 import sys
@@ -30,7 +29,6 @@ class Interrupt(Exception):
 def main() -> int:
     scene, out, max_kp, pairs = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
     from semcond_core.datasets.sevenscenes import load_7scenes
-    from semcond_core.errors import DatasetError
     from semcond_core.executors import ExecutorConfig, build_executor
     from semcond_core.mapbundle import FEATURES, FeatureStore, MethodSettings
     from semcond_core.mapping import MapBuildConfig, build_map
@@ -76,20 +74,6 @@ def main() -> int:
                     runs.append({"interrupted": str(err), "cached_images": len(store)})
         result["resume"] = runs
         hook_state["interrupt"] = None
-        # 3. a corrupt image
-        bad_scene = out / "bad_scene"
-        shutil.copytree(scene, bad_scene)
-        bad_ds = load_7scenes(bad_scene, "all", kind="synthetic")
-        bad = bad_ds.images[3]
-        Path(bad.image_path).write_bytes(b"this is not an image")
-        try:
-            build_map(bad_ds, out / "corrupt", method, config, executor)
-            result["corrupt_error"] = None
-        except DatasetError as err:
-            result["corrupt_error"] = str(err)
-        result["corrupt_file"] = str(bad.image_path)
-        with FeatureStore(out / "corrupt" / FEATURES) as store:
-            result["corrupt_cached"] = sorted(store.names())
     finally:
         executor.close()
     print("RESULT " + json.dumps(result, default=str), flush=True)

@@ -120,6 +120,15 @@ def test_pair_store_round_trip(tmp_path):
         assert np.array_equal(g2.cam2_from_cam1.matrix(), geom.cam2_from_cam1.matrix())
         assert ps.get("a b.png", "e.png")[1] is None
         assert isinstance(g2, pycolmap.TwoViewGeometry)
+    m3 = Matches(np.array([7]), np.array([8]), np.array([0.5], np.float32))
+    with PairStore(tmp_path / "pairs.h5", "ctx-a") as ps:        # a second chunk, read interleaved
+        ps.put_many([("x", "y", m3, None), ("x", "z", Matches(np.zeros(0, np.int64), np.zeros(0, np.int64),
+                                                                np.zeros(0, np.float32)), geom)])
+        assert len(ps) == 4
+        for _ in range(2):
+            assert np.array_equal(ps.get("x", "y")[0].idx1, [8]) and ps.get("x", "y")[1] is None
+            assert np.array_equal(ps.get("a b.png", "c/d.png")[0].idx1, m.idx1)
+            assert len(ps.get("x", "z")[0]) == 0 and np.array_equal(ps.get("x", "z")[1].F, geom.F)
     with PairStore(tmp_path / "pairs.h5", "ctx-b") as ps:       # other features/settings: emptied
         assert ("a b.png", "c/d.png") not in ps
 

@@ -20,7 +20,7 @@ import pytest
 from map_compare import assert_same_map
 
 HERE = Path(__file__).resolve().parent
-MAX_KP = 384
+MAX_KP = 256
 PAIRS = "sequential=3"
 
 
@@ -46,7 +46,7 @@ def scene(tmp_path_factory) -> Path:
     from semcond_core.datasets.synthetic import SyntheticConfig, ensure_synthetic
 
     cache = tmp_path_factory.mktemp("ray_scene")
-    return ensure_synthetic("ray-tiny", SyntheticConfig(seed=7, n_map=16, n_test=0, width=256, height=192),
+    return ensure_synthetic("ray-tiny", SyntheticConfig(seed=7, n_map=12, n_test=0, width=256, height=192),
                             cache=cache)
 
 
@@ -96,7 +96,7 @@ def test_ray_runs_on_loopback_only(driver):
 def test_ray_map_equals_local_despite_killed_workers(driver, local_map):
     out, res = driver
     local_dir, local_report = local_map
-    assert local_report.num_registered == 16 and local_report.num_points > 100
+    assert local_report.num_registered == 12 and local_report.num_points > 100
     assert len(res["killed"]) == 2                         # one worker killed while extracting, one while matching
     assert set(res["killed"]).isdisjoint(res["pids_after"])  # ... and both were restarted
     assert res["ray"]["num_points"] == local_report.num_points
@@ -108,19 +108,10 @@ def test_ray_build_resumes_images_and_pairs(driver, local_map):
     out, res = driver
     first, second, third = res["resume"]
     assert first == {"interrupted": "extract 5", "cached_images": 5}
-    assert second == {"interrupted": "match 1", "cached_images": 16}
-    assert third["num_cached"] == 16 and third["num_extracted"] == 0
+    assert second == {"interrupted": "match 1", "cached_images": 12}
+    assert third["num_cached"] == 12 and third["num_extracted"] == 0
     assert 1 <= third["num_pairs_cached"] < third["num_pairs"]
     assert_same_map(local_map[0], out / "resume")
-
-
-def test_ray_corrupt_image_is_one_error_naming_the_file(driver):
-    _, res = driver
-    err = res["corrupt_error"]
-    assert err is not None and "\n" not in err
-    assert res["corrupt_file"] in err and "cannot read image" in err
-    assert "15 other images are cached" in err
-    assert len(res["corrupt_cached"]) == 15 and Path(res["corrupt_file"]).name not in res["corrupt_cached"]
 
 
 def test_cli_ray_build_and_bad_image(scene, ray_env, tmp_path):
@@ -135,9 +126,10 @@ def test_cli_ray_build_and_bad_image(scene, ray_env, tmp_path):
     assert proc.returncode == 2, proc.stderr[-3000:]
     err_lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("semcond: error:")]
     assert len(err_lines) == 1 and str(bad) in err_lines[0], proc.stderr[-3000:]
+    assert "the features of the 11 other images are cached" in err_lines[0]
     assert "Traceback" not in proc.stderr
     bad.unlink()
     shutil.copy(sorted(scene.glob("seq-*/*.color.png"))[2], bad)   # fixed: the rerun resumes and finishes
     proc = in_private_net(args, ray_env)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "1 images extracted, 15 from cache" in proc.stdout
+    assert "1 images extracted, 11 from cache" in proc.stdout

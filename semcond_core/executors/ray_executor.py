@@ -157,7 +157,10 @@ class RayExecutor:
                 result = ray.get(ref)
             except ray.exceptions.RayError as err:
                 for r in inflight:
-                    ray.cancel(r, force=False)
+                    try:
+                        ray.cancel(r, force=False)
+                    except (ray.exceptions.RayError, ValueError, TypeError):  # already finished or not cancellable
+                        pass
                 raise _unwrap(ray, err) from None
             fill()
             done += 1
