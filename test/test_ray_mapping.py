@@ -121,7 +121,7 @@ def test_cli_ray_build_and_bad_image(scene, ray_env, tmp_path):
     bad.write_bytes(b"\x89PNG garbage")
     args = [sys.executable, "-m", "semcond_core.cli", "map", "build", f"7scenes:{bad_scene}", "--out",
             str(tmp_path / "map"), "--max-keypoints", "128", "--no-reasoning", "--pairs", "sequential=2",
-            "--device", "cpu", "--executor", "ray", "--workers", "2"]
+            "--device", "cpu", "--executor", "ray", "--workers", "1"]
     proc = in_private_net(args, ray_env)
     assert proc.returncode == 2, proc.stderr[-3000:]
     err_lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("semcond: error:")]
