@@ -10,7 +10,9 @@ map folders:
 
 Per run: images/s of extraction and pairs/s of matching + verification (stage wall times of
 :class:`~semcond_core.mapping.MapBuildReport`), worker start-up, the map's counts, peak RSS of the driver
-and of each worker. Ray overheads: the round trip of a no-op task (one at a time and pipelined over the
+and of each worker. Because the machine may be shared, the worker-count scaling of extraction is also
+measured in alternating rounds (W = 1, 2, 1, 2, … on the same images; median of the per-round ratios).
+Ray overheads: the round trip of a no-op task (one at a time and pipelined over the
 workers), putting/getting one image's features in the object store, and the driver's per-item cache
 writes. From those, :mod:`benchmarks.mapping_model` fits a cost model on the 1-worker run, checks it on
 the runs with more workers, and predicts 10k / 100k images on W workers. Nothing here asserts a time.
@@ -39,6 +41,8 @@ MAX_KEYPOINTS = 1024
 PREDICT_N = (10_000, 100_000)
 PREDICT_W = (1, 2, 4, 8, 16, 32, 64, 128)
 TOPK_N = 10_000
+SCALING_ROUNDS = 4
+SCALING_IMAGES = 24
 
 
 def _median_ms(fn, repeats: int) -> float:
@@ -129,6 +133,27 @@ def ray_overheads(executor, settings, features) -> dict[str, float]:
             "put_features_ms": round(put, 3), "get_features_ms": round(get, 3)}
 
 
+def interleaved_scaling(executors: dict[int, Any], images: list, method, settings, rounds: int,
+                        per_round: int) -> dict[str, Any]:
+    """Extraction images/s of each worker count, measured in alternating rounds (W = 1, 2, …, then again)
+    on the same images, so that a neighbour's load on a shared machine hits every W alike; the ratio to
+    W = 1 is taken round by round and its median reported."""
+    per: dict[int, list[float]] = {w: [] for w in executors}
+    loads = []
+    for r in range(rounds):
+        batch = images[(r * per_round) % len(images):][:per_round]
+        loads.append(load_average())
+        for w, ex in executors.items():
+            t0 = time.perf_counter()
+            n = sum(1 for res in ex.extract(batch, method, settings) if res.error is None)
+            per[w].append(n / (time.perf_counter() - t0))
+    ratios = {w: [a / b for a, b in zip(per[w], per[1])] for w in per if w != 1}
+    return {"rounds": rounds, "images_per_round": per_round, "load_per_round": loads,
+            "images_per_s": {str(w): [round(v, 3) for v in vs] for w, vs in per.items()},
+            "ratio_to_1_worker": {str(w): [round(v, 3) for v in vs] for w, vs in ratios.items()},
+            "median_ratio_to_1_worker": {str(w): round(statistics.median(vs), 3) for w, vs in ratios.items()}}
+
+
 def topk_cost(dim: int, n: int) -> dict[str, float]:
     from semcond_core.retrieval import topk_neighbours
 
@@ -152,11 +177,14 @@ def run_benchmark(executor_name: str, max_workers: int, quick: bool, tmp: Path) 
     runs["local"] = one_build(dataset, settings, method, local, tmp / "local")
     runs["local"]["driver_peak_rss_mb"] = round(peak_rss_mb(), 1)
     overheads: dict[str, Any] = {}
+    scaling: dict[str, Any] = {}
     if executor_name == "ray":
-        base = build_executor(ExecutorConfig(name="ray", workers=max_workers, device="cpu"))
+        # one local instance with room (logical CPUs) for the actors of every worker count at once
+        base = build_executor(ExecutorConfig(name="ray", workers=max_workers * (max_workers + 1) // 2, device="cpu"))
+        executors: dict[int, Any] = {}
         try:
             for w in range(1, max_workers + 1):
-                ex = build_executor(ExecutorConfig(name="ray", workers=w, device="cpu"))
+                ex = executors[w] = build_executor(ExecutorConfig(name="ray", workers=w, device="cpu"))
                 t0 = time.perf_counter()
                 ex.workers(settings)
                 startup = time.perf_counter() - t0
@@ -166,10 +194,14 @@ def run_benchmark(executor_name: str, max_workers: int, quick: bool, tmp: Path) 
                 r["worker_peak_rss_mb"] = [_vm_hwm_mb(p) for p in ex.worker_pids()]
                 r["driver_peak_rss_mb"] = round(peak_rss_mb(), 1)
                 runs[f"ray{w}"] = r
-                if w == max_workers:
-                    overheads = ray_overheads(ex, settings, driver_costs(dataset, tmp / "local", tmp / "costs")["features"])
-                ex.close()
+            log.info("interleaved extraction rounds, W = %s", list(executors))
+            scaling = interleaved_scaling(executors, list(dataset.images), method, settings, rounds=SCALING_ROUNDS,
+                                          per_round=SCALING_IMAGES)
+            overheads = ray_overheads(executors[max_workers], settings,
+                                      driver_costs(dataset, tmp / "local", tmp / "costs")["features"])
         finally:
+            for ex in executors.values():
+                ex.close()
             base.close()
     costs = driver_costs(dataset, tmp / "local", tmp / "costs")
     gdim = len(costs["features"].global_descriptor)
@@ -178,7 +210,7 @@ def run_benchmark(executor_name: str, max_workers: int, quick: bool, tmp: Path) 
         "pairs": PAIRS, "method": "conditioned (no reasoning), cpu", "local_threads": THREADS,
         "ray_threads_per_worker": 1, "runs": runs,
         "driver": {k: round(costs[k], 4) for k in ("store_put_ms", "store_get_ms", "pair_put_ms", "pair_get_ms")},
-        "ray_overheads": overheads, "topk": topk_cost(gdim, 2000 if quick else TOPK_N)}
+        "ray_overheads": overheads, "extraction_scaling_interleaved": scaling, "topk": topk_cost(gdim, 2000 if quick else TOPK_N)}
     payload.update(analyse(payload))
     return payload
 
