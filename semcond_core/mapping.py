@@ -1,10 +1,12 @@
 """Build a map bundle from a dataset: extract → pairs → match → verify → COLMAP database →
 triangulate (known poses) or incremental SfM (unknown poses) → point ids back into ``features.h5``.
 
-Feature extraction is cached image by image in ``features.h5`` (flushed after every image), so a
-build that was killed resumes where it stopped: images already in the file are not extracted again.
-Everything after extraction is cheap and is redone from scratch on every run. ``map.yaml`` is
-written last; see :mod:`semcond_core.mapbundle` for the format.
+Feature extraction is cached image by image in ``features.h5`` (flushed after every image) and pair
+matching + verification chunk by chunk in ``pairs.h5`` (:mod:`semcond_core.pairstore`), so a build that
+was killed resumes where it stopped: images and pairs already cached are not redone. Both stages run on
+an executor (:mod:`semcond_core.executors`: this process, or Ray workers); the database and the
+reconstruction are redone on every run. ``map.yaml`` is written last; see :mod:`semcond_core.mapbundle`
+for the format.
 """
 from __future__ import annotations
 

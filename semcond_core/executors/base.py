@@ -68,6 +68,7 @@ class PairResult:
 
 class Executor(Protocol):
     name: str
+    config: ExecutorConfig
 
     def extract(self, images: Sequence, method, settings) -> Iterator[ExtractionResult]:
         """Features of ``images`` (``PosedImage``), in any order; ``method`` is the driver's method
