@@ -100,11 +100,17 @@ class RayExecutor:
             return self._workers
         self._kill_workers()
         cfg = self.config
+        res = self.ray.cluster_resources()
+        n = self.num_workers()
+        if n * cfg.cpus_per_worker > res.get("CPU", 0) or n * cfg.gpus_per_worker > res.get("GPU", 0) + 1e-9:
+            raise MapError(f"{n} Ray workers with {cfg.cpus_per_worker} CPU(s) and {cfg.gpus_per_worker:g} GPU(s) "
+                           f"each do not fit the cluster ({res.get('CPU', 0):g} CPUs, {res.get('GPU', 0):g} GPUs); "
+                           "lower --workers")
         actor = self.ray.remote(MapWorker).options(
             num_cpus=cfg.cpus_per_worker, num_gpus=cfg.gpus_per_worker or 0,
             max_restarts=cfg.max_retries, max_task_retries=cfg.max_retries)
         self._workers = [actor.remote(settings.to_dict(), cfg.device, cfg.precision, cfg.cpus_per_worker)
-                         for _ in range(self.num_workers())]
+                         for _ in range(n)]
         self._settings_key = key
         try:
             pids = self.ray.get([w.pid.remote() for w in self._workers])
