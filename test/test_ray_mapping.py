@@ -129,7 +129,9 @@ def test_cli_ray_build_and_bad_image(scene, ray_env, tmp_path):
     assert "the features of the 11 other images are cached" in err_lines[0]
     assert "Traceback" not in proc.stderr
     bad.unlink()
-    shutil.copy(sorted(scene.glob("seq-*/*.color.png"))[2], bad)   # fixed: the rerun resumes and finishes
-    proc = in_private_net(args, ray_env)
+    shutil.copy(sorted(scene.glob("seq-*/*.color.png"))[2], bad)
+    # fixed: the rerun resumes from what the Ray build cached and finishes (on the local executor: the
+    # caches do not depend on the executor)
+    proc = subprocess.run(args[:-4], env=ray_env, capture_output=True, text=True, timeout=420)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "1 images extracted, 11 from cache" in proc.stdout
