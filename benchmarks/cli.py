@@ -15,6 +15,7 @@ BENCHMARKS: dict[str, str] = {
     "position-bias": "benchmarks.bench_position_bias:run",
     "hostile": "benchmarks.bench_hostile:run",
     "sfm-accuracy": "benchmarks.bench_sfm_accuracy:run",
+    "mapping": "benchmarks.bench_mapping:run",
 }
 
 

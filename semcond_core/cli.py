@@ -46,6 +46,20 @@ def _add_extraction_args(p: argparse.ArgumentParser, method: bool = True) -> Non
     p.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"))
 
 
+def add_executor_args(p: argparse.ArgumentParser) -> None:
+    """``--executor local|ray [--ray-address ADDR] [--workers N]`` (see :mod:`semcond_core.executors`)."""
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="where extraction and pair matching run: local (this process, default) | ray")
+    p.add_argument("--ray-address", default=None,
+                   help="ray: a running cluster (HOST:PORT, auto, ray://HOST:10001); default: start a local instance")
+    p.add_argument("--workers", type=int, default=0,
+                   help="ray: map workers, each loading the method once (default: one per CPU of the cluster)")
+    p.add_argument("--cpus-per-worker", type=int, default=1,
+                   help="ray: CPUs each worker reserves = its torch threads (default 1; CPU features are "
+                        "bit-identical to a local build run with the same number of threads)")
+    p.add_argument("--gpus-per-worker", type=float, default=0.0, help="ray: GPUs each worker reserves (default 0)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="semcond", description="semcond: semantically conditioned local features for visual localization (maps, localization, ROS 2 replay, benchmarks).")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -63,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-per-image", action="store_true",
                    help="estimate one camera per image (default: one per image size)")
     _add_extraction_args(p)
+    add_executor_args(p)
     p.set_defaults(func=_handler("semcond_core.mapping:cli_map_build"))
     p = p_map.add_parser("align", help="move an SfM map into the frame of known poses (similarity)")
     p.add_argument("map", help="map directory (rewritten in place)")
@@ -132,13 +147,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmarks (JSON + optional PNG)")
     p.add_argument("which", choices=("matching", "latency", "sfm", "pairs", "position-bias", "hostile",
-                                     "sfm-accuracy"))
+                                     "sfm-accuracy", "mapping"))
     p.add_argument("--json", required=True)
     p.add_argument("--plot", default=None)
     p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
     p.add_argument("--checkpoint", default=None, help="pairs: reasoning checkpoint to evaluate (default: packaged)")
     p.add_argument("--max-keypoints", type=int, default=None,
                    help="pairs: keypoints per image (default 2048)")
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="mapping: local only, or local + Ray with 1..--workers workers on a local Ray instance")
+    p.add_argument("--workers", type=int, default=2, help="mapping: most Ray workers to measure (default 2)")
     p.set_defaults(func=_handler("benchmarks.cli:cli_bench"))
 
     p = sub.add_parser("demo", help="synthetic scene → map → localizer node → bag replay → error table")
