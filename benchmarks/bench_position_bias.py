@@ -8,8 +8,10 @@ padding (:mod:`semcond_core.padding`):
   corresponds, so the mutual nearest neighbours should be spread like random pairs (median
   displacement ~250 px at 640×480, 2.6 % within 50 px). Reported: matches, the fraction at identical
   pixels (< 2 px apart), within 50 px, the median displacement, and how many pairs survive the map
-  builder's default two-view verification (:func:`semcond_core.mapping.verify_pair`: COLMAP two-view
-  geometry, 4 px, ≥ 15 inliers and ≥ 10 % of the matches) — it should be none;
+  builder's default two-view verification for uncalibrated images (:func:`semcond_core.mapping.verify_pair`:
+  COLMAP two-view geometry, 4 px, guessed shared focal length, ≥ 15 inliers and ≥ 30 % of the matches) —
+  it should be none — and, for reference, the calibrated-camera variant (≥ 10 %), which even uniformly
+  random matches pass now and then (an F matrix fits 7–12 % of random pairs at 4 px);
 * **shifted crops** — two crops of one real photo (``../shared/data/photos``), the second shifted by
   (dx, dy): a correct match sits at the true shift, a position-biased one at identical pixels.
   Reported: matches, at the true shift (< 2 px), at identical pixels, and true / (true + identical);
@@ -95,7 +97,7 @@ def noise_stats(method: Any, pairs: Sequence[tuple[np.ndarray, np.ndarray]]) -> 
     from semcond_core.types import Camera
 
     config = MapBuildConfig()
-    disp, survived, identical = [], 0, 0
+    disp, survived, survived_cal, identical = [], 0, 0, 0
     for a, b in pairs:
         fa, fb, m = match_points(method, a, b)
         d = np.linalg.norm(fa.keypoints[m.idx0] - fb.keypoints[m.idx1], axis=1)
@@ -104,14 +106,20 @@ def noise_stats(method: Any, pairs: Sequence[tuple[np.ndarray, np.ndarray]]) -> 
         H, W = a.shape[:2]
         f = 1.2 * max(W, H)  # the map builder's guess for an uncalibrated image
         cam = Camera.from_K(np.array([[f, 0, W / 2 - 0.5], [0, f, H / 2 - 0.5], [0, 0, 1]]), W, H)
-        survived += verify_pair(m, fa.keypoints, fb.keypoints, cam, cam, None, None, False, config) is not None
+        # what `map build` does for images without calibration (the noise has none): a guessed focal
+        # length, one shared camera, sfm_min_inlier_ratio; and, for reference, as if calibrated
+        survived += verify_pair(m, fa.keypoints, fb.keypoints, cam, cam, None, None, False, config,
+                                focal_priors=(False, False), camera_ids=(1, 1),
+                                min_inlier_ratio=config.sfm_min_inlier_ratio) is not None
+        survived_cal += verify_pair(m, fa.keypoints, fb.keypoints, cam, cam, None, None, False, config) is not None
     d = np.concatenate(disp) if disp else np.zeros(0)
     return {"pairs": len(pairs), "matches_mean": float(len(d) / max(1, len(pairs))),
             "identical_fraction": float((d < IDENTICAL_PX).mean()) if len(d) else 0.0,
             "identical_count": identical,
             "within_50px_fraction": float((d < NEAR_PX).mean()) if len(d) else 0.0,
             "median_displacement_px": float(np.median(d)) if len(d) else math.nan,
-            "pairs_surviving_verification": int(survived)}
+            "pairs_surviving_verification": int(survived),
+            "pairs_surviving_calibrated_verification": int(survived_cal)}
 
 
 def shift_stats(method: Any, crops: Sequence[tuple[np.ndarray, np.ndarray, tuple[int, int]]]) -> dict:
@@ -190,13 +198,14 @@ def run_benchmark(max_keypoints: int = 1024, noise_pairs: int = 3, photos: Seque
 
 
 def format_table(result: dict) -> str:
-    lines = ["| method | padding | noise: identical px | within 50 px | median disp. px | pairs surviving verification "
+    lines = ["| method | padding | noise: identical px | within 50 px | median disp. px | pairs surviving verification (calibrated) "
              "| crops: at true shift | at identical px | true/(true+identical) | fountain precision | correct | AUC@5/10/20 |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
         n, c, d = r["noise"], r.get("shifted_crops", {}), r.get("dev_pairs", {})
         lines.append(f"| {r['method']} | {r['padding']} | {n['identical_fraction']:.3f} | {n['within_50px_fraction']:.3f} "
                      f"| {n['median_displacement_px']:.0f} | {n['pairs_surviving_verification']}/{n['pairs']} "
+                     f"({n['pairs_surviving_calibrated_verification']}) "
                      f"| {c.get('true_shift_fraction_of_matches', float('nan')):.3f} | {c.get('at_identical_pixels', '-')} "
                      f"| {c.get('true_vs_identical', float('nan')):.3f} | {d.get('precision', float('nan')):.3f} "
                      f"| {d.get('correct_mean', float('nan')):.0f} | {' / '.join(f'{x:.1f}' for x in d.get('auc_1px', []))} |")

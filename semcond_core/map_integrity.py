@@ -109,7 +109,7 @@ def read_text_utf8(path: Path) -> str:
 #: map.yaml ``settings`` entries and the types they must have (checked before anything is built from them)
 SETTINGS_TYPES: dict[str, tuple[type, ...]] = {
     "name": (str,), "max_keypoints": (int,), "semantic": (str,), "semantic_weights": (str, type(None)),
-    "checkpoint": (str, type(None)), "reasoning": (bool,), "min_score": (int, float, str, type(None)),
+    "checkpoint": (str, type(None)), "reasoning": (bool, type(None)), "min_score": (int, float, str, type(None)),
 }
 
 
