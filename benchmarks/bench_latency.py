@@ -60,7 +60,9 @@ KEYPOINTS = (1024, 2048)
 PRECISIONS = ("fp32", "bf16")
 SCENE = "synthetic:small"
 THREADS = 2
-TARGET = {"keypoints": 1024, "p50_ms_max": 250.0}
+TARGET = {"keypoints": 1024, "p50_ms_max": 150.0, "p95_ms_max": 250.0, "ratio_to_lighterglue_max": 0.25}
+TARGET_2048 = {"keypoints": 2048, "p50_ms_max": 300.0}
+BASELINE_METHOD = "lighterglue"
 T0_NS = 1_760_000_000 * 1_000_000_000
 #: bf16 "loses nothing" when it localizes the same frames and its median errors are within these of fp32's
 BF16_TOLERANCE = {"median_error_m": 0.005, "median_error_deg": 0.1, "relative": 0.1}
@@ -80,6 +82,8 @@ class LatencyConfig:
     threads: int = THREADS
     cache_dir: str | None = None
     progress: bool = True
+    baseline_precisions: tuple[str, ...] = ("fp32",)  # XFeat+LighterGlue nodes (empty = no baseline)
+    ablation_repeats: int = 5        # in-process before/after timing of each stage (0 = skip)
 
 
 @dataclass(frozen=True)
@@ -87,10 +91,12 @@ class NodeConfig:
     keypoints: int
     precision: str
     map_dir: str
+    method: str = "conditioned"
 
     @property
     def label(self) -> str:
-        return f"{self.keypoints}kp-{self.precision}"
+        base = f"{self.keypoints}kp-{self.precision}"
+        return base if self.method == "conditioned" else f"{base}-{self.method}"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -112,8 +118,9 @@ def reasoning_checkpoint() -> Path | None:
 
 
 def ensure_map(scene: str, max_keypoints: int, cache_dir: str | os.PathLike | None = None,
-               progress: bool = True) -> Path:
-    """A map of ``scene``'s train frames with the conditioned method at ``max_keypoints`` (cached)."""
+               progress: bool = True, method: str = "conditioned") -> Path:
+    """A map of ``scene``'s train frames with ``method`` (conditioned: the packaged checkpoint, else
+    without reasoning) at ``max_keypoints`` (cached)."""
     from semcond_core.checkpoint import file_sha256
     from semcond_core.datasets import load_dataset
     from semcond_core.errors import MapError
@@ -121,11 +128,12 @@ def ensure_map(scene: str, max_keypoints: int, cache_dir: str | os.PathLike | No
     from semcond_core.mapbundle import MethodSettings
     from semcond_core.mapping import MapBuildConfig, build_map
 
-    ckpt = reasoning_checkpoint()
-    settings = MethodSettings(name="conditioned", max_keypoints=int(max_keypoints), reasoning=ckpt is not None)
+    ckpt = reasoning_checkpoint() if method == "conditioned" else None
+    settings = MethodSettings(name=method, max_keypoints=int(max_keypoints), reasoning=ckpt is not None)
     train = load_dataset(scene, "train")
     key = json.dumps({"scene": scene, "frames": [im.name for im in train.images], "settings": settings.to_dict(),
-                      "checkpoint": file_sha256(ckpt) if ckpt is not None else None}, sort_keys=True)
+                      "checkpoint": file_sha256(ckpt) if ckpt is not None else None,
+                      "identity": _identity_key(settings)}, sort_keys=True)
     out = cache_root(cache_dir) / f"map-{hashlib.sha1(key.encode()).hexdigest()[:10]}"
     stamp = out / ".semcond-bench-key"
     if (out / "map.yaml").is_file() and stamp.is_file() and stamp.read_text() == key:
@@ -135,12 +143,21 @@ def ensure_map(scene: str, max_keypoints: int, cache_dir: str | os.PathLike | No
         except MapError as err:
             log.info("cached map %s is stale (%s): rebuilding", out, err)
     shutil.rmtree(out, ignore_errors=True)
-    method = settings.build(device="cpu")
-    build_map(train, out, method, MapBuildConfig(settings=settings, progress=progress))
-    del method
+    built = settings.build(device="cpu")
+    build_map(train, out, built, MapBuildConfig(settings=settings, progress=progress))
+    del built
     gc.collect()
     stamp.write_text(key)
     return out
+
+
+def _identity_key(settings) -> str:
+    """Short hash of the features a method extracts now (a changed default, e.g. the semantic input
+    resolution, gives another map instead of a stale one)."""
+    built = settings.build(device="cpu")
+    ident = json.dumps(built.identity(), sort_keys=True, default=str)
+    del built
+    return hashlib.sha1(ident.encode()).hexdigest()[:12]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -227,6 +244,7 @@ def _frame_row(io: _NodeIO, stamps: Sequence[int], gts: dict[int, Any]) -> dict[
     return {
         "keypoints": io.config.keypoints,
         "precision": io.config.precision,
+        "method": io.config.method,
         "p50_ms": round(t.median_ms, 2) if t else None,
         "p95_ms": round(t.p95_ms, 2) if t else None,
         "mean_ms": round(t.mean_ms, 2) if t else None,
@@ -305,7 +323,7 @@ def measure_nodes(configs: Sequence[NodeConfig], frames: Sequence[tuple[Any, np.
                              timeout=max(1.0, startup_timeout_s - (time.monotonic() - t_start)))
         log.info("%d localizer nodes ready after %.0f s", len(ios), time.monotonic() - t_start)
         if inprocess_frames > 0:
-            inproc = InProcessStages(configs, reasoning_estimate)
+            inproc = InProcessStages([c for c in configs if c.method == "conditioned"], reasoning_estimate)
 
         gts: dict[int, Any] = {}
         timed: list[int] = []
@@ -333,7 +351,8 @@ def measure_nodes(configs: Sequence[NodeConfig], frames: Sequence[tuple[Any, np.
                     log.warning("%s: no answer for frame %d within %.0f s", io.config.label, k, timeout_s)
                 elif io.status[ns][0].get("localized") == "true":  # the pose goes out just before the status
                     client.wait_for(lambda: ns in io.poses, 1.0, poll=0.002)
-                if inproc is not None and (k == 0 or warmup_frames <= k < warmup_frames + inprocess_frames):
+                if inproc is not None and io.config.label in inproc.locs and \
+                        (k == 0 or warmup_frames <= k < warmup_frames + inprocess_frames):
                     inproc.step(io.config.label, frame, img, record=k >= warmup_frames)
                 bar.update(1)
         bar.close()
@@ -462,7 +481,7 @@ def compare_precisions(rows: Sequence[dict]) -> list[dict]:
     """fp32 vs bf16 at each keypoint count: latency ratio, localized frames, median errors, and the
     per-frame difference between the two estimates' errors."""
     out = []
-    by = {(r["keypoints"], r["precision"]): r for r in rows}
+    by = {(r["keypoints"], r["precision"]): r for r in rows if r.get("method", "conditioned") == "conditioned"}
     for kp in sorted({r["keypoints"] for r in rows}):
         a, b = by.get((kp, "fp32")), by.get((kp, "bf16"))
         if a is None or b is None:
@@ -501,17 +520,44 @@ def compare_precisions(rows: Sequence[dict]) -> list[dict]:
     return out
 
 
-def target_check(rows: Sequence[dict], estimates: dict[str, float] | None = None) -> dict[str, Any]:
-    out: dict[str, Any] = dict(TARGET)
+def add_baseline_ratios(rows: Sequence[dict]) -> None:
+    """``ratio_to_lighterglue`` (p50 / the LighterGlue pipeline's fp32 p50 at the same keypoint count, same
+    run) on every conditioned row, plus ``lighterglue_p50_ms``."""
+    base = {r["keypoints"]: r for r in rows if r.get("method") == BASELINE_METHOD and r["precision"] == "fp32"}
     for r in rows:
-        if r["keypoints"] != TARGET["keypoints"] or r["p50_ms"] is None:
+        b = base.get(r["keypoints"])
+        if r.get("method") == BASELINE_METHOD or b is None or not r["p50_ms"] or not b["p50_ms"]:
             continue
-        entry = {"p50_ms": r["p50_ms"], "met": bool(r["p50_ms"] <= TARGET["p50_ms_max"])}
+        r["lighterglue_p50_ms"] = b["p50_ms"]
+        r["ratio_to_lighterglue"] = round(r["p50_ms"] / b["p50_ms"], 3)
+        if r["p95_ms"] and b["p95_ms"]:
+            r["ratio_to_lighterglue_p95"] = round(r["p95_ms"] / b["p95_ms"], 3)
+
+
+def target_check(rows: Sequence[dict], estimates: dict[str, float] | None = None) -> dict[str, Any]:
+    """The issue's targets per conditioned precision: 1024 kp p50 / p95 / ratio to LighterGlue, 2048 kp p50."""
+    out: dict[str, Any] = dict(TARGET)
+    out["p50_ms_max_2048"] = TARGET_2048["p50_ms_max"]
+    for r in rows:
+        if r.get("method", "conditioned") != "conditioned" or r["p50_ms"] is None:
+            continue
+        if r["keypoints"] == TARGET_2048["keypoints"]:
+            out.setdefault(r["precision"], {})["2048"] = {
+                "p50_ms": r["p50_ms"], "met": bool(r["p50_ms"] <= TARGET_2048["p50_ms_max"])}
+            continue
+        if r["keypoints"] != TARGET["keypoints"]:
+            continue
+        ratio = r.get("ratio_to_lighterglue")
+        entry = {"p50_ms": r["p50_ms"], "p95_ms": r["p95_ms"], "ratio_to_lighterglue": ratio,
+                 "p50_met": bool(r["p50_ms"] <= TARGET["p50_ms_max"]),
+                 "p95_met": bool(r["p95_ms"] is not None and r["p95_ms"] <= TARGET["p95_ms_max"]),
+                 "ratio_met": None if ratio is None else bool(ratio <= TARGET["ratio_to_lighterglue_max"])}
+        entry["met"] = bool(entry["p50_met"] and entry["p95_met"] and entry["ratio_met"] is not False)
         est = (estimates or {}).get(f"{r['keypoints']}kp-{r['precision']}")
         if est is not None:
             entry["p50_ms_with_reasoning_estimate"] = round(r["p50_ms"] + est, 2)
             entry["met_with_reasoning_estimate"] = bool(r["p50_ms"] + est <= TARGET["p50_ms_max"])
-        out[r["precision"]] = entry
+        out.setdefault(r["precision"], {}).update(entry)
     return out
 
 
@@ -527,9 +573,21 @@ def run_benchmark(config: LatencyConfig = LatencyConfig()) -> dict[str, Any]:
     frames = [(f, f.load_image()) for f in test]
     sizes = sorted({f"{img.shape[1]}x{img.shape[0]}" for _, img in frames})
     maps: dict[int, Path] = {}
+    base_maps: dict[int, Path] = {}
     for kp in config.keypoints:
         maps[kp] = ensure_map(config.scene, kp, config.cache_dir, progress=config.progress)
+        if config.baseline_precisions:
+            base_maps[kp] = ensure_map(config.scene, kp, config.cache_dir, progress=config.progress,
+                                       method=BASELINE_METHOD)
     configs = [NodeConfig(kp, p, str(maps[kp])) for kp in config.keypoints for p in config.precisions]
+    configs += [NodeConfig(kp, p, str(base_maps[kp]), BASELINE_METHOD)
+                for kp in base_maps for p in config.baseline_precisions]
+    ablation = {}
+    if config.ablation_repeats > 0:
+        from benchmarks.stage_ablation import run_ablation
+
+        ablation = run_ablation([(kp, str(maps[kp])) for kp in config.keypoints], frames,
+                                repeats=config.ablation_repeats)
     t_nodes = time.perf_counter()
     rows = measure_nodes(configs, frames, passes=config.passes, warmup_frames=config.warmup_frames,
                          timeout_s=config.timeout_s, startup_timeout_s=config.startup_timeout_s,
@@ -537,6 +595,7 @@ def run_benchmark(config: LatencyConfig = LatencyConfig()) -> dict[str, Any]:
                          inprocess_frames=config.inprocess_frames, reasoning_estimate=ckpt is None)
     node_wall = time.perf_counter() - t_nodes
     load_after_nodes = load_average()
+    add_baseline_ratios(rows)
     estimates = {f"{r['keypoints']}kp-{r['precision']}": r["reasoning_ms_estimate"] for r in rows
                  if r.get("reasoning_ms_estimate") is not None}
     payload: dict[str, Any] = {
@@ -554,7 +613,12 @@ def run_benchmark(config: LatencyConfig = LatencyConfig()) -> dict[str, Any]:
         "frames_per_config": (len(frames) * max(1, config.passes)),
         "warmup_frames": config.warmup_frames,
         "maps": {str(kp): str(p) for kp, p in maps.items()},
+        "baseline": {"method": BASELINE_METHOD, "precisions": list(config.baseline_precisions),
+                     "what": "the same node pipeline (retrieval, k map images, PnP) with XFeat + LighterGlue "
+                             "matching of the query against each retrieved image (hloc-style), its own map",
+                     "maps": {str(kp): str(p) for kp, p in base_maps.items()}},
         "results": rows,
+        "stages_before_after": ablation,
         "precision_comparison": compare_precisions(rows),
         "target": target_check(rows, estimates),
         "notes": {
@@ -596,9 +660,9 @@ def run(args: argparse.Namespace) -> int:
     payload["machine"] = machine_info()
     write_json(args.json, payload)
     for r in payload["results"]:
-        log.info("%d kp %s: p50 %.0f ms, p95 %.0f ms, %d/%d localized, peak RSS %s MB", r["keypoints"],
-                 r["precision"], r["p50_ms"] or math.nan, r["p95_ms"] or math.nan, r["localized"], r["frames"],
-                 r["peak_rss_mb"])
+        log.info("%s %d kp %s: p50 %.0f ms, p95 %.0f ms, %d/%d localized, peak RSS %s MB, ratio to LighterGlue %s",
+                 r["method"], r["keypoints"], r["precision"], r["p50_ms"] or math.nan, r["p95_ms"] or math.nan,
+                 r["localized"], r["frames"], r["peak_rss_mb"], r.get("ratio_to_lighterglue"))
     if getattr(args, "plot", None):
         plot(payload, args.plot)
     return 0
@@ -612,8 +676,9 @@ def plot(payload: dict[str, Any], path: str | os.PathLike) -> Path:
     import matplotlib.pyplot as plt
 
     rows = payload["results"]
-    labels = [f"{r['keypoints']} kp\n{r['precision']}" for r in rows]
-    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    labels = [f"{r['keypoints']} kp\n{r['precision']}" + ("" if r.get("method", "conditioned") == "conditioned"
+                                                           else f"\n{r['method']}") for r in rows]
+    fig, ax = plt.subplots(figsize=(8.0, 4.6))
     bottom = np.zeros(len(rows))
     for stage, colour in (("extract", "tab:blue"), ("retrieval", "tab:green"), ("matching", "tab:orange"),
                           ("pnp", "tab:purple")):

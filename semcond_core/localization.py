@@ -25,6 +25,7 @@ from typing import Sequence
 
 import numpy as np
 
+from .correspondence import CorrespondenceMatcher
 from .errors import DatasetError, InputError
 from .mapbundle import MapBundle, camera_to_pycolmap, pose_from_rigid3d
 from .retrieval import prior_candidates, retrieve, tiny_image_descriptor
@@ -50,6 +51,7 @@ class LocalizerConfig:
     fallback_to_retrieval: bool = True  # a prior that fails → try global retrieval
     covariance: str = "jacobian"     # jacobian | pycolmap | none
     ransac_seed: int = 0             # fixed seed: the same query gives the same pose
+    matching: str = "segments"       # 2D–3D strategy: segments | union | points | per_image (semcond_core.correspondence)
 
 
 class Localizer:
@@ -68,6 +70,7 @@ class Localizer:
         import pycolmap
 
         self._refine_options = pycolmap.AbsolutePoseRefinementOptions()
+        self._matcher = CorrespondenceMatcher(bundle, method, config.matching)
 
     @classmethod
     def from_map(cls, map_dir: str | Path, config: LocalizerConfig = LocalizerConfig()) -> "Localizer":
@@ -153,28 +156,9 @@ class Localizer:
     def correspondences(self, features: Features, candidates: Sequence[int]) -> tuple[np.ndarray, np.ndarray,
                                                                                         np.ndarray]:
         """Match the query against map images ``candidates`` → (query keypoint idx, point3D id, score),
-        one row per query keypoint (the best-scoring 3D point when several matched)."""
-        cands = [int(c) for c in candidates]
-        refs = [self.bundle.features(j) for j in cands]
-        matches = self.method.match_many(features, refs)
-        q_idx, p_ids, scores = [], [], []
-        for j, m in zip(cands, matches):
-            if len(m) == 0:
-                continue
-            pids = self.bundle.point3D_ids(j)[np.asarray(m.idx1, np.int64)]
-            ok = pids >= 0
-            q_idx.append(np.asarray(m.idx0, np.int64)[ok])
-            p_ids.append(pids[ok])
-            scores.append(np.asarray(m.scores, np.float32)[ok])
-        if not q_idx:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32)
-        q = np.concatenate(q_idx)
-        p = np.concatenate(p_ids)
-        s = np.concatenate(scores)
-        order = np.lexsort((-s, q))            # by query keypoint, best score first
-        q, p, s = q[order], p[order], s[order]
-        first = np.r_[True, q[1:] != q[:-1]]
-        return q[first], p[first], s[first]
+        one row per query keypoint (the best-scoring 3D point when several matched), with the
+        ``config.matching`` strategy (:mod:`semcond_core.correspondence`)."""
+        return self._matcher(features, candidates)
 
     def _attempt(self, features: Features, camera: Camera, candidates: np.ndarray, timings: dict,
                  t0: float) -> LocalizationResult:

@@ -76,6 +76,7 @@ nothing.
 """
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 from contextlib import contextmanager
@@ -109,7 +110,8 @@ class MatcherConfig:
     min_score: float | None = None  # keep mutual pairs with C_f >= min_score
     chunk_size: int = 1024         # rows per block: memory ~4 × chunk_size × N2 floats; results never change
     fast: bool = True              # approximate first stage + exact recheck; False = exact float64 chunked path
-    approx: str = "auto"           # first stage of the fast path: auto (int8 on CPU, fp32 on CUDA) | int8 | bf16 | fp32
+    approx: str = "auto"           # first stage of the fast path: auto (by size and CPU, fp32 on CUDA) | int8 | bf16 | fp32
+    device: str | None = None      # run on this device (numpy inputs are moved there); None = the inputs' device
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -155,11 +157,13 @@ def _device_of(*xs) -> torch.device:
     return torch.device("cpu")
 
 
-def _branches(dt0, dt1, ds0, ds1, mode: str) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], int, int]:
-    """Validated float32 (A, B) pairs for the branches ``mode`` uses, on one device."""
+def _branches(dt0, dt1, ds0, ds1, mode: str, device: str | None = None
+              ) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], int, int]:
+    """Validated float32 (A, B) pairs for the branches ``mode`` uses, on one device (``device``, else the
+    inputs')."""
     if mode not in MODES:
         raise InputError(f"matching mode must be one of {', '.join(MODES)}; got {mode!r}")
-    dev = _device_of(dt0, dt1, ds0, ds1)
+    dev = torch.device(device) if device else _device_of(dt0, dt1, ds0, ds1)
     raw = {"texture": (dt0, dt1, "dt0", "dt1"), "semantic": (ds0, ds1, "ds0", "ds1")}
     out = []
     n0 = n1 = None
@@ -384,9 +388,30 @@ class _Fallback(Exception):
     """Candidates exploded (degenerate inputs): use the exact path."""
 
 
+#: "auto" on CPU: problems of at most this many similarity entries (n0 × n1) run the exact float64 path —
+#: below it the fast path's fixed bookkeeping costs more than it saves (``bench matching``'s size sweep)
+SMALL_EXACT_MAX_ENTRIES = 640 * 640
+
+
+@functools.lru_cache(maxsize=1)
+def _cpu_flags() -> frozenset[str]:
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="ignore") as fh:
+            for line in fh:
+                if line.startswith("flags"):
+                    return frozenset(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return frozenset()
+
+
 def _resolve_approx(approx: str, dev: torch.device) -> str:
+    """"auto": bf16 first stage on CPUs with AMX (its bf16 GEMMs beat int8 VNNI there, measured), int8
+    elsewhere on CPU, fp32 on CUDA."""
     if approx == "auto" or dev.type != "cpu":
-        return "int8" if dev.type == "cpu" else "fp32"
+        if dev.type != "cpu":
+            return "fp32"
+        return "bf16" if "amx_bf16" in _cpu_flags() else "int8"
     return approx
 
 
@@ -711,7 +736,9 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
     B_sub = [torch.cat(p) if len(p) > 1 else p[0] for p in parts]
     chunk = int(config.chunk_size)
     core = None
-    if config.fast:
+    small = config.approx == "auto" and A_sub[0].device.type == "cpu" and \
+        A_sub[0].shape[0] * B_sub[0].shape[0] <= SMALL_EXACT_MAX_ENTRIES
+    if config.fast and not small:
         try:
             # CPU: only the GEMMs use the caller's intra-op threads; the bookkeeping between them runs
             # single-threaded (faster on small tensors, and every parallel region costs a thread
@@ -748,7 +775,7 @@ def _finite_rows(tensors: list[torch.Tensor]) -> torch.Tensor:
 def mnn_match(dt0, dt1, ds0=None, ds1=None, config: MatcherConfig = MatcherConfig()) -> Matches:
     """Mutual nearest neighbours of the product similarity (or of one branch, ``config.mode``).
     numpy or torch inputs on any device; results identical to :func:`mnn_reference`."""
-    branches, n0, n1 = _branches(dt0, dt1, ds0, ds1, config.mode)
+    branches, n0, n1 = _branches(dt0, dt1, ds0, ds1, config.mode, config.device)
     if n0 == 0 or n1 == 0:
         return _empty()
     return _run([a for a, _ in branches], [[b for _, b in branches]], config)[0]
@@ -776,7 +803,8 @@ def match_one_to_many(q: Features, refs: Sequence[Features], config: MatcherConf
         return []
     A_list, Bs = None, []
     for r in refs:
-        branches, n0, n1 = _branches(q.desc_texture, r.desc_texture, q.desc_semantic, r.desc_semantic, config.mode)
+        branches, n0, n1 = _branches(q.desc_texture, r.desc_texture, q.desc_semantic, r.desc_semantic, config.mode,
+                                     config.device)
         A_list = [a for a, _ in branches] if A_list is None else A_list
         Bs.append([b for _, b in branches] if n1 else None)
     if len(q) == 0:

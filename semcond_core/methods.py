@@ -53,6 +53,11 @@ def _timed(timer: StageTimer, stage: str, fn: Callable[[], Any]) -> Any:
 
 
 # ---------------------------------------------------------------------------- conditioned
+def _matching_device(device: torch.device) -> str | None:
+    """Cached (numpy) features are matched on the method's accelerator; on the CPU where they are."""
+    return None if device.type == "cpu" else str(device)
+
+
 def resolve_min_score(spec: float | str | None, checkpoint_meta: dict) -> float | None:
     """The match-time threshold on ``C_f``: ``"auto"`` = the one calibrated on validation pairs when the
     checkpoint was trained (``extra.min_score``; none without reasoning), ``"none"``/None = no threshold,
@@ -92,7 +97,8 @@ class ConditionedMethod:
         self.device = self.extractor.device
         self.max_keypoints = int(max_keypoints)
         self.min_score = resolve_min_score(min_score, self.extractor.checkpoint_meta)
-        self.matcher_config = MatcherConfig(mode="product", min_score=self.min_score)
+        self.matcher_config = MatcherConfig(mode="product", min_score=self.min_score,
+                                            device=_matching_device(self.device))
         if self.min_score is not None:
             log.info("conditioned matching keeps mutual pairs with C_f >= %.2f", self.min_score)
         self._timer = StageTimer(self.device)
@@ -233,7 +239,7 @@ class _TextureMNNMethod(_BaseExtractorMethod):
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         from .matching import MatcherConfig
-        self.matcher_config = MatcherConfig(mode="texture")
+        self.matcher_config = MatcherConfig(mode="texture", device=_matching_device(self.device))
 
     def match(self, f0: Features, f1: Features) -> Matches:
         from .matching import match_features
@@ -309,6 +315,7 @@ class LighterGlueMethod(_BaseExtractorMethod):
 
     name = "lighterglue"
     extractor_name = "xfeat"
+    pairwise_only = True  # two-view attention: no matching against a union of images' keypoints
 
     def __init__(self, *args: Any, min_conf: float = 0.1, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)

@@ -42,6 +42,9 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "precision": ("fp32", "fp32 | bf16 | fp16"),
     "max_keypoints": (0, "keypoints per query image; 0 = the map's setting"),
     "retrieval_k": (10, "map images retrieved per query"),
+    "matching": ("segments", "2D-3D matching: segments (per-image MNN against the retrieved images' keypoints "
+                             "with 3D points, one GEMM) | union (one MNN over them) | points (one descriptor per "
+                             "map point) | per_image (all keypoints)"),
     "ransac_max_error": (12.0, "PnP RANSAC inlier threshold in pixels"),
     "min_inliers": (30, "PnP inliers needed to report a pose"),
     "max_rate_hz": (0.0, "process at most this many frames per second; 0 = as fast as possible"),
@@ -54,9 +57,13 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "queue_size": (1, "frames waiting for the worker; when full the oldest is dropped (counted)"),
     "feature_cache_size": (16, "recent frames whose features are kept (LRU)"),
     "publish_tf": (True, "broadcast TF map→camera when tf2_ros is available"),
-    "warmup": (True, "run one extraction on a blank image at start-up (first-call overhead)"),
+    "warmup": (True, "at start-up: one extraction + localization of a noise image, map features read "
+                     "(first-call overhead out of the first frames)"),
     "num_threads": (0, "torch CPU threads; 0 = torch's default"),
 }
+
+#: map images whose features the warm-up reads into memory (the bundle's LRU keeps up to 64 by default)
+WARMUP_PRELOAD_MAX = 64
 
 USAGE = f"""usage: localizer [--help] --ros-args -p map:=MAP_DIR [-p NAME:=VALUE ...]
 
@@ -186,7 +193,8 @@ def _make_node_class():
                 cfg = LocalizerConfig(retrieval_k=int(p["retrieval_k"]), ransac_max_error=float(p["ransac_max_error"]),
                                       min_inliers=int(p["min_inliers"]),
                                       max_keypoints=int(p["max_keypoints"]) or None,
-                                      device=str(p["device"]), precision=str(p["precision"]))
+                                      device=str(p["device"]), precision=str(p["precision"]),
+                                      matching=str(p["matching"]))
                 self.localizer = Localizer.from_map(p["map"], cfg)
             except MapError as err:
                 raise StartupError(str(err)) from None
@@ -251,9 +259,14 @@ def _make_node_class():
             try:
                 rng = np.random.default_rng(0)
                 img = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
-                extract(img)
+                feats = extract(img)
+                bundle = _bundle(self.localizer)
+                for i in range(min(len(getattr(bundle, "names", ()) or ()), WARMUP_PRELOAD_MAX)):
+                    bundle.features(i)  # read the map's features now, not during the first frames
+                if cam is not None and hasattr(self.localizer, "localize_features"):
+                    self.localizer.localize_features(feats, cam)  # first-call costs of matching and PnP
             except Exception as err:  # a warm-up failure is not fatal; real frames will report it
-                self.get_logger().warning(f"warm-up extraction failed: {err}")
+                self.get_logger().warning(f"warm-up failed: {err}")
 
         # ---------------------------------------------------------------- callbacks (executor thread)
         def _malformed(self, what: str, err: Exception) -> None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,6 +60,9 @@ class ReplayConfig:
     domain_id: int | None = None
     node_log: str | None = None
     progress: bool = True
+    #: the bag's first image is sent this many times first (with stamps outside the bag) and answered, then
+    #: left out of every figure: the node's first frames pay one-off costs that are not its latency
+    warmup_frames: int = 2
     #: called as ``on_frame(index, process)`` after each image was sent (and, with ack, answered)
     on_frame: Callable[[int, Any], None] | None = field(default=None, compare=False, repr=False)
 
@@ -83,6 +87,8 @@ class ReplayResult:
     node_exit_code: int | None = None
     node_log: str | None = None
     wall_s: float = 0.0
+    warmup_frames: int = 0
+    load_average: dict = field(default_factory=dict)   # 1-min load average before / after the replay
 
     @property
     def frames_dropped(self) -> int:
@@ -128,6 +134,8 @@ class ReplayResult:
             "node_exit_code": self.node_exit_code,
             "node_log": self.node_log,
             "wall_s": self.wall_s,
+            "warmup_frames": self.warmup_frames,
+            "load_average": dict(self.load_average),
         })
         return out
 
@@ -140,8 +148,15 @@ class ReplayResult:
             f"frames sent {self.frames_sent}, answered {self.frames_answered}, localized {self.frames_localized}, "
             f"dropped {self.frames_dropped}" + (f" (timed out {self.frames_timed_out})" if self.frames_timed_out else ""),
             f"latency image → answer: p50 {ms(self.latencies_ms, 50)}, p95 {ms(self.latencies_ms, 95)} "
-            f"(in the node: p50 {ms(self.node_latencies_ms, 50)}, p95 {ms(self.node_latencies_ms, 95)})",
+            f"(in the node: p50 {ms(self.node_latencies_ms, 50)}, p95 {ms(self.node_latencies_ms, 95)}; "
+            f"{self.warmup_frames} warm-up frames not counted)",
         ]
+        if self.load_average:
+            la, cores = self.load_average, self.load_average.get("cores")
+            busy = max(la.get("before", 0.0), la.get("after", 0.0)) > (cores or 1) * 0.75
+            lines.append(f"machine load average (1 min) {la.get('before', float('nan')):.1f} before / "
+                         f"{la.get('after', float('nan')):.1f} after, {cores} cores"
+                         + (": other processes shared the CPU, so these latencies are inflated" if busy else ""))
         return "\n".join(lines)
 
 
@@ -225,6 +240,8 @@ def run_replay(config: ReplayConfig) -> ReplayResult:
                                f"the localizer node exited with code {code} during start-up: "
                                f"{proc.log_tail(3).strip()}") from None
 
+        result.load_average = {"before": _load1(), "cores": os.cpu_count()}
+        result.warmup_frames = _send_warmup(summary, client, proc, pub_img, pub_info, status, config)
         bar = tqdm(total=summary.num_images, desc="bag eval", unit="frame", disable=not config.progress)
         t_start = time.monotonic()
         ns0 = summary.image_stamps[0] if summary.image_stamps else 0
@@ -269,6 +286,8 @@ def run_replay(config: ReplayConfig) -> ReplayResult:
             result.node_exit_code = code
         result.node_log = str(proc.log_path) if proc.log_kept else None
         result.wall_s = time.monotonic() - t_wall
+        if result.load_average:
+            result.load_average["after"] = _load1()
 
     sent_set = set(result.sent_stamps)
     result.frames_sent = len(result.sent_stamps)
@@ -287,6 +306,47 @@ def run_replay(config: ReplayConfig) -> ReplayResult:
                     result.node_exit_code, proc.log_path)
     result.score()
     return result
+
+
+def _load1() -> float:
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:  # pragma: no cover - not on Linux/macOS
+        return float("nan")
+
+
+def _send_warmup(summary: BagSummary, client: Any, proc: Any, pub_img: Any, pub_info: Any, status: dict,
+                 config: ReplayConfig) -> int:
+    """Send the bag's first image ``config.warmup_frames`` times with stamps 1 s + k ns (never a bag stamp),
+    each after the previous was answered. Returns how many were answered."""
+    n = int(config.warmup_frames)
+    if n <= 0:
+        return 0
+    from builtin_interfaces.msg import Time
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+
+    info = image = None
+    for kind, _, raw in stream_bag(summary):
+        if kind == "camera_info" and info is None:
+            info = deserialize_message(raw, CameraInfo)
+        elif kind == "image":
+            image = deserialize_message(raw, CompressedImage if summary.compressed else Image)
+            break
+    if image is None:
+        return 0
+    done = 0
+    for k in range(n):
+        stamp = Time(sec=1, nanosec=k + 1)
+        if info is not None:
+            info.header.stamp = stamp
+            pub_info.publish(info)
+        image.header.stamp = stamp
+        pub_img.publish(image)
+        key = 1_000_000_000 + k + 1
+        if client.wait_for(lambda: key in status, config.timeout, poll=0.005, abort=lambda: not proc.alive):
+            done += 1
+    return done
 
 
 def _sleep_until(t: float) -> None:

@@ -176,6 +176,11 @@ def test_replay_ack_scores_every_frame(bags, frames, map_dir, tmp_path):
     assert data["latency_ms_p95"] >= data["latency_ms_p50"] > 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "queries" in res.format_summary()
+    # warm-up frames (the first image, stamps outside the bag) were answered and are in no figure
+    assert res.warmup_frames == 2 and data["warmup_frames"] == 2
+    assert set(res.sent_stamps) == set(f for f in res.sent_stamps if f > 1_000_000_010)
+    assert data["load_average"]["cores"] >= 1 and "after" in data["load_average"]
+    assert "warm-up frames not counted" in res.format_summary() and "load average" in res.format_summary()
 
 
 def test_replay_fixed_rate_counts_drops_and_node_death(bags, frames, map_dir, tmp_path):

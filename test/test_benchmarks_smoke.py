@@ -109,15 +109,36 @@ def _row(kp, prec, p50, loc, errs):
 def test_precision_comparison_and_target():
     from benchmarks import bench_latency as bl
 
-    rows = [_row(1024, "fp32", 300.0, 3, [0.010, 0.011, 0.012]), _row(1024, "bf16", 200.0, 3, [0.010, 0.012, 0.012]),
+    rows = [_row(1024, "fp32", 300.0, 3, [0.010, 0.011, 0.012]), _row(1024, "bf16", 140.0, 3, [0.010, 0.012, 0.012]),
             _row(2048, "fp32", 500.0, 3, [0.010, 0.011, 0.012]), _row(2048, "bf16", 400.0, 2, [0.010, None, 0.012])]
     cmp = {c["keypoints"]: c for c in bl.compare_precisions(rows)}
-    assert cmp[1024]["bf16_speedup_p50"] == pytest.approx(1.5)
+    assert cmp[1024]["bf16_speedup_p50"] == pytest.approx(300.0 / 140.0, abs=1e-3)
     assert cmp[1024]["same_frames_localized"] and cmp[1024]["bf16_loses_nothing"]
     assert not cmp[2048]["same_frames_localized"] and not cmp[2048]["bf16_loses_nothing"]
     tgt = bl.target_check(rows, {"1024kp-fp32": 10.0})
     assert tgt["fp32"]["met"] is False and tgt["bf16"]["met"] is True
     assert tgt["fp32"]["p50_ms_with_reasoning_estimate"] == pytest.approx(310.0)
+    assert tgt["fp32"]["2048"]["met"] is False            # 500 ms > 300 ms
+
+
+def test_lighterglue_ratio_and_ratio_target():
+    from benchmarks import bench_latency as bl
+
+    rows = [_row(1024, "fp32", 140.0, 3, [0.01] * 3), _row(1024, "fp32", 700.0, 3, [0.01] * 3),
+            _row(2048, "fp32", 280.0, 3, [0.01] * 3), _row(2048, "fp32", 900.0, 3, [0.01] * 3)]
+    for r, m in zip(rows, ("conditioned", "lighterglue") * 2):
+        r["method"] = m
+    bl.add_baseline_ratios(rows)
+    assert rows[0]["ratio_to_lighterglue"] == pytest.approx(0.2) and rows[0]["lighterglue_p50_ms"] == 700.0
+    assert "ratio_to_lighterglue" not in rows[1]
+    assert rows[2]["ratio_to_lighterglue"] == pytest.approx(280.0 / 900.0, abs=1e-3)
+    tgt = bl.target_check(rows)
+    assert tgt["fp32"]["ratio_met"] is True and tgt["fp32"]["met"] is True and tgt["fp32"]["2048"]["met"] is True
+    rows[0]["p50_ms"] = 200.0
+    bl.add_baseline_ratios(rows)
+    tgt = bl.target_check(rows)
+    assert tgt["fp32"]["p50_met"] is False and tgt["fp32"]["ratio_met"] is False and tgt["fp32"]["met"] is False
+    assert bl.compare_precisions(rows) == []              # only conditioned rows are compared
 
 
 def test_latency_node_tiny(tmp_path):

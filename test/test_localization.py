@@ -96,9 +96,11 @@ def test_localize_result_fields(smap, localizer, query):
 
 
 def test_correspondences_one_per_query_keypoint(smap, localizer, query):
+    from semcond_core.correspondence import CorrespondenceMatcher
+
     _, _, feats = query
     cand = retrieve(feats.global_descriptor, localizer.bundle.global_descriptors, 5)
-    q, pids, scores = localizer.correspondences(feats, cand)
+    q, pids, scores = CorrespondenceMatcher(localizer.bundle, localizer.method, "per_image")(feats, cand)
     assert len(q) > 100
     assert len(np.unique(q)) == len(q) and np.all(pids >= 0)
     # each kept 3D point is the best-scoring one among all matches of that query keypoint

@@ -1,0 +1,140 @@
+"""Before/after timing of each node stage, in one process, under the same load (``bench latency``'s
+``stages_before_after``).
+
+For every keypoint count, on the benchmark's own test frames and map, each pair below is timed round-robin
+(:func:`benchmarks.common.time_interleaved`, median ms), so background load hits both sides alike:
+
+* ``semantic``: the backbone at the image's full resolution (before) vs the chosen input resolution
+  (``semcond_core.semantic.efficientnet.DEFAULT_LONG_EDGE``, after);
+* ``branches``: texture then semantic in sequence (what the extractor does) vs both at once in two threads
+  (``concurrent``, one torch thread each) — kept only if faster;
+* ``texture``: XFeat under fp32 vs bf16 autocast (informative: the node's ``precision`` parameter);
+* ``matching``: 2D–3D correspondences per retrieved image with all keypoints (``per_image``, before) vs
+  the default strategy, and every other strategy of :mod:`semcond_core.correspondence`;
+* ``pnp``: unchanged (reported by the node rows' ``stages_ms``).
+"""
+from __future__ import annotations
+
+import logging
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from typing import Any, Callable, Iterator, Sequence
+
+import numpy as np
+
+from benchmarks.common import time_interleaved
+
+log = logging.getLogger(__name__)
+
+
+@contextmanager
+def _torch_threads(n: int) -> Iterator[None]:
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def _ratio(before: float, after: float) -> float | None:
+    return round(before / after, 3) if after > 0 else None
+
+
+def _pairs(timings: dict[str, Any], pairs: Sequence[tuple[str, str, str]]) -> dict[str, dict]:
+    out = {}
+    for stage, before, after in pairs:
+        b, a = timings[before].median_ms, timings[after].median_ms
+        out[stage] = {"before": before, "after": after, "before_ms": round(b, 2), "after_ms": round(a, 2),
+                      "speedup": _ratio(b, a)}
+    return out
+
+
+def extraction_fns(loc: Any, image: np.ndarray) -> dict[str, Callable[[], Any]]:
+    import torch
+
+    from semcond_core.imageio import to_tensor_rgb
+    from semcond_core.semantic import build_backbone
+
+    ext = loc.method.extractor              # ConditionedExtractor
+    x = to_tensor_rgb(image, ext.device)
+    full = build_backbone(ext.config.semantic, weights=ext.config.semantic_weights,
+                          **{**dict(ext.config.semantic_options), "long_edge": None}).to(ext.device).eval()
+    pool = ThreadPoolExecutor(1)
+
+    def run(fn: Callable[[], Any], bf16: bool = False) -> Callable[[], Any]:
+        def call():
+            with torch.inference_mode():
+                if bf16:
+                    with torch.autocast(ext.device.type, dtype=torch.bfloat16):
+                        return fn()
+                return fn()
+        return call
+
+    def concurrent():
+        def sem():
+            with _torch_threads(1):
+                return run(lambda: ext.backbone(x))()
+        fut = pool.submit(sem)
+        with _torch_threads(1):
+            run(lambda: ext.extractor(x))()
+        fut.result()
+
+    return {"semantic_full": run(lambda: full(x)), "semantic_chosen": run(lambda: ext.backbone(x)),
+            "texture_fp32": run(lambda: ext.extractor(x)), "texture_bf16": run(lambda: ext.extractor(x), True),
+            "branches_sequential": run(lambda: (ext.extractor(x), ext.backbone(x))),
+            "branches_concurrent": concurrent}
+
+
+def matching_fns(loc: Any, feats: Any, candidates: Sequence[int]) -> dict[str, Callable[[], Any]]:
+    from semcond_core.correspondence import STRATEGIES, CorrespondenceMatcher
+
+    out = {}
+    for s in STRATEGIES:
+        m = CorrespondenceMatcher(loc.bundle, loc.method, s)
+        m(feats, candidates)   # fill its cache
+        out[f"matching_{s}"] = (lambda m=m: m(feats, candidates))
+    return out
+
+
+def run_ablation(maps: Sequence[tuple[int, str]], frames: Sequence[tuple[Any, np.ndarray]], repeats: int = 5,
+                 n_frames: int = 2) -> dict[str, Any]:
+    """``maps``: (keypoints, conditioned map dir); ``frames``: (PosedImage, BGR image)."""
+    from semcond_core.localization import Localizer, LocalizerConfig
+    from semcond_core.retrieval import retrieve
+
+    out: dict[str, Any] = {}
+    for kp, map_dir in maps:
+        loc = Localizer.from_map(map_dir, LocalizerConfig(device="cpu", max_keypoints=kp))
+        default = loc.config.matching
+        try:
+            rows: dict[str, list[float]] = {}
+            for frame, img in list(frames)[:n_frames]:
+                feats = loc.extract(img)
+                cand = retrieve(feats.global_descriptor, loc.bundle.global_descriptors, loc.config.retrieval_k)
+                fns = {**extraction_fns(loc, img), **matching_fns(loc, feats, [int(c) for c in cand])}
+                for k, t in time_interleaved(fns, repeats=repeats, warmup=1).items():
+                    rows.setdefault(k, []).append(t.median_ms)
+
+            class _T:  # median over frames of the per-frame medians
+                def __init__(self, v: list[float]) -> None:
+                    self.median_ms = float(np.median(v))
+
+            t = {k: _T(v) for k, v in rows.items()}
+            pairs = [("semantic", "semantic_full", "semantic_chosen"),
+                     ("branches", "branches_sequential", "branches_concurrent"),
+                     ("texture", "texture_fp32", "texture_bf16"),
+                     ("matching", "matching_per_image", f"matching_{default}")]
+            res = _pairs(t, pairs)
+            res["matching_all_strategies_ms"] = {k[len("matching_"):]: round(v.median_ms, 2)
+                                                 for k, v in t.items() if k.startswith("matching_")}
+            res["default_matching"] = default
+            res["frames"] = min(n_frames, len(frames))
+            res["repeats"] = repeats
+            out[str(kp)] = res
+            log.info("stage before/after at %d kp: %s", kp, res)
+        finally:
+            loc.bundle.close()
+    return out
