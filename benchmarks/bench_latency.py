@@ -83,6 +83,7 @@ class LatencyConfig:
     cache_dir: str | None = None
     progress: bool = True
     baseline_precisions: tuple[str, ...] = ("fp32",)  # XFeat+LighterGlue nodes (empty = no baseline)
+    device: str = "cpu"              # the nodes' and in-process localizers' device (cpu | cuda[:N])
     ablation_repeats: int = 5        # in-process before/after timing of each stage (0 = skip)
 
 
@@ -266,7 +267,7 @@ def _frame_row(io: _NodeIO, stamps: Sequence[int], gts: dict[int, Any]) -> dict[
 def measure_nodes(configs: Sequence[NodeConfig], frames: Sequence[tuple[Any, np.ndarray]], passes: int = 3,
                   warmup_frames: int = 2, timeout_s: float = 60.0, startup_timeout_s: float = 600.0,
                   threads: int = THREADS, domain_id: int | None = None, progress: bool = True,
-                  inprocess_frames: int = 0, reasoning_estimate: bool = False) -> list[dict]:
+                  inprocess_frames: int = 0, reasoning_estimate: bool = False, device: str = "cpu") -> list[dict]:
     """Start one localizer node per config, send ``frames`` (``(PosedImage, BGR image)``) ``passes``
     times to every node round-robin with ack pacing, and return one result row per config.
 
@@ -296,7 +297,7 @@ def measure_nodes(configs: Sequence[NodeConfig], frames: Sequence[tuple[Any, np.
     rows: list[dict] = []
     try:
         for c in configs:
-            params = {"precision": c.precision, "max_keypoints": c.keypoints, "device": "cpu",
+            params = {"precision": c.precision, "max_keypoints": c.keypoints, "device": device,
                       "qos": "reliable", "num_threads": int(threads), "publish_tf": False}
             ios.append(_NodeIO(c, LocalizerProcess(c.map_dir, params=params, domain_id=domain_id).start()))
         client = RosClient("semcond_bench_latency", domain_id=domain_id)
@@ -323,7 +324,7 @@ def measure_nodes(configs: Sequence[NodeConfig], frames: Sequence[tuple[Any, np.
                              timeout=max(1.0, startup_timeout_s - (time.monotonic() - t_start)))
         log.info("%d localizer nodes ready after %.0f s", len(ios), time.monotonic() - t_start)
         if inprocess_frames > 0:
-            inproc = InProcessStages([c for c in configs if c.method == "conditioned"], reasoning_estimate)
+            inproc = InProcessStages([c for c in configs if c.method == "conditioned"], reasoning_estimate, device)
 
         gts: dict[int, Any] = {}
         timed: list[int] = []
@@ -398,10 +399,11 @@ class InProcessStages:
     the frame's own raw descriptors under the config's precision (``reasoning_estimate`` key; not part
     of ``total``)."""
 
-    def __init__(self, configs: Sequence[NodeConfig], reasoning_estimate: bool = False) -> None:
+    def __init__(self, configs: Sequence[NodeConfig], reasoning_estimate: bool = False, device: str = "cpu") -> None:
         from semcond_core.localization import Localizer, LocalizerConfig
 
-        self.locs = {c.label: Localizer.from_map(c.map_dir, LocalizerConfig(device="cpu", precision=c.precision,
+        self.device = device
+        self.locs = {c.label: Localizer.from_map(c.map_dir, LocalizerConfig(device=device, precision=c.precision,
                                                                             max_keypoints=c.keypoints))
                      for c in configs}
         self.precision = {c.label: c.precision for c in configs}
@@ -415,7 +417,8 @@ class InProcessStages:
             ext = next(iter(self.locs.values())).method.extractor
             torch.manual_seed(0)
             self._random_reasoning = ReasoningModule(ReasoningConfig(
-                texture_dim=int(ext.extractor.descriptor_dim), semantic_dim=int(ext.backbone.out_dim))).eval()
+                texture_dim=int(ext.extractor.descriptor_dim), semantic_dim=int(ext.backbone.out_dim))).eval().to(
+                ext.device)
 
     def step(self, label: str, frame: Any, img: np.ndarray, record: bool = True) -> None:
         loc = self.locs[label]
@@ -439,12 +442,15 @@ class InProcessStages:
 
         from semcond_core.conditioned import autocast_context
 
-        dt = torch.from_numpy(np.ascontiguousarray(feats.desc_texture))[None]
-        ds = torch.from_numpy(np.ascontiguousarray(feats.desc_semantic))[None]
+        dev = torch.device(self.device)
+        dt = torch.from_numpy(np.ascontiguousarray(feats.desc_texture))[None].to(dev)
+        ds = torch.from_numpy(np.ascontiguousarray(feats.desc_semantic))[None].to(dev)
         with torch.inference_mode():
             t0 = time.perf_counter()
-            with autocast_context(torch.device("cpu"), precision):
+            with autocast_context(dev, precision):
                 self._random_reasoning(dt, ds)
+            if dev.type == "cuda":
+                torch.cuda.synchronize(dev)
             return (time.perf_counter() - t0) * 1e3
 
     def summary(self) -> dict[str, dict[str, float]]:
@@ -587,12 +593,13 @@ def run_benchmark(config: LatencyConfig = LatencyConfig()) -> dict[str, Any]:
         from benchmarks.stage_ablation import run_ablation
 
         ablation = run_ablation([(kp, str(maps[kp])) for kp in config.keypoints], frames,
-                                repeats=config.ablation_repeats)
+                                repeats=config.ablation_repeats, device=config.device)
     t_nodes = time.perf_counter()
     rows = measure_nodes(configs, frames, passes=config.passes, warmup_frames=config.warmup_frames,
                          timeout_s=config.timeout_s, startup_timeout_s=config.startup_timeout_s,
                          threads=config.threads, progress=config.progress,
-                         inprocess_frames=config.inprocess_frames, reasoning_estimate=ckpt is None)
+                         inprocess_frames=config.inprocess_frames, reasoning_estimate=ckpt is None,
+                         device=config.device)
     node_wall = time.perf_counter() - t_nodes
     load_after_nodes = load_average()
     add_baseline_ratios(rows)
@@ -607,6 +614,7 @@ def run_benchmark(config: LatencyConfig = LatencyConfig()) -> dict[str, Any]:
         "reasoning_weights": f"{ckpt.name} (sha256 {_sha(ckpt)})" if ckpt is not None else
         "none: no packaged checkpoint in semcond_core/weights/, maps built with --no-reasoning",
         "threads": config.threads,
+        "device": config.device,
         "pacing": "ack: next image after the node's frame status for the previous one",
         "latency_definition": "publish(image) → receipt of the pose (frame status when not localized), "
                               "in the publishing process",
@@ -653,7 +661,11 @@ def run(args: argparse.Namespace) -> int:
     omp = passive_omp_wait()          # before torch is loaded (see benchmarks.common.passive_omp_wait)
     set_threads(THREADS)
     quick = bool(getattr(args, "quick", False))
-    config = LatencyConfig(passes=1, max_frames=5, warmup_frames=1, inprocess_frames=2) if quick else LatencyConfig()
+    device = str(getattr(args, "device", None) or "cpu")
+    precisions = ("fp32", "fp16") if device.startswith("cuda") else PRECISIONS
+    config = LatencyConfig(passes=1, max_frames=5, warmup_frames=1, inprocess_frames=2, ablation_repeats=2,
+                           device=device, precisions=precisions) if quick else \
+        LatencyConfig(device=device, precisions=precisions)
     payload = run_benchmark(config)
     payload["quick"] = quick
     payload["openmp"] = omp

@@ -68,7 +68,8 @@ def extraction_fns(loc: Any, image: np.ndarray) -> dict[str, Callable[[], Any]]:
         def call():
             with torch.inference_mode():
                 if bf16:
-                    with torch.autocast(ext.device.type, dtype=torch.bfloat16):
+                    with torch.autocast(ext.device.type, dtype=torch.bfloat16 if ext.device.type == "cpu"
+                                        else torch.float16):
                         return fn()
                 return fn()
         return call
@@ -100,14 +101,14 @@ def matching_fns(loc: Any, feats: Any, candidates: Sequence[int]) -> dict[str, C
 
 
 def run_ablation(maps: Sequence[tuple[int, str]], frames: Sequence[tuple[Any, np.ndarray]], repeats: int = 5,
-                 n_frames: int = 2) -> dict[str, Any]:
+                 n_frames: int = 2, device: str = "cpu") -> dict[str, Any]:
     """``maps``: (keypoints, conditioned map dir); ``frames``: (PosedImage, BGR image)."""
     from semcond_core.localization import Localizer, LocalizerConfig
     from semcond_core.retrieval import retrieve
 
     out: dict[str, Any] = {}
     for kp, map_dir in maps:
-        loc = Localizer.from_map(map_dir, LocalizerConfig(device="cpu", max_keypoints=kp))
+        loc = Localizer.from_map(map_dir, LocalizerConfig(device=device, max_keypoints=kp))
         default = loc.config.matching
         try:
             rows: dict[str, list[float]] = {}

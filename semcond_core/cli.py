@@ -121,6 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", required=True)
     p.add_argument("--plot", default=None)
     p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
+    p.add_argument("--device", default="cpu", help="latency / matching: cpu (default) or cuda[:N]")
     p.add_argument("--checkpoint", default=None, help="pairs: reasoning checkpoint to evaluate (default: packaged)")
     p.add_argument("--max-keypoints", type=int, default=None,
                    help="pairs: keypoints per image (default 2048)")

@@ -90,10 +90,13 @@ class ConditionedMethod:
                  device: str = "auto", precision: str = "fp32", min_score: float | str | None = "auto") -> None:
         from .matching import MatcherConfig
 
+        from .semantic.resolution import weight_free_semantic_options
+
         self.extractor = ConditionedExtractor(ConditionedConfig(
             extractor="xfeat", extractor_options={"top_k": int(max_keypoints), "detection_threshold": 0.0},
-            semantic=semantic, semantic_weights=semantic_weights, checkpoint=checkpoint, reasoning=reasoning,
-            device=device, precision=precision))
+            semantic=semantic, semantic_weights=semantic_weights,
+            semantic_options=weight_free_semantic_options(semantic, reasoning), checkpoint=checkpoint,
+            reasoning=reasoning, device=device, precision=precision))
         self.device = self.extractor.device
         self.max_keypoints = int(max_keypoints)
         self.min_score = resolve_min_score(min_score, self.extractor.checkpoint_meta)

@@ -334,3 +334,38 @@ def test_huge_finite_values_are_not_mistaken_for_nan():
     ref = mnn_reference(t0, t1, s0, s1)
     assert_same(mnn_match(t0, t1, s0, s1), ref)
     assert_same(mnn_match(t0, t1, s0, s1, MatcherConfig(fast=False)), ref)
+
+
+def test_auto_path_by_size_and_cpu(monkeypatch):
+    """"auto" on CPU: small problems go to the exact path, larger ones to the fast path with the first stage
+    this CPU does best (bf16 with AMX, else int8); results equal the definition either way."""
+    import semcond_core.matching as mm
+
+    rng = np.random.default_rng(11)
+    small = clustered_pair(rng, 200, 180)
+    big = clustered_pair(rng, 900, 800)
+    used = []
+    real_fast = mm._fast_core
+
+    def spy(A, B, seg, chunk, approx, threads=1):
+        used.append(mm._resolve_approx(approx, A[0].device))
+        return real_fast(A, B, seg, chunk, approx, threads)
+
+    monkeypatch.setattr(mm, "_fast_core", spy)
+    assert_same(mnn_match(*small), mnn_reference(*small))
+    assert used == []                                     # 200 × 180 <= SMALL_EXACT_MAX_ENTRIES: exact
+    assert_same(mnn_match(*big), mnn_reference(*big))
+    want = "bf16" if "amx_bf16" in mm._cpu_flags() else "int8"
+    assert used == [want]
+    assert_same(mnn_match(*small, config=MatcherConfig(approx="fp32")), mnn_reference(*small))
+    assert used == [want, "fp32"]                         # an explicit first stage is always honoured
+
+
+def test_config_device_moves_numpy_inputs():
+    rng = np.random.default_rng(12)
+    t0, t1, s0, s1 = clustered_pair(rng, 120, 110)
+    assert_same(mnn_match(t0, t1, s0, s1, MatcherConfig(device="cpu")), mnn_reference(t0, t1, s0, s1))
+    f0, f1 = feats(t0, s0), feats(t1, s1)
+    assert_same(match_one_to_many(f0, [f1, f1], MatcherConfig(device="cpu"))[1], mnn_reference(t0, t1, s0, s1))
+    if torch.cuda.is_available():
+        assert_same(mnn_match(t0, t1, s0, s1, MatcherConfig(device="cuda")), mnn_reference(t0, t1, s0, s1))

@@ -126,8 +126,9 @@ class EfficientNetLite0Backbone(SemanticBackbone):
                 "normalization": self.normalization, "weights_sha256": file_sha256(str(self.weights_path))}
 
     def network_size(self, H: int, W: int) -> tuple[int, int]:
-        """The (h, w) the image is resized to before the network: multiples of 32."""
-        if self.long_edge is not None:
+        """The (h, w) the image is resized to before the network: multiples of 32; ``long_edge`` only
+        ever shrinks the image (a smaller image keeps its size)."""
+        if self.long_edge is not None and self.long_edge < max(H, W):
             s = self.long_edge / max(H, W)
             H, W = H * s, W * s
         return max(32, int(round(H / 32)) * 32), max(32, int(round(W / 32)) * 32)

@@ -1,0 +1,25 @@
+"""The semantic backbone's input resolution for the weight-free conditioned method (issue #12).
+
+The backbone is sampled at keypoints from a stride-8/16 map, so it does not need the image's full
+resolution. ``benchmarks/bench_semantic_resolution.py`` measures the speed/accuracy curve on dev pairs
+(Herz-Jesus-P25, gap 1–3, 640 px, 1024 keypoints; results in ``benchmarks/results/semantic_resolution.json``)
+and the value below is the cheapest long edge whose correct matches and precision stay within its
+``KEEP`` rule (≥ 98 % / ≥ 99 % of full resolution).
+
+Only the method *without* reasoning uses it: a reasoning checkpoint stores the backbone identity it was
+trained with (full resolution for the committed one) and is refused with any other, so with a checkpoint
+the backbone keeps its own default. Nothing here changes the backbones themselves
+(``EfficientNetLite0Backbone.network_size`` does the resizing).
+"""
+from __future__ import annotations
+
+#: backbone name → input long edge (px) for the weight-free conditioned method; absent = the backbone's own
+WEIGHT_FREE_LONG_EDGE: dict[str, int] = {"efficientnet_lite0": 384}
+
+
+def weight_free_semantic_options(semantic: str, reasoning: bool) -> dict:
+    """Backbone options the conditioned method adds: the measured input resolution when it runs without
+    reasoning, nothing otherwise."""
+    if reasoning or semantic not in WEIGHT_FREE_LONG_EDGE:
+        return {}
+    return {"long_edge": WEIGHT_FREE_LONG_EDGE[semantic]}
