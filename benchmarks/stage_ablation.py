@@ -4,11 +4,12 @@
 For every keypoint count, on the benchmark's own test frames and map, each pair below is timed round-robin
 (:func:`benchmarks.common.time_interleaved`, median ms), so background load hits both sides alike:
 
-* ``semantic``: the backbone at the image's full resolution (before) vs the chosen input resolution
-  (``semcond_core.semantic.efficientnet.DEFAULT_LONG_EDGE``, after);
+* ``semantic``: the backbone at the image's full resolution with torch (before) vs what the node runs —
+  the chosen input resolution (``semcond_core.semantic.resolution``) on the localizer's runtime (after);
+  split into ``semantic_resolution`` (full → chosen, torch) and ``semantic_runtime`` (torch → OpenVINO);
+* ``texture``: XFeat with torch vs the localizer's runtime; ``texture_bf16_torch``: torch bf16 autocast;
 * ``branches``: texture then semantic in sequence (what the extractor does) vs both at once in two threads
   (``concurrent``, one torch thread each) — kept only if faster;
-* ``texture``: XFeat under fp32 vs bf16 autocast (informative: the node's ``precision`` parameter);
 * ``matching``: 2D–3D correspondences per retrieved image with all keypoints (``per_image``, before) vs
   the default strategy, and every other strategy of :mod:`semcond_core.correspondence`;
 * ``pnp``: unchanged (reported by the node rows' ``stages_ms``).
@@ -58,10 +59,15 @@ def extraction_fns(loc: Any, image: np.ndarray) -> dict[str, Callable[[], Any]]:
     from semcond_core.imageio import to_tensor_rgb
     from semcond_core.semantic import build_backbone
 
-    ext = loc.method.extractor              # ConditionedExtractor
+    from semcond_core.extract import build_extractor
+
+    ext = loc.method.extractor              # ConditionedExtractor (its networks on the localizer's runtime)
     x = to_tensor_rgb(image, ext.device)
     full = build_backbone(ext.config.semantic, weights=ext.config.semantic_weights,
                           **{**dict(ext.config.semantic_options), "long_edge": None}).to(ext.device).eval()
+    chosen_torch = build_backbone(ext.config.semantic, weights=ext.config.semantic_weights,
+                                  **dict(ext.config.semantic_options)).to(ext.device).eval()
+    xfeat_torch = build_extractor(ext.config.extractor, **dict(ext.config.extractor_options)).to(ext.device).eval()
     pool = ThreadPoolExecutor(1)
 
     def run(fn: Callable[[], Any], bf16: bool = False) -> Callable[[], Any]:
@@ -83,8 +89,10 @@ def extraction_fns(loc: Any, image: np.ndarray) -> dict[str, Callable[[], Any]]:
             run(lambda: ext.extractor(x))()
         fut.result()
 
-    return {"semantic_full": run(lambda: full(x)), "semantic_chosen": run(lambda: ext.backbone(x)),
-            "texture_fp32": run(lambda: ext.extractor(x)), "texture_bf16": run(lambda: ext.extractor(x), True),
+    return {"semantic_full": run(lambda: full(x)), "semantic_chosen_torch": run(lambda: chosen_torch(x)),
+            "semantic_chosen": run(lambda: ext.backbone(x)),
+            "texture_torch": run(lambda: xfeat_torch(x)), "texture": run(lambda: ext.extractor(x)),
+            "texture_torch_bf16": run(lambda: xfeat_torch(x), True),
             "branches_sequential": run(lambda: (ext.extractor(x), ext.backbone(x))),
             "branches_concurrent": concurrent}
 
@@ -125,10 +133,14 @@ def run_ablation(maps: Sequence[tuple[int, str]], frames: Sequence[tuple[Any, np
 
             t = {k: _T(v) for k, v in rows.items()}
             pairs = [("semantic", "semantic_full", "semantic_chosen"),
+                     ("semantic_resolution", "semantic_full", "semantic_chosen_torch"),
+                     ("semantic_runtime", "semantic_chosen_torch", "semantic_chosen"),
+                     ("texture", "texture_torch", "texture"),
+                     ("texture_bf16_torch", "texture_torch", "texture_torch_bf16"),
                      ("branches", "branches_sequential", "branches_concurrent"),
-                     ("texture", "texture_fp32", "texture_bf16"),
                      ("matching", "matching_per_image", f"matching_{default}")]
             res = _pairs(t, pairs)
+            res["runtime"] = loc.runtime
             res["matching_all_strategies_ms"] = {k[len("matching_"):]: round(v.median_ms, 2)
                                                  for k, v in t.items() if k.startswith("matching_")}
             res["default_matching"] = default

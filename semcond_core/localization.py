@@ -52,6 +52,7 @@ class LocalizerConfig:
     covariance: str = "jacobian"     # jacobian | pycolmap | none
     ransac_seed: int = 0             # fixed seed: the same query gives the same pose
     matching: str = "segments"       # 2D–3D strategy: segments | union | points | per_image (semcond_core.correspondence)
+    runtime: str = "auto"            # CNNs on CPU: auto (OpenVINO when installed) | torch | openvino (semcond_core.runtime)
 
 
 class Localizer:
@@ -67,6 +68,7 @@ class Localizer:
         self.config = config
         self._colmap_cams: dict[Camera, object] = {}
         self.last_extract_ms: float = 0.0
+        self.runtime = "torch"           # what the CNNs run with (from_map applies config.runtime)
         import pycolmap
 
         self._refine_options = pycolmap.AbsolutePoseRefinementOptions()
@@ -76,9 +78,13 @@ class Localizer:
     def from_map(cls, map_dir: str | Path, config: LocalizerConfig = LocalizerConfig()) -> "Localizer":
         """Load a map and build the method it was built with (``map.yaml`` settings), checking identity."""
         bundle = MapBundle.load(map_dir)
+        from .runtime import accelerate
+
         method = bundle.settings.build(device=config.device, precision=config.precision,
                                        max_keypoints=config.max_keypoints)
-        return cls(bundle, method, config)
+        loc = cls(bundle, method, config)
+        loc.runtime = accelerate(method, config.runtime)
+        return loc
 
     # ------------------------------------------------------------------ public
     def extract(self, image_bgr: np.ndarray) -> Features:

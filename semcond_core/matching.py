@@ -44,6 +44,12 @@ which on a loaded CPU with OpenMP's default active waiting takes milliseconds (m
 load 3 on 2 cores, 2048 keypoints — 1.27 s per pair with every op parallel, 0.12 s like this, 23 ms
 with ``OMP_WAIT_POLICY=PASSIVE``, which we recommend for processes sharing a CPU).
 
+**Path by size** (``approx="auto"``, the default): on CPU, problems of at most
+``SMALL_EXACT_MAX_ENTRIES`` similarities run the exact float64 path directly (below that the fast path's
+fixed bookkeeping costs more than it saves); larger ones the fast path with a bf16 first stage on CPUs with
+AMX (bf16 GEMMs beat int8 VNNI there) and int8 elsewhere; CUDA uses fp32. ``bench matching``'s
+``size_sweep`` measures every path against the naive fp32 GEMM at 128–2048 keypoints.
+
 One-vs-many (:func:`match_one_to_many`) concatenates the references' descriptors (each padded to whole
 32-column blocks): one GEMM per branch and chunk, row maxima per reference segment, column maxima as
 usual; identical to the loop of one-vs-one calls.

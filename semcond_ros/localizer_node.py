@@ -45,6 +45,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "matching": ("segments", "2D-3D matching: segments (per-image MNN against the retrieved images' keypoints "
                              "with 3D points, one GEMM) | union (one MNN over them) | points (one descriptor per "
                              "map point) | per_image (all keypoints)"),
+    "runtime": ("auto", "CNN runtime on the CPU: auto (OpenVINO when installed, else torch) | torch | openvino"),
     "ransac_max_error": (12.0, "PnP RANSAC inlier threshold in pixels"),
     "min_inliers": (30, "PnP inliers needed to report a pose"),
     "max_rate_hz": (0.0, "process at most this many frames per second; 0 = as fast as possible"),
@@ -194,7 +195,7 @@ def _make_node_class():
                                       min_inliers=int(p["min_inliers"]),
                                       max_keypoints=int(p["max_keypoints"]) or None,
                                       device=str(p["device"]), precision=str(p["precision"]),
-                                      matching=str(p["matching"]))
+                                      matching=str(p["matching"]), runtime=str(p["runtime"]))
                 self.localizer = Localizer.from_map(p["map"], cfg)
             except MapError as err:
                 raise StartupError(str(err)) from None

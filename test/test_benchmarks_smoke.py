@@ -172,3 +172,18 @@ def test_latency_node_tiny(tmp_path):
                "target": bl.target_check(rows)}
     back = json.loads(write_json(tmp_path / "latency.json", payload).read_text())
     assert back["results"][0]["keypoints"] == 256 and "stages_ms" in back["results"][0]
+
+
+def test_stage_ablation_tiny():
+    """In-process before/after of every stage on the test map: each pair timed, every strategy present."""
+    import ros_utils
+
+    from benchmarks.stage_ablation import run_ablation
+    from semcond_core.correspondence import STRATEGIES
+
+    frames = [(f, f.load_image()) for f in list(ros_utils.scene("test").images)[:1]]
+    out = run_ablation([(256, str(ros_utils.map_dir()))], frames, repeats=1, n_frames=1)["256"]
+    for stage in ("semantic", "semantic_resolution", "semantic_runtime", "branches", "texture", "matching"):
+        assert out[stage]["before_ms"] > 0 and out[stage]["after_ms"] > 0 and out[stage]["speedup"] > 0
+    assert out["matching"]["before"] == "matching_per_image" and out["default_matching"] == "segments"
+    assert set(out["matching_all_strategies_ms"]) == set(STRATEGIES)

@@ -82,7 +82,21 @@ class XFeatExtractor(BaseExtractor):
         except (RuntimeError, KeyError, ValueError, OSError) as err:
             raise CheckpointError(f"{self.weights_path} is not an XFeat checkpoint: {err}") from err
         self.net.eval().requires_grad_(False)
+        self._runtime = None  # optional accelerated network (semantic/openvino_runtime.py); torch when None
         log.debug("XFeat weights %s loaded", self.weights_path)
+
+    def set_runtime(self, runtime: Any) -> None:
+        """Run the network with ``runtime`` (same outputs as torch within its tolerance); None = torch."""
+        self._runtime = runtime
+
+    def _network(self, x: torch.Tensor):
+        if self._runtime is not None and x.device.type == "cpu":
+            try:
+                return self._runtime(x)
+            except Exception as err:  # never lose the features to an accelerator problem
+                log.warning("XFeat runtime failed (%s): falling back to torch", err)
+                self._runtime = None
+        return self.net(x)
 
     def train(self, mode: bool = True) -> "XFeatExtractor":
         super().train(mode)
@@ -108,7 +122,7 @@ class XFeatExtractor(BaseExtractor):
         Hn, Wn = max(32, H // 32 * 32), max(32, W // 32 * 32)
         x = F.interpolate(images, (Hn, Wn), mode="bilinear", align_corners=False) \
             if (Hn, Wn) != (H, W) else images
-        dense, logits, reliability = self.net(x)
+        dense, logits, reliability = self._network(x)
         dense = F.normalize(dense, dim=1)
         heat = self._heatmap(logits)
         pad = self.nms_kernel // 2

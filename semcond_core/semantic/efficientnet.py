@@ -119,8 +119,17 @@ class EfficientNetLite0Backbone(SemanticBackbone):
             raise CheckpointError(f"{self.weights_path} is not an EfficientNet-Lite0 checkpoint: {err}") from err
         self.net = net  # the whole classifier is kept (for classify()); forward runs only the prefix it needs
         self._last = max(LAYERS[n][0] for n in self.layers)
+        self._runtime = None  # optional accelerated prefix (semantic/openvino_runtime.py); torch when None
         self.eval().requires_grad_(False)
 
+    def layer_table(self) -> dict[str, tuple[int, int, int]]:
+        """The used layers: name → (block index, stride, channels)."""
+        return {n: LAYERS[n] for n in self.layers}
+
+    def set_runtime(self, runtime: Any) -> None:
+        """Run the network prefix (after resize + normalisation) with ``runtime`` (a callable returning the
+        same map as torch within its tolerance), or with torch again when None."""
+        self._runtime = runtime
     def identity(self) -> dict[str, Any]:
         return {"name": self.name, "layers": list(self.layers), "long_edge": self.long_edge,
                 "normalization": self.normalization, "weights_sha256": file_sha256(str(self.weights_path))}
@@ -145,6 +154,12 @@ class EfficientNetLite0Backbone(SemanticBackbone):
         images = check_batch(images).float()
         x = resize_image(images, self.network_size(*images.shape[-2:]))
         x = normalize_mean_std(x, *NORMALIZATIONS[self.normalization])
+        if self._runtime is not None and x.device.type == "cpu":
+            try:
+                return self._runtime(x)
+            except Exception as err:  # never lose the features to an accelerator problem
+                log.warning("semantic runtime failed (%s): falling back to torch", err)
+                self._runtime = None
         wanted = {LAYERS[n][0]: n for n in self.layers}
         feats: dict[str, torch.Tensor] = {}
         net = self.net

@@ -1,0 +1,85 @@
+"""OpenVINO runtime for the CNNs (semcond_core.semantic.openvino_runtime, semcond_core.runtime): outputs
+equal torch within the tested tolerance on real weights and real images, torch is the fallback, the IR is
+cached. Skipped when openvino is not installed."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from semcond_core.errors import InputError
+
+ov = pytest.importorskip("openvino")
+
+from semcond_core.extract import build_extractor  # noqa: E402
+from semcond_core.imageio import to_tensor_rgb  # noqa: E402
+from semcond_core.semantic import build_backbone  # noqa: E402
+from semcond_core.semantic.openvino_runtime import TOLERANCE, cache_dir, enable  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def image(synthetic_small):
+    return to_tensor_rgb(synthetic_small[1].images[0].load_image(), torch.device("cpu"))
+
+
+@pytest.fixture()
+def ov_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("SEMCOND_CACHE", str(tmp_path))
+    return tmp_path
+
+
+def test_backbone_equals_torch_and_caches_the_ir(image, ov_cache):
+    torch.set_num_threads(2)
+    ref = build_backbone("efficientnet_lite0", long_edge=384)
+    acc = build_backbone("efficientnet_lite0", long_edge=384)
+    assert enable(acc, "fp32")
+    want, got = ref(image), acc(image)
+    assert got.shape == want.shape and got.dtype == torch.float32
+    assert float((got - want).abs().max()) < TOLERANCE
+    assert len(list((ov_cache / "openvino").glob("effnet-*.xml"))) == 1 == len(list(cache_dir().glob("*.bin")))
+    # a second image of the same size reuses the compiled model; the result still equals torch
+    flipped = image.flip(-1).contiguous()
+    assert float((acc(flipped) - ref(flipped)).abs().max()) < TOLERANCE
+    assert len(acc._runtime._compiled) == 1
+
+
+def test_xfeat_network_and_keypoints_equal_torch(image, ov_cache):
+    torch.set_num_threads(2)
+    ref = build_extractor("xfeat", top_k=1024, detection_threshold=0.0)
+    acc = build_extractor("xfeat", top_k=1024, detection_threshold=0.0)
+    assert enable(acc, "fp32")
+    with torch.no_grad():
+        outs_ref, outs_acc = ref.net(image), acc._network(image)
+    for a, b in zip(outs_acc, outs_ref):
+        assert float((a - b).abs().max()) <= TOLERANCE * max(1.0, float(b.abs().max()))
+    ka, kb = acc(image)[0], ref(image)[0]
+    assert len(ka.keypoints) == len(kb.keypoints) == 1024
+    d = torch.cdist(ka.keypoints, kb.keypoints).min(1).values
+    assert float((d < 1e-3).float().mean()) > 0.995        # the same detections (order may differ on ties)
+
+
+def test_failing_runtime_falls_back_to_torch(image):
+    ref = build_backbone("efficientnet_lite0", long_edge=384)
+    acc = build_backbone("efficientnet_lite0", long_edge=384)
+
+    def broken(x):
+        raise RuntimeError("device lost")
+
+    acc.set_runtime(broken)
+    assert torch.equal(acc(image), ref(image)) and acc._runtime is None
+
+
+def test_accelerate_method_and_bad_runtime(ov_cache):
+    from semcond_core.methods import build_method
+    from semcond_core.runtime import accelerate
+
+    m = build_method("conditioned", max_keypoints=256, reasoning=False, device="cpu")
+    assert accelerate(m, "torch") == "torch" and m.extractor.backbone._runtime is None
+    assert accelerate(m, "auto") == "openvino"
+    assert m.extractor.backbone._runtime is not None and m.extractor.extractor._runtime is not None
+    with pytest.raises(InputError, match="runtime"):
+        accelerate(m, "tensorrt")
+    lg = build_method("xfeat-mnn", max_keypoints=256, device="cpu")
+    assert accelerate(lg, "auto") == "openvino" and lg.global_describer.backbone._runtime is not None
+    img = np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    assert len(m.extract(img)) > 0
