@@ -2,9 +2,12 @@
 
 The backbone is sampled at keypoints from a stride-8/16 map, so it does not need the image's full
 resolution. ``benchmarks/bench_semantic_resolution.py`` measures the speed/accuracy curve on dev pairs
-(Herz-Jesus-P25, gap 1–3, 640 px, 1024 keypoints; results in ``benchmarks/results/semantic_resolution.json``)
-and the value below is the cheapest long edge whose correct matches and precision stay within its
-``KEEP`` rule (≥ 98 % / ≥ 99 % of full resolution).
+(Herz-Jesus-P25, gap 1–3, 640 px, 1024 keypoints; ``benchmarks/results/semantic_resolution.json``): its
+``KEEP`` rule (≥ 98 % of full resolution's correct matches, ≥ 99 % of its precision) allowed 384 px
+(correct 356 vs 362, precision 0.851 vs 0.836; 320 px: 354, below the rule). Dev *localization*
+(``benchmarks/bench_dev_localization.py``, ``benchmarks/results/dev_localization_*.json``) then showed a
+loss at 384 px (bundler-kermit, the native 640×480 scene: one of 4 queries beyond 5 cm; llff-fern median
+2.3 → 3.1 cm), so the value below is the next step up, 512 px (checked the same way).
 
 Only the method *without* reasoning uses it: a reasoning checkpoint stores the backbone identity it was
 trained with (full resolution for the committed one) and is refused with any other, so with a checkpoint
@@ -14,7 +17,7 @@ the backbone keeps its own default. Nothing here changes the backbones themselve
 from __future__ import annotations
 
 #: backbone name → input long edge (px) for the weight-free conditioned method; absent = the backbone's own
-WEIGHT_FREE_LONG_EDGE: dict[str, int] = {"efficientnet_lite0": 384}
+WEIGHT_FREE_LONG_EDGE: dict[str, int] = {"efficientnet_lite0": 512}
 
 
 def weight_free_semantic_options(semantic: str, reasoning: bool) -> dict:
