@@ -1,8 +1,11 @@
 """Inference runtime of a method's CNNs on the CPU: torch eager, or OpenVINO when installed (issue #12).
 
-:func:`accelerate` routes every network of a built method that supports it (``set_runtime``: the
-EfficientNet-Lite0 backbone prefix, XFeat's network — in the conditioned extractor and in the global
-describer of the other methods) through :mod:`semcond_core.semantic.openvino_runtime`. The features equal
+:func:`accelerate` routes networks of a built method that support it (``set_runtime``: the
+EfficientNet-Lite0 backbone prefix — in the conditioned extractor and in the global describer of the other
+methods — and XFeat's network) through :mod:`semcond_core.semantic.openvino_runtime`. ``auto`` applies it
+only where it paid ≥ 1.5× on its stage in ``bench latency``'s ``stages_before_after``: the semantic backbone
+(1.54× at 1024 keypoints, load ≈ 17); XFeat was *slower* with OpenVINO (0.69×), so it stays on torch unless
+``openvino`` is asked for explicitly. The features equal
 torch's within that module's tested tolerance, so maps and identities do not depend on it. The localizer
 (and so the node) uses ``runtime="auto"`` by default; library users get torch unless they ask.
 """
@@ -18,22 +21,24 @@ log = logging.getLogger(__name__)
 RUNTIMES = ("auto", "torch", "openvino")
 
 
-def _networks(method: Any) -> list[Any]:
+def _networks(method: Any, everything: bool) -> list[Any]:
     found: list[Any] = []
     ext = getattr(method, "extractor", None)
     for obj in (ext, getattr(ext, "extractor", None), getattr(ext, "backbone", None),
                 getattr(getattr(method, "global_describer", None), "backbone", None)):
-        if obj is not None and hasattr(obj, "set_runtime") and all(obj is not f for f in found):
+        if obj is not None and hasattr(obj, "set_runtime") and all(obj is not f for f in found) and \
+                (everything or hasattr(obj, "layer_table")):   # auto: the semantic backbone only
             found.append(obj)
     return found
 
 
 def accelerate(method: Any, runtime: str = "auto") -> str:
     """Apply ``runtime`` to ``method``'s networks; returns what they run with: ``torch``, ``openvino`` or
-    ``openvino (partly)``. ``auto``/``openvino``: OpenVINO on the CPU when importable, else torch (logged)."""
+    ``openvino (partly)``. ``auto``: OpenVINO for the semantic backbone, ``openvino``: for every network — on
+    the CPU when importable, else torch (logged)."""
     if runtime not in RUNTIMES:
         raise InputError(f"runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
-    nets = _networks(method)
+    nets = _networks(method, everything=runtime == "openvino")
     device = getattr(method, "device", None)
     if runtime == "torch" or not nets or getattr(device, "type", "cpu") != "cpu":
         return "torch"
