@@ -60,7 +60,9 @@ KEYPOINTS = (1024, 2048)
 PRECISIONS = ("fp32", "bf16")
 SCENE = "synthetic:small"
 THREADS = 2
-TARGET = {"keypoints": 1024, "p50_ms_max": 250.0}
+TARGET = {"keypoints": 1024, "p50_ms_max": 150.0, "p95_ms_max": 250.0, "ratio_to_lighterglue_max": 0.25}
+TARGET_2048 = {"keypoints": 2048, "p50_ms_max": 300.0}
+BASELINE_METHOD = "lighterglue"
 T0_NS = 1_760_000_000 * 1_000_000_000
 #: bf16 "loses nothing" when it localizes the same frames and its median errors are within these of fp32's
 BF16_TOLERANCE = {"median_error_m": 0.005, "median_error_deg": 0.1, "relative": 0.1}
@@ -81,6 +83,9 @@ class LatencyConfig:
     cache_dir: str | None = None
     progress: bool = True
     verify_baseline: bool = True     # also fp32 nodes with verification off (the pre-#11 localizer), same run
+    baseline_precisions: tuple[str, ...] = ("fp32",)  # XFeat+LighterGlue nodes (empty = no baseline)
+    device: str = "cpu"              # the nodes' and in-process localizers' device (cpu | cuda[:N])
+    ablation_repeats: int = 5        # in-process before/after timing of each stage (0 = skip)
 
 
 @dataclass(frozen=True)
@@ -89,10 +94,13 @@ class NodeConfig:
     precision: str
     map_dir: str
     verify: bool = True              # node parameter ``verify`` (pose verification before publishing)
+    method: str = "conditioned"
 
     @property
     def label(self) -> str:
-        return f"{self.keypoints}kp-{self.precision}" + ("" if self.verify else "-noverify")
+        base = f"{self.keypoints}kp-{self.precision}"
+        base = base if self.method == "conditioned" else f"{base}-{self.method}"
+        return base + ("" if self.verify else "-noverify")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -114,8 +122,9 @@ def reasoning_checkpoint() -> Path | None:
 
 
 def ensure_map(scene: str, max_keypoints: int, cache_dir: str | os.PathLike | None = None,
-               progress: bool = True) -> Path:
-    """A map of ``scene``'s train frames with the conditioned method at ``max_keypoints`` (cached)."""
+               progress: bool = True, method: str = "conditioned") -> Path:
+    """A map of ``scene``'s train frames with ``method`` (conditioned: the packaged checkpoint, else
+    without reasoning) at ``max_keypoints`` (cached)."""
     from semcond_core.checkpoint import file_sha256
     from semcond_core.datasets import load_dataset
     from semcond_core.errors import MapError
@@ -123,11 +132,12 @@ def ensure_map(scene: str, max_keypoints: int, cache_dir: str | os.PathLike | No
     from semcond_core.mapbundle import MethodSettings
     from semcond_core.mapping import MapBuildConfig, build_map
 
-    ckpt = reasoning_checkpoint()
-    settings = MethodSettings(name="conditioned", max_keypoints=int(max_keypoints), reasoning=ckpt is not None)
+    ckpt = reasoning_checkpoint() if method == "conditioned" else None
+    settings = MethodSettings(name=method, max_keypoints=int(max_keypoints), reasoning=ckpt is not None)
     train = load_dataset(scene, "train")
     key = json.dumps({"scene": scene, "frames": [im.name for im in train.images], "settings": settings.to_dict(),
-                      "checkpoint": file_sha256(ckpt) if ckpt is not None else None}, sort_keys=True)
+                      "checkpoint": file_sha256(ckpt) if ckpt is not None else None,
+                      "identity": _identity_key(settings)}, sort_keys=True)
     out = cache_root(cache_dir) / f"map-{hashlib.sha1(key.encode()).hexdigest()[:10]}"
     stamp = out / ".semcond-bench-key"
     if (out / "map.yaml").is_file() and stamp.is_file() and stamp.read_text() == key:
@@ -137,12 +147,21 @@ def ensure_map(scene: str, max_keypoints: int, cache_dir: str | os.PathLike | No
         except MapError as err:
             log.info("cached map %s is stale (%s): rebuilding", out, err)
     shutil.rmtree(out, ignore_errors=True)
-    method = settings.build(device="cpu")
-    build_map(train, out, method, MapBuildConfig(settings=settings, progress=progress))
-    del method
+    built = settings.build(device="cpu")
+    build_map(train, out, built, MapBuildConfig(settings=settings, progress=progress))
+    del built
     gc.collect()
     stamp.write_text(key)
     return out
+
+
+def _identity_key(settings) -> str:
+    """Short hash of the features a method extracts now (a changed default, e.g. the semantic input
+    resolution, gives another map instead of a stale one)."""
+    built = settings.build(device="cpu")
+    ident = json.dumps(built.identity(), sort_keys=True, default=str)
+    del built
+    return hashlib.sha1(ident.encode()).hexdigest()[:12]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -230,6 +249,7 @@ def _frame_row(io: _NodeIO, stamps: Sequence[int], gts: dict[int, Any]) -> dict[
         "keypoints": io.config.keypoints,
         "precision": io.config.precision,
         "verify": io.config.verify,
+        "method": io.config.method,
         "p50_ms": round(t.median_ms, 2) if t else None,
         "p95_ms": round(t.p95_ms, 2) if t else None,
         "mean_ms": round(t.mean_ms, 2) if t else None,
@@ -251,7 +271,7 @@ def _frame_row(io: _NodeIO, stamps: Sequence[int], gts: dict[int, Any]) -> dict[
 def measure_nodes(configs: Sequence[NodeConfig], frames: Sequence[tuple[Any, np.ndarray]], passes: int = 3,
                   warmup_frames: int = 2, timeout_s: float = 60.0, startup_timeout_s: float = 600.0,
                   threads: int = THREADS, domain_id: int | None = None, progress: bool = True,
-                  inprocess_frames: int = 0, reasoning_estimate: bool = False) -> list[dict]:
+                  inprocess_frames: int = 0, reasoning_estimate: bool = False, device: str = "cpu") -> list[dict]:
     """Start one localizer node per config, send ``frames`` (``(PosedImage, BGR image)``) ``passes``
     times to every node round-robin with ack pacing, and return one result row per config.
 
@@ -281,7 +301,7 @@ def measure_nodes(configs: Sequence[NodeConfig], frames: Sequence[tuple[Any, np.
     rows: list[dict] = []
     try:
         for c in configs:
-            params = {"precision": c.precision, "max_keypoints": c.keypoints, "device": "cpu",
+            params = {"precision": c.precision, "max_keypoints": c.keypoints, "device": device,
                       "qos": "reliable", "num_threads": int(threads), "publish_tf": False,
                       "verify": c.verify, "gate": False}   # test frames are not a trajectory
             ios.append(_NodeIO(c, LocalizerProcess(c.map_dir, params=params, domain_id=domain_id).start()))
@@ -309,7 +329,7 @@ def measure_nodes(configs: Sequence[NodeConfig], frames: Sequence[tuple[Any, np.
                              timeout=max(1.0, startup_timeout_s - (time.monotonic() - t_start)))
         log.info("%d localizer nodes ready after %.0f s", len(ios), time.monotonic() - t_start)
         if inprocess_frames > 0:
-            inproc = InProcessStages(configs, reasoning_estimate)
+            inproc = InProcessStages([c for c in configs if c.method == "conditioned"], reasoning_estimate, device)
 
         gts: dict[int, Any] = {}
         timed: list[int] = []
@@ -337,7 +357,8 @@ def measure_nodes(configs: Sequence[NodeConfig], frames: Sequence[tuple[Any, np.
                     log.warning("%s: no answer for frame %d within %.0f s", io.config.label, k, timeout_s)
                 elif io.status[ns][0].get("localized") == "true":  # the pose goes out just before the status
                     client.wait_for(lambda: ns in io.poses, 1.0, poll=0.002)
-                if inproc is not None and (k == 0 or warmup_frames <= k < warmup_frames + inprocess_frames):
+                if inproc is not None and io.config.label in inproc.locs and \
+                        (k == 0 or warmup_frames <= k < warmup_frames + inprocess_frames):
                     inproc.step(io.config.label, frame, img, record=k >= warmup_frames)
                 bar.update(1)
         bar.close()
@@ -383,12 +404,13 @@ class InProcessStages:
     the frame's own raw descriptors under the config's precision (``reasoning_estimate`` key; not part
     of ``total``)."""
 
-    def __init__(self, configs: Sequence[NodeConfig], reasoning_estimate: bool = False) -> None:
+    def __init__(self, configs: Sequence[NodeConfig], reasoning_estimate: bool = False, device: str = "cpu") -> None:
         from semcond_core.localization import Localizer, LocalizerConfig
         from semcond_core.verification import VerificationConfig
 
+        self.device = device
         self.locs = {c.label: Localizer.from_map(c.map_dir, LocalizerConfig(
-            device="cpu", precision=c.precision, max_keypoints=c.keypoints,
+            device=device, precision=c.precision, max_keypoints=c.keypoints,
             verification=VerificationConfig(enabled=c.verify))) for c in configs}
         self.precision = {c.label: c.precision for c in configs}
         self.samples: dict[str, dict[str, list[float]]] = {k: {} for k in self.locs}
@@ -401,7 +423,8 @@ class InProcessStages:
             ext = next(iter(self.locs.values())).method.extractor
             torch.manual_seed(0)
             self._random_reasoning = ReasoningModule(ReasoningConfig(
-                texture_dim=int(ext.extractor.descriptor_dim), semantic_dim=int(ext.backbone.out_dim))).eval()
+                texture_dim=int(ext.extractor.descriptor_dim), semantic_dim=int(ext.backbone.out_dim))).eval().to(
+                ext.device)
 
     def step(self, label: str, frame: Any, img: np.ndarray, record: bool = True) -> None:
         loc = self.locs[label]
@@ -425,12 +448,15 @@ class InProcessStages:
 
         from semcond_core.conditioned import autocast_context
 
-        dt = torch.from_numpy(np.ascontiguousarray(feats.desc_texture))[None]
-        ds = torch.from_numpy(np.ascontiguousarray(feats.desc_semantic))[None]
+        dev = torch.device(self.device)
+        dt = torch.from_numpy(np.ascontiguousarray(feats.desc_texture))[None].to(dev)
+        ds = torch.from_numpy(np.ascontiguousarray(feats.desc_semantic))[None].to(dev)
         with torch.inference_mode():
             t0 = time.perf_counter()
-            with autocast_context(torch.device("cpu"), precision):
+            with autocast_context(dev, precision):
                 self._random_reasoning(dt, ds)
+            if dev.type == "cuda":
+                torch.cuda.synchronize(dev)
             return (time.perf_counter() - t0) * 1e3
 
     def summary(self) -> dict[str, dict[str, float]]:
@@ -480,7 +506,7 @@ def compare_precisions(rows: Sequence[dict]) -> list[dict]:
     """fp32 vs bf16 at each keypoint count: latency ratio, localized frames, median errors, and the
     per-frame difference between the two estimates' errors."""
     out = []
-    by = {(r["keypoints"], r["precision"]): r for r in rows}
+    by = {(r["keypoints"], r["precision"]): r for r in rows if r.get("method", "conditioned") == "conditioned"}
     for kp in sorted({r["keypoints"] for r in rows}):
         a, b = by.get((kp, "fp32")), by.get((kp, "bf16"))
         if a is None or b is None:
@@ -519,17 +545,44 @@ def compare_precisions(rows: Sequence[dict]) -> list[dict]:
     return out
 
 
-def target_check(rows: Sequence[dict], estimates: dict[str, float] | None = None) -> dict[str, Any]:
-    out: dict[str, Any] = dict(TARGET)
+def add_baseline_ratios(rows: Sequence[dict]) -> None:
+    """``ratio_to_lighterglue`` (p50 / the LighterGlue pipeline's fp32 p50 at the same keypoint count, same
+    run) on every conditioned row, plus ``lighterglue_p50_ms``."""
+    base = {r["keypoints"]: r for r in rows if r.get("method") == BASELINE_METHOD and r["precision"] == "fp32"}
     for r in rows:
-        if r["keypoints"] != TARGET["keypoints"] or r["p50_ms"] is None:
+        b = base.get(r["keypoints"])
+        if r.get("method") == BASELINE_METHOD or b is None or not r["p50_ms"] or not b["p50_ms"]:
             continue
-        entry = {"p50_ms": r["p50_ms"], "met": bool(r["p50_ms"] <= TARGET["p50_ms_max"])}
+        r["lighterglue_p50_ms"] = b["p50_ms"]
+        r["ratio_to_lighterglue"] = round(r["p50_ms"] / b["p50_ms"], 3)
+        if r["p95_ms"] and b["p95_ms"]:
+            r["ratio_to_lighterglue_p95"] = round(r["p95_ms"] / b["p95_ms"], 3)
+
+
+def target_check(rows: Sequence[dict], estimates: dict[str, float] | None = None) -> dict[str, Any]:
+    """The issue's targets per conditioned precision: 1024 kp p50 / p95 / ratio to LighterGlue, 2048 kp p50."""
+    out: dict[str, Any] = dict(TARGET)
+    out["p50_ms_max_2048"] = TARGET_2048["p50_ms_max"]
+    for r in rows:
+        if r.get("method", "conditioned") != "conditioned" or r["p50_ms"] is None:
+            continue
+        if r["keypoints"] == TARGET_2048["keypoints"]:
+            out.setdefault(r["precision"], {})["2048"] = {
+                "p50_ms": r["p50_ms"], "met": bool(r["p50_ms"] <= TARGET_2048["p50_ms_max"])}
+            continue
+        if r["keypoints"] != TARGET["keypoints"]:
+            continue
+        ratio = r.get("ratio_to_lighterglue")
+        entry = {"p50_ms": r["p50_ms"], "p95_ms": r["p95_ms"], "ratio_to_lighterglue": ratio,
+                 "p50_met": bool(r["p50_ms"] <= TARGET["p50_ms_max"]),
+                 "p95_met": bool(r["p95_ms"] is not None and r["p95_ms"] <= TARGET["p95_ms_max"]),
+                 "ratio_met": None if ratio is None else bool(ratio <= TARGET["ratio_to_lighterglue_max"])}
+        entry["met"] = bool(entry["p50_met"] and entry["p95_met"] and entry["ratio_met"] is not False)
         est = (estimates or {}).get(f"{r['keypoints']}kp-{r['precision']}")
         if est is not None:
             entry["p50_ms_with_reasoning_estimate"] = round(r["p50_ms"] + est, 2)
             entry["met_with_reasoning_estimate"] = bool(r["p50_ms"] + est <= TARGET["p50_ms_max"])
-        out[r["precision"]] = entry
+        out.setdefault(r["precision"], {}).update(entry)
     return out
 
 
@@ -545,18 +598,32 @@ def run_benchmark(config: LatencyConfig = LatencyConfig()) -> dict[str, Any]:
     frames = [(f, f.load_image()) for f in test]
     sizes = sorted({f"{img.shape[1]}x{img.shape[0]}" for _, img in frames})
     maps: dict[int, Path] = {}
+    base_maps: dict[int, Path] = {}
     for kp in config.keypoints:
         maps[kp] = ensure_map(config.scene, kp, config.cache_dir, progress=config.progress)
+        if config.baseline_precisions:
+            base_maps[kp] = ensure_map(config.scene, kp, config.cache_dir, progress=config.progress,
+                                       method=BASELINE_METHOD)
     configs = [NodeConfig(kp, p, str(maps[kp])) for kp in config.keypoints for p in config.precisions]
     if config.verify_baseline:
         configs += [NodeConfig(kp, "fp32", str(maps[kp]), verify=False) for kp in config.keypoints]
+    configs += [NodeConfig(kp, p, str(base_maps[kp]), BASELINE_METHOD)
+                for kp in base_maps for p in config.baseline_precisions]
+    ablation = {}
+    if config.ablation_repeats > 0:
+        from benchmarks.stage_ablation import run_ablation
+
+        ablation = run_ablation([(kp, str(maps[kp])) for kp in config.keypoints], frames,
+                                repeats=config.ablation_repeats, device=config.device)
     t_nodes = time.perf_counter()
     rows = measure_nodes(configs, frames, passes=config.passes, warmup_frames=config.warmup_frames,
                          timeout_s=config.timeout_s, startup_timeout_s=config.startup_timeout_s,
                          threads=config.threads, progress=config.progress,
-                         inprocess_frames=config.inprocess_frames, reasoning_estimate=ckpt is None)
+                         inprocess_frames=config.inprocess_frames, reasoning_estimate=ckpt is None,
+                         device=config.device)
     node_wall = time.perf_counter() - t_nodes
     load_after_nodes = load_average()
+    add_baseline_ratios(rows)
     estimates = {f"{r['keypoints']}kp-{r['precision']}": r["reasoning_ms_estimate"] for r in rows
                  if r.get("reasoning_ms_estimate") is not None}
     payload: dict[str, Any] = {
@@ -568,13 +635,19 @@ def run_benchmark(config: LatencyConfig = LatencyConfig()) -> dict[str, Any]:
         "reasoning_weights": f"{ckpt.name} (sha256 {_sha(ckpt)})" if ckpt is not None else
         "none: no packaged checkpoint in semcond_core/weights/, maps built with --no-reasoning",
         "threads": config.threads,
+        "device": config.device,
         "pacing": "ack: next image after the node's frame status for the previous one",
         "latency_definition": "publish(image) → receipt of the pose (frame status when not localized), "
                               "in the publishing process",
         "frames_per_config": (len(frames) * max(1, config.passes)),
         "warmup_frames": config.warmup_frames,
         "maps": {str(kp): str(p) for kp, p in maps.items()},
+        "baseline": {"method": BASELINE_METHOD, "precisions": list(config.baseline_precisions),
+                     "what": "the same node pipeline (retrieval, k map images, PnP) with XFeat + LighterGlue "
+                             "matching of the query against each retrieved image (hloc-style), its own map",
+                     "maps": {str(kp): str(p) for kp, p in base_maps.items()}},
         "results": rows,
+        "stages_before_after": ablation,
         "precision_comparison": compare_precisions([r for r in rows if r.get("verify", True)]),
         "verification_cost": verification_cost(rows),
         "target": target_check([r for r in rows if r.get("verify", True)], estimates),
@@ -610,16 +683,20 @@ def run(args: argparse.Namespace) -> int:
     omp = passive_omp_wait()          # before torch is loaded (see benchmarks.common.passive_omp_wait)
     set_threads(THREADS)
     quick = bool(getattr(args, "quick", False))
-    config = LatencyConfig(passes=1, max_frames=5, warmup_frames=1, inprocess_frames=2) if quick else LatencyConfig()
+    device = str(getattr(args, "device", None) or "cpu")
+    precisions = ("fp32", "fp16") if device.startswith("cuda") else PRECISIONS
+    config = LatencyConfig(passes=1, max_frames=5, warmup_frames=1, inprocess_frames=2, ablation_repeats=2,
+                           device=device, precisions=precisions) if quick else \
+        LatencyConfig(device=device, precisions=precisions)
     payload = run_benchmark(config)
     payload["quick"] = quick
     payload["openmp"] = omp
     payload["machine"] = machine_info()
     write_json(args.json, payload)
     for r in payload["results"]:
-        log.info("%d kp %s: p50 %.0f ms, p95 %.0f ms, %d/%d localized, peak RSS %s MB", r["keypoints"],
-                 r["precision"], r["p50_ms"] or math.nan, r["p95_ms"] or math.nan, r["localized"], r["frames"],
-                 r["peak_rss_mb"])
+        log.info("%s %d kp %s: p50 %.0f ms, p95 %.0f ms, %d/%d localized, peak RSS %s MB, ratio to LighterGlue %s",
+                 r["method"], r["keypoints"], r["precision"], r["p50_ms"] or math.nan, r["p95_ms"] or math.nan,
+                 r["localized"], r["frames"], r["peak_rss_mb"], r.get("ratio_to_lighterglue"))
     if getattr(args, "plot", None):
         plot(payload, args.plot)
     return 0
@@ -633,8 +710,9 @@ def plot(payload: dict[str, Any], path: str | os.PathLike) -> Path:
     import matplotlib.pyplot as plt
 
     rows = payload["results"]
-    labels = [f"{r['keypoints']} kp\n{r['precision']}" for r in rows]
-    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    labels = [f"{r['keypoints']} kp\n{r['precision']}" + ("" if r.get("method", "conditioned") == "conditioned"
+                                                           else f"\n{r['method']}") for r in rows]
+    fig, ax = plt.subplots(figsize=(8.0, 4.6))
     bottom = np.zeros(len(rows))
     for stage, colour in (("extract", "tab:blue"), ("retrieval", "tab:green"), ("matching", "tab:orange"),
                           ("pnp", "tab:purple")):

@@ -25,6 +25,7 @@ from typing import Sequence
 
 import numpy as np
 
+from .correspondence import CorrespondenceMatcher
 from .errors import DatasetError, InputError
 from .mapbundle import MapBundle, camera_to_pycolmap, pose_from_rigid3d
 from .retrieval import prior_candidates, retrieve, tiny_image_descriptor
@@ -52,6 +53,8 @@ class LocalizerConfig:
     covariance: str = "jacobian"     # jacobian | pycolmap | none
     ransac_seed: int = 0             # fixed seed: the same query gives the same pose
     verification: VerificationConfig = VerificationConfig()  # checks before a pose is returned (verification.py)
+    matching: str = "segments"       # 2D–3D strategy: segments | union | points | per_image (semcond_core.correspondence)
+    runtime: str = "auto"            # CNNs on CPU: auto (OpenVINO when installed) | torch | openvino (semcond_core.runtime)
 
 
 class Localizer:
@@ -67,18 +70,24 @@ class Localizer:
         self.config = config
         self._colmap_cams: dict[Camera, object] = {}
         self.last_extract_ms: float = 0.0
+        self.runtime = "torch"           # what the CNNs run with (from_map applies config.runtime)
         import pycolmap
 
         self._refine_options = pycolmap.AbsolutePoseRefinementOptions()
         self.verifier = Verifier(config.verification)
+        self._matcher = CorrespondenceMatcher(bundle, method, config.matching)
 
     @classmethod
     def from_map(cls, map_dir: str | Path, config: LocalizerConfig = LocalizerConfig()) -> "Localizer":
         """Load a map and build the method it was built with (``map.yaml`` settings), checking identity."""
         bundle = MapBundle.load(map_dir)
+        from .runtime import accelerate
+
         method = bundle.settings.build(device=config.device, precision=config.precision,
                                        max_keypoints=config.max_keypoints)
-        return cls(bundle, method, config)
+        loc = cls(bundle, method, config)
+        loc.runtime = accelerate(method, config.runtime)
+        return loc
 
     # ------------------------------------------------------------------ public
     def extract(self, image_bgr: np.ndarray) -> Features:
@@ -155,17 +164,16 @@ class Localizer:
 
     def image_matches(self, features: Features, candidates: Sequence[int], ratio: bool = False) -> list[ImageMatches]:
         """Match the query against map images ``candidates``: per image, the matches with a 3D point
-        (and, with ``ratio``, each match's second-best/best similarity, see ``second_best_scores``)."""
+        (and, with ``ratio``, each match's second-best/best similarity, see ``second_best_scores``).
+        Each image is matched restricted to its keypoints with a 3D point (``segments``) unless the
+        strategy is ``per_image`` (:meth:`CorrespondenceMatcher.per_image`)."""
         from .matching import second_best_scores
 
-        cands = [int(c) for c in candidates]
-        refs = [self.bundle.features(j) for j in cands]
-        matches = self.method.match_many(features, refs)
         out = []
-        for j, ref, m in zip(cands, refs, matches):
+        for j, ref, table, m in self._matcher.per_image(features, candidates):
             if len(m) == 0:
                 continue
-            pids = self.bundle.point3D_ids(j)[np.asarray(m.idx1, np.int64)]
+            pids = table[np.asarray(m.idx1, np.int64)]
             ok = pids >= 0
             sc = np.asarray(m.scores, np.float32)
             r = None
@@ -178,8 +186,11 @@ class Localizer:
     def correspondences(self, features: Features, candidates: Sequence[int]) -> tuple[np.ndarray, np.ndarray,
                                                                                         np.ndarray]:
         """Match the query against map images ``candidates`` → (query keypoint idx, point3D id, score),
-        one row per query keypoint (the best-scoring 3D point when several matched)."""
-        return merge_best(self.image_matches(features, candidates))[:3]
+        one row per query keypoint (the best-scoring 3D point when several matched), with the
+        ``config.matching`` strategy (:mod:`semcond_core.correspondence`). With verification on, the
+        localizer uses :meth:`image_matches` instead: its hypotheses need the matches grouped per image,
+        so ``union`` / ``points`` only apply when ``verification.enabled`` is false."""
+        return self._matcher(features, candidates)
 
     def _solve(self, p2d: np.ndarray, p3d: np.ndarray, camera: Camera, want_cov: bool = False,
                refine: bool | None = None, max_trials: int | None = None) -> dict | None:
@@ -220,7 +231,12 @@ class Localizer:
         if len(candidates) == 0:
             return self._fail("no map image to match against", 0, 0, timings, t0, names)
         t = time.perf_counter()
-        groups = self.image_matches(features, candidates, ratio=vcfg.enabled and vcfg.max_ratio is not None)
+        if vcfg.enabled or cfg.matching in ("segments", "per_image"):
+            groups = self.image_matches(features, candidates, ratio=vcfg.enabled and vcfg.max_ratio is not None)
+            q, pids, _ = merge_best(groups)[:3]
+        else:
+            groups = []
+            q, pids, _ = self.correspondences(features, candidates)
         if vcfg.enabled:
             n_all = sum(len(g.q) for g in groups)
             groups = filter_distinctive(groups, vcfg.max_ratio)
@@ -229,7 +245,7 @@ class Localizer:
                 timings["matching"] += (time.perf_counter() - t) * 1e3
                 return self._fail(f"low_distinctiveness: {n_kept} of {n_all} 2D-3D matches pass the ratio test "
                                   f"(second/best C_f <= {vcfg.max_ratio:g})", n_all, 0, timings, t0, names)
-        q, pids, _ = merge_best(groups)[:3]
+            q, pids, _ = merge_best(groups)[:3]
         timings["matching"] += (time.perf_counter() - t) * 1e3
         n = len(q)
         if n < max(cfg.min_inliers, 4):
