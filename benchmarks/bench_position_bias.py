@@ -75,9 +75,9 @@ def build_variant(name: str, padding: str, max_keypoints: int, device: str = "cp
             from semcond_core.conditioned import ConditionedConfig, ConditionedExtractor
 
             cfg = method.extractor.config
-            method.extractor = ConditionedExtractor(ConditionedConfig(
+            method.extractor = ConditionedExtractor(ConditionedConfig(   # the default's options, other padding
                 extractor=cfg.extractor, extractor_options=cfg.extractor_options, semantic=cfg.semantic,
-                reasoning=False, device=device, border_padding=padding))
+                semantic_options=cfg.semantic_options, reasoning=False, device=device, border_padding=padding))
         return method
     method = build_method(name, max_keypoints=max_keypoints, device=device)
     from semcond_core.padding import set_border_padding
@@ -215,7 +215,7 @@ def format_table(result: dict) -> str:
 def run(args: argparse.Namespace) -> int:
     import sys
 
-    set_threads(getattr(args, "threads", None))
+    set_threads(2)
     shared = Path(__file__).resolve().parents[2] / "shared" / "data"
     photos = photo_paths(shared / "photos", 12) if (shared / "photos").is_dir() else []
     scene = f"strecha:{shared / 'strecha' / 'fountain-P11'}" if (shared / "strecha" / "fountain-P11").is_dir() else None

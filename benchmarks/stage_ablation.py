@@ -64,7 +64,7 @@ def extraction_fns(loc: Any, image: np.ndarray) -> dict[str, Callable[[], Any]]:
     ext = loc.method.extractor              # ConditionedExtractor (its networks on the localizer's runtime)
     x = to_tensor_rgb(image, ext.device)
     full = build_backbone(ext.config.semantic, weights=ext.config.semantic_weights,
-                          **{**dict(ext.config.semantic_options), "long_edge": None}).to(ext.device).eval()
+                          **{**dict(ext.config.semantic_options), "long_edge": None, "scale": None}).to(ext.device).eval()
     chosen_torch = build_backbone(ext.config.semantic, weights=ext.config.semantic_weights,
                                   **dict(ext.config.semantic_options)).to(ext.device).eval()
     xfeat_torch = build_extractor(ext.config.extractor, **dict(ext.config.extractor_options)).to(ext.device).eval()

@@ -201,7 +201,7 @@ def describe_frame(meta: Mapping[str, Any]) -> str:
 
 def align_map(map_dir: str | Path, dataset, source: str | None = None) -> AlignmentFit:
     """Rewrite the map bundle in ``map_dir`` in the frame of ``dataset``'s poses (same image names)."""
-    from .mapbundle import MAP_YAML, SFM_DIR, _read_reconstruction, file_sizes, read_map_yaml, write_map_yaml
+    from .mapbundle import MAP_YAML, SFM_DIR, _read_reconstruction, file_records, read_map_yaml, write_map_yaml
 
     path = Path(map_dir).expanduser()
     if not path.is_dir():
@@ -214,7 +214,7 @@ def align_map(map_dir: str | Path, dataset, source: str | None = None) -> Alignm
     meta["frame"] = frame_record(FRAME_ALIGNED, fit, source or f"{dataset.kind}:{dataset.root}")
     if isinstance(previous, Mapping) and previous.get("kind") == FRAME_ALIGNED:
         meta["frame"]["previous"] = dict(previous)
-    meta["files"] = file_sizes(path)
+    meta["files"] = file_records(path)  # sizes + SHA-256 of the rewritten files
     write_map_yaml(path / MAP_YAML, meta)
     log.info("map %s aligned to %d known camera centres: scale %.6g, RMS %.4g, max %.4g (target units)",
              path, fit.num_images, fit.similarity.scale, fit.rms, fit.max_error)

@@ -142,8 +142,13 @@ class GlobalDescriber:
         from .conditioned import DEFAULT_BORDER_PADDING
         from .semantic import BACKBONES, build_backbone
 
-        # the same border padding as the conditioned method's backbone, so retrieval is the same for all methods
-        opts = {"padding": DEFAULT_BORDER_PADDING} if getattr(BACKBONES.get(semantic), "pads_borders", False) else {}
+        from .semantic.resolution import weight_free_semantic_options
+
+        # the same border padding and input scale as the weight-free conditioned method's backbone, so
+        # retrieval is the same for all methods
+        opts = weight_free_semantic_options(semantic, reasoning=False)
+        if getattr(BACKBONES.get(semantic), "pads_borders", False):
+            opts["padding"] = DEFAULT_BORDER_PADDING
         self.backbone = build_backbone(semantic, weights=semantic_weights, **opts).to(device).eval()
         self.device, self.precision = device, precision
 

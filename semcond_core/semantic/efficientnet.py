@@ -91,7 +91,8 @@ class EfficientNetLite0Backbone(SemanticBackbone):
     pads_borders: ClassVar[bool] = True
 
     def __init__(self, weights: str | Path | None = None, layers: Sequence[str] = ("block_4", "block_10"),
-                 long_edge: int | None = None, normalization: str = "imagenet", padding: str = "zeros"):
+                 long_edge: int | None = None, normalization: str = "imagenet", padding: str = "zeros",
+                 scale: float | None = None):
         super().__init__()
         from efficientnet_lite_pytorch import EfficientNet
 
@@ -102,6 +103,9 @@ class EfficientNetLite0Backbone(SemanticBackbone):
                              f"choose from: {', '.join(LAYERS)}")
         if normalization not in NORMALIZATIONS:
             raise InputError(f"normalization must be one of {', '.join(NORMALIZATIONS)}, got {normalization!r}")
+        if scale is not None and not 0.0 < float(scale) <= 1.0:
+            raise InputError(f"scale must be in (0, 1], got {scale}")
+        self.scale = None if scale is None else float(scale)
         if long_edge is not None and long_edge < 32:
             raise InputError(f"long_edge must be ≥ 32 pixels, got {long_edge}")
         self.layers = tuple(sorted(dict.fromkeys(layers), key=lambda n: LAYERS[n][0]))
@@ -137,11 +141,14 @@ class EfficientNetLite0Backbone(SemanticBackbone):
     def identity(self) -> dict[str, Any]:
         return {"name": self.name, "layers": list(self.layers), "long_edge": self.long_edge,
                 "normalization": self.normalization, "weights_sha256": file_sha256(str(self.weights_path)),
-                **({"padding": self.padding} if self.padding != "zeros" else {})}
+                **({"padding": self.padding} if self.padding != "zeros" else {}),
+                **({"scale": self.scale} if self.scale is not None else {})}
 
     def network_size(self, H: int, W: int) -> tuple[int, int]:
-        """The (h, w) the image is resized to before the network: multiples of 32; ``long_edge`` only
-        ever shrinks the image (a smaller image keeps its size)."""
+        """The (h, w) the image is resized to before the network: multiples of 32; ``scale`` (a factor)
+        and ``long_edge`` only ever shrink the image (a smaller image keeps its size)."""
+        if self.scale is not None:
+            H, W = H * self.scale, W * self.scale
         if self.long_edge is not None and self.long_edge < max(H, W):
             s = self.long_edge / max(H, W)
             H, W = H * s, W * s

@@ -16,13 +16,17 @@ the backbone keeps its own default. Nothing here changes the backbones themselve
 """
 from __future__ import annotations
 
-#: backbone name → input long edge (px) for the weight-free conditioned method; absent = the backbone's own
-WEIGHT_FREE_LONG_EDGE: dict[str, int] = {"efficientnet_lite0": 512}
+#: backbone name → input scale (a factor of the image size) for the weight-free conditioned method
+#: (absent = the backbone's own). A *factor*, not a fixed long edge: 512 px measured free on 640 px
+#: frames (fountain-P11 resized to 640: AUC@5/10/20 at 1 px 67.3 / 77.1 / 83.1 vs 68.5 / 77.1 / 82.2 at
+#: full resolution) but a fixed 512 px cost the same pairs at their native 1024 px 6 points of AUC@10
+#: (73.5 vs 79.4), so the backbone sees 0.8 × the image (512 px for 640 px node frames).
+WEIGHT_FREE_SCALE: dict[str, float] = {"efficientnet_lite0": 0.8}
 
 
 def weight_free_semantic_options(semantic: str, reasoning: bool) -> dict:
-    """Backbone options the conditioned method adds: the measured input resolution when it runs without
+    """Backbone options the conditioned method adds: the measured input scale when it runs without
     reasoning, nothing otherwise."""
-    if reasoning or semantic not in WEIGHT_FREE_LONG_EDGE:
+    if reasoning or semantic not in WEIGHT_FREE_SCALE:
         return {}
-    return {"long_edge": WEIGHT_FREE_LONG_EDGE[semantic]}
+    return {"scale": WEIGHT_FREE_SCALE[semantic]}
