@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import hashlib
+import logging
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -11,6 +12,8 @@ import torch
 
 from ..errors import InputError
 from ..imageio import module_device, to_tensor_rgb
+
+log = logging.getLogger(__name__)
 
 DEFAULT_MAX_KEYPOINTS = 2048
 
@@ -93,3 +96,18 @@ def resolve_max_keypoints(max_keypoints: int | None, top_k: int | None) -> int:
     if n < 1:
         raise InputError(f"max_keypoints must be ≥ 1, got {n}")
     return n
+
+
+def run_accelerated(owner: Any, x: torch.Tensor, what: str) -> Any:
+    """``owner._runtime(x)`` (an accelerated copy of its network, ``semcond_core/runtime.py``) for a CPU
+    input, or None when there is none. A runtime that fails is dropped with a warning, so the caller
+    falls back to torch: the features are never lost to an accelerator problem."""
+    runtime = getattr(owner, "_runtime", None)
+    if runtime is None or x.device.type != "cpu":
+        return None
+    try:
+        return runtime(x)
+    except Exception as err:  # noqa: BLE001 - any failure of the optional runtime → torch
+        log.warning("%s runtime failed (%s): falling back to torch", what, err)
+        owner._runtime = None
+        return None

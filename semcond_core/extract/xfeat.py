@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from ..errors import CheckpointError, InputError
 from ..imageio import check_batch
 from ..padding import set_border_padding
-from .base import BaseExtractor, KeypointSet, file_sha256, resolve_max_keypoints
+from .base import BaseExtractor, KeypointSet, file_sha256, resolve_max_keypoints, run_accelerated
 
 log = logging.getLogger(__name__)
 
@@ -95,13 +95,8 @@ class XFeatExtractor(BaseExtractor):
         self._runtime = runtime
 
     def _network(self, x: torch.Tensor):
-        if self._runtime is not None and x.device.type == "cpu":
-            try:
-                return self._runtime(x)
-            except Exception as err:  # never lose the features to an accelerator problem
-                log.warning("XFeat runtime failed (%s): falling back to torch", err)
-                self._runtime = None
-        return self.net(x)
+        out = run_accelerated(self, x, "XFeat")
+        return out if out is not None else self.net(x)
 
     def train(self, mode: bool = True) -> "XFeatExtractor":
         super().train(mode)

@@ -62,7 +62,7 @@ import torch
 import torch.nn.functional as F
 
 from ..errors import CheckpointError, InputError
-from ..extract.base import file_sha256
+from ..extract.base import file_sha256, run_accelerated
 from ..imageio import check_batch
 from ..padding import set_border_padding
 from .base import IMAGENET_MEAN, IMAGENET_STD, SemanticBackbone, normalize_mean_std, resize_image
@@ -166,12 +166,9 @@ class EfficientNetLite0Backbone(SemanticBackbone):
         images = check_batch(images).float()
         x = resize_image(images, self.network_size(*images.shape[-2:]))
         x = normalize_mean_std(x, *NORMALIZATIONS[self.normalization])
-        if self._runtime is not None and x.device.type == "cpu":
-            try:
-                return self._runtime(x)
-            except Exception as err:  # never lose the features to an accelerator problem
-                log.warning("semantic runtime failed (%s): falling back to torch", err)
-                self._runtime = None
+        out = run_accelerated(self, x, "semantic")
+        if out is not None:
+            return out
         wanted = {LAYERS[n][0]: n for n in self.layers}
         feats: dict[str, torch.Tensor] = {}
         net = self.net
