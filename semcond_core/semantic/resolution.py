@@ -20,7 +20,8 @@ from __future__ import annotations
 #: (absent = the backbone's own). A *factor*, not a fixed long edge: 512 px measured free on 640 px
 #: frames (fountain-P11 resized to 640: AUC@5/10/20 at 1 px 67.3 / 77.1 / 83.1 vs 68.5 / 77.1 / 82.2 at
 #: full resolution) but a fixed 512 px cost the same pairs at their native 1024 px 6 points of AUC@10
-#: (73.5 vs 79.4), so the backbone sees 0.8 × the image (512 px for 640 px node frames).
+#: (73.5 vs 79.4), so the backbone sees 0.8 × the image (512 px for 640 px node frames). One-off runs of
+#: ``benchmarks.bench_position_bias.fountain_stats`` (README "Semantic input resolution").
 WEIGHT_FREE_SCALE: dict[str, float] = {"efficientnet_lite0": 0.8}
 
 
