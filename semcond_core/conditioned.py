@@ -183,6 +183,15 @@ def _with_padding(options: dict, cls: Any, padding: str | None, trained_on: dict
     return opts
 
 
+def _with_trained_scale(options: dict, trained_on: dict) -> dict:
+    """``options`` with the semantic input ``scale`` of a checkpoint's training features (absent = none)."""
+    opts = {k: v for k, v in options.items() if k != "scale"}
+    scale = (trained_on.get("semantic") or {}).get("scale")
+    if scale is not None:
+        opts["scale"] = scale
+    return opts
+
+
 def _normalize(x: torch.Tensor) -> torch.Tensor:
     return F.normalize(x.float(), dim=-1)
 
@@ -212,6 +221,8 @@ class ConditionedExtractor:
                                  trained_on, "extractor")
         sem_opts = _with_padding(config.semantic_options, BACKBONES.get(config.semantic), config.border_padding,
                                  trained_on, "semantic")
+        if trained_on is not None:  # the backbone's input scale is the one the checkpoint was trained with
+            sem_opts = _with_trained_scale(sem_opts, trained_on)
         self.extractor = build_extractor(config.extractor, **ext_opts).to(self.device).eval()
         self.backbone = build_backbone(config.semantic, weights=config.semantic_weights, **sem_opts).to(self.device).eval()
         self.reasoning = None

@@ -12,9 +12,10 @@ Data sources (``data.sources``, a list; each entry has a ``kind``):
 * ``depth`` — any dataset with depth maps and poses (``dataset: 7scenes:ROOT/SCENE``); pairs by
   covisibility.
 * ``homography`` — random homographies of the photos of an image folder (no geometry needed).
-* ``multiview`` — real image pairs with ground-truth cameras but no depth (``dataset: strecha:DIR``):
-  LighterGlue candidates on the cached keypoints, kept when the true epipolar geometry agrees
-  (:func:`~semcond_core.training.groundtruth.epipolar_matches`).
+* ``multiview`` — real image pairs with ground-truth cameras but no depth (any posed dataset:
+  ``strecha:DIR``, ``colmap:DIR``, …): LighterGlue candidates on the cached keypoints, kept when the true
+  epipolar geometry agrees (:func:`~semcond_core.training.groundtruth.epipolar_matches`); frame pairs by
+  dataset-order gap or nearest cameras, bounded by ``max_frames`` / ``max_pairs`` (:mod:`.view_pairs`).
 
 Each source has a ``split``: ``train``, ``val`` (validation only) or ``auto`` (``data.val_fraction`` of
 its groups — scenes or source photos — go to validation).
@@ -35,7 +36,7 @@ from ..errors import InputError
 SPLITS = ("train", "val", "auto")
 DEVICES = ("cpu", "cuda", "auto")
 PRECISIONS = ("fp32", "bf16")
-SELECTS = ("calibrated_precision", "precision", "loss")
+SELECTS = ("calibrated_precision", "precision", "loss", "precision_and_correct")
 
 
 @dataclass(frozen=True)
@@ -88,7 +89,9 @@ class DepthSource:
 @dataclass(frozen=True)
 class HomographySource:
     kind: str = "homography"
-    images: str = ""                   # folder of photos
+    images: str = ""                   # folder of photos (with ``recursive``: and its sub-folders)
+    recursive: bool = False
+    max_images: int | None = None      # at most this many photos (evenly spaced in name order); None = all
     pairs_per_image: int = 20
     long_edge: int = 640               # photos are resized to this long edge first
     homography: HomographyParams = field(default_factory=HomographyParams)
@@ -99,9 +102,14 @@ class HomographySource:
 @dataclass(frozen=True)
 class MultiviewSource:
     kind: str = "multiview"
-    dataset: str = ""                  # KIND:PATH with ground-truth cameras (no depth needed), e.g. strecha:DIR
+    dataset: str = ""                  # any posed KIND:PATH (no depth needed): strecha:DIR, colmap:DIR, 7scenes:...
     frames: str = "all"
-    max_gap: int = 3                   # pairs of frames i, i + g for g = 1 .. max_gap (in dataset order)
+    pairs: str = "gap"                 # which frame pairs (view_pairs.py): "gap" or "nearest"
+    max_gap: int = 3                   # gap: pairs of frames i, i + g for g = 1 .. max_gap (in dataset order)
+    neighbors: int = 4                 # nearest: each frame with its k nearest camera centres ...
+    max_angle_deg: float = 45.0        # ... among those whose optical axes differ by at most this
+    max_frames: int | None = None      # at most this many frames (evenly spaced); None = all
+    max_pairs: int | None = None       # at most this many pairs per scene (seeded random subset); None = all
     long_edge: int = 640               # images are resized to this long edge first (intrinsics scaled)
     epipolar_px: float = 1.0           # candidate kept when its symmetric epipolar distance is below this
     matcher_min_conf: float = 0.1      # LighterGlue's match filter for the candidates
@@ -160,7 +168,8 @@ class OptimConfig:
     val_every: int = 250
     val_max_pairs: int = 64
     # checkpoint_best.pt: highest val MNN precision at the calibrated min_score ("calibrated_precision"),
-    # without a threshold ("precision"), or lowest val "loss"
+    # without a threshold ("precision"), lowest val "loss", or "precision_and_correct" (selection.py: never
+    # below step 0 in precision nor in correct matches; min_score only kept when it cuts no correct match)
     select: str = "calibrated_precision"
 
 
@@ -229,13 +238,20 @@ def validate(cfg: TrainConfig) -> None:
             _check(bool(s.dataset), f"{where}.dataset", s.dataset, "is required (KIND:PATH with depth and poses)")
         if isinstance(s, MultiviewSource):
             _check(bool(s.dataset), f"{where}.dataset", s.dataset, "is required (KIND:PATH with ground-truth cameras)")
+            from .view_pairs import PAIR_RULES
+            _check(s.pairs in PAIR_RULES, f"{where}.pairs", s.pairs, f"must be one of {', '.join(PAIR_RULES)}")
             _check(s.max_gap >= 1, f"{where}.max_gap", s.max_gap, "must be ≥ 1")
+            _check(s.neighbors >= 1, f"{where}.neighbors", s.neighbors, "must be ≥ 1")
+            _check(0 < s.max_angle_deg <= 180, f"{where}.max_angle_deg", s.max_angle_deg, "must be in (0, 180]")
+            _check(s.max_frames is None or s.max_frames >= 2, f"{where}.max_frames", s.max_frames, "must be ≥ 2")
+            _check(s.max_pairs is None or s.max_pairs >= 1, f"{where}.max_pairs", s.max_pairs, "must be ≥ 1")
             _check(s.long_edge >= 64, f"{where}.long_edge", s.long_edge, "must be ≥ 64")
             _check(s.epipolar_px > 0, f"{where}.epipolar_px", s.epipolar_px, "must be > 0")
             _check(0 <= s.matcher_min_conf < 1, f"{where}.matcher_min_conf", s.matcher_min_conf, "must be in [0, 1)")
         if isinstance(s, HomographySource):
             _check(bool(s.images), f"{where}.images", s.images, "is required (a folder of photos)")
             _check(s.pairs_per_image >= 1, f"{where}.pairs_per_image", s.pairs_per_image, "must be ≥ 1")
+            _check(s.max_images is None or s.max_images >= 1, f"{where}.max_images", s.max_images, "must be ≥ 1")
             _check(s.long_edge >= 64, f"{where}.long_edge", s.long_edge, "must be ≥ 64")
             lo, hi = s.homography.scale_range
             _check(0 < lo <= hi, f"{where}.homography.scale_range", s.homography.scale_range, "must be 0 < lo ≤ hi")

@@ -36,13 +36,14 @@ import torch
 
 from ..errors import DatasetError, InputError
 from . import groundtruth as gt
+from .view_pairs import select_view_pairs, subsample_frames
 from .config import (DepthSource, HomographyParams, HomographySource, MultiviewSource, PhotometricParams,
                      SyntheticSource, TrainConfig)
 
 log = logging.getLogger(__name__)
 
 FORMAT = "semcond-train-pairs"
-VERSION = 1
+VERSION = 2  # 2: multiview pairs carry their cameras (attrs K0, K1, T_0to1) for the validation's pose AUC
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm")
 
 
@@ -118,11 +119,12 @@ def resize_long_edge(image: np.ndarray, long_edge: int) -> np.ndarray:
                       interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
 
 
-def list_images(folder: str | Path) -> list[Path]:
+def list_images(folder: str | Path, recursive: bool = False) -> list[Path]:
     root = Path(folder)
     if not root.is_dir():
         raise DatasetError(f"homography source: image folder {root} does not exist (set data.sources[].images)")
-    files = sorted(p for p in root.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
+    found = root.rglob("*") if recursive else root.iterdir()
+    files = sorted(p for p in found if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
                    and not p.name.endswith(".depth.png"))
     if not files:
         raise DatasetError(f"homography source: no images ({', '.join(IMAGE_SUFFIXES)}) in {root}")
@@ -257,12 +259,17 @@ class _Writer:
         self.n_images += 1
         return key, feats
 
-    def add_pair(self, key0: str, key1: str, res: gt.GroundTruth, group: str, source: int, kind: str) -> None:
+    def add_pair(self, key0: str, key1: str, res: gt.GroundTruth, group: str, source: int, kind: str,
+                 geometry: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
+        """``geometry`` = (K0, K1, T_0to1) of the cached (resized) images, when the pair has cameras."""
         g = self.pairs.create_group(f"{self.n_pairs:07d}")
         g.create_dataset("matches0", data=res.matches0.astype(np.int32))
         g.create_dataset("matches1", data=res.matches1.astype(np.int32))
         g.attrs.update({"image0": key0, "image1": key1, "group": group, "source": int(source), "kind": kind,
                         "n_matches": len(res)})
+        if geometry is not None:
+            for name, value in zip(("K0", "K1", "T_0to1"), geometry):
+                g.attrs[name] = np.asarray(value, dtype=np.float64)
         self.n_pairs += 1
 
 
@@ -312,7 +319,9 @@ def _fill_homography(w: _Writer, cfg: TrainConfig, src: HomographySource, source
     import cv2
 
     d = cfg.data
-    files = list_images(src.images)
+    root = Path(src.images)
+    files = list_images(root, src.recursive)
+    files = [files[i] for i in subsample_frames(len(files), src.max_images)]
     bar = _progress(len(files) * src.pairs_per_image, f"homographies {Path(src.images).name}", progress)
     for fi, path in enumerate(files):
         photo = cv2.imread(str(path), cv2.IMREAD_COLOR)
@@ -320,7 +329,7 @@ def _fill_homography(w: _Writer, cfg: TrainConfig, src: HomographySource, source
             raise DatasetError(f"cannot read image {path}")
         photo = resize_long_edge(photo, src.long_edge)
         h, wd = photo.shape[:2]
-        group = f"{Path(src.images).name}/{path.name}"
+        group = f"{root.name}/{path.relative_to(root).as_posix()}"
         for p in range(src.pairs_per_image):
             rng = np.random.default_rng([d.seed, source, fi, p])
             Hm = sample_homography(rng, (wd, h), src.homography)
@@ -342,12 +351,17 @@ def _fill_multiview(w: _Writer, cfg: TrainConfig, src: MultiviewSource, source: 
 
     ds = load_dataset(src.dataset, src.frames)
     frames = [im for im in ds.images if im.cam_from_world is not None]
+    frames = [frames[i] for i in subsample_frames(len(frames), src.max_frames)]
     if len(frames) < 2:
         raise DatasetError(f"multiview source {src.dataset}: fewer than two frames with ground-truth cameras")
     scene = Path(str(ds.root)).name
     glue = LighterGlueMethod(max_keypoints=cfg.data.top_k, min_conf=src.matcher_min_conf,
                              device=device or cfg.train.device)
-    pairs = [(i, i + g) for g in range(1, src.max_gap + 1) for i in range(len(frames) - g)]
+    pairs = select_view_pairs([fr.cam_from_world.matrix for fr in frames], src.pairs, max_gap=src.max_gap,
+                              neighbors=src.neighbors, max_angle_deg=src.max_angle_deg, max_pairs=src.max_pairs,
+                              seed=(cfg.data.seed, source))
+    if not pairs:
+        log.warning("multiview %s: no frame pair selected (rule %s)", scene, src.pairs)
     keys: dict[int, tuple[str, Any, np.ndarray]] = {}
     bar = _progress(len(pairs), f"multiview {scene}", progress)
     for i, j in pairs:
@@ -367,7 +381,7 @@ def _fill_multiview(w: _Writer, cfg: TrainConfig, src: MultiviewSource, source: 
         T = gt.relative_pose(frames[i].cam_from_world.matrix, frames[j].cam_from_world.matrix)
         res = gt.epipolar_matches(f0.keypoints, f1.keypoints, cand, K0, K1, T, px_thresh=src.epipolar_px,
                                   neg_thresh=cfg.data.neg_thresh)
-        w.add_pair(k0, k1, res, f"{scene}/{i}-{j}", source, "multiview")
+        w.add_pair(k0, k1, res, f"{scene}/{i}-{j}", source, "multiview", geometry=(K0, K1, T))
         bar.update(1)
     bar.close()
 
@@ -570,6 +584,13 @@ class PairDataset(torch.utils.data.Dataset):
             M[i, out["matches0"][i]] = True
             out["gt_matrix"] = M
         return out
+
+    def geometry(self, item: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(K0, K1, T_0to1) of pair ``item`` when it has cameras (multiview pairs), else ``None``."""
+        a = self._file()["pairs"][self.table[self.indices[item]]["key"]].attrs
+        if "T_0to1" not in a:
+            return None
+        return np.asarray(a["K0"]), np.asarray(a["K1"]), np.asarray(a["T_0to1"])
 
     def close(self) -> None:
         if self._h5 is not None:

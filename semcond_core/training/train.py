@@ -38,6 +38,8 @@ from .config import TrainConfig, load_config
 from .loss import (DualSoftmaxLoss, LossConfig, calibrate_min_score, match_counts, mutual_nearest, precision_recall,
                    predicted_scores, product_similarity)
 from .pairs_data import CacheInfo, PairDataset, batches, build_pair_cache, collate, pair_table, split_pairs
+from .selection import Reference, kept_min_score, selection_gain
+from .val_pose import auc_of, pair_pose_error
 
 log = logging.getLogger(__name__)
 
@@ -113,14 +115,17 @@ def forward_pair(model: ReasoningModule, batch: dict[str, torch.Tensor], precisi
 @torch.no_grad()
 def evaluate(model: ReasoningModule | None, dataset: PairDataset, criterion: DualSoftmaxLoss,
              device: torch.device, precision: str, batch_size: int, max_pairs: int,
-             target_correct: int | None = None) -> dict[str, Any]:
+             target_correct: int | None = None, keep_all_correct: bool = False,
+             pose: bool = False) -> dict[str, Any]:
     """Validation loss per layer and product-MNN precision/recall of the last layer (``model=None``:
     the raw, L2-normalised input descriptors — no loss).
 
     With ``target_correct`` (the raw descriptors' correct MNN count on the same pairs) the match-time
     threshold ``val_min_score`` on ``C_f`` is calibrated (:func:`calibrate_min_score`: the most precise
     threshold keeping at least that many correct matches) and the precision / recall / counts at it are
-    reported as ``val_*_at_min_score``."""
+    reported as ``val_*_at_min_score``; ``keep_all_correct`` calibrates it to keep every correct match of
+    this model's instead (:mod:`.selection`). ``pose``: relative-pose AUC@5/10/20 (``val_auc``, %) of the MNN
+    matches on the pairs that have cameras (:mod:`.val_pose`), ``val_pose_pairs`` of them."""
     n = min(len(dataset), max_pairs)
     # an evenly spaced subset, so that every validation source is represented
     chosen = np.unique(np.linspace(0, len(dataset) - 1, n).round().astype(int)).tolist() if n else []
@@ -129,6 +134,7 @@ def evaluate(model: ReasoningModule | None, dataset: PairDataset, criterion: Dua
     scores: list[torch.Tensor] = []
     corrects: list[torch.Tensor] = []
     layer_sums, total_matches = None, 0.0
+    pose_errors: list[float] = []
     was_training = model.training if model is not None else False
     if model is not None:
         model.eval()
@@ -153,10 +159,17 @@ def evaluate(model: ReasoningModule | None, dataset: PairDataset, criterion: Dua
         sc, ok = predicted_scores(sim, pred, batch["matches0"])
         scores.append(sc.cpu())
         corrects.append(ok.cpu())
+        if pose:
+            pose_errors += _pose_errors(dataset, chosen[start:start + batch_size], batch, pred)
     if model is not None and was_training:
         model.train()
     p, r = precision_recall(counts)
     res: dict[str, Any] = {"val_precision": p, "val_recall": r, "val_pairs": n, **{f"val_{k}": v for k, v in counts.items()}}
+    if keep_all_correct:
+        target_correct = counts["correct"]
+    if pose:
+        res["val_pose_pairs"] = len(pose_errors)
+        res["val_auc"] = auc_of(pose_errors)
     if target_correct is not None and scores:
         sc, ok = torch.cat(scores), torch.cat(corrects)
         t = calibrate_min_score(sc, ok, int(target_correct))
@@ -172,22 +185,38 @@ def evaluate(model: ReasoningModule | None, dataset: PairDataset, criterion: Dua
     return res
 
 
+def _pose_errors(dataset: PairDataset, items: list[int], batch: dict[str, torch.Tensor],
+                 pred: torch.Tensor) -> list[float]:
+    """Pose errors (deg) of the pairs of ``items`` that have cameras, from their predicted matches."""
+    out = []
+    for b, item in enumerate(items):
+        geo = dataset.geometry(item)
+        if geo is not None:
+            out.append(pair_pose_error(batch["kpts0"][b].cpu().numpy(), batch["kpts1"][b].cpu().numpy(),
+                                       pred[b].cpu().numpy(), *geo))
+    return out
+
+
 def _best_summary(path: Path) -> dict | None:
     if not path.is_file():
         return None
     from ..checkpoint import read_checkpoint
 
     extra = read_checkpoint(path)["extra"]
-    keys = ("step", "min_score", "val_precision", "val_recall", "val_precision_at_min_score",
-            "val_recall_at_min_score", "val_correct_at_min_score", "val_loss")
+    keys = ("step", "min_score", "val_precision", "val_recall", "val_correct", "val_precision_at_min_score",
+            "val_recall_at_min_score", "val_correct_at_min_score", "val_loss", "val_auc")
     return {k: extra.get(k) for k in keys}
 
 
-def _selection_score(val: dict | None, select: str) -> float | None:
+def _selection_score(val: dict | None, select: str, ref: Reference | None = None) -> float | None:
     """Lower is better: the validation loss, or minus the last layer's product-MNN precision (at the
-    calibrated ``min_score`` for ``calibrated_precision``)."""
+    calibrated ``min_score`` for ``calibrated_precision``), or minus the gain over step 0 ``ref``
+    (``precision_and_correct``, :mod:`.selection`; ``None`` = not eligible)."""
     if not val:
         return None
+    if select == "precision_and_correct":
+        gain = selection_gain(val, ref) if ref is not None and "val_correct" in val else None
+        return -gain if gain is not None else None
     if select == "loss":
         return val.get("val_loss")
     key = "val_precision_at_min_score" if select == "calibrated_precision" else "val_precision"
@@ -340,17 +369,23 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Trai
         log.info("raw descriptors on val: precision %.3f recall %.3f", raw["val_precision"], raw["val_recall"])
     target = int(raw_rows[-1]["val_correct"]) if raw_rows else None
 
-    def validate_now() -> dict:
-        return evaluate(model, ds_val, criterion, device, tc.precision, tc.batch_size, tc.val_max_pairs, target)
+    strict = tc.select == "precision_and_correct"
 
+    def validate_now() -> dict:
+        return evaluate(model, ds_val, criterion, device, tc.precision, tc.batch_size, tc.val_max_pairs, target,
+                        keep_all_correct=strict, pose=strict)
+
+    step0 = next((r for r in rows if r.get("type") == "val" and r.get("step") == 0), None)
+    ref = Reference.of(step0) if step0 is not None else None
 
     def save(step: int, val: dict | None) -> None:
         nonlocal best_val
         extra = {"step": step, "cache_key": cache.key, "config": cfg.to_dict(), **(val or {})}
-        if val and val.get("val_min_score") is not None:
-            extra["min_score"] = float(val["val_min_score"])  # the matcher's default threshold (methods.py)
+        t = (kept_min_score(val) if strict else val.get("val_min_score")) if val else None
+        if t is not None:
+            extra["min_score"] = float(t)  # the matcher's default threshold (methods.py)
         save_checkpoint(ckpt_path, model, identity, extra=extra)
-        score = _selection_score(val, tc.select)
+        score = _selection_score(val, tc.select, ref)
         if score is not None and score < best_val:
             best_val = score
             save_checkpoint(best_path, model, identity, extra=extra)
@@ -363,6 +398,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Trai
     if ds_val is not None and start_step == 0:
         val0 = validate_now()
         write_row({"type": "val", "step": 0, **val0})
+        ref = Reference.of(val0)
         save(0, val0)  # the initial weights compete for checkpoint_best.pt too
 
     from tqdm import tqdm
