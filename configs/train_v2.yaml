@@ -93,7 +93,7 @@ model: {dim: 256, layers: 2, heads: 1, mlp_ratio: 2, dropout: 0.0, init: identit
 loss: {temperature: 0.1, dustbin: 0.5, negative_weight: 1.0}
 
 train:
-  steps: 2800                    # ~0.9 s/step measured (1 thread, bf16, 2 layers, 512 kp): ~45 min + validations
+  steps: 1800                    # 1.6–2 s/step measured under load 6–10 (1 thread, bf16, 2 layers, 512 kp): ~55 min with validations
   batch_size: 4
   lr: 1.0e-4                     # the paper's
   grad_clip: 1.0
