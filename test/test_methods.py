@@ -37,8 +37,10 @@ def random_checkpoint(tmp_path_factory):
     from semcond_core.extract import build_extractor
     from semcond_core.semantic import build_backbone
 
-    # trained (here: saved) on the default conditioned inputs, reflection-padded (semcond_core/padding.py)
-    ext, bb = build_extractor("xfeat", padding="reflect"), build_backbone("efficientnet_lite0", padding="reflect")
+    # trained (here: saved) on the default conditioned inputs, reflection-padded (semcond_core/padding.py), the
+    # backbone at the weight-free scale (a checkpoint makes the backbone use the scale it was trained with)
+    ext = build_extractor("xfeat", padding="reflect")
+    bb = build_backbone("efficientnet_lite0", padding="reflect", scale=0.8)
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("ckpt") / "reasoning.pt"
     save_checkpoint(path, ReasoningModule(ReasoningConfig(ext.descriptor_dim, bb.out_dim, layers=2, init="default")),
