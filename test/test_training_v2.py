@@ -222,3 +222,21 @@ def test_checkpoint_brings_its_backbone_scale(strict_run):
                                                     semantic_options=opts, checkpoint=rep.checkpoint, device="cpu"))
         assert ex.backbone.identity()["scale"] == 0.8
         assert ex.backbone.identity()["padding"] == "reflect"
+
+
+def test_committed_v2_checkpoint_is_small_safe_and_has_the_product_identity():
+    from semcond_core.checkpoint import load_checkpoint
+    from semcond_core.semantic.resolution import WEIGHT_FREE_SCALE
+
+    path = REPO / "checkpoints" / "xfeat_efficientnet_lite0_v2_cpu_l2_step200.pt"
+    assert path.stat().st_size < 10 * 2**20
+    raw = torch.load(path, map_location="cpu", weights_only=True)
+    assert raw["identity"]["semantic"]["scale"] == WEIGHT_FREE_SCALE["efficientnet_lite0"]
+    assert raw["identity"]["semantic"]["padding"] == "reflect" and raw["identity"]["extractor"]["padding"] == "reflect"
+    module, meta = load_checkpoint(path)
+    assert meta["config"].layers == 2 and meta["config"].dim == 256 and meta["extra"]["step"] == 200
+    # selected under the strict rule: not below step 0 on validation in precision nor in correct matches
+    log = [json.loads(x) for x in (REPO / "benchmarks" / "results" / "training_v2" / "log.jsonl").read_text().splitlines()]
+    step0 = next(r for r in log if r["type"] == "val" and r["step"] == 0)
+    assert meta["extra"]["val_precision"] >= step0["val_precision"]
+    assert meta["extra"]["val_correct"] >= step0["val_correct"]
