@@ -283,7 +283,7 @@ def plot_curves(rows: list[dict], path: Path) -> Path | None:
         cal = [r for r in va if "val_precision_at_min_score" in r]
         if cal:
             ax.plot([r["step"] for r in cal], [r["val_precision_at_min_score"] for r in cal], "^-", c="C2",
-                    label="precision at the calibrated min_score\n(as many correct matches as raw)")
+                    label="precision at the calibrated min_score\n(select: calibrated_precision → as many correct as raw;\nprecision_and_correct → all of its own correct)")
     raw = [r for r in rows if r.get("type") == "raw"]
     if raw:
         ax.axhline(raw[-1]["val_precision"], ls="--", c="C0", alpha=0.6, label="precision, raw descriptors")
