@@ -27,6 +27,7 @@ import numpy as np
 
 from .correspondence import CorrespondenceMatcher
 from .errors import DatasetError, InputError
+from .guided import MapPoints, guided_score
 from .mapbundle import MapBundle, camera_to_pycolmap, pose_from_rigid3d
 from .retrieval import prior_candidates, retrieve, tiny_image_descriptor
 from .types import Camera, Features, LocalizationResult, Pose
@@ -76,6 +77,7 @@ class Localizer:
         self._refine_options = pycolmap.AbsolutePoseRefinementOptions()
         self.verifier = Verifier(config.verification)
         self._matcher = CorrespondenceMatcher(bundle, method, config.matching)
+        self._map_points: MapPoints | None = None
 
     @classmethod
     def from_map(cls, map_dir: str | Path, config: LocalizerConfig = LocalizerConfig()) -> "Localizer":
@@ -271,7 +273,7 @@ class Localizer:
             t = time.perf_counter()
             verdict = self.verifier.verify(groups, features.keypoints, camera, self.bundle.points_xyz,
                                            lambda a, b, final: self._solve_pose(a, b, camera, final), pose,
-                                           self._shared_points)
+                                           self._shared_points, self._guided_scorer(features, camera))
             if verdict.accepted and verdict.q is not None:   # another hypothesis won: its own solution
                 pose, q = verdict.pose, verdict.q
                 p2d, p3d = features.keypoints[q].astype(np.float64), self.bundle.points_xyz(verdict.pids)
@@ -304,6 +306,13 @@ class Localizer:
         timings["pnp"] += (time.perf_counter() - t) * 1e3
         timings["total"] = (time.perf_counter() - t0) * 1e3
         return LocalizationResult(True, pose, n_inl, n, cov, dict(timings), names, "")
+
+    def _guided_scorer(self, features: Features, camera: Camera):
+        """pose → whole-map guided score of ``features`` (the map's points indexed once, on first use)."""
+        if self._map_points is None:
+            self._map_points = MapPoints.from_bundle(self.bundle)
+        points, cfg = self._map_points, self.config.verification.guided
+        return lambda pose: guided_score(pose, camera, features, points, cfg)
 
     def _shared_points(self, i: int) -> dict[int, int]:
         return dict(self.bundle.covisibility(int(i)))

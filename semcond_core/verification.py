@@ -35,6 +35,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from .guided import GuidedConfig, GuidedScore
 from .types import Camera, Pose
 
 log = logging.getLogger(__name__)
@@ -58,7 +59,11 @@ class VerificationConfig:
     agree_m: float = 0.25                 # hypotheses closer than this (and agree_deg) agree
     agree_deg: float = 5.0
     agree_overlap: float = 0.5            # … or share this fraction of their consistent correspondences
-    min_margin: float = 1.5               # winner support / best disagreeing support, else ambiguous
+    min_margin: float = 1.5               # winner support / disagreeing support, with less contradiction
+    ignore_margin: float = 3.0            # rivals with less than 1/this of the winner's support are ignored
+    guided: GuidedConfig = GuidedConfig()  # whole-map scoring of the winner and its near rivals
+    min_contradiction_rate: float = 0.08  # … a rival the map contradicts this much (and contradiction_margin×
+    contradiction_margin: float = 2.0     #     the winner's rate) loses whatever its support
     # geometric sanity
     min_spread: float = 0.0               # share of 4×4 image cells holding an inlier; 0 = off
     max_median_residual_px: float | None = None
@@ -187,6 +192,33 @@ def spread(p2d: np.ndarray, camera: Camera, cells: int = 4) -> float:
     return float(len(np.unique(cy * cells + cx)) / cells ** 2)
 
 
+@dataclass(frozen=True)
+class Candidates:
+    """All candidate 2D–3D correspondences of a query (one row per image match)."""
+
+    q: np.ndarray           # (M,) query keypoint index
+    p: np.ndarray           # (M,) point3D id
+    p2d: np.ndarray         # (M, 2)
+    p3d: np.ndarray         # (M, 3)
+
+    @classmethod
+    def of(cls, groups: Sequence[ImageMatches], keypoints: np.ndarray,
+           points_xyz: Callable[[np.ndarray], np.ndarray]) -> "Candidates":
+        groups = [g for g in groups if len(g.q)]
+        q = np.concatenate([g.q for g in groups]) if groups else np.zeros(0, np.int64)
+        p = np.concatenate([g.pids for g in groups]) if groups else np.zeros(0, np.int64)
+        return cls(q, p, keypoints[q].astype(np.float64), points_xyz(p))
+
+    def support(self, pose: Pose, camera: Camera, support_px: float) -> tuple[int, np.ndarray]:
+        """(query keypoints with a candidate reprojecting within ``support_px``, error per row)."""
+        err = reprojection_errors(pose, self.p2d, self.p3d, camera)
+        return int(len(np.unique(self.q[err <= support_px]))), err
+
+    def hypothesis(self, pose: Pose, source: str, camera: Camera, support_px: float) -> Hypothesis:
+        n, err = self.support(pose, camera, support_px)
+        return Hypothesis(pose, n, source, frozenset(np.flatnonzero(err <= support_px).tolist()))
+
+
 class Verifier:
     """Runs the stages of :class:`VerificationConfig` on one query's candidate correspondences.
 
@@ -200,46 +232,25 @@ class Verifier:
     def verify(self, groups: Sequence[ImageMatches], keypoints: np.ndarray, camera: Camera,
                points_xyz: Callable[[np.ndarray], np.ndarray],
                solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
-               merged_pose: Pose, shared: Callable[[int], dict[int, int]]) -> Verdict:
+               merged_pose: Pose, shared: Callable[[int], dict[int, int]],
+               guided: Callable[[Pose], GuidedScore] | None = None) -> Verdict:
         """Score the merged pose and one PnP hypothesis per covisibility group of the retrieved images
-        on all candidate correspondences; accept the best only with a clear margin (see module doc)."""
+        on all candidate correspondences; accept the best only when it clearly beats every disagreeing
+        one (see module doc); ``guided`` scores a pose against the whole map (:mod:`semcond_core.guided`)."""
         cfg = self.config
-        groups = [g for g in groups if len(g.q)]
-        all_q = np.concatenate([g.q for g in groups]) if groups else np.zeros(0, np.int64)
-        all_p = np.concatenate([g.pids for g in groups]) if groups else np.zeros(0, np.int64)
-        all_2d = keypoints[all_q].astype(np.float64)
-        all_3d = points_xyz(all_p)
-
-        def support(pose: Pose) -> tuple[int, np.ndarray]:
-            err = reprojection_errors(pose, all_2d, all_3d, camera)
-            ok = err <= cfg.support_px
-            return int(len(np.unique(all_q[ok]))), err
-
-        def hypothesis(pose: Pose, source: str) -> Hypothesis:
-            n, err = support(pose)
-            return Hypothesis(pose, n, source, frozenset(np.flatnonzero(err <= cfg.support_px).tolist()))
-
-        hyps = [hypothesis(merged_pose, "merged")]
-        if cfg.hypotheses:
-            by_image = {g.image: g for g in groups}
-            comps = group_images(list(by_image), shared, cfg.min_group_shared)
-            for comp in comps if len(comps) > 1 else []:      # one group = the merged hypothesis already
-                q, p = merge_best([by_image[i] for i in comp])[:2]
-                if len(q) < cfg.min_group_matches:
-                    continue
-                ret = solve(keypoints[q].astype(np.float64), points_xyz(p), False)
-                if ret is None:
-                    continue
-                hyps.append(hypothesis(ret[0], "group:" + ",".join(map(str, sorted(comp)))))
+        cands = Candidates.of(groups, keypoints, points_xyz)
+        support = lambda pose: cands.support(pose, camera, cfg.support_px)  # noqa: E731
+        hyps = self.hypotheses(groups, cands, keypoints, camera, points_xyz, solve, merged_pose, shared)
+        all_q, all_p = cands.q, cands.p
         hyps.sort(key=lambda h: -h.support)
         win = hyps[0]
-        rival = next((h for h in hyps[1:] if not self._agree(h, win)), None)
-        s2 = rival.support if rival is not None else 0
+        rivals = [h for h in hyps[1:] if not self._agree(h, win)]
+        s2 = rivals[0].support if rivals else 0
         stats = {"hypotheses": float(len(hyps)), "winner_support": float(win.support), "runner_up_support": float(s2)}
         common = dict(winner_support=win.support, runner_up_support=s2, num_hypotheses=len(hyps), stats=stats)
-        if rival is not None and win.support < cfg.min_margin * s2:
-            return Verdict(False, f"ambiguous: {len(hyps)} pose hypotheses, best {win.support} vs competing "
-                                  f"{s2} supporting keypoints (margin < {cfg.min_margin:g})", **common)
+        reason = self._refusal(win, rivals, guided)
+        if reason:
+            return Verdict(False, f"ambiguous: {len(hyps)} pose hypotheses, {reason}", **common)
         # the winner's own correspondences: per keypoint its best-fitting candidate
         pose = win.pose
         if win.source != "merged":
@@ -258,6 +269,55 @@ class Verifier:
             q_w = p_w = None
         factor = cfg.covariance_scale * (1.0 + cfg.ambiguity_inflation * s2 / max(win.support, 1))
         return Verdict(True, "", pose, q_w, p_w, factor, **common)
+
+    def hypotheses(self, groups: Sequence[ImageMatches], cands: "Candidates", keypoints: np.ndarray,
+                   camera: Camera, points_xyz: Callable[[np.ndarray], np.ndarray],
+                   solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
+                   merged_pose: Pose, shared: Callable[[int], dict[int, int]]) -> list[Hypothesis]:
+        """The merged pose and one PnP pose per covisibility group of ``groups``' map images, each scored
+        on all candidate correspondences ``cands``."""
+        cfg = self.config
+        groups = [g for g in groups if len(g.q)]
+        hyps = [cands.hypothesis(merged_pose, "merged", camera, cfg.support_px)]
+        if cfg.hypotheses:
+            by_image = {g.image: g for g in groups}
+            comps = group_images(list(by_image), shared, cfg.min_group_shared)
+            for comp in comps if len(comps) > 1 else []:      # one group = the merged hypothesis already
+                q, p = merge_best([by_image[i] for i in comp])[:2]
+                if len(q) < cfg.min_group_matches:
+                    continue
+                ret = solve(keypoints[q].astype(np.float64), points_xyz(p), False)
+                if ret is None:
+                    continue
+                hyps.append(cands.hypothesis(ret[0], "group:" + ",".join(map(str, sorted(comp))), camera,
+                                             cfg.support_px))
+        return hyps
+
+    def _refusal(self, win: Hypothesis, rivals: Sequence[Hypothesis],
+                 guided: Callable[[Pose], GuidedScore] | None) -> str:
+        """'' when ``win`` beats every disagreeing hypothesis, else why not (see the module doc)."""
+        cfg = self.config
+        near = [r for r in rivals if win.support < cfg.ignore_margin * r.support]
+        if not near:
+            return ""
+        if guided is None:    # support counts only
+            r = near[0]
+            if win.support >= cfg.min_margin * r.support:
+                return ""
+            return f"best {win.support} vs competing {r.support} supporting keypoints (margin < {cfg.min_margin:g})"
+        gw = guided(win.pose)
+        for r in near:
+            gr = guided(r.pose)
+            if win.support >= cfg.min_margin * r.support and gr.contradiction_rate > gw.contradiction_rate:
+                continue      # more support, and the whole map contradicts the rival more
+            if gr.contradiction_rate >= cfg.min_contradiction_rate and \
+                    gr.contradiction_rate >= cfg.contradiction_margin * gw.contradiction_rate:
+                continue      # the whole map clearly contradicts the rival
+            return (f"best {win.support} vs competing {r.support} supporting keypoints, whole-map "
+                    f"contradiction rate {gw.contradiction_rate:.3f} vs {gr.contradiction_rate:.3f} "
+                    f"(needs margin {cfg.min_margin:g} in support and a higher rival rate, or a rival rate "
+                    f">= {cfg.min_contradiction_rate:g} and {cfg.contradiction_margin:g}x the best's)")
+        return ""
 
     def _agree(self, a: Hypothesis, b: Hypothesis) -> bool:
         """Two hypotheses agree when their poses are close (metric maps) or, whatever the map's scale,

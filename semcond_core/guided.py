@@ -1,0 +1,198 @@
+"""Whole-map guided scoring of a pose hypothesis: does the query show what the map predicts there?
+
+A pose hypothesis found from a few retrieved map images only says that *those* images' 3D points
+reproject onto similar-looking query keypoints. With repeated structure (the same poster every metre)
+a hypothesis one period off explains them just as well. The map as a whole tells the places apart: at
+the right pose the distinct structure nearby (a box, the floor, a corner) lands on query keypoints that
+look like it, at the wrong pose it does not.
+
+:class:`MapPoints` holds, per 3D point of a map, its position, its mean texture and semantic descriptor
+(L2-normalised over the observations) and the directions and distances it was observed from.
+:func:`guided_score` projects every point *predicted visible* at the pose — in front of the camera,
+inside the image and seen by some map image from a similar direction (``max_view_angle_deg``) and
+distance (``max_scale_ratio``) — and counts the points that find a query keypoint within ``radius_px``
+whose similarity to the point's descriptor (the method's product ``C_t · C_s``, or ``C_t`` alone when
+the features have no semantic part) is at least ``min_similarity``. Occlusion is not modelled, so the
+score compares hypotheses of one query with each other; it is not an absolute probability.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .types import Camera, Features, Pose
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class GuidedConfig:
+    radius_px: float = 4.0            # a predicted point looks for query keypoints this close
+    min_similarity: float = 0.8       # C_f between the point's mean descriptor and the keypoint's
+    max_view_angle_deg: float = 45.0  # predicted visible: some map image saw it from this close a direction
+    max_scale_ratio: float = 2.0      # … and from a distance within this factor
+    max_contradiction_similarity: float = 0.3  # a point near keypoints all below this contradicts the pose
+    max_points: int = 20000           # at most this many predicted points are tested (nearest first)
+
+    def __post_init__(self) -> None:
+        if self.radius_px <= 0 or self.max_scale_ratio < 1 or not 0 < self.max_view_angle_deg <= 180:
+            raise ValueError(f"invalid GuidedConfig {self}")
+
+
+@dataclass(frozen=True)
+class GuidedScore:
+    predicted: int          # map points predicted visible at the pose
+    matched: int            # of those, points with a similar-looking query keypoint within radius_px
+    keypoints: int          # distinct query keypoints that matched a predicted point
+    contradicted: int = 0   # predicted points with query keypoints within radius_px, none of them similar
+
+    @property
+    def contradiction_rate(self) -> float:
+        """contradicted / (matched + contradicted): how often the map's prediction is clearly wrong."""
+        n = self.matched + self.contradicted
+        return self.contradicted / n if n else 0.0
+
+
+def _unit_rows(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, np.float32)
+    n = np.linalg.norm(x, axis=1, keepdims=True)
+    return x / np.maximum(n, 1e-12)
+
+
+class MapPoints:
+    """Per 3D point of a map bundle: xyz, mean descriptors, observation rays (see module doc).
+
+    Build with :meth:`from_bundle` (reads every map image's features once)."""
+
+    def __init__(self, xyz: np.ndarray, dt: np.ndarray, ds: np.ndarray, obs_point: np.ndarray,
+                 obs_dir: np.ndarray, obs_dist: np.ndarray) -> None:
+        self.xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
+        self.dt = _unit_rows(dt)
+        self.ds = _unit_rows(ds) if ds.shape[1] else np.zeros((len(self.xyz), 0), np.float32)
+        order = np.argsort(obs_point, kind="stable")
+        self.obs_point = np.asarray(obs_point, np.int64)[order]     # point row per observation (sorted)
+        self.obs_dir = np.asarray(obs_dir, np.float64)[order]      # unit vector point → observing camera
+        self.obs_dist = np.asarray(obs_dist, np.float64)[order]
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    @classmethod
+    def from_bundle(cls, bundle: Any) -> "MapPoints":
+        pids_all, dts, dss, imgs = [], [], [], []
+        for i in range(len(bundle)):
+            pids = np.asarray(bundle.point3D_ids(i), np.int64)
+            rows = np.flatnonzero(pids >= 0)
+            if not len(rows):
+                continue
+            f = bundle.features(i)
+            pids_all.append(pids[rows])
+            dts.append(np.asarray(f.desc_texture[rows], np.float64))
+            dss.append(np.asarray(f.desc_semantic[rows], np.float64))
+            imgs.append(np.full(len(rows), i, np.int64))
+        if not pids_all:
+            z = np.zeros((0, 3))
+            return cls(z, np.zeros((0, 1)), np.zeros((0, 0)), np.zeros(0, np.int64), z, np.zeros(0))
+        pids = np.concatenate(pids_all)
+        dt, ds, img = np.concatenate(dts), np.concatenate(dss), np.concatenate(imgs)
+        uniq, row = np.unique(pids, return_inverse=True)
+        xyz = bundle.points_xyz(uniq)
+        ok = np.all(np.isfinite(xyz), axis=1)
+        keep = ok[row]
+        remap = np.cumsum(ok) - 1
+        row, dt, ds, img = remap[row[keep]], dt[keep], ds[keep], img[keep]
+        xyz = xyz[ok]
+        n = len(xyz)
+        mdt = np.zeros((n, dt.shape[1]))
+        np.add.at(mdt, row, dt)
+        mds = np.zeros((n, ds.shape[1]))
+        if ds.shape[1]:
+            np.add.at(mds, row, ds)
+        centres = bundle.centers[img]
+        ray = centres - xyz[row]
+        dist = np.linalg.norm(ray, axis=1)
+        return cls(xyz, mdt, mds, row, ray / np.maximum(dist, 1e-12)[:, None], dist)
+
+    def predicted_visible(self, pose: Pose, camera: Camera, config: GuidedConfig) -> tuple[np.ndarray, np.ndarray]:
+        """(point rows, projected pixels) of the points predicted visible at ``pose`` (module doc)."""
+        if not len(self.xyz):
+            return np.zeros(0, np.int64), np.zeros((0, 2))
+        pc = pose.transform(self.xyz)
+        front = pc[:, 2] > 1e-9
+        uv = np.full((len(pc), 2), -1.0)
+        uv[front] = camera.project(pc[front])
+        inside = front & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] <= camera.width - 1) & \
+            (uv[:, 1] <= camera.height - 1)
+        ray = pose.center[None] - self.xyz
+        dist = np.linalg.norm(ray, axis=1)
+        ray = ray / np.maximum(dist, 1e-12)[:, None]
+        cos_ok = np.einsum("ij,ij->i", self.obs_dir, ray[self.obs_point]) >= math.cos(
+            math.radians(config.max_view_angle_deg))
+        ratio = dist[self.obs_point] / np.maximum(self.obs_dist, 1e-12)
+        obs_ok = cos_ok & (ratio <= config.max_scale_ratio) & (ratio >= 1.0 / config.max_scale_ratio)
+        seen = np.zeros(len(self.xyz), bool)
+        seen[self.obs_point[obs_ok]] = True
+        rows = np.flatnonzero(inside & seen)
+        if len(rows) > config.max_points:
+            rows = rows[np.argsort(pc[rows, 2], kind="stable")[:config.max_points]]
+        return rows, uv[rows]
+
+    def similarity(self, rows: np.ndarray, features: Features, kp: np.ndarray) -> np.ndarray:
+        """C_f between map points ``rows`` and query keypoints ``kp`` (pairwise, same length)."""
+        qt = np.asarray(features.desc_texture[kp], np.float32)
+        s = np.einsum("ij,ij->i", self.dt[rows], qt)
+        if self.ds.shape[1] and features.desc_semantic.shape[1] == self.ds.shape[1]:
+            s = s * np.einsum("ij,ij->i", self.ds[rows], np.asarray(features.desc_semantic[kp], np.float32))
+        return s
+
+
+def _pairs_within(uv: np.ndarray, keypoints: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """(index into uv, index into keypoints) of all pairs closer than ``radius`` px (grid buckets)."""
+    if not len(uv) or not len(keypoints):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    cell = float(radius)
+    kc = np.floor(keypoints / cell).astype(np.int64)
+    key = kc[:, 0] * 1_000_003 + kc[:, 1]
+    order = np.argsort(key, kind="stable")
+    skey = key[order]
+    pc = np.floor(uv / cell).astype(np.int64)
+    out_a, out_b = [], []
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            k = (pc[:, 0] + dx) * 1_000_003 + (pc[:, 1] + dy)
+            lo = np.searchsorted(skey, k, "left")
+            hi = np.searchsorted(skey, k, "right")
+            cnt = hi - lo
+            if not cnt.any():
+                continue
+            a = np.repeat(np.arange(len(uv)), cnt)
+            starts = np.repeat(lo - np.r_[0, np.cumsum(cnt)[:-1]], cnt)
+            b = order[np.arange(len(a)) + starts]
+            out_a.append(a)
+            out_b.append(b)
+    if not out_a:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    a, b = np.concatenate(out_a), np.concatenate(out_b)
+    close = np.sum((uv[a] - keypoints[b]) ** 2, axis=1) <= radius ** 2
+    return a[close], b[close]
+
+
+def guided_score(pose: Pose, camera: Camera, features: Features, points: MapPoints,
+                 config: GuidedConfig = GuidedConfig()) -> GuidedScore:
+    """Score ``pose`` by guided matching of the query against the whole map (module doc)."""
+    rows, uv = points.predicted_visible(pose, camera, config)
+    kps = np.asarray(features.keypoints, np.float64)
+    a, b = _pairs_within(uv, kps, config.radius_px)
+    if not len(a):
+        return GuidedScore(int(len(rows)), 0, 0)
+    sim = points.similarity(rows[a], features, b)
+    ok = sim >= config.min_similarity
+    best = np.full(len(rows), -np.inf)
+    np.maximum.at(best, a, sim)
+    near = np.isfinite(best)
+    bad = int(np.sum(near & (best < config.max_contradiction_similarity)))
+    return GuidedScore(int(len(rows)), int(len(np.unique(a[ok]))), int(len(np.unique(b[ok]))), bad)
