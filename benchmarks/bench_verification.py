@@ -4,7 +4,7 @@
 builds each map once (``--work DIR``, reused), extracts every query once, then localizes the cached
 query features with each variant of :class:`~semcond_core.verification.VerificationConfig` in the same
 run (round-robin per query, so machine load hits all variants alike). ``today`` is verification off —
-the localizer before issue #11. Latency is the ``localize_features`` time (retrieval → matching →
+the localizer before issue #11; ``support-only`` the verification before the whole-map scoring. Latency is the ``localize_features`` time (retrieval → matching →
 PnP → verification) plus the shared extraction time, so ratios are end-to-end per query.
 """
 from __future__ import annotations
@@ -27,10 +27,13 @@ log = logging.getLogger(__name__)
 VARIANTS: dict[str, VerificationConfig] = {
     "today": VerificationConfig(enabled=False),
     "ratio0.9": VerificationConfig(hypotheses=False, max_ratio=0.9),
-    "hypotheses": VerificationConfig(covariance_scale=1.0),
-    "hypotheses+ratio0.9": VerificationConfig(max_ratio=0.9, covariance_scale=1.0),
-    "hypotheses+sanity": VerificationConfig(min_spread=0.25, max_view_angle_deg=60.0, covariance_scale=1.0),
-    "margin1.3": VerificationConfig(min_margin=1.3),
+    "hypotheses": VerificationConfig(covariance_scale=1.0, whole_map=False),
+    "hypotheses+ratio0.9": VerificationConfig(max_ratio=0.9, covariance_scale=1.0, whole_map=False),
+    "hypotheses+sanity": VerificationConfig(min_spread=0.25, max_view_angle_deg=60.0, covariance_scale=1.0,
+                                            whole_map=False),
+    "margin1.3": VerificationConfig(min_margin=1.3, whole_map=False),
+    "support-only": VerificationConfig(whole_map=False),             # the default before the whole-map scoring
+    "per-image": VerificationConfig(min_group_shared=10 ** 9),       # one hypothesis per retrieved image
     "default": VerificationConfig(),
 }
 

@@ -273,7 +273,8 @@ class Localizer:
             t = time.perf_counter()
             verdict = self.verifier.verify(groups, features.keypoints, camera, self.bundle.points_xyz,
                                            lambda a, b, final: self._solve_pose(a, b, camera, final), pose,
-                                           self._shared_points, self._guided_scorer(features, camera))
+                                           self._shared_points,
+                                           self._guided_scorer(features, camera) if vcfg.whole_map else None)
             if verdict.accepted and verdict.q is not None:   # another hypothesis won: its own solution
                 pose, q = verdict.pose, verdict.q
                 p2d, p3d = features.keypoints[q].astype(np.float64), self.bundle.points_xyz(verdict.pids)

@@ -10,10 +10,17 @@ the wrong one with many inliers. The stages here, each switchable in :class:`Ver
 * **competing hypotheses** — the retrieved map images are grouped by covisibility (map images sharing
   3D points); PnP runs per group and on all matches merged; every hypothesis is scored on *all*
   candidate correspondences (a keypoint counts when any of its candidate 3D points reprojects within
-  ``support_px``). The best wins only when every disagreeing hypothesis (more than ``agree_m`` /
-  ``agree_deg`` away and sharing less than ``agree_overlap`` of its consistent correspondences — the
-  scale-free test for maps without metric scale) has less than ``1/min_margin`` of its support; else
-  the query is refused as ``ambiguous``. The winner is re-solved on its own consistent correspondences.
+  ``support_px``). Hypotheses more than ``agree_m`` / ``agree_deg`` apart and sharing less than
+  ``agree_overlap`` of their consistent correspondences (the scale-free test for maps without metric
+  scale) disagree. The best-supported hypothesis wins only when every disagreeing one with at least
+  ``1/ignore_margin`` of its support is beaten: either by ``min_margin`` in support *and* a higher
+  whole-map contradiction rate than the winner's, or — whatever the supports — by a contradiction rate of
+  at least ``min_contradiction_rate`` and ``contradiction_margin`` × the winner's. The contradiction rate
+  comes from :func:`semcond_core.guided.guided_score`: the share of the map points predicted visible at
+  the pose (from the *whole* map, not only the retrieved images) that land on query keypoints that look
+  nothing like them. Otherwise the query is refused as ``ambiguous``: a view that exists in two places
+  is not guessed. With ``whole_map=False`` only the support margin is used (the rule before). The
+  winner is re-solved on its own consistent correspondences.
 * **geometric sanity** of the winner — inlier spread over the image (``min_spread``, share of a
   4×4 grid of cells holding an inlier), median reprojection residual (``max_median_residual_px``),
   and viewing-direction consistency with the map images whose points are inliers
@@ -61,7 +68,8 @@ class VerificationConfig:
     agree_overlap: float = 0.5            # … or share this fraction of their consistent correspondences
     min_margin: float = 1.5               # winner support / disagreeing support, with less contradiction
     ignore_margin: float = 3.0            # rivals with less than 1/this of the winner's support are ignored
-    guided: GuidedConfig = GuidedConfig()  # whole-map scoring of the winner and its near rivals
+    whole_map: bool = True                # score the winner and its near rivals against the whole map …
+    guided: GuidedConfig = GuidedConfig()  # … with these settings (False: support counts only, as before)
     min_contradiction_rate: float = 0.08  # … a rival the map contradicts this much (and contradiction_margin×
     contradiction_margin: float = 2.0     #     the winner's rate) loses whatever its support
     # geometric sanity
@@ -75,6 +83,11 @@ class VerificationConfig:
     def __post_init__(self) -> None:
         if self.min_margin < 1.0:
             raise ValueError(f"VerificationConfig.min_margin must be ≥ 1, got {self.min_margin}")
+        if self.ignore_margin < self.min_margin or self.contradiction_margin < 1.0 or \
+                not 0.0 <= self.min_contradiction_rate <= 1.0:
+            raise ValueError(f"VerificationConfig needs ignore_margin >= min_margin, contradiction_margin >= 1 and "
+                             f"min_contradiction_rate in [0, 1], got {self.ignore_margin}, "
+                             f"{self.contradiction_margin}, {self.min_contradiction_rate}")
         if self.covariance_scale <= 0:
             raise ValueError(f"VerificationConfig.covariance_scale must be > 0, got {self.covariance_scale}")
         if self.max_ratio is not None and not 0 < self.max_ratio <= 1:
@@ -315,7 +328,7 @@ class Verifier:
                 continue      # the whole map clearly contradicts the rival
             return (f"best {win.support} vs competing {r.support} supporting keypoints, whole-map "
                     f"contradiction rate {gw.contradiction_rate:.3f} vs {gr.contradiction_rate:.3f} "
-                    f"(needs margin {cfg.min_margin:g} in support and a higher rival rate, or a rival rate "
+                    f"(neither a {cfg.min_margin:g}x margin with a higher rival rate nor a rival rate "
                     f">= {cfg.min_contradiction_rate:g} and {cfg.contradiction_margin:g}x the best's)")
         return ""
 

@@ -75,13 +75,22 @@ def test_config_validation():
         VerificationConfig(covariance_scale=0)
     with pytest.raises(ValueError):
         VerificationConfig(max_ratio=1.5)
+    with pytest.raises(ValueError):
+        VerificationConfig(ignore_margin=1.2)
+    with pytest.raises(ValueError):
+        VerificationConfig(min_contradiction_rate=1.5)
 
 
 # ------------------------------------------------------------------------------------------- real pipeline
 
-@pytest.fixture(scope="module")
-def repeated_scene(tmp_path_factory):
-    """Map of the ``repeated`` preset's mapping frames (identical posters along every wall) + its queries."""
+#: localized fraction measured with the default verification (README): 18 of 24, 7 of 12 — none wrong
+MIN_LOCALIZED = {"repeated": 0.7, "repeated-small": 0.55}
+
+
+@pytest.fixture(scope="module", params=sorted(MIN_LOCALIZED))
+def repeated_scene(tmp_path_factory, request):
+    """Map of a repeated-structure preset's mapping frames (identical posters along every wall) + its
+    queries. ``repeated-small`` has the sparser map where every retrieved image can show the wrong place."""
     import torch
 
     from semcond_core.datasets.synthetic import load_synthetic
@@ -91,17 +100,18 @@ def repeated_scene(tmp_path_factory):
 
     torch.set_num_threads(2)
     cache = tmp_path_factory.mktemp("semcond_cache") / "synthetic"
-    train, test = load_synthetic("repeated", "train", cache=cache), load_synthetic("repeated", "test", cache=cache)
-    out = tmp_path_factory.mktemp("repeated_map") / "map"
+    name = request.param
+    train, test = load_synthetic(name, "train", cache=cache), load_synthetic(name, "test", cache=cache)
+    out = tmp_path_factory.mktemp(f"{name}_map") / "map"
     settings = MethodSettings(name="conditioned", max_keypoints=1024, reasoning=False)
     build_map(train, out, settings.build(device="cpu"), MapBuildConfig(settings=settings, progress=False))
     loc = Localizer.from_map(out, LocalizerConfig(device="cpu"))
     feats = {im.name: loc.extract(im.load_image()) for im in test}
-    yield loc, test, feats
+    yield loc, test, feats, name
     loc.bundle.close()
 
 
-def _run(loc, test, feats, verification: VerificationConfig):
+def _run(loc, test, feats, name: str, verification: VerificationConfig):
     from semcond_core.evaluation import evaluate_localization
     from semcond_core.localization import Localizer
 
@@ -118,14 +128,14 @@ def _run(loc, test, feats, verification: VerificationConfig):
 
 def test_repeated_scene_without_verification_publishes_wrong_poses(repeated_scene):
     m = _run(*repeated_scene, VerificationConfig(enabled=False))
-    assert m.localized_fraction == 1.0 and m.wrong_count >= 2       # measured: 3 of 24, ~1 m off, confident
+    assert m.localized_fraction == 1.0 and m.wrong_count >= 2       # measured: 3 of 24 / 4 of 12, ~1 m off
     assert m.within_3sigma_fraction < 0.9
 
 
 def test_repeated_scene_with_verification_has_no_wrong_pose(repeated_scene):
     m = _run(*repeated_scene, VerificationConfig())
     assert m.wrong_count == 0
-    assert m.localized_fraction >= 0.6                                 # measured: 17 of 24
+    assert m.localized_fraction >= MIN_LOCALIZED[repeated_scene[3]]
     assert m.within_3sigma_fraction >= 0.9 and m.recall["0.05m,5deg"] == m.localized_fraction
     assert m.reasons and all(r.split(":")[0] in REFUSAL_KINDS for r in m.reasons.values())
     assert all(r.startswith("ambiguous: ") for r in m.reasons.values())

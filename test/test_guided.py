@@ -1,0 +1,90 @@
+"""Whole-map guided scoring (semcond_core.guided) and the verifier's rule built on it, by hand."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from semcond_core.guided import GuidedConfig, GuidedScore, MapPoints, _pairs_within, guided_score
+from semcond_core.types import Camera, Features, Pose
+from semcond_core.verification import Hypothesis, VerificationConfig, Verifier
+
+CAM = Camera("PINHOLE", 640, 480, (500.0, 500.0, 319.5, 239.5))
+
+
+def _unit(v):
+    v = np.asarray(v, np.float32)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _points():
+    """Four points 5 m in front of the origin camera (looking +z), each seen from the origin; point 3 is
+    seen only from far off to the side (x = +10 m), so it is not predicted visible from the origin."""
+    xyz = np.array([[0, 0, 5], [1, 0, 5], [0, 1, 5], [-1, 0, 5]], float)
+    dt = np.eye(4, 8, dtype=np.float32)              # orthonormal texture descriptors
+    ds = np.eye(4, 3, dtype=np.float32) * 0 + 1.0    # one semantic class for all: C_s = 1
+    cams = np.array([[0, 0, 0], [0, 0, 0], [0, 0, 0], [10, 0, 5]], float)
+    ray = cams - xyz
+    dist = np.linalg.norm(ray, axis=1)
+    return MapPoints(xyz, dt, ds, np.arange(4), ray / dist[:, None], dist)
+
+
+def _query(desc_rows, pixels):
+    n = len(pixels)
+    dt = np.zeros((n, 8), np.float32)
+    for i, r in enumerate(desc_rows):
+        dt[i] = _unit(r)
+    return Features(np.asarray(pixels, np.float32), np.ones(n, np.float32), dt,
+                    np.ones((n, 3), np.float32) / np.sqrt(3), (640, 480))
+
+
+def test_pairs_within_is_brute_force():
+    rng = np.random.default_rng(0)
+    uv, kp = rng.uniform(0, 60, (50, 2)), rng.uniform(0, 60, (70, 2))
+    a, b = _pairs_within(uv, kp, 4.0)
+    d = np.linalg.norm(uv[:, None] - kp[None], axis=2)
+    assert sorted(zip(a.tolist(), b.tolist())) == sorted(zip(*np.nonzero(d <= 4.0)))
+
+
+def test_guided_score_counts_matches_and_contradictions_by_hand():
+    pts = _points()
+    proj = [CAM.project(p[None])[0] for p in pts.xyz]       # (319.5, 239.5), (419.5, 239.5), (319.5, 339.5), …
+    # keypoint 0 sits on point 0 and looks like it (C_f = C_t · C_s = 1 · 1); keypoint 1 sits 2 px from
+    # point 1 but looks like point 2 (C_t = 0): a contradiction; point 2 has no keypoint near: no evidence;
+    # keypoint 2 sits on point 3, which is not predicted visible (only seen from the side).
+    f = _query([[1, 0, 0, 0, 0, 0, 0, 0], [0, 0, 1, 0, 0, 0, 0, 0], [0, 0, 0, 1, 0, 0, 0, 0]],
+               [proj[0], proj[1] + [2.0, 0.0], proj[3]])
+    s = guided_score(Pose.identity(), CAM, f, pts, GuidedConfig())
+    assert (s.predicted, s.matched, s.keypoints, s.contradicted) == (3, 1, 1, 1)
+    assert s.contradiction_rate == pytest.approx(0.5)
+    # a pose 1 m to the side: point 0 lands 100 px away from keypoint 0, point 3 is still unseen from there
+    shifted = Pose(np.eye(3), np.array([-1.0, 0.0, 0.0]))
+    s2 = guided_score(shifted, CAM, f, pts, GuidedConfig())
+    # point 0 now lands on keypoint 2 and point 1 on keypoint 0, neither looks like them (C_t = 0)
+    assert (s2.predicted, s2.matched, s2.contradicted) == (3, 0, 2)
+    # distance out of range: from 20 m away nothing is predicted visible (scale ratio 4 > 2)
+    far = Pose(np.eye(3), np.array([0.0, 0.0, 15.0]))
+    assert guided_score(far, CAM, f, pts, GuidedConfig()).predicted == 0
+
+
+def _hyp(x: float, support: int) -> Hypothesis:
+    return Hypothesis(Pose(np.eye(3), np.array([x, 0.0, 0.0])), support, f"h{x}")
+
+
+@pytest.mark.parametrize("win,rival,rates,accepted", [
+    (400, 100, (0.3, 0.0), True),       # rival below 1/3 of the support: ignored whatever the map says
+    (400, 200, (0.01, 0.05), True),     # margin 2 in support and the map contradicts the rival more
+    (400, 200, (0.01, 0.0), False),     # margin 2 but the rival fits the whole map better: ambiguous
+    (400, 380, (0.01, 0.10), True),     # near-tie in support, the map clearly contradicts the rival
+    (400, 380, (0.06, 0.10), False),    # … but not twice as often as the winner
+    (400, 380, (0.0, 0.05), False),     # … or not often enough (< 0.08)
+])
+def test_refusal_rule(win, rival, rates, accepted):
+    w, r = _hyp(0.0, win), _hyp(1.0, rival)
+    table = {0.0: rates[0], 1.0: rates[1]}
+
+    def guided(pose: Pose) -> GuidedScore:
+        c = int(round(1000 * table[float(pose.t[0])]))
+        return GuidedScore(predicted=1000, matched=1000 - c, keypoints=1000 - c, contradicted=c)
+
+    reason = Verifier(VerificationConfig())._refusal(w, [r], guided)
+    assert (reason == "") == accepted
