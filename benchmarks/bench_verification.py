@@ -50,6 +50,39 @@ def _build_map(dataset: str, frames: str, out: Path, method: str, max_keypoints:
         raise RuntimeError(f"map build failed for {dataset}")
 
 
+def explain(loc, feats, camera, gt) -> list[dict]:
+    """Every pose hypothesis the verifier weighs for one query (as ``localize_features`` without a prior
+    builds them), with its error against the ground truth, its support and its whole-map score: the
+    evidence behind a refusal (is the true pose among them, and how far ahead is it?)."""
+    from semcond_core.retrieval import retrieve
+    from semcond_core.verification import Candidates, merge_best, pose_distance
+
+    cand = retrieve(feats.global_descriptor, loc.bundle.global_descriptors, loc.config.retrieval_k)
+    groups = loc.image_matches(feats, cand)
+    q, p, _ = merge_best(groups)
+    solve = lambda a, b, final: loc._solve_pose(a, b, camera, final)  # noqa: E731
+    merged = solve(feats.keypoints[q].astype(np.float64), loc.bundle.points_xyz(p), True)
+    if merged is None:
+        return []
+    cands = Candidates.of(groups, feats.keypoints, loc.bundle.points_xyz)
+    hyps = loc.verifier.hypotheses(groups, cands, feats.keypoints, camera, loc.bundle.points_xyz, solve, merged[0],
+                                   loc._shared_points)
+    scorer = loc._guided_scorer(feats, camera)
+    out = []
+    for h in sorted(hyps, key=lambda h: -h.support):
+        e_m, e_deg = pose_distance(h.pose, gt)
+        g = scorer(h.pose)
+        out.append({"source": h.source, "error_m": round(e_m, 4), "error_deg": round(e_deg, 2), "support": h.support,
+                    "map_predicted": g.predicted, "map_matched": g.matched, "map_contradicted": g.contradicted,
+                    "contradiction_rate": round(g.contradiction_rate, 4)})
+    truth = scorer(gt)
+    out.append({"source": "ground truth", "error_m": 0.0, "error_deg": 0.0, "support": cands.support(
+        gt, camera, loc.config.verification.support_px)[0], "map_predicted": truth.predicted,
+        "map_matched": truth.matched, "map_contradicted": truth.contradicted,
+        "contradiction_rate": round(truth.contradiction_rate, 4)})
+    return out
+
+
 def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
               variants: dict[str, VerificationConfig]) -> dict:
     from semcond_core.datasets import load_dataset
@@ -69,10 +102,12 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
     ms: dict[str, list] = {k: [] for k in variants}
     stage: dict[str, list] = {k: [] for k in variants}
     extract_ms = []
+    query_feats = []
     for im in queries:
         t = time.perf_counter()
         feats = base.extract(im.load_image())
         extract_ms.append((time.perf_counter() - t) * 1e3)
+        query_feats.append(feats)
         for k, loc in locs.items():
             t = time.perf_counter()
             res = loc.localize_features(feats, im.camera)
@@ -106,6 +141,11 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
             "refusals": sorted({r.split(":")[0] for r in why[k].values()}),
             "failed": why[k],
         }
+        if k == "default":
+            feats_of = dict(zip([im.name for im in queries], query_feats))
+            cams = {im.name: im.camera for im in queries}
+            out["variants"][k]["refusal_evidence"] = {
+                n: explain(locs[k], feats_of[n], cams[n], gt[n]) for n in why[k] if why[k][n].startswith("ambiguous")}
         log.info("%s %-22s localized %.3f wrong %d within3σ %s median %.2f cm  total %.0f ms (extract %.0f)",
                  name, k, j["localized_fraction"], j["wrong_count"], j["within_3sigma_fraction"],
                  100 * (j["median_translation_m"] or np.inf), total, e0)

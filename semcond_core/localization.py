@@ -308,11 +308,16 @@ class Localizer:
         timings["total"] = (time.perf_counter() - t0) * 1e3
         return LocalizationResult(True, pose, n_inl, n, cov, dict(timings), names, "")
 
-    def _guided_scorer(self, features: Features, camera: Camera):
-        """pose → whole-map guided score of ``features`` (the map's points indexed once, on first use)."""
+    def map_points(self) -> MapPoints:
+        """The map's points indexed for whole-map scoring (built on first use: reads every map image's
+        features once; the node calls it in its warm-up)."""
         if self._map_points is None:
             self._map_points = MapPoints.from_bundle(self.bundle)
-        points, cfg = self._map_points, self.config.verification.guided
+        return self._map_points
+
+    def _guided_scorer(self, features: Features, camera: Camera):
+        """pose → whole-map guided score of ``features`` (:mod:`semcond_core.guided`)."""
+        points, cfg = self.map_points(), self.config.verification.guided
         return lambda pose: guided_score(pose, camera, features, points, cfg)
 
     def _shared_points(self, i: int) -> dict[int, int]:

@@ -324,6 +324,8 @@ def _make_node_class():
                 bundle = _bundle(self.localizer)
                 for i in range(min(len(getattr(bundle, "names", ()) or ()), WARMUP_PRELOAD_MAX)):
                     bundle.features(i)  # read the map's features now, not during the first frames
+                if self.params["verify"] and hasattr(self.localizer, "map_points"):
+                    self.localizer.map_points()  # the whole-map index of the verification, once
                 if cam is not None and hasattr(self.localizer, "localize_features"):
                     self.localizer.localize_features(feats, cam)  # first-call costs of matching and PnP
             except Exception as err:  # a warm-up failure is not fatal; real frames will report it
