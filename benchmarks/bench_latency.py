@@ -490,8 +490,10 @@ def measure_inprocess(configs: Sequence[NodeConfig], frames: Sequence[tuple[Any,
 # report
 # ----------------------------------------------------------------------------------------------
 def verification_cost(rows: Sequence[dict]) -> list[dict]:
-    """Per keypoint count (fp32): p50 with verification / p50 without, same run (issue #11: ≤ 1.1)."""
-    by = {(r["keypoints"], r.get("verify", True)): r for r in rows if r["precision"] == "fp32"}
+    """Per keypoint count (fp32, the conditioned method): p50 with verification / p50 without, same run
+    (issue #11: ≤ 1.1). Rows of the LighterGlue baseline nodes are not part of the pairing."""
+    by = {(r["keypoints"], r.get("verify", True)): r for r in rows
+          if r["precision"] == "fp32" and r.get("method", "conditioned") == "conditioned"}
     out = []
     for (kp, verify), r in sorted(by.items()):
         base = by.get((kp, False))

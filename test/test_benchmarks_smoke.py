@@ -180,7 +180,8 @@ def test_verification_cost_pairs_fp32_rows_of_the_same_run():
     rows = [dict(_row(1024, "fp32", 330.0, 3, [0.01] * 3), verify=True),
             dict(_row(1024, "fp32", 300.0, 3, [0.01] * 3), verify=False),
             dict(_row(1024, "bf16", 200.0, 3, [0.01] * 3), verify=True),
-            dict(_row(2048, "fp32", 500.0, 3, [0.01] * 3), verify=True)]   # no baseline: not reported
+            dict(_row(2048, "fp32", 500.0, 3, [0.01] * 3), verify=True),   # no baseline: not reported
+            dict(_row(1024, "fp32", 2600.0, 3, [0.01] * 3), verify=True, method="lighterglue")]  # not paired
     cost = bl.verification_cost(rows)
     assert [c["keypoints"] for c in cost] == [1024] and cost[0]["ratio"] == pytest.approx(1.1)
     assert bl.NodeConfig(1024, "fp32", "m", verify=False).label == "1024kp-fp32-noverify"
