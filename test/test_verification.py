@@ -139,3 +139,25 @@ def test_repeated_scene_with_verification_has_no_wrong_pose(repeated_scene):
     assert m.within_3sigma_fraction >= 0.9 and m.recall["0.05m,5deg"] == m.localized_fraction
     assert m.reasons and all(r.split(":")[0] in REFUSAL_KINDS for r in m.reasons.values())
     assert all(r.startswith("ambiguous: ") for r in m.reasons.values())
+
+
+def test_support_margin_alone_publishes_a_wrong_pose_on_repeated_small(repeated_scene):
+    """The whole-map test is what removes the last wrong pose: without it (the rule before) repeated-small
+    publishes one ~0.8 m off (measured: frame 6, 344 vs 184 supporting keypoints for the true place)."""
+    if repeated_scene[3] != "repeated-small":
+        pytest.skip("measured on repeated-small")
+    m = _run(*repeated_scene, VerificationConfig(whole_map=False))
+    assert m.wrong_count >= 1
+
+
+def test_refusal_evidence_lists_every_hypothesis_and_the_truth(repeated_scene):
+    from benchmarks.bench_verification import explain
+
+    loc, test, feats, _ = repeated_scene
+    refused = [im for im in test if not loc.localize_features(feats[im.name], im.camera).success]
+    assert refused
+    im = refused[0]
+    ev = explain(loc, feats[im.name], im.camera, im.cam_from_world)
+    assert len(ev) >= 3 and ev[-1]["source"] == "ground truth" and ev[-1]["error_m"] == 0.0
+    assert [h["support"] for h in ev[:-1]] == sorted((h["support"] for h in ev[:-1]), reverse=True)
+    assert all(0.0 <= h["contradiction_rate"] <= 1.0 and h["map_predicted"] > 0 for h in ev)
