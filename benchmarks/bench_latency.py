@@ -490,8 +490,10 @@ def measure_inprocess(configs: Sequence[NodeConfig], frames: Sequence[tuple[Any,
 # report
 # ----------------------------------------------------------------------------------------------
 def verification_cost(rows: Sequence[dict]) -> list[dict]:
-    """Per keypoint count (fp32): p50 with verification / p50 without, same run (issue #11: ≤ 1.1)."""
-    by = {(r["keypoints"], r.get("verify", True)): r for r in rows if r["precision"] == "fp32"}
+    """Per keypoint count (fp32, the conditioned method): p50 with verification / p50 without, same run
+    (issue #11: ≤ 1.1). Rows of the LighterGlue baseline nodes are not part of the pairing."""
+    by = {(r["keypoints"], r.get("verify", True)): r for r in rows
+          if r["precision"] == "fp32" and r.get("method", "conditioned") == "conditioned"}
     out = []
     for (kp, verify), r in sorted(by.items()):
         base = by.get((kp, False))
@@ -607,7 +609,7 @@ def run_benchmark(config: LatencyConfig = LatencyConfig()) -> dict[str, Any]:
     configs = [NodeConfig(kp, p, str(maps[kp])) for kp in config.keypoints for p in config.precisions]
     if config.verify_baseline:
         configs += [NodeConfig(kp, "fp32", str(maps[kp]), verify=False) for kp in config.keypoints]
-    configs += [NodeConfig(kp, p, str(base_maps[kp]), BASELINE_METHOD)
+    configs += [NodeConfig(kp, p, str(base_maps[kp]), method=BASELINE_METHOD)
                 for kp in base_maps for p in config.baseline_precisions]
     ablation = {}
     if config.ablation_repeats > 0:
