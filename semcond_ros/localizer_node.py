@@ -636,17 +636,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         # pycolmap's glog installs a failure handler for SIGTERM when it is imported: put ours back
         return {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
 
+    # pycolmap's glog installs a SIGTERM "failure" handler (it kills the process) when it is imported: import it
+    # before ours is installed the first time, so that ours is never replaced once in place (a SIGTERM that came
+    # between the two imports, with ours already set, used to kill the node with -15).
+    try:
+        import pycolmap  # noqa: F401
+    except ImportError:  # pragma: no cover - a core dependency
+        pass
     old = install()
     node = None
     code = 0
     try:
         from rclpy.exceptions import NameValidationException, ParameterException
 
-        try:  # pycolmap's glog installs a SIGTERM "failure" handler on import: import it first, then ours
-            import pycolmap  # noqa: F401
-        except ImportError:  # pragma: no cover - a core dependency
-            pass
-        install()
 
         try:
             rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
