@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import statistics
 import tempfile
 import time
@@ -133,25 +134,85 @@ def ray_overheads(executor, settings, features) -> dict[str, float]:
             "put_features_ms": round(put, 3), "get_features_ms": round(get, 3)}
 
 
+def proc_cpu_s(pid: int) -> float | None:
+    """CPU seconds (user + system, all threads) a process has used so far (None: gone / no /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def proc_nice(pid: int) -> int | None:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[16])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def system_busy_s() -> float | None:
+    """CPU seconds all cores of this machine have been busy since boot (/proc/stat; None: no /proc)."""
+    try:
+        f = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    except (OSError, ValueError):
+        return None
+    idle = f[3] + (f[4] if len(f) > 4 else 0)  # idle + iowait
+    return (sum(f[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+
+
 def interleaved_scaling(executors: dict[int, Any], images: list, method, settings, rounds: int,
                         per_round: int) -> dict[str, Any]:
     """Extraction images/s of each worker count, measured in alternating rounds (W = 1, 2, …, then again)
     on the same images, so that a neighbour's load on a shared machine hits every W alike; the ratio to
-    W = 1 is taken round by round and its median reported."""
+    W = 1 is taken round by round and its median reported. Also per round: the workers' CPU seconds per
+    image (process user + system time) and their CPU utilisation (CPU s / wall s per worker): a worker
+    count that scales has the same CPU s per image as one worker, and utilisation < 1 means the worker
+    waited for a core (load), not that the work grew. ``other_cores_busy``: cores kept busy by everything
+    else on the machine during the round (system busy time minus the workers' and this driver's, per wall
+    second: Ray's own daemons and the neighbours), ``driver_cores_busy`` this driver's share."""
     per: dict[int, list[float]] = {w: [] for w in executors}
+    cpu_per_image: dict[int, list[float]] = {w: [] for w in executors}
+    util: dict[int, list[float]] = {w: [] for w in executors}
+    others: dict[int, list[float]] = {w: [] for w in executors}
+    driver: dict[int, list[float]] = {w: [] for w in executors}
     loads = []
     for r in range(rounds):
         batch = images[(r * per_round) % len(images):][:per_round]
         loads.append(load_average())
         for w, ex in executors.items():
+            pids = ex.worker_pids()
+            c0 = [proc_cpu_s(p) for p in pids]
+            b0, d0 = system_busy_s(), proc_cpu_s(os.getpid())
             t0 = time.perf_counter()
             n = sum(1 for res in ex.extract(batch, method, settings) if res.error is None)
-            per[w].append(n / (time.perf_counter() - t0))
+            wall = time.perf_counter() - t0
+            c1 = [proc_cpu_s(p) for p in pids]
+            b1, d1 = system_busy_s(), proc_cpu_s(os.getpid())
+            per[w].append(n / wall)
+            if None not in c0 + c1:
+                used = [b - a for a, b in zip(c0, c1)]
+                cpu_per_image[w].append(sum(used) / max(n, 1))
+                util[w].append(sum(used) / (wall * len(used)))
+                if None not in (b0, b1, d0, d1):
+                    driver[w].append((d1 - d0) / wall)
+                    others[w].append(max(b1 - b0 - sum(used) - (d1 - d0), 0.0) / wall)
     ratios = {w: [a / b for a, b in zip(per[w], per[1])] for w in per if w != 1}
+
+    def med(d: dict[int, list[float]]) -> dict[str, float | None]:
+        return {str(w): round(statistics.median(v), 4) if v else None for w, v in d.items()}
+
     return {"rounds": rounds, "images_per_round": per_round, "load_per_round": loads,
             "images_per_s": {str(w): [round(v, 3) for v in vs] for w, vs in per.items()},
             "ratio_to_1_worker": {str(w): [round(v, 3) for v in vs] for w, vs in ratios.items()},
-            "median_ratio_to_1_worker": {str(w): round(statistics.median(vs), 3) for w, vs in ratios.items()}}
+            "median_ratio_to_1_worker": {str(w): round(statistics.median(vs), 3) for w, vs in ratios.items()},
+            "worker_cpu_s_per_image": {str(w): [round(v, 4) for v in vs] for w, vs in cpu_per_image.items()},
+            "median_worker_cpu_s_per_image": med(cpu_per_image),
+            "worker_cpu_utilisation": {str(w): [round(v, 3) for v in vs] for w, vs in util.items()},
+            "median_worker_cpu_utilisation": med(util),
+            "other_cores_busy": {str(w): [round(v, 3) for v in vs] for w, vs in others.items()},
+            "median_other_cores_busy": med(others),
+            "driver_cores_busy": {str(w): [round(v, 3) for v in vs] for w, vs in driver.items()},
+            "worker_nice": {str(w): [proc_nice(p) for p in ex.worker_pids()] for w, ex in executors.items()}}
 
 
 def topk_cost(dim: int, n: int) -> dict[str, float]:

@@ -43,6 +43,10 @@ class ExecutorConfig:
     inflight_per_worker: int = 2     # tasks queued per worker (keeps workers busy while results are stored)
     max_retries: int = 3             # restarts of a dead worker / retries of its tasks
     temp_dir: str | None = None      # Ray session directory of a local instance (default: Ray's)
+    worker_niceness: int = 0         # nice value of a local instance's workers: Ray's default (15) makes them yield
+                                     # to every other process, so on a shared machine they starve (measured: 2
+                                     # workers 1.08x of 1 at nice 15 beside one busy core); a cluster's own setting
+                                     # is `RAY_worker_niceness=0 ray start ...`
 
 
 @dataclass(frozen=True)

@@ -77,6 +77,7 @@ class RayExecutor:
                           num_gpus=int(round(workers * cfg.gpus_per_worker)) if cfg.gpus_per_worker else None)
             if cfg.temp_dir:
                 kwargs["_temp_dir"] = str(cfg.temp_dir)
+            kwargs["_system_config"] = {"worker_niceness": int(cfg.worker_niceness)}
             self._started_here = True
         try:
             ray.init(**kwargs)
