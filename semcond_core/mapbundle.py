@@ -23,7 +23,7 @@ import urllib.parse
 from collections import OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any, Iterable, Iterator, Mapping
 
 import numpy as np
 
@@ -143,7 +143,7 @@ class FeatureStore:
     (−1 = no 3D point), ``global_descriptor`` (G,) float32 (may be absent); attributes ``name``,
     ``image_size`` (w, h) and ``complete`` (set last, so a group interrupted mid-write is ignored).
     File attributes: ``format``, ``version``, ``identity`` (JSON) and ``identity_sha``.
-    Every :meth:`put` flushes, which is what makes an interrupted build resumable.
+    Every :meth:`put` / :meth:`put_many` flushes, which is what makes an interrupted build resumable.
     """
 
     def __init__(self, path: str | Path, mode: str = "r") -> None:
@@ -202,22 +202,35 @@ class FeatureStore:
 
     def put(self, name: str, features: Features) -> None:
         """Store one image's features (replacing any) and flush to disk."""
-        key = _key(name)
-        if key in self._images:
-            del self._images[key]
-        g = self._images.create_group(key)
-        n = len(features)
-        g.create_dataset("keypoints", data=np.asarray(features.keypoints, np.float32).reshape(n, 2))
-        g.create_dataset("scores", data=np.asarray(features.scores, np.float32).reshape(n))
-        g.create_dataset("desc_texture", data=np.asarray(features.desc_texture, np.float16).reshape(n, -1))
-        g.create_dataset("desc_semantic", data=np.asarray(features.desc_semantic, np.float16).reshape(n, -1))
-        g.create_dataset("point3D_ids", data=np.full(n, -1, np.int64))
-        if features.global_descriptor is not None:
-            g.create_dataset("global_descriptor", data=np.asarray(features.global_descriptor, np.float32).ravel())
-        g.attrs["name"] = name
-        g.attrs["image_size"] = np.asarray(features.image_size, np.int64)
-        g.attrs["complete"] = True
-        self._f.flush()
+        self.put_many([(name, features)])
+
+    def put_many(self, items: Iterable[tuple[str, Features]]) -> None:
+        """Store several images' features (replacing any), then flush once: the same groups as one
+        :meth:`put` per image at a fraction of the driver's time (datasets through
+        :func:`~semcond_core.h5write.write_datasets`; descriptors already in float16 are not converted)."""
+        from .h5write import write_datasets
+
+        wrote = False
+        for name, features in items:
+            key = _key(name)
+            if key in self._images:
+                del self._images[key]
+            g = self._images.create_group(key)
+            n = len(features)
+            data = {"keypoints": np.asarray(features.keypoints, np.float32).reshape(n, 2),
+                    "scores": np.asarray(features.scores, np.float32).reshape(n),
+                    "desc_texture": np.asarray(features.desc_texture, np.float16).reshape(n, -1),
+                    "desc_semantic": np.asarray(features.desc_semantic, np.float16).reshape(n, -1),
+                    "point3D_ids": np.full(n, -1, np.int64)}
+            if features.global_descriptor is not None:
+                data["global_descriptor"] = np.asarray(features.global_descriptor, np.float32).ravel()
+            write_datasets(g, data)
+            g.attrs["name"] = name
+            g.attrs["image_size"] = np.asarray(features.image_size, np.int64)
+            g.attrs["complete"] = True
+            wrote = True
+        if wrote:
+            self._f.flush()
 
     def get(self, name: str) -> Features:
         """Features of one image, descriptors as float32."""

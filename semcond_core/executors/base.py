@@ -41,6 +41,8 @@ class ExecutorConfig:
     extract_batch: int = 4           # images per extraction task
     chunk_pairs: int = 64            # pairs per matching task (a chunk never splits one query image's pairs)
     inflight_per_worker: int = 2     # tasks queued per worker (keeps workers busy while results are stored)
+    store_batch: int = 16            # extracted images per features.h5 write (one flush) on the driver ...
+    store_interval_s: float = 2.0    # ... or fewer when this long has passed since the last write
     max_retries: int = 3             # restarts of a dead worker / retries of its tasks
     temp_dir: str | None = None      # Ray session directory of a local instance (default: Ray's)
     worker_niceness: int = 0         # nice value of a local instance's workers: Ray's default (15) makes them yield
@@ -80,8 +82,10 @@ class Executor(Protocol):
         ...
 
     def match(self, chunks: Sequence["PairChunk"], feature_source: Callable[[int], Features], method,
-              settings, context) -> Iterator[list[PairResult]]:
-        """Matches + verification of each chunk (one list per chunk, in any order)."""
+              settings, context, names: Sequence[str] | None = None) -> Iterator[list[PairResult]]:
+        """Matches + verification of each chunk (one list per chunk, in any order); ``feature_source`` gives an
+        image's features by dataset index (``names``: the dataset's image names, lets an executor reuse what
+        its last :meth:`extract` produced)."""
         ...
 
     def close(self) -> None: ...

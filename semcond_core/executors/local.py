@@ -22,7 +22,7 @@ class LocalExecutor:
                 self.on_progress("extract", n)
 
     def match(self, chunks: Sequence[PairChunk], feature_source: Callable[[int], Features], method, settings,
-              context: VerifyContext) -> Iterator[list[PairResult]]:
+              context: VerifyContext, names: Sequence[str] | None = None) -> Iterator[list[PairResult]]:
         for n, chunk in enumerate(chunks, start=1):
             yield match_chunk(method, chunk, {k: feature_source(k) for k in chunk.images}, context)
             if self.on_progress:

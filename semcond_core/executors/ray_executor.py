@@ -61,6 +61,7 @@ class RayExecutor:
         self._started_here = False
         self._workers: list[Any] = []
         self._settings_key: tuple | None = None
+        self._extracted: dict[str, Any] = {}   # image name → object ref of its ExtractionResult (last extract)
         self._connect()
 
     # ------------------------------------------------------------------ cluster
@@ -124,6 +125,7 @@ class RayExecutor:
         return self.ray.get([w.pid.remote() for w in self._workers])
 
     def _kill_workers(self) -> None:
+        self._extracted.clear()
         for w in self._workers:
             self.ray.kill(w)
         self._workers = []
@@ -136,12 +138,13 @@ class RayExecutor:
             self.ray.shutdown()
 
     # ------------------------------------------------------------------ scheduling
-    def _run(self, workers: list[Any], tasks: Iterable[Any], submit: Callable[[Any, Any], Any],
-             stage: str) -> Iterator[Any]:
-        """Submit ``tasks`` to ``workers`` (at most ``inflight_per_worker`` each), yield results as they come."""
+    def _run(self, workers: list[Any], tasks: Iterable[Any], submit: Callable[[Any, Any], list[Any]],
+             stage: str) -> Iterator[list[Any]]:
+        """Submit ``tasks`` to ``workers`` (at most ``inflight_per_worker`` each; ``submit`` returns the task's
+        object refs, all sealed together when it finishes), yield each task's results as they come."""
         ray = self.ray
         pending = iter(tasks)
-        inflight: dict[Any, Any] = {}
+        inflight: dict[Any, tuple[Any, list[Any]]] = {}
         load = {id(w): 0 for w in workers}
         done = 0
 
@@ -151,17 +154,17 @@ class RayExecutor:
                     task = next(pending, None)
                     if task is None:
                         return
-                    inflight[submit(w, task)] = w
+                    refs = submit(w, task)
+                    inflight[refs[0]] = (w, refs)
                     load[id(w)] += 1
 
         fill()
         while inflight:
             ready, _ = ray.wait(list(inflight), num_returns=1)
-            ref = ready[0]
-            w = inflight.pop(ref)
+            w, refs = inflight.pop(ready[0])
             load[id(w)] -= 1
             try:
-                result = ray.get(ref)
+                result = ray.get(refs)
             except ray.exceptions.RayError as err:
                 for r in inflight:
                     try:
@@ -171,25 +174,43 @@ class RayExecutor:
                 raise _unwrap(ray, err) from None
             fill()
             done += 1
-            yield result
+            yield result, refs
             if self.on_progress:
                 self.on_progress(stage, done)
 
     # ------------------------------------------------------------------ stages
     def extract(self, images: Sequence, method, settings) -> Iterator[ExtractionResult]:
+        """Each image is its own task return (``num_returns``): the driver keeps the references, so that the
+        matching stage passes them on instead of reading the features back and putting them again."""
         workers = self.workers(settings)
+        self._extracted.clear()
         b = max(int(self.config.extract_batch), 1)
         batches = (list(images[k:k + b]) for k in range(0, len(images), b))
-        for results in self._run(workers, batches, lambda w, batch: w.extract.remote(batch), "extract"):
-            yield from results
+
+        def submit(w, batch):
+            refs = w.extract.options(num_returns=len(batch)).remote(batch)
+            return refs if isinstance(refs, list) else [refs]
+
+        for results, refs in self._run(workers, batches, submit, "extract"):
+            for res, r in zip(results, refs):
+                if res.error is None:
+                    self._extracted[res.name] = r
+                yield res
 
     def match(self, chunks: Sequence[PairChunk], feature_source: Callable[[int], Features], method, settings,
-              context: VerifyContext) -> Iterator[list[PairResult]]:
+              context: VerifyContext, names: Sequence[str] | None = None) -> Iterator[list[PairResult]]:
+        """``names`` (dataset order): images extracted by this executor's last :meth:`extract` are taken from the
+        object store as they are; the others (cached in ``features.h5`` by an earlier run) are read with
+        ``feature_source`` and put there once (an LRU of references)."""
         workers = self.workers(settings)
         refs: OrderedDict[int, Any] = OrderedDict()
         cache_size = max(int(getattr(context.config, "feature_cache_size", 256)), 2)
+        extracted = self._extracted if names is not None else {}
 
         def ref(k: int):
+            r = extracted.get(names[k]) if extracted else None
+            if r is not None:
+                return r
             r = refs.get(k)
             if r is None:
                 r = refs[k] = self.ray.put(feature_source(k))
@@ -200,6 +221,10 @@ class RayExecutor:
             return r
 
         def submit(w, chunk: PairChunk):
-            return w.match.remote(chunk, context.subset(chunk.images), *[ref(k) for k in chunk.images])
+            return [w.match.remote(chunk, context.subset(chunk.images), *[ref(k) for k in chunk.images])]
 
-        yield from self._run(workers, chunks, submit, "match")
+        try:
+            for results, _ in self._run(workers, chunks, submit, "match"):
+                yield results[0]
+        finally:
+            self._extracted.clear()  # frees the object store

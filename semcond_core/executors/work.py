@@ -8,6 +8,8 @@ import os
 from dataclasses import dataclass
 from typing import Mapping, Sequence
 
+import numpy as np
+
 from ..errors import DatasetError, SemcondError
 from ..types import Camera, Features, Pose
 from .base import ExtractionResult, PairChunk, PairResult
@@ -15,9 +17,31 @@ from .base import ExtractionResult, PairChunk, PairResult
 log = logging.getLogger(__name__)
 
 
+def storage_form(f: Features) -> Features:
+    """``f`` as ``features.h5`` stores it (float16 descriptors, float32 keypoints / scores / global
+    descriptor): done by the worker, so the driver's write converts nothing and half the bytes travel."""
+    n = len(f)
+    glob = None if f.global_descriptor is None else np.asarray(f.global_descriptor, np.float32).ravel()
+    return Features(np.asarray(f.keypoints, np.float32).reshape(n, 2), np.asarray(f.scores, np.float32).reshape(n),
+                    np.asarray(f.desc_texture, np.float16).reshape(n, -1),
+                    np.asarray(f.desc_semantic, np.float16).reshape(n, -1),
+                    tuple(int(v) for v in f.image_size), glob)
+
+
+def compute_form(f: Features) -> Features:
+    """Stored features as :meth:`~semcond_core.mapbundle.FeatureStore.get` returns them (float32 descriptors):
+    what matching uses on every executor, so a chunk matched from the object store equals one matched from
+    ``features.h5``."""
+    if f.desc_texture.dtype == np.float32 and f.desc_semantic.dtype == np.float32:
+        return f
+    return Features(f.keypoints, f.scores, f.desc_texture.astype(np.float32), f.desc_semantic.astype(np.float32),
+                    f.image_size, f.global_descriptor)
+
+
 def extract_image(method, image) -> ExtractionResult:
-    """Features of one ``PosedImage`` (with the tiny-image global descriptor when the method has none);
-    a bad image (unreadable, wrong size) is an :class:`ExtractionResult` with ``error``, not an exception."""
+    """Features of one ``PosedImage`` in :func:`storage_form` (with the tiny-image global descriptor when the
+    method has none); a bad image (unreadable, wrong size) is an :class:`ExtractionResult` with ``error``,
+    not an exception."""
     from ..retrieval import tiny_image_descriptor
 
     try:
@@ -32,7 +56,7 @@ def extract_image(method, image) -> ExtractionResult:
     if feats.global_descriptor is None:
         feats = Features(feats.keypoints, feats.scores, feats.desc_texture, feats.desc_semantic,
                          feats.image_size, tiny_image_descriptor(img))
-    return ExtractionResult(image.name, feats)
+    return ExtractionResult(image.name, storage_form(feats))
 
 
 @dataclass(frozen=True)
@@ -94,8 +118,13 @@ class MapWorker:
     def pid(self) -> int:
         return os.getpid()
 
-    def extract(self, images: Sequence) -> list[ExtractionResult]:
-        return [extract_image(self.method, im) for im in images]
+    def extract(self, images: Sequence) -> ExtractionResult | tuple[ExtractionResult, ...]:
+        """One result per image: called with ``num_returns=len(images)``, so that each image's features are
+        an object of their own in the object store (the matching tasks take them from there)."""
+        out = tuple(extract_image(self.method, im) for im in images)
+        return out[0] if len(out) == 1 else out
 
-    def match(self, chunk: PairChunk, context: VerifyContext, *features: Features) -> list[PairResult]:
-        return match_chunk(self.method, chunk, dict(zip(chunk.images, features)), context)
+    def match(self, chunk: PairChunk, context: VerifyContext, *features: Features | ExtractionResult) -> list[PairResult]:
+        """``features``: one per image of the chunk, as features or as the extraction result holding them."""
+        feats = [compute_form(f.features if isinstance(f, ExtractionResult) else f) for f in features]
+        return match_chunk(self.method, chunk, dict(zip(chunk.images, feats)), context)
