@@ -135,6 +135,12 @@ def _h5py():
     return h5py
 
 
+def as_rows(a, dtype, n: int) -> np.ndarray:
+    """``a`` as an (n, D) array of ``dtype`` (also for n = 0, where ``reshape(0, -1)`` fails)."""
+    a = np.asarray(a, dtype)
+    return a.reshape(n, -1) if n else a.reshape(0, a.shape[-1] if a.ndim > 1 else 0)
+
+
 class FeatureStore:
     """``features.h5``: one group ``images/<quoted name>`` per image.
 
@@ -219,8 +225,8 @@ class FeatureStore:
             n = len(features)
             data = {"keypoints": np.asarray(features.keypoints, np.float32).reshape(n, 2),
                     "scores": np.asarray(features.scores, np.float32).reshape(n),
-                    "desc_texture": np.asarray(features.desc_texture, np.float16).reshape(n, -1),
-                    "desc_semantic": np.asarray(features.desc_semantic, np.float16).reshape(n, -1),
+                    "desc_texture": as_rows(features.desc_texture, np.float16, n),
+                    "desc_semantic": as_rows(features.desc_semantic, np.float16, n),
                     "point3D_ids": np.full(n, -1, np.int64)}
             if features.global_descriptor is not None:
                 data["global_descriptor"] = np.asarray(features.global_descriptor, np.float32).ravel()

@@ -5,8 +5,8 @@ Feature extraction is cached in ``features.h5`` in small batches as results arri
 what arrived is written when a build is interrupted) and pair matching + verification chunk by chunk in
 ``pairs.h5`` (:mod:`semcond_core.pairstore`), so a build that was killed resumes where it stopped: images
 and pairs already cached are not redone. Both stages run on an executor (:mod:`semcond_core.executors`:
-this process, or Ray workers); the database and the reconstruction are redone on every run. ``map.yaml`` is written last; see :mod:`semcond_core.mapbundle`
-for the format.
+this process, or Ray workers); the database and the reconstruction are redone on every run. ``map.yaml``
+is written last; see :mod:`semcond_core.mapbundle` for the format.
 """
 from __future__ import annotations
 

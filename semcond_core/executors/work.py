@@ -20,11 +20,12 @@ log = logging.getLogger(__name__)
 def storage_form(f: Features) -> Features:
     """``f`` as ``features.h5`` stores it (float16 descriptors, float32 keypoints / scores / global
     descriptor): done by the worker, so the driver's write converts nothing and half the bytes travel."""
+    from ..mapbundle import as_rows
+
     n = len(f)
     glob = None if f.global_descriptor is None else np.asarray(f.global_descriptor, np.float32).ravel()
     return Features(np.asarray(f.keypoints, np.float32).reshape(n, 2), np.asarray(f.scores, np.float32).reshape(n),
-                    np.asarray(f.desc_texture, np.float16).reshape(n, -1),
-                    np.asarray(f.desc_semantic, np.float16).reshape(n, -1),
+                    as_rows(f.desc_texture, np.float16, n), as_rows(f.desc_semantic, np.float16, n),
                     tuple(int(v) for v in f.image_size), glob)
 
 
