@@ -22,16 +22,18 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import shutil
 import statistics
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from benchmarks.common import load_average, machine_info, passive_omp_wait, peak_rss_mb, save_figure, set_threads, write_json
-from benchmarks.mapping_model import CostModel, fit
+from benchmarks.mapping_model import fit
 
 log = logging.getLogger(__name__)
 
@@ -42,16 +44,18 @@ MAX_KEYPOINTS = 1024
 PREDICT_N = (10_000, 100_000)
 PREDICT_W = (1, 2, 4, 8, 16, 32, 64, 128)
 TOPK_N = 10_000
-SCALING_ROUNDS = 4
+SCALING_ROUNDS = 6
 SCALING_IMAGES = 24
 
 
-def _median_ms(fn, repeats: int) -> float:
+def _median_ms(fn, repeats: int, clock=time.perf_counter) -> float:
+    """Median milliseconds of ``fn`` on ``clock`` (``time.process_time``: the CPU this process spends,
+    whatever the load)."""
     ts = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        ts.append((time.perf_counter() - t0) * 1e3)
+        ts.append((clock() - t0) * 1e3)
     return statistics.median(ts)
 
 
@@ -75,16 +79,58 @@ def scene(quick: bool):
     return load_7scenes(root, "all", kind="synthetic"), f"{w}x{h}"
 
 
+class CpuSpans:
+    """An executor wrapper that measures, per stage (``extract`` / ``match``), the CPU seconds of the
+    driver's main thread (``driver_cpu_s``: storing results in the HDF5 caches, deserialising them,
+    submitting tasks — the driver's serial work), of the whole driver process (``driver_process_cpu_s``:
+    also Ray's background threads, which run beside the main thread), the workers' CPU seconds and the wall
+    time from the stage's first request to its last result."""
+
+    def __init__(self, inner) -> None:
+        self.inner, self.name, self.config = inner, inner.name, inner.config
+        self.spans: dict[str, dict[str, float]] = {}
+
+    def _pids(self) -> list[int]:
+        return list(self.inner.worker_pids()) if hasattr(self.inner, "worker_pids") and \
+            getattr(self.inner, "_workers", None) else []
+
+    def _span(self, stage: str, gen_fn):
+        pids = self._pids()
+        c0, p0, t0 = time.thread_time(), time.process_time(), time.perf_counter()
+        w0 = {p: proc_cpu_s(p) for p in pids}
+        try:
+            yield from gen_fn()
+        finally:
+            pids_after = self._pids()
+            w1 = {p: proc_cpu_s(p) for p in pids_after}
+            worker = sum((w1[p] or 0.0) - (w0.get(p) or 0.0) for p in pids_after)  # a restarted worker counts from 0
+            self.spans[stage] = {"driver_cpu_s": round(time.thread_time() - c0, 4),
+                                 "driver_process_cpu_s": round(time.process_time() - p0, 4),
+                                 "worker_cpu_s": round(worker, 4), "wall_s": round(time.perf_counter() - t0, 4)}
+
+    def extract(self, images, method, settings):
+        if hasattr(self.inner, "workers"):
+            self.inner.workers(settings)  # start-up is not part of the stage
+        return self._span("extract", lambda: self.inner.extract(images, method, settings))
+
+    def match(self, chunks, feature_source, method, settings, context, **kw):
+        return self._span("match", lambda: self.inner.match(chunks, feature_source, method, settings, context, **kw))
+
+    def close(self) -> None:
+        self.inner.close()
+
+
 def one_build(dataset, settings, method, executor, out: Path) -> dict[str, Any]:
     from semcond_core.mapping import MapBuildConfig, build_map
 
+    spans = CpuSpans(executor)
     load0 = load_average()
     t0 = time.perf_counter()
-    report = build_map(dataset, out, method, MapBuildConfig(settings=settings, pairs=PAIRS, progress=False), executor)
+    report = build_map(dataset, out, method, MapBuildConfig(settings=settings, pairs=PAIRS, progress=False), spans)
     wall = time.perf_counter() - t0
     t = report.timings_s
     return {"load_before": load0, "load_after": load_average(), "wall_s": round(wall, 3),
-            "stages_s": {k: round(v, 4) for k, v in t.items()},
+            "stages_s": {k: round(v, 4) for k, v in t.items()}, "cpu_s": spans.spans,
             "images_per_s": round(report.num_images / t["extract"], 3),
             "pairs_per_s": round(report.num_pairs / t["match"], 3),
             "num_images": report.num_images, "num_pairs": report.num_pairs,
@@ -92,31 +138,66 @@ def one_build(dataset, settings, method, executor, out: Path) -> dict[str, Any]:
             "num_verified_pairs": report.num_verified_pairs}
 
 
+def legacy_put(store, name: str, features) -> None:
+    """How ``FeatureStore.put`` wrote one image before the batched path (h5py's high-level
+    ``create_dataset``, float32 → float16 on the driver, one flush per image): the "before" of the
+    driver's per-image cost, measured in the same run as the new path."""
+    from semcond_core.mapbundle import _key
+
+    images = store._images
+    key = _key(name)
+    if key in images:
+        del images[key]
+    g = images.create_group(key)
+    n = len(features)
+    g.create_dataset("keypoints", data=np.asarray(features.keypoints, np.float32).reshape(n, 2))
+    g.create_dataset("scores", data=np.asarray(features.scores, np.float32).reshape(n))
+    g.create_dataset("desc_texture", data=np.asarray(features.desc_texture, np.float16).reshape(n, -1))
+    g.create_dataset("desc_semantic", data=np.asarray(features.desc_semantic, np.float16).reshape(n, -1))
+    g.create_dataset("point3D_ids", data=np.full(n, -1, np.int64))
+    g.create_dataset("global_descriptor", data=np.asarray(features.global_descriptor, np.float32).ravel())
+    g.attrs["name"] = name
+    g.attrs["image_size"] = np.asarray(features.image_size, np.int64)
+    g.attrs["complete"] = True
+    store.flush()
+
+
 def driver_costs(dataset, built: Path, tmp: Path) -> dict[str, Any]:
-    """What the driver does alone per item: one image's features into ``features.h5`` and one pair's
-    matches + geometry into ``pairs.h5`` (medians, records taken from the map built in ``built``)."""
+    """What the driver does alone per item, as CPU ms (medians; records taken from the map built in
+    ``built``): one image's features into ``features.h5`` the old way (:func:`legacy_put` from float32
+    descriptors) and the new way (``put_many`` of a batch of float16 storage-form features), reading one
+    image's features back, one pair's matches + geometry into / out of ``pairs.h5``."""
     import h5py
 
+    from semcond_core.executors import ExecutorConfig
+    from semcond_core.executors.work import compute_form, storage_form
     from semcond_core.mapbundle import FEATURES, FeatureStore
     from semcond_core.pairstore import PAIRS_FILE, PairStore
 
+    cpu = time.process_time
     names = [im.name for im in dataset.images]
     with FeatureStore(built / FEATURES) as store:
         feats = store.get(names[0])
-        get_feats_ms = _median_ms(lambda: store.get(names[1]), 30)
+        get_feats_ms = _median_ms(lambda: store.get(names[1]), 30, cpu)
+    stored = storage_form(feats)
+    batch = ExecutorConfig().store_batch
+    tmp.mkdir(parents=True, exist_ok=True)
+    counter = iter(range(10 ** 9))
+    with FeatureStore(tmp / "legacy.h5", "a") as s:
+        legacy_ms = _median_ms(lambda: legacy_put(s, f"{next(counter)}.png", compute_form(feats)), 30, cpu)
+    with FeatureStore(tmp / FEATURES, "a") as s:
+        batched_ms = _median_ms(lambda: s.put_many([(f"{next(counter)}.png", stored) for _ in range(batch)]), 8,
+                                cpu) / batch
     with h5py.File(built / PAIRS_FILE, "r") as f:
         ctx = str(f.attrs["context_sha"])
     with PairStore(built / PAIRS_FILE, ctx) as ps:
         recs = [(names[i], names[i + 1], *ps.get(names[i], names[i + 1])) for i in range(32)]
-    tmp.mkdir(parents=True, exist_ok=True)
-    with FeatureStore(tmp / FEATURES, "a") as s:
-        put_ms = _median_ms(lambda: s.put("x.png", feats), 30)
     with PairStore(tmp / PAIRS_FILE, "bench") as ps:
-        pair_ms = _median_ms(lambda: ps.put_many(recs), 5) / len(recs)
+        pair_ms = _median_ms(lambda: ps.put_many(recs), 5, cpu) / len(recs)
     with PairStore(tmp / PAIRS_FILE, "bench") as ps:
-        get_ms = _median_ms(lambda: [ps.get(a, b) for a, b, _, _ in recs], 5) / len(recs)
-    return {"features": feats, "store_put_ms": put_ms, "pair_put_ms": pair_ms, "pair_get_ms": get_ms,
-            "store_get_ms": get_feats_ms}
+        get_ms = _median_ms(lambda: [ps.get(a, b) for a, b, _, _ in recs], 5, cpu) / len(recs)
+    return {"features": feats, "store_put_legacy_ms": legacy_ms, "store_put_batched_ms": batched_ms,
+            "store_batch": batch, "pair_put_ms": pair_ms, "pair_get_ms": get_ms, "store_get_ms": get_feats_ms}
 
 
 def ray_overheads(executor, settings, features) -> dict[str, float]:
@@ -241,7 +322,9 @@ def run_benchmark(executor_name: str, max_workers: int, quick: bool, tmp: Path) 
     scaling: dict[str, Any] = {}
     if executor_name == "ray":
         # one local instance with room (logical CPUs) for the actors of every worker count at once
-        base = build_executor(ExecutorConfig(name="ray", workers=max_workers * (max_workers + 1) // 2, device="cpu"))
+        ray_tmp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # Ray's socket paths must stay < 108 bytes
+        base = build_executor(ExecutorConfig(name="ray", workers=max_workers * (max_workers + 1) // 2, device="cpu",
+                                             temp_dir=ray_tmp))
         executors: dict[int, Any] = {}
         try:
             for w in range(1, max_workers + 1):
@@ -264,13 +347,15 @@ def run_benchmark(executor_name: str, max_workers: int, quick: bool, tmp: Path) 
             for ex in executors.values():
                 ex.close()
             base.close()
+            shutil.rmtree(ray_tmp, ignore_errors=True)
     costs = driver_costs(dataset, tmp / "local", tmp / "costs")
     gdim = len(costs["features"].global_descriptor)
     payload: dict[str, Any] = {
         "benchmark": "mapping", "executor": executor_name, "image_size": size, "max_keypoints": kp,
         "pairs": PAIRS, "method": "conditioned (no reasoning), cpu", "local_threads": THREADS,
         "ray_threads_per_worker": 1, "runs": runs,
-        "driver": {k: round(costs[k], 4) for k in ("store_put_ms", "store_get_ms", "pair_put_ms", "pair_get_ms")},
+        "driver": {k: round(costs[k], 4) for k in ("store_put_legacy_ms", "store_put_batched_ms", "store_batch",
+                                                   "store_get_ms", "pair_put_ms", "pair_get_ms")},
         "ray_overheads": overheads, "extraction_scaling_interleaved": scaling, "topk": topk_cost(gdim, 2000 if quick else TOPK_N)}
     payload.update(analyse(payload))
     return payload
@@ -295,20 +380,25 @@ def analyse(p: dict[str, Any]) -> dict[str, Any]:
         return out
     r1, ov, dr = runs["ray1"], p["ray_overheads"], p["driver"]
     n, pairs = r1["num_images"], r1["num_pairs"]
-    st = r1["stages_s"]
-    batch, chunk = ExecutorConfig().extract_batch, ExecutorConfig().chunk_pairs
-    s_img = (dr["store_put_ms"] + ov["get_features_ms"] + ov["noop_pipelined_ms_per_task"] / batch) / 1e3
-    imgs_per_chunk = chunk / r1["num_pairs"] * r1["num_images"] + 5  # a chunk of sequential=5 pairs: ~chunk/5 + 5 images
-    s_pair = (dr["pair_put_ms"] + dr["pair_get_ms"] + ov["noop_pipelined_ms_per_task"] / chunk
-              + (ov["put_features_ms"] + dr["store_get_ms"]) * imgs_per_chunk / chunk) / 1e3
-    model = fit(n, pairs, st["extract"], st["match"], s_img, s_pair, st["database"] + st["reconstruct"],
-                (p["topk"]["n"], p["topk"]["seconds"]), r1["startup_s"])
+    st, cpu = r1["stages_s"], r1["cpu_s"]
+    model = fit(n, pairs, cpu["extract"]["driver_cpu_s"], cpu["match"]["driver_cpu_s"], cpu["extract"]["worker_cpu_s"],
+                cpu["match"]["worker_cpu_s"], st["database"], st["reconstruct"], (p["topk"]["n"], p["topk"]["seconds"]),
+                r1["startup_s"])
+    # the same model with the driver's per-item work as it was before the batched path (measured in this run):
+    # the old per-image HDF5 write instead of the batched one, and every image of a matching chunk read back
+    # from features.h5 and put in the object store again (now taken from the extraction's task returns)
+    chunk = ExecutorConfig().chunk_pairs
+    imgs_per_chunk = chunk / pairs * n + 5  # a chunk of sequential=5 pairs: ~chunk/5 query images + 5 partners
+    before = replace(model, s_img=model.s_img + (dr["store_put_legacy_ms"] - dr["store_put_batched_ms"]) / 1e3,
+                     s_pair=model.s_pair + (dr["store_get_ms"] + ov["put_features_ms"]) * imgs_per_chunk / chunk / 1e3)
     check = {}
     for w in ws:
         pred = model.stages(n, w)
-        meas = runs[f"ray{w}"]["stages_s"]
+        meas, mc = runs[f"ray{w}"]["stages_s"], runs[f"ray{w}"]["cpu_s"]
         check[f"ray{w}"] = {"extract_predicted_s": round(pred["extract"], 2), "extract_measured_s": meas["extract"],
-                            "match_predicted_s": round(pred["match"], 2), "match_measured_s": meas["match"]}
+                            "match_predicted_s": round(pred["match"], 2), "match_measured_s": meas["match"],
+                            "worker_cores_used_extract": round(mc["extract"]["worker_cpu_s"] / mc["extract"]["wall_s"], 3),
+                            "worker_cores_used_match": round(mc["match"]["worker_cpu_s"] / mc["match"]["wall_s"], 3)}
     pred: dict[str, Any] = {}
     for big in PREDICT_N:
         pred[str(big)] = {str(w): {"total_h": round(model.total(big, w) / 3600, 3),
@@ -318,11 +408,21 @@ def analyse(p: dict[str, Any]) -> dict[str, Any]:
                                    "distributed_speedup": round(model.speedup(big, w, True), 2),
                                    "distributed_efficiency": round(model.speedup(big, w, True) / w, 3)}
                           for w in PREDICT_W}
-    out["model"] = {"params": model.to_dict(), "check_on_measured": check, "predictions": pred,
-                    "assumptions": ["workers like this machine's cores (1 thread each), same image size / keypoints",
+    headline = {str(big): {"distributed_speedup_w32": round(model.speedup(big, 32, True), 2),
+                           "distributed_efficiency_w32": round(model.speedup(big, 32, True) / 32, 3),
+                           "before_distributed_efficiency_w32": round(before.speedup(big, 32, True) / 32, 3),
+                           "whole_build_efficiency_w32": round(model.speedup(big, 32) / 32, 3),
+                           "serial_fraction": round(model.serial_fraction(big), 5),
+                           "before_serial_fraction": round(before.serial_fraction(big), 5)} for big in PREDICT_N}
+    out["model"] = {"params": model.to_dict(), "params_before": before.to_dict(), "at_w32": headline,
+                    "check_on_measured": check, "predictions": pred,
+                    "assumptions": ["p_img / p_pair are worker CPU seconds per item: dedicated cores like this "
+                                    "machine's (1 thread each), same image size / keypoints",
+                                    "s_img / s_pair are driver CPU seconds per item in the 1-worker build, the same "
+                                    "per item at any W",
                                     "driver-serial costs are additive (not overlapped with the workers)",
                                     "pairs grow linearly (sequential/retrieval K), P = N * pairs_per_image",
-                                    "database + triangulation grow linearly with N (incremental SfM would not)",
+                                    "database import + triangulation grow linearly with N (incremental SfM would not)",
                                     "retrieval top-k grows as N^2 (measured at topk.n, one core)",
                                     "a worker's share of the object store / network is not a bottleneck"]}
     return out
@@ -339,7 +439,7 @@ def plot(payload: dict[str, Any], path: str) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for n, rows in pred.items():
         ws = [int(w) for w in rows]
-        ax.plot(ws, [rows[str(w)]["distributed_speedup"] for w in ws], "o-", label=f"N={int(n):,} extract+match")
+        ax.plot(ws, [rows[str(w)]["distributed_speedup"] for w in ws], "o-", label=f"N={int(n):,} extract+match+database")
         ax.plot(ws, [rows[str(w)]["speedup"] for w in ws], "s--", label=f"N={int(n):,} whole build")
     ws = [int(w) for w in next(iter(pred.values()))]
     ax.plot(ws, [0.8 * w for w in ws], "k:", label="0.8·W")

@@ -247,11 +247,12 @@ def _image_root(dataset) -> Path | None:
 
 
 def _extract_all(dataset, store: FeatureStore, method, executor, settings: MethodSettings,
-                 progress: bool) -> tuple[int, int]:
+                 progress: bool, arrived: dict[str, tuple] | None = None) -> tuple[int, int]:
     """Extract the images not yet in ``store`` with ``executor``, storing the results in batches as they
     arrive (``store_batch`` images or ``store_interval_s`` seconds per write, one flush each; what arrived is
     written also when the build is interrupted, so it resumes); a bad image stops the build after the others
-    are stored."""
+    are stored. ``arrived`` collects the new images' keypoints and global descriptors (copies, as stored), so
+    the driver need not read them back."""
     from tqdm import tqdm
 
     todo = [im for im in dataset.images if im.name not in store]
@@ -278,6 +279,10 @@ def _extract_all(dataset, store: FeatureStore, method, executor, settings: Metho
                     log.error("%s", res.error)
                 else:
                     pending.append((res.name, res.features))
+                    if arrived is not None:
+                        f = res.features
+                        arrived[res.name] = (np.array(f.keypoints), None if f.global_descriptor is None
+                                             else np.array(f.global_descriptor))
                 if len(pending) >= batch or time.monotonic() - last >= interval:
                     write()
                 bar.update(1)
@@ -333,15 +338,17 @@ def _match_and_verify(pairs: list[tuple[int, int]], images: Sequence, feats: _Fe
             log.info("matches of %d/%d pairs found in %s (resuming)", len(pairs) - len(todo), len(pairs), cache.path)
         context = VerifyContext(known, dict(cameras), {k: im.cam_from_world for k, im in enumerate(images)}, config,
                                 dict(focal_priors), dict(camera_ids), float(min_inlier_ratio))
+        fresh: dict[tuple[int, int], tuple[Matches, object | None]] = {}  # this run's results: not read back
         with tqdm(total=len(todo), desc="match", unit="pair", disable=not config.progress) as bar:
             for results in executor.match(chunk_pairs(todo, executor.config.chunk_pairs), feats.__getitem__,
                                           method, settings, context, names=names):
                 cache.put_many((names[r.i], names[r.j], r.matches, r.geometry) for r in results)
+                fresh.update(((r.i, r.j), (r.matches, r.geometry)) for r in results)
                 bar.update(len(results))
         matches: dict[tuple[int, int], Matches] = {}
         verified: dict[tuple[int, int], object] = {}
         for i, j in pairs:
-            matches[(i, j)], geom = cache.get(names[i], names[j])
+            matches[(i, j)], geom = fresh.pop((i, j), None) or cache.get(names[i], names[j])
             if geom is not None:
                 verified[(i, j)] = geom
     return matches, verified, len(pairs) - len(todo)
@@ -383,9 +390,12 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
             raise MapError(f"{out / FEATURES} holds features of another method (differing: {diff}); "
                            "use another --out or delete that directory")
         store.set_identity(identity)
-        n_extracted, n_cached = _extract_all(dataset, store, method, executor, config.settings, config.progress)
-        kps = [store.keypoints(im.name) for im in images]
-        gdescs = np.stack([store.global_descriptor(im.name) for im in images]).astype(np.float32)
+        new: dict[str, tuple] = {}
+        n_extracted, n_cached = _extract_all(dataset, store, method, executor, config.settings, config.progress, new)
+        kps = [new[im.name][0] if im.name in new else store.keypoints(im.name) for im in images]
+        gdescs = np.stack([new[im.name][1] if im.name in new else store.global_descriptor(im.name)
+                           for im in images]).astype(np.float32)
+        new.clear()
         feats = _FeatureCache(store, [im.name for im in images], config.feature_cache_size)
         timings["extract"] = time.perf_counter() - t
 

@@ -1,27 +1,15 @@
 """The batched feature write path of map building: ``FeatureStore.put_many`` (low-level h5py datasets, one
-flush per batch) writes exactly what one ``put`` per image wrote, the workers' float16 storage form matches
-what ``features.h5`` gives back, and a build interrupted mid-extraction — by an exception or by SIGKILL of
-the process — resumes without redoing the images that had arrived and ends with the same map."""
+flush per batch) writes exactly what one ``put`` per image wrote, and the workers' float16 storage form
+matches what ``features.h5`` gives back. (Interrupted batched builds: ``test_executors.py``.)"""
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
-from map_compare import assert_same_map
-from semcond_core.executors import ExecutorConfig, build_executor
 from semcond_core.executors.work import compute_form, storage_form
-from semcond_core.mapbundle import FEATURES, FeatureStore
+from semcond_core.mapbundle import FeatureStore
 from semcond_core.types import Features
-
-HERE = Path(__file__).resolve().parent
-MAX_KP = 256
-PAIRS = "sequential=3"
 
 
 def _features(n: int, seed: int, glob: bool = True) -> Features:
@@ -100,105 +88,3 @@ def test_storage_form_round_trips_through_the_store(tmp_path):
         assert a.dtype == b.dtype and np.array_equal(a, b), k
     assert tuple(back.image_size) == tuple(mine.image_size)
     assert compute_form(back) is back    # float32 features are passed through
-
-
-# ------------------------------------------------------------------------------------------ interrupted builds
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    from semcond_core.datasets.synthetic import SyntheticConfig, ensure_synthetic
-
-    return ensure_synthetic("batch-tiny", SyntheticConfig(seed=7, n_map=12, n_test=0, width=256, height=192),
-                            cache=tmp_path_factory.mktemp("batch_scene"))
-
-
-@pytest.fixture(scope="module")
-def method_and_config():
-    import torch
-
-    from semcond_core.mapbundle import MethodSettings
-    from semcond_core.mapping import MapBuildConfig
-
-    torch.set_num_threads(min(2, torch.get_num_threads()))
-    settings = MethodSettings(name="conditioned", max_keypoints=MAX_KP, reasoning=False)
-    return settings.build(device="cpu"), MapBuildConfig(settings=settings, pairs=PAIRS, progress=False)
-
-
-def _load(root: Path):
-    from semcond_core.datasets.sevenscenes import load_7scenes
-
-    return load_7scenes(root, "all", kind="synthetic")
-
-
-@pytest.fixture(scope="module")
-def full_map(tiny, method_and_config, tmp_path_factory):
-    from semcond_core.mapping import build_map
-
-    method, config = method_and_config
-    out = tmp_path_factory.mktemp("full") / "map"
-    build_map(_load(tiny), out, method, config)
-    return out
-
-
-class Stop(Exception):
-    pass
-
-
-def test_interrupted_batch_is_written_and_resumed(tiny, method_and_config, full_map, tmp_path):
-    from semcond_core.mapping import build_map
-
-    method, config = method_and_config
-    ds = _load(tiny)
-    written: list[int] = []
-
-    def stop_at_six(stage: str, n: int) -> None:
-        with FeatureStore(tmp_path / "map" / FEATURES) as s:  # what the store holds while the build runs
-            written.append(len(s))
-        if stage == "extract" and n == 6:
-            raise Stop
-
-    batched = ExecutorConfig(store_batch=4, store_interval_s=3600.0)
-    with pytest.raises(Stop):
-        build_map(ds, tmp_path / "map", method, config, build_executor(batched, on_progress=stop_at_six))
-    assert written == [0, 0, 0, 4, 4, 4]          # one write per 4 images, none in between
-    with FeatureStore(tmp_path / "map" / FEATURES) as s:
-        assert len(s) == 6                        # ... and the 2 pending ones were written on the way out
-    again = build_map(ds, tmp_path / "map", method, config, build_executor(batched))
-    assert (again.num_extracted, again.num_cached) == (6, 6)
-    assert_same_map(full_map, tmp_path / "map")
-
-
-_KILLER = """
-import json, os, signal, sys
-from semcond_core.datasets.sevenscenes import load_7scenes
-from semcond_core.executors import ExecutorConfig, build_executor
-from semcond_core.mapbundle import MethodSettings
-from semcond_core.mapping import MapBuildConfig, build_map
-import torch
-torch.set_num_threads(min(2, torch.get_num_threads()))
-scene, out, kill_at = sys.argv[1], sys.argv[2], int(sys.argv[3])
-settings = MethodSettings(name="conditioned", max_keypoints=%d, reasoning=False)
-def hook(stage, n):
-    if stage == "extract" and n == kill_at:
-        os.kill(os.getpid(), signal.SIGKILL)
-ex = build_executor(ExecutorConfig(store_batch=4, store_interval_s=3600.0), on_progress=hook)
-r = build_map(load_7scenes(scene, "all", kind="synthetic"), out, settings.build(device="cpu"),
-              MapBuildConfig(settings=settings, pairs="%s", progress=False), ex)
-print("REPORT " + json.dumps({"extracted": r.num_extracted, "cached": r.num_cached}))
-""" % (MAX_KP, PAIRS)
-
-
-def test_sigkilled_build_resumes_from_the_last_batch(tiny, full_map, tmp_path):
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(HERE.parent), os.environ.get("PYTHONPATH"))
-                                                      if p))
-    out = tmp_path / "map"
-    proc = subprocess.run([sys.executable, "-c", _KILLER, str(tiny), str(out), "10"], env=env, capture_output=True,
-                          text=True, timeout=600)
-    assert proc.returncode == -9, proc.stderr[-3000:]       # killed after 10 results: 8 of them written
-    with FeatureStore(out / FEATURES) as s:                  # the file survived the kill
-        assert len(s) == 8
-    proc = subprocess.run([sys.executable, "-c", _KILLER, str(tiny), str(out), "0"], env=env, capture_output=True,
-                          text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    report = json.loads([ln for ln in proc.stdout.splitlines() if ln.startswith("REPORT ")][-1][7:])
-    assert report == {"extracted": 4, "cached": 8}
-    assert_same_map(full_map, out)
