@@ -166,7 +166,8 @@ def driver_costs(dataset, built: Path, tmp: Path) -> dict[str, Any]:
     """What the driver does alone per item, as CPU ms (medians; records taken from the map built in
     ``built``): one image's features into ``features.h5`` the old way (:func:`legacy_put` from float32
     descriptors) and the new way (``put_many`` of a batch of float16 storage-form features), reading one
-    image's features back, one pair's matches + geometry into / out of ``pairs.h5``."""
+    image's features back, one pair's matches + geometry into / out of ``pairs.h5``, one image's 3D point
+    ids into ``features.h5`` at the end."""
     import h5py
 
     from semcond_core.executors import ExecutorConfig
@@ -179,6 +180,9 @@ def driver_costs(dataset, built: Path, tmp: Path) -> dict[str, Any]:
     with FeatureStore(built / FEATURES) as store:
         feats = store.get(names[0])
         get_feats_ms = _median_ms(lambda: store.get(names[1]), 30, cpu)
+    with FeatureStore(built / FEATURES, "a") as store:  # the driver's last per-image step (after triangulation)
+        ids = store.point3D_ids(names[0])
+        point_ids_ms = _median_ms(lambda: store.set_point3D_ids(names[0], ids), 30, cpu)
     stored = storage_form(feats)
     batch = ExecutorConfig().store_batch
     tmp.mkdir(parents=True, exist_ok=True)
@@ -197,7 +201,8 @@ def driver_costs(dataset, built: Path, tmp: Path) -> dict[str, Any]:
     with PairStore(tmp / PAIRS_FILE, "bench") as ps:
         get_ms = _median_ms(lambda: [ps.get(a, b) for a, b, _, _ in recs], 5, cpu) / len(recs)
     return {"features": feats, "store_put_legacy_ms": legacy_ms, "store_put_batched_ms": batched_ms,
-            "store_batch": batch, "pair_put_ms": pair_ms, "pair_get_ms": get_ms, "store_get_ms": get_feats_ms}
+            "store_batch": batch, "pair_put_ms": pair_ms, "pair_get_ms": get_ms, "store_get_ms": get_feats_ms,
+            "point_ids_ms": point_ids_ms}
 
 
 def ray_overheads(executor, settings, features) -> dict[str, float]:
@@ -355,7 +360,7 @@ def run_benchmark(executor_name: str, max_workers: int, quick: bool, tmp: Path) 
         "pairs": PAIRS, "method": "conditioned (no reasoning), cpu", "local_threads": THREADS,
         "ray_threads_per_worker": 1, "runs": runs,
         "driver": {k: round(costs[k], 4) for k in ("store_put_legacy_ms", "store_put_batched_ms", "store_batch",
-                                                   "store_get_ms", "pair_put_ms", "pair_get_ms")},
+                                                   "store_get_ms", "pair_put_ms", "pair_get_ms", "point_ids_ms")},
         "ray_overheads": overheads, "extraction_scaling_interleaved": scaling, "topk": topk_cost(gdim, 2000 if quick else TOPK_N)}
     payload.update(analyse(payload))
     return payload
@@ -382,8 +387,8 @@ def analyse(p: dict[str, Any]) -> dict[str, Any]:
     n, pairs = r1["num_images"], r1["num_pairs"]
     st, cpu = r1["stages_s"], r1["cpu_s"]
     model = fit(n, pairs, cpu["extract"]["driver_cpu_s"], cpu["match"]["driver_cpu_s"], cpu["extract"]["worker_cpu_s"],
-                cpu["match"]["worker_cpu_s"], st["database"], st["reconstruct"], (p["topk"]["n"], p["topk"]["seconds"]),
-                r1["startup_s"])
+                cpu["match"]["worker_cpu_s"], st["database"] + n * dr.get("point_ids_ms", 0.0) / 1e3, st["reconstruct"],
+                (p["topk"]["n"], p["topk"]["seconds"]), r1["startup_s"])
     # the same model with the driver's per-item work as it was before the batched path (measured in this run):
     # the old per-image HDF5 write instead of the batched one, and every image of a matching chunk read back
     # from features.h5 and put in the object store again (now taken from the extraction's task returns)

@@ -3,7 +3,7 @@
     T(N, W) = startup
             + N·s_img  + N·p_img / W          (extraction: driver-serial + worker-parallel, per image)
             + P·s_pair + P·p_pair / W         (matching + verification, per pair; P = N·pairs_per_image)
-            + N·r_db                          (driver: the COLMAP database import, serial)
+            + N·r_db                          (driver: COLMAP database import + 3D point ids into features.h5, serial)
             + N·r_tri                         (driver: triangulation / SfM in pycolmap, assumed linear in N)
             + q·N²                            (driver: retrieval top-k over N global descriptors, chunked GEMM)
 
@@ -30,7 +30,7 @@ class CostModel:
     p_img: float              # s, worker time per image
     s_pair: float             # s, driver-serial per pair
     p_pair: float             # s, worker time per pair
-    r_db: float               # s, driver COLMAP database import per image
+    r_db: float               # s, driver COLMAP database import + point ids write-back per image
     r_tri: float              # s, driver triangulation / reconstruction per image
     q: float                  # s per N² (top-k retrieval)
     pairs_per_image: float

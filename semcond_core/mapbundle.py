@@ -212,9 +212,9 @@ class FeatureStore:
 
     def put_many(self, items: Iterable[tuple[str, Features]]) -> None:
         """Store several images' features (replacing any), then flush once: the same groups as one
-        :meth:`put` per image at a fraction of the driver's time (datasets through
-        :func:`~semcond_core.h5write.write_datasets`; descriptors already in float16 are not converted)."""
-        from .h5write import write_datasets
+        :meth:`put` per image at a fraction of the driver's time (through :mod:`semcond_core.h5write`;
+        descriptors already in float16 are not converted)."""
+        from .h5write import write_attrs, write_datasets
 
         wrote = False
         for name, features in items:
@@ -231,9 +231,7 @@ class FeatureStore:
             if features.global_descriptor is not None:
                 data["global_descriptor"] = np.asarray(features.global_descriptor, np.float32).ravel()
             write_datasets(g, data)
-            g.attrs["name"] = name
-            g.attrs["image_size"] = np.asarray(features.image_size, np.int64)
-            g.attrs["complete"] = True
+            write_attrs(g, {"name": name, "image_size": np.asarray(features.image_size, np.int64), "complete": True})
             wrote = True
         if wrote:
             self._f.flush()

@@ -26,6 +26,7 @@ from .errors import DatasetError, InputError, MapError
 from .mapbundle import (DATABASE, FEATURES, FORMAT, MAP_YAML, SFM_DIR, VERSION, FeatureStore, MapBundle,
                         MethodSettings, camera_to_pycolmap, file_records, identity_diff, identity_sha, pose_to_rigid3d,
                         quiet_colmap, write_map_yaml)
+from .feature_writer import FeatureWriter
 from .retrieval import retrieve, tiny_image_descriptor, topk_neighbours
 from .sfm_cameras import camera_ids_for, camera_summary, colmap_prior_cameras, describe_camera, refined_cameras
 from .types import Camera, Features, Matches, Pose
@@ -249,10 +250,11 @@ def _image_root(dataset) -> Path | None:
 def _extract_all(dataset, store: FeatureStore, method, executor, settings: MethodSettings,
                  progress: bool, arrived: dict[str, tuple] | None = None) -> tuple[int, int]:
     """Extract the images not yet in ``store`` with ``executor``, storing the results in batches as they
-    arrive (``store_batch`` images or ``store_interval_s`` seconds per write, one flush each; what arrived is
-    written also when the build is interrupted, so it resumes); a bad image stops the build after the others
-    are stored. ``arrived`` collects the new images' keypoints and global descriptors (copies, as stored), so
-    the driver need not read them back."""
+    arrive (``store_batch`` images or ``store_interval_s`` seconds per write, one flush each, on a writer
+    thread when ``store_thread``: :mod:`semcond_core.feature_writer`; what arrived is written also when the
+    build is interrupted, so it resumes); a bad image stops the build after the others are stored.
+    ``arrived`` collects the new images' keypoints and global descriptors (copies, as stored), so the driver
+    need not read them back."""
     from tqdm import tqdm
 
     todo = [im for im in dataset.images if im.name not in store]
@@ -260,17 +262,9 @@ def _extract_all(dataset, store: FeatureStore, method, executor, settings: Metho
     if cached:
         log.info("features of %d/%d images found in %s (resuming)", cached, len(dataset.images), store.path)
     errors: list[str] = []
-    pending: list[tuple[str, Features]] = []
-    batch = max(int(getattr(executor.config, "store_batch", 1)), 1)
-    interval = float(getattr(executor.config, "store_interval_s", 0.0))
-    last = time.monotonic()
-
-    def write() -> None:
-        nonlocal last
-        store.put_many(pending)
-        pending.clear()
-        last = time.monotonic()
-
+    cfg = executor.config
+    writer = FeatureWriter(store, getattr(cfg, "store_batch", 1), getattr(cfg, "store_interval_s", 0.0),
+                           threaded=getattr(cfg, "store_thread", False))
     with tqdm(total=len(todo), desc="extract", unit="img", disable=not progress) as bar:
         try:
             for res in executor.extract(todo, method, settings):
@@ -278,16 +272,14 @@ def _extract_all(dataset, store: FeatureStore, method, executor, settings: Metho
                     errors.append(res.error)
                     log.error("%s", res.error)
                 else:
-                    pending.append((res.name, res.features))
+                    writer.put(res.name, res.features)
                     if arrived is not None:
                         f = res.features
                         arrived[res.name] = (np.array(f.keypoints), None if f.global_descriptor is None
                                              else np.array(f.global_descriptor))
-                if len(pending) >= batch or time.monotonic() - last >= interval:
-                    write()
                 bar.update(1)
         finally:
-            write()
+            writer.close()
     if errors:
         more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
         raise DatasetError(f"{errors[0]}{more}; the features of the {len(todo) - len(errors) + cached} other "

@@ -239,7 +239,7 @@ def test_interrupted_batch_is_written_and_resumed(tiny, method_and_config, full_
         if stage == "extract" and n == 6:
             raise Stop
 
-    batched = ExecutorConfig(store_batch=4, store_interval_s=3600.0)
+    batched = ExecutorConfig(store_batch=4, store_interval_s=3600.0, store_thread=False)  # deterministic writes
     with pytest.raises(Stop):
         build_map(ds, tmp_path / "map", method, config, build_executor(batched, on_progress=stop_at_six))
     assert written == [0, 0, 0, 4, 4, 4]          # one write per 4 images, none in between
@@ -247,6 +247,25 @@ def test_interrupted_batch_is_written_and_resumed(tiny, method_and_config, full_
         assert len(s) == 6                        # ... and the 2 pending ones were written on the way out
     again = build_map(ds, tmp_path / "map", method, config, build_executor(batched))
     assert (again.num_extracted, again.num_cached) == (6, 6)
+    assert_same_map(full_map, tmp_path / "map")
+
+
+def test_interrupted_writer_thread_writes_what_arrived(tiny, method_and_config, full_map, tmp_path):
+    from semcond_core.mapping import build_map
+
+    method, config = method_and_config
+
+    def stop_at_seven(stage: str, n: int) -> None:
+        if stage == "extract" and n == 7:
+            raise Stop
+
+    threaded = ExecutorConfig(store_batch=3, store_interval_s=3600.0, store_thread=True)
+    with pytest.raises(Stop):
+        build_map(_load(tiny), tmp_path / "map", method, config, build_executor(threaded, on_progress=stop_at_seven))
+    with FeatureStore(tmp_path / "map" / FEATURES) as s:
+        assert len(s) == 7                        # two full batches + the one queued image, by the thread
+    again = build_map(_load(tiny), tmp_path / "map", method, config, build_executor(threaded))
+    assert (again.num_extracted, again.num_cached) == (5, 7)
     assert_same_map(full_map, tmp_path / "map")
 
 
@@ -263,7 +282,7 @@ settings = MethodSettings(name="conditioned", max_keypoints=%d, reasoning=False)
 def hook(stage, n):
     if stage == "extract" and n == kill_at:
         os.kill(os.getpid(), signal.SIGKILL)
-ex = build_executor(ExecutorConfig(store_batch=4, store_interval_s=3600.0), on_progress=hook)
+ex = build_executor(ExecutorConfig(store_batch=4, store_interval_s=3600.0, store_thread=False), on_progress=hook)
 r = build_map(load_7scenes(scene, "all", kind="synthetic"), out, settings.build(device="cpu"),
               MapBuildConfig(settings=settings, pairs="%s", progress=False), ex)
 print("REPORT " + json.dumps({"extracted": r.num_extracted, "cached": r.num_cached}))

@@ -43,6 +43,7 @@ class ExecutorConfig:
     inflight_per_worker: int = 2     # tasks queued per worker (keeps workers busy while results are stored)
     store_batch: int = 16            # extracted images per features.h5 write (one flush) on the driver ...
     store_interval_s: float = 2.0    # ... or fewer when this long has passed since the last write
+    store_thread: bool = True        # ... written by a thread beside the driver's main thread (feature_writer.py)
     max_retries: int = 3             # restarts of a dead worker / retries of its tasks
     temp_dir: str | None = None      # Ray session directory of a local instance (default: Ray's)
     worker_niceness: int = 0         # nice value of a local instance's workers: Ray's default (15) makes them yield
