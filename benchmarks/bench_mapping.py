@@ -389,13 +389,16 @@ def analyse(p: dict[str, Any]) -> dict[str, Any]:
     model = fit(n, pairs, cpu["extract"]["driver_cpu_s"], cpu["match"]["driver_cpu_s"], cpu["extract"]["worker_cpu_s"],
                 cpu["match"]["worker_cpu_s"], st["database"] + n * dr.get("point_ids_ms", 0.0) / 1e3, st["reconstruct"],
                 (p["topk"]["n"], p["topk"]["seconds"]), r1["startup_s"])
-    # the same model with the driver's per-item work as it was before the batched path (measured in this run):
-    # the old per-image HDF5 write instead of the batched one, and every image of a matching chunk read back
-    # from features.h5 and put in the object store again (now taken from the extraction's task returns)
+    # the same model with the driver's main-thread work per item as it was before (estimated from this run's
+    # micro-measurements): the old per-image HDF5 write on the main thread, every image of a matching chunk read
+    # back from features.h5 and put in the object store again, every pair read back from pairs.h5
     chunk = ExecutorConfig().chunk_pairs
     imgs_per_chunk = chunk / pairs * n + 5  # a chunk of sequential=5 pairs: ~chunk/5 query images + 5 partners
-    before = replace(model, s_img=model.s_img + (dr["store_put_legacy_ms"] - dr["store_put_batched_ms"]) / 1e3,
-                     s_pair=model.s_pair + (dr["store_get_ms"] + ov["put_features_ms"]) * imgs_per_chunk / chunk / 1e3)
+    before = replace(model, s_img=model.s_img + dr["store_put_legacy_ms"] / 1e3,
+                     s_pair=model.s_pair + (dr["pair_get_ms"] + (dr["store_get_ms"] + ov["put_features_ms"])
+                                            * imgs_per_chunk / chunk) / 1e3)
+    # the features.h5 writer thread (batched writes beside the main thread) keeps up while W < this
+    writer_max_workers = model.p_img / max(dr["store_put_batched_ms"] / 1e3, 1e-9)
     check = {}
     for w in ws:
         pred = model.stages(n, w)
@@ -420,6 +423,7 @@ def analyse(p: dict[str, Any]) -> dict[str, Any]:
                            "serial_fraction": round(model.serial_fraction(big), 5),
                            "before_serial_fraction": round(before.serial_fraction(big), 5)} for big in PREDICT_N}
     out["model"] = {"params": model.to_dict(), "params_before": before.to_dict(), "at_w32": headline,
+                    "writer_thread_max_workers": round(writer_max_workers, 1),
                     "check_on_measured": check, "predictions": pred,
                     "assumptions": ["p_img / p_pair are worker CPU seconds per item: dedicated cores like this "
                                     "machine's (1 thread each), same image size / keypoints",

@@ -55,7 +55,8 @@ def test_analyse_ratios_and_model_check():
     assert out["ratios"]["ray1_vs_local"]["match_pairs_per_s"] == pytest.approx(20 / 30, abs=1e-3)
     params = out["model"]["params"]
     assert params["s_img"] == pytest.approx(0.002) and params["p_img"] == pytest.approx(0.45)
-    assert out["model"]["params_before"]["s_img"] == pytest.approx(0.004)    # + (3.0 - 1.0) ms per image
+    assert out["model"]["params_before"]["s_img"] == pytest.approx(0.005)    # + the old 3.0 ms write per image
+    assert out["model"]["writer_thread_max_workers"] == pytest.approx(450.0)  # 0.45 s / 1.0 ms
     assert out["model"]["params_before"]["s_pair"] > params["s_pair"]
     check = out["model"]["check_on_measured"]
     assert check["ray1"]["extract_predicted_s"] == pytest.approx(90.4, abs=0.01)   # CPU-based: dedicated cores
