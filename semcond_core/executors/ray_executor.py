@@ -82,7 +82,7 @@ class RayExecutor:
             self._started_here = True
         try:
             ray.init(**kwargs)
-        except (ConnectionError, ValueError, RuntimeError) as err:
+        except Exception as err:  # ConnectionError, ValueError, RuntimeError, Ray's start-up timeout (a bare Exception)
             where = cfg.address or "a local instance"
             raise MapError(f"cannot start or reach Ray at {where}: {str(err).strip().splitlines()[0]}") from None
         log.info("Ray: %s (%s CPUs, %s GPUs)", cfg.address or "local instance",
