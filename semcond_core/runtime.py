@@ -2,12 +2,15 @@
 
 :func:`accelerate` routes networks of a built method that support it (``set_runtime``: the
 EfficientNet-Lite0 backbone prefix — in the conditioned extractor and in the global describer of the other
-methods — and XFeat's network) through :mod:`semcond_core.semantic.openvino_runtime`. ``auto`` applies it
-only where it paid ≥ 1.5× on its stage in ``bench latency``'s ``stages_before_after``: the semantic backbone
-(1.54× at 1024 keypoints, load ≈ 17); XFeat was *slower* with OpenVINO (0.69×), so it stays on torch unless
-``openvino`` is asked for explicitly. The features equal
-torch's within that module's tested tolerance, so maps and identities do not depend on it. The localizer
-(and so the node) uses ``runtime="auto"`` by default; library users get torch unless they ask.
+methods — and XFeat's network) through :mod:`semcond_core.semantic.openvino_runtime`. ``auto`` (and
+``openvino``) apply it to every such network; ``bench latency``'s ``stages_before_after`` measures each
+stage torch vs OpenVINO in the same run (``semantic_runtime``, ``texture``). History: XFeat was first left
+on torch (0.69× at load 8–18 in an early run); with the separable NMS max filter (``extract/xfeat.py``) and
+OpenVINO 2026.4 its network runs 3× faster on a quiet machine (64 → 21 ms at 640×480, f32) and on par at
+load 8, so it is included. The features equal torch's within that module's tested tolerance in f32, so
+maps and identities do not depend on it. The localizer (and so the node) uses ``runtime="auto"`` by
+default; library users get torch unless they ask. ``precision="bf16"`` runs the networks with OpenVINO's
+bf16 inference precision (keypoints may differ slightly from f32: measured by localization accuracy).
 """
 from __future__ import annotations
 
@@ -21,24 +24,23 @@ log = logging.getLogger(__name__)
 RUNTIMES = ("auto", "torch", "openvino")
 
 
-def _networks(method: Any, everything: bool) -> list[Any]:
+def _networks(method: Any) -> list[Any]:
     found: list[Any] = []
     ext = getattr(method, "extractor", None)
     for obj in (ext, getattr(ext, "extractor", None), getattr(ext, "backbone", None),
                 getattr(getattr(method, "global_describer", None), "backbone", None)):
-        if obj is not None and hasattr(obj, "set_runtime") and all(obj is not f for f in found) and \
-                (everything or hasattr(obj, "layer_table")):   # auto: the semantic backbone only
+        if obj is not None and hasattr(obj, "set_runtime") and all(obj is not f for f in found):
             found.append(obj)
     return found
 
 
 def accelerate(method: Any, runtime: str = "auto") -> str:
     """Apply ``runtime`` to ``method``'s networks; returns what they run with: ``torch``, ``openvino`` or
-    ``openvino (partly)``. ``auto``: OpenVINO for the semantic backbone, ``openvino``: for every network — on
-    the CPU when importable, else torch (logged)."""
+    ``openvino (partly)``. ``auto`` / ``openvino``: OpenVINO for every network that supports it — on the CPU
+    when importable, else torch (logged; a warning when ``openvino`` was asked for)."""
     if runtime not in RUNTIMES:
         raise InputError(f"runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
-    nets = _networks(method, everything=runtime == "openvino")
+    nets = _networks(method)
     device = getattr(method, "device", None)
     if runtime == "torch" or not nets or getattr(device, "type", "cpu") != "cpu":
         return "torch"

@@ -212,3 +212,23 @@ def test_forward_rejects_bad_batches(xfeat):
         xfeat(torch.rand(1, 3, 8, 64))
     with pytest.raises(InputError, match="float"):
         build_extractor("sift")(torch.zeros(1, 3, 32, 32, dtype=torch.uint8))
+
+
+@pytest.mark.parametrize("kernel", [1, 3, 5, 7])
+def test_xfeat_max_filter_equals_max_pool(kernel):
+    """The separable NMS max filter (issue #12: 20–28 ms → ~1.6 ms at 480×640) is max_pool2d entry for entry,
+    ties and borders included; a broken shift (one tap less) must differ."""
+    import torch.nn.functional as F
+
+    from semcond_core.extract.xfeat import max_filter
+
+    g = torch.Generator().manual_seed(kernel)
+    for shape in ((1, 1, 480, 640), (2, 1, 37, 53), (1, 1, 3, 2)):
+        x = torch.rand(shape, generator=g)
+        x[..., 5:9, 5:9] = 0.5 if shape[-1] > 9 else x[..., 5:9, 5:9]      # a plateau of equal values
+        want = F.max_pool2d(x, kernel, stride=1, padding=kernel // 2)
+        assert torch.equal(max_filter(x, kernel), want)
+    if kernel > 1:
+        x = torch.rand((1, 1, 40, 40), generator=g)
+        assert not torch.equal(max_filter(x, kernel - 2) if kernel > 3 else x,
+                               F.max_pool2d(x, kernel, stride=1, padding=kernel // 2))

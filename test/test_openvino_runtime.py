@@ -75,8 +75,8 @@ def test_accelerate_method_and_bad_runtime(ov_cache):
 
     m = build_method("conditioned", max_keypoints=256, reasoning=False, device="cpu")
     assert accelerate(m, "torch") == "torch" and m.extractor.backbone._runtime is None
-    assert accelerate(m, "auto") == "openvino"                 # auto: the semantic backbone only (it pays)
-    assert m.extractor.backbone._runtime is not None and m.extractor.extractor._runtime is None
+    assert accelerate(m, "auto") == "openvino"                 # auto: every network (both pay, issue #12)
+    assert m.extractor.backbone._runtime is not None and m.extractor.extractor._runtime is not None
     assert accelerate(m, "openvino") == "openvino" and m.extractor.extractor._runtime is not None
     with pytest.raises(InputError, match="runtime"):
         accelerate(m, "tensorrt")
@@ -84,3 +84,38 @@ def test_accelerate_method_and_bad_runtime(ov_cache):
     assert accelerate(lg, "auto") == "openvino" and lg.global_describer.backbone._runtime is not None
     img = np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8)
     assert len(m.extract(img)) > 0
+
+
+def test_absent_openvino_means_torch(monkeypatch, ov_cache):
+    """Without the openvino package (import fails) every runtime request runs torch, and features come out."""
+    import sys
+
+    from semcond_core.methods import build_method
+    from semcond_core.runtime import accelerate
+
+    monkeypatch.setitem(sys.modules, "openvino", None)         # ``import openvino`` raises ImportError
+    m = build_method("conditioned", max_keypoints=128, reasoning=False, device="cpu")
+    assert accelerate(m, "auto") == "torch" and accelerate(m, "openvino") == "torch"
+    assert m.extractor.backbone._runtime is None and m.extractor.extractor._runtime is None
+    img = np.random.default_rng(1).integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    assert len(m.extract(img)) > 0
+
+
+def test_bf16_runtime_close_to_torch(image, ov_cache):
+    """OpenVINO bf16 inference precision (``precision="bf16"``): not bit-equal, but the same detections for
+    the most part and the same descriptors where they agree; the backbone's normalised map close to f32."""
+    torch.set_num_threads(2)
+    ref = build_extractor("xfeat", top_k=1024, detection_threshold=0.0)
+    acc = build_extractor("xfeat", top_k=1024, detection_threshold=0.0)
+    assert enable(acc, "bf16")
+    ka, kb = acc(image)[0], ref(image)[0]
+    d, nn = torch.cdist(ka.keypoints, kb.keypoints).min(1)
+    same = d < 1e-3
+    assert float(same.float().mean()) > 0.8                    # measured 0.91 on this image
+    cos = (ka.descriptors[same] * kb.descriptors[nn[same]]).sum(-1)
+    assert float(cos.median()) > 0.99
+    bref = build_backbone("efficientnet_lite0", long_edge=384)
+    bacc = build_backbone("efficientnet_lite0", long_edge=384)
+    assert enable(bacc, "bf16")
+    a, b = bacc(image), bref(image)
+    assert float(torch.nn.functional.cosine_similarity(a, b, dim=1).median()) > 0.99

@@ -53,6 +53,23 @@ def _xfeat_sample(fmap: torch.Tensor, pos: torch.Tensor, H: int, W: int, mode: s
     return out[0, :, :, 0].t()
 
 
+def max_filter(x: torch.Tensor, kernel: int) -> torch.Tensor:
+    """``F.max_pool2d(x, kernel, stride=1, padding=kernel // 2)`` (−inf borders), computed separably as
+    maxima of shifted views: equal to it entry for entry (max is exact) and ~15× faster on the CPU, where
+    torch's stride-1 max pooling of a 480×640 map takes 20–28 ms (issue #12)."""
+    if kernel == 1:
+        return x
+    pad = kernel // 2
+    for dim in (-1, -2):
+        n = x.shape[dim]
+        xp = F.pad(x, (pad, pad, 0, 0) if dim == -1 else (0, 0, pad, pad), value=float("-inf"))
+        out = xp.narrow(dim, 0, n)
+        for k in range(1, kernel):
+            out = torch.maximum(out, xp.narrow(dim, k, n))
+        x = out
+    return x
+
+
 class XFeatExtractor(BaseExtractor):
     """XFeat sparse features. ``max_keypoints`` (alias ``top_k``) defaults to 2048 and
     ``detection_threshold`` to 0.0 as in the semantic-conditioning paper's official code
@@ -126,8 +143,7 @@ class XFeatExtractor(BaseExtractor):
         dense, logits, reliability = self._network(x)
         dense = F.normalize(dense, dim=1)
         heat = self._heatmap(logits)
-        pad = self.nms_kernel // 2
-        local_max = F.max_pool2d(heat, self.nms_kernel, stride=1, padding=pad)
+        local_max = max_filter(heat, self.nms_kernel)
         peaks = (heat == local_max) & (heat > self.detection_threshold)
         gray = images.mean(1).flatten(1)
         flat = (gray.amax(1) - gray.amin(1)) < _FLAT_RANGE
