@@ -9,7 +9,9 @@ features (recent frames' features stay in a small LRU cache), localizes against 
 last published pose as the tracking prior, verifies the pose (``semcond_core.verification``; a refusal
 is a failure with its reason) and gates it against that prior and the time elapsed
 (``semcond_core.gating``: an implausible jump is held back until ``confirm_frames`` consistent frames
-confirm it), and publishes. The ``relocalize`` service (std_srvs/Trigger) forgets the prior.
+confirm it), and publishes. The ``relocalize`` service (std_srvs/Trigger) forgets the prior. With
+``overlap`` the worker only extracts and a second thread localizes and publishes, handing frames over
+through a one-slot :class:`~semcond_ros.handoff.Handoff` (extraction of frame t+1 overlaps matching of t).
 
 Topics (relative names, so namespaces and remaps work):
 
@@ -64,6 +66,8 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "map_frame": ("map", "frame_id of the published poses"),
     "camera_frame": ("", "child frame of the TF map→camera; empty = the image header's frame_id"),
     "queue_size": (1, "frames waiting for the worker; when full the oldest is dropped (counted)"),
+    "overlap": (False, "extract frame t+1 in one thread while frame t is matched and solved in another "
+                       "(raises throughput when frames arrive faster than they are processed; bench overlap)"),
     "feature_cache_size": (16, "recent frames whose features are kept (LRU)"),
     "publish_tf": (True, "broadcast TF map→camera when tf2_ros is available"),
     "warmup": (True, "at start-up: one extraction + localization of a noise image, map features read "
@@ -213,6 +217,7 @@ def _make_node_class():
     from semcond_core.log_throttle import KeyedThrottle, message_kind
 
     from . import conversions as conv
+    from .handoff import Handoff
 
     class LocalizerNode(Node):
         def __init__(self) -> None:
@@ -304,8 +309,14 @@ def _make_node_class():
                 self.create_subscription(CompressedImage, p["compressed_topic"], self._on_compressed, in_qos)
             self.create_service(Trigger, "relocalize", self._on_relocalize)
             self.create_timer(1.0, self._publish_diagnostics)
+            self.handoff = Handoff() if p["overlap"] else None
             self.worker = threading.Thread(target=self._work, name="localizer-worker", daemon=True)
             self.worker.start()
+            self.match_worker = None
+            if self.handoff is not None:   # second stage: matching, PnP, publishing (semcond_ros/handoff.py)
+                self.match_worker = threading.Thread(target=self._work_localize, name="localizer-match",
+                                                     daemon=True)
+                self.match_worker.start()
             self.get_logger().info(
                 f"ready: map {p['map']} ({len(getattr(_bundle(self.localizer), 'names', ()) or ())} images), "
                 f"listening on {self.resolve_topic_name(p['image_topic'])}")
@@ -414,30 +425,53 @@ def _make_node_class():
                     if self.stop_event.is_set():
                         return
                     frame = self.queue.popleft()
-                try:
-                    self._process(frame)
-                except Exception as err:  # never let one frame kill the worker
-                    with self.stats.lock:
-                        self.stats.errors += 1
-                        self.stats.last_reason = f"error: {err}"
-                    suppressed = self.throttle.allow(("worker", type(err).__name__))
-                    if suppressed is not None:
-                        self.get_logger().error(f"localization failed with an exception: {type(err).__name__}: "
-                                                f"{err}{KeyedThrottle.suffix(suppressed)}")
-                    self._publish_status(frame, None, f"error: {type(err).__name__}: {err}", {}, float("nan"))
+                if self.handoff is None:
+                    self._guarded(frame, lambda: self._process(frame))
+                    continue
+                staged = self._guarded(frame, lambda: self._prepare(frame))
+                if staged is not None and not self.handoff.put((frame, staged)):
+                    return
+
+        def _work_localize(self) -> None:
+            """Second stage with ``overlap``: localize and publish what the worker extracted."""
+            while not self.stop_event.is_set():
+                item = self.handoff.get()
+                if item is None:
+                    return
+                frame, staged = item
+                self._guarded(frame, lambda: self._finish(frame, *staged))
+
+        def _guarded(self, frame: Frame, fn):
+            try:
+                return fn()
+            except Exception as err:  # never let one frame kill the worker
+                with self.stats.lock:
+                    self.stats.errors += 1
+                    self.stats.last_reason = f"error: {err}"
+                suppressed = self.throttle.allow(("worker", type(err).__name__))
+                if suppressed is not None:
+                    self.get_logger().error(f"localization failed with an exception: {type(err).__name__}: "
+                                            f"{err}{KeyedThrottle.suffix(suppressed)}")
+                self._publish_status(frame, None, f"error: {type(err).__name__}: {err}", {}, float("nan"))
+                return None
 
         def _process(self, frame: Frame) -> None:
+            staged = self._prepare(frame)
+            if staged is not None:
+                self._finish(frame, *staged)
+
+        def _prepare(self, frame: Frame):
+            """Extraction stage: (camera, camera note, features or None, timings), None when refused."""
             try:
                 camera, camera_note = self._camera_for(frame)
             except conv.ConversionError as err:
                 self._malformed("image", err)
                 self._publish_status(frame, None, f"malformed: {err}", {}, float("nan"))
-                return
-            with self.prior_lock:
-                prior = self.prior
+                return None
             loc = self.localizer
             timings: dict[str, float] = {}
             extract = getattr(loc, "extract", None) or getattr(getattr(loc, "method", None), "extract", None)
+            feats = None
             if extract is not None and hasattr(loc, "localize_features"):
                 feats = self.features.get(frame.key)
                 if feats is None:
@@ -447,6 +481,14 @@ def _make_node_class():
                     self.features.put(frame.key, feats)
                 else:
                     timings["extract"] = 0.0
+            return camera, camera_note, feats, timings
+
+        def _finish(self, frame: Frame, camera, camera_note: str, feats, timings: dict) -> None:
+            """Localization stage: match, PnP, gate, publish, count."""
+            with self.prior_lock:
+                prior = self.prior
+            loc = self.localizer
+            if feats is not None:
                 result = loc.localize_features(feats, camera, prior)
             else:
                 result = loc.localize(frame.image, camera, prior)
@@ -565,8 +607,11 @@ def _make_node_class():
             self.stop_event.set()
             with self.cond:
                 self.cond.notify_all()
-            if self.worker.is_alive():
-                self.worker.join(timeout=10.0)
+            if self.handoff is not None:
+                self.handoff.close()
+            for t in (self.worker, self.match_worker):
+                if t is not None and t.is_alive():
+                    t.join(timeout=10.0)
 
     return LocalizerNode
 
