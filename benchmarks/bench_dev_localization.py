@@ -7,6 +7,11 @@ localized with each matching strategy (:mod:`semcond_core.correspondence`) → m
 rotation error, recall at (5 cm, 5°), localized count and the median matching time. A strategy "loses
 nothing" when it localizes as many queries, its recall at 5 cm is not lower and its median error is within
 ``TOLERANCE`` of the reference (``per_image``).
+
+``--runtimes torch,auto --precisions fp32,bf16 --variants segments`` (issue #12): the queries are also
+extracted with every CNN runtime × precision (:mod:`semcond_core.runtime`; the map stays as built), each
+combination one row ``<strategy>@<runtime>-<precision>``, compared with the first one
+(``loses_nothing_vs_first``) — the before/after check of a runtime change, same maps and queries, same run.
 """
 from __future__ import annotations
 
@@ -34,6 +39,8 @@ SCENES: dict[str, str] = {
     "llff-fern": "colmap:{data}/scenes/llff-fern",
 }
 VARIANTS = ("per_image", "union", "points")
+RUNTIMES = ("auto",)
+PRECISIONS = ("fp32",)
 TOLERANCE = {"median_error_m": 0.002, "relative": 0.15}
 
 
@@ -42,6 +49,8 @@ class DevConfig:
     scenes: tuple[str, ...] = tuple(SCENES)
     variants: tuple[str, ...] = VARIANTS
     max_keypoints: int = 1024
+    runtimes: tuple[str, ...] = RUNTIMES
+    precisions: tuple[str, ...] = PRECISIONS
     data_root: str = str(DATA)
     threads: int = 2
 
@@ -64,13 +73,15 @@ def ensure_dev_map(scene: str, dataset: str, max_keypoints: int) -> Path:
     return out
 
 
-def localize_variants(map_dir: Path, dataset: str, variants: Sequence[str], max_keypoints: int) -> dict[str, Any]:
+def localize_variants(map_dir: Path, dataset: str, variants: Sequence[str], max_keypoints: int,
+                      runtime: str = "auto", precision: str = "fp32", suffix: str = "") -> dict[str, Any]:
     from semcond_core.correspondence import CorrespondenceMatcher
     from semcond_core.datasets import load_dataset
     from semcond_core.evaluation import evaluate_localization, recall_key
     from semcond_core.localization import Localizer, LocalizerConfig
 
-    loc = Localizer.from_map(map_dir, LocalizerConfig(device="cpu", max_keypoints=max_keypoints))
+    loc = Localizer.from_map(map_dir, LocalizerConfig(device="cpu", max_keypoints=max_keypoints, runtime=runtime,
+                                                      precision=precision))
     queries = list(load_dataset(dataset, "odd").images)
     feats = [(q, loc.extract(q.load_image())) for q in queries]
     gt = {q.name: q.cam_from_world for q in queries}
@@ -86,7 +97,7 @@ def localize_variants(map_dir: Path, dataset: str, variants: Sequence[str], max_
                 est[q.name] = r.pose if r.success else None
             ev = evaluate_localization(est, gt)
             d = ev.to_json()
-            out[v] = {"localized": sum(p is not None for p in est.values()),
+            out[v + suffix] = {"localized": sum(p is not None for p in est.values()),
                       "median_error_m": d["median_translation_m"], "median_error_deg": d["median_rotation_deg"],
                       "recall_5cm_5deg": ev.recall[recall_key(0.05, 5.0)],
                       "recall_1cm_1deg": ev.recall[recall_key(0.01, 1.0)],
@@ -111,8 +122,18 @@ def run_dev(config: DevConfig = DevConfig()) -> dict[str, Any]:
         dataset = SCENES[scene].format(data=config.data_root)
         t = time.perf_counter()
         map_dir = ensure_dev_map(scene, dataset, config.max_keypoints)
-        res = localize_variants(map_dir, dataset, config.variants, config.max_keypoints)
-        if "per_image" in res:
+        combos = [(r, p) for r in config.runtimes for p in config.precisions]
+        res: dict[str, Any] = {}
+        for r, p in combos:
+            suffix = "" if len(combos) == 1 else f"@{r}-{p}"
+            res.update(localize_variants(map_dir, dataset, config.variants, config.max_keypoints, r, p, suffix))
+        if len(combos) > 1:
+            first = [k for k in res if k.endswith(f"@{combos[0][0]}-{combos[0][1]}")]
+            for k in first:
+                base = k.split("@")[0]
+                for r, p in combos[1:]:
+                    res[f"{base}@{r}-{p}"]["loses_nothing_vs_first"] = loses_nothing(res[k], res[f"{base}@{r}-{p}"])
+        elif "per_image" in res:
             for v in config.variants:
                 if v != "per_image":
                     res[v]["loses_nothing_vs_per_image"] = loses_nothing(res["per_image"], res[v])
@@ -130,12 +151,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--scenes", default=",".join(SCENES))
     p.add_argument("--max-keypoints", type=int, default=1024)
+    p.add_argument("--runtimes", default=",".join(RUNTIMES), help="CNN runtimes for the queries: torch,auto,openvino")
+    p.add_argument("--precisions", default=",".join(PRECISIONS), help="fp32,bf16")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     passive_omp_wait()
     set_threads(2)
     cfg = DevConfig(scenes=tuple(args.scenes.split(",")), variants=tuple(args.variants.split(",")),
-                    max_keypoints=args.max_keypoints)
+                    max_keypoints=args.max_keypoints, runtimes=tuple(args.runtimes.split(",")),
+                    precisions=tuple(args.precisions.split(",")))
     write_json(args.json, run_dev(cfg))
     return 0
 

@@ -16,6 +16,7 @@ BENCHMARKS: dict[str, str] = {
     "hostile": "benchmarks.bench_hostile:run",
     "sfm-accuracy": "benchmarks.bench_sfm_accuracy:run",
     "mapping": "benchmarks.bench_mapping:run",
+    "overlap": "benchmarks.bench_overlap:run",
 }
 
 

@@ -8,6 +8,10 @@ For every keypoint count, on the benchmark's own test frames and map, each pair 
   the chosen input resolution (``semcond_core.semantic.resolution``) on the localizer's runtime (after);
   split into ``semantic_resolution`` (full → chosen, torch) and ``semantic_runtime`` (torch → OpenVINO);
 * ``texture``: XFeat with torch vs the localizer's runtime; ``texture_bf16_torch``: torch bf16 autocast;
+  ``texture_nms``: XFeat (torch) with torch's stride-1 max pooling for the NMS (the code before issue #12's
+  second round) vs the separable max filter; ``texture_total``: that "before" vs the localizer's XFeat;
+  ``texture_openvino_bf16`` / ``semantic_openvino_bf16``: torch f32 vs OpenVINO with bf16 inference precision
+  (what ``precision=bf16`` runs);
 * ``branches``: texture then semantic in sequence (what the extractor does) vs both at once in two threads
   (``concurrent``, one torch thread each) — kept only if faster;
 * ``matching``: 2D–3D correspondences per retrieved image with all keypoints (``per_image``, before) vs
@@ -68,6 +72,14 @@ def extraction_fns(loc: Any, image: np.ndarray) -> dict[str, Callable[[], Any]]:
     chosen_torch = build_backbone(ext.config.semantic, weights=ext.config.semantic_weights,
                                   **dict(ext.config.semantic_options)).to(ext.device).eval()
     xfeat_torch = build_extractor(ext.config.extractor, **dict(ext.config.extractor_options)).to(ext.device).eval()
+    xfeat_maxpool = build_extractor(ext.config.extractor, **dict(ext.config.extractor_options)).to(ext.device).eval()
+    xfeat_maxpool.nms_impl = "max_pool"
+    xfeat_ov_bf16 = build_extractor(ext.config.extractor, **dict(ext.config.extractor_options)).to(ext.device).eval()
+    sem_ov_bf16 = build_backbone(ext.config.semantic, weights=ext.config.semantic_weights,
+                                 **dict(ext.config.semantic_options)).to(ext.device).eval()
+    from semcond_core.semantic.openvino_runtime import enable
+
+    bf16_ok = ext.device.type == "cpu" and enable(xfeat_ov_bf16, "bf16") and enable(sem_ov_bf16, "bf16")
     pool = ThreadPoolExecutor(1)
 
     def run(fn: Callable[[], Any], bf16: bool = False) -> Callable[[], Any]:
@@ -93,6 +105,9 @@ def extraction_fns(loc: Any, image: np.ndarray) -> dict[str, Callable[[], Any]]:
             "semantic_chosen": run(lambda: ext.backbone(x)),
             "texture_torch": run(lambda: xfeat_torch(x)), "texture": run(lambda: ext.extractor(x)),
             "texture_torch_bf16": run(lambda: xfeat_torch(x), True),
+            "texture_torch_maxpool": run(lambda: xfeat_maxpool(x)),
+            **({"texture_openvino_bf16": run(lambda: xfeat_ov_bf16(x)),
+                "semantic_openvino_bf16": run(lambda: sem_ov_bf16(x))} if bf16_ok else {}),
             "branches_sequential": run(lambda: (ext.extractor(x), ext.backbone(x))),
             "branches_concurrent": concurrent}
 
@@ -137,8 +152,13 @@ def run_ablation(maps: Sequence[tuple[int, str]], frames: Sequence[tuple[Any, np
                      ("semantic_runtime", "semantic_chosen_torch", "semantic_chosen"),
                      ("texture", "texture_torch", "texture"),
                      ("texture_bf16_torch", "texture_torch", "texture_torch_bf16"),
+                     ("texture_nms", "texture_torch_maxpool", "texture_torch"),
+                     ("texture_total", "texture_torch_maxpool", "texture"),
                      ("branches", "branches_sequential", "branches_concurrent"),
                      ("matching", "matching_per_image", f"matching_{default}")]
+            if "texture_openvino_bf16" in t:
+                pairs += [("texture_openvino_bf16", "texture_torch", "texture_openvino_bf16"),
+                          ("semantic_openvino_bf16", "semantic_chosen_torch", "semantic_openvino_bf16")]
             res = _pairs(t, pairs)
             res["runtime"] = loc.runtime
             res["matching_all_strategies_ms"] = {k[len("matching_"):]: round(v.median_ms, 2)

@@ -147,7 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmarks (JSON + optional PNG)")
     p.add_argument("which", choices=("matching", "latency", "sfm", "pairs", "position-bias", "hostile",
-                                     "sfm-accuracy", "mapping"))
+                                     "sfm-accuracy", "mapping", "overlap"))
     p.add_argument("--json", required=True)
     p.add_argument("--plot", default=None)
     p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")

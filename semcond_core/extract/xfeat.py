@@ -78,6 +78,9 @@ class XFeatExtractor(BaseExtractor):
     name: ClassVar[str] = "xfeat"
     descriptor_dim = 64
     pads_borders: ClassVar[bool] = True
+    #: NMS local maxima: "separable" (:func:`max_filter`) or "max_pool" (torch's, the slow "before" of
+    #: ``bench latency``'s stage ablation); both give the same keypoints
+    nms_impl: str = "separable"
 
     def __init__(self, max_keypoints: int | None = None, detection_threshold: float = 0.0,
                  weights: str | Path | None = None, nms_kernel: int = 5, top_k: int | None = None,
@@ -143,7 +146,8 @@ class XFeatExtractor(BaseExtractor):
         dense, logits, reliability = self._network(x)
         dense = F.normalize(dense, dim=1)
         heat = self._heatmap(logits)
-        local_max = max_filter(heat, self.nms_kernel)
+        local_max = max_filter(heat, self.nms_kernel) if self.nms_impl == "separable" else \
+            F.max_pool2d(heat, self.nms_kernel, stride=1, padding=self.nms_kernel // 2)
         peaks = (heat == local_max) & (heat > self.detection_threshold)
         gray = images.mean(1).flatten(1)
         flat = (gray.amax(1) - gray.amin(1)) < _FLAT_RANGE
