@@ -607,7 +607,7 @@ def run_benchmark(config: LatencyConfig = LatencyConfig()) -> dict[str, Any]:
     configs = [NodeConfig(kp, p, str(maps[kp])) for kp in config.keypoints for p in config.precisions]
     if config.verify_baseline:
         configs += [NodeConfig(kp, "fp32", str(maps[kp]), verify=False) for kp in config.keypoints]
-    configs += [NodeConfig(kp, p, str(base_maps[kp]), BASELINE_METHOD)
+    configs += [NodeConfig(kp, p, str(base_maps[kp]), method=BASELINE_METHOD)
                 for kp in base_maps for p in config.baseline_precisions]
     ablation = {}
     if config.ablation_repeats > 0:
