@@ -10,8 +10,8 @@ For every keypoint count, on the benchmark's own test frames and map, each pair 
 * ``texture``: XFeat with torch vs the localizer's runtime; ``texture_bf16_torch``: torch bf16 autocast;
   ``texture_nms``: XFeat (torch) with torch's stride-1 max pooling for the NMS (the code before issue #12's
   second round) vs the separable max filter; ``texture_total``: that "before" vs the localizer's XFeat;
-  ``texture_openvino_bf16`` / ``semantic_openvino_bf16``: torch f32 vs OpenVINO with bf16 inference precision
-  (what ``precision=bf16`` runs);
+  ``texture_openvino_f32``: XFeat torch vs OpenVINO f32 (``runtime=openvino``);
+  ``texture_openvino_bf16`` / ``semantic_openvino_bf16``: torch f32 vs OpenVINO with bf16 inference precision;
 * ``branches``: texture then semantic in sequence (what the extractor does) vs both at once in two threads
   (``concurrent``, one torch thread each) — kept only if faster;
 * ``matching``: 2D–3D correspondences per retrieved image with all keypoints (``per_image``, before) vs
@@ -80,6 +80,8 @@ def extraction_fns(loc: Any, image: np.ndarray) -> dict[str, Callable[[], Any]]:
     from semcond_core.semantic.openvino_runtime import enable
 
     bf16_ok = ext.device.type == "cpu" and enable(xfeat_ov_bf16, "bf16") and enable(sem_ov_bf16, "bf16")
+    xfeat_ov_f32 = build_extractor(ext.config.extractor, **dict(ext.config.extractor_options)).to(ext.device).eval()
+    f32_ok = ext.device.type == "cpu" and enable(xfeat_ov_f32, "fp32")
     pool = ThreadPoolExecutor(1)
 
     def run(fn: Callable[[], Any], bf16: bool = False) -> Callable[[], Any]:
@@ -106,6 +108,7 @@ def extraction_fns(loc: Any, image: np.ndarray) -> dict[str, Callable[[], Any]]:
             "texture_torch": run(lambda: xfeat_torch(x)), "texture": run(lambda: ext.extractor(x)),
             "texture_torch_bf16": run(lambda: xfeat_torch(x), True),
             "texture_torch_maxpool": run(lambda: xfeat_maxpool(x)),
+            **({"texture_openvino_f32": run(lambda: xfeat_ov_f32(x))} if f32_ok else {}),
             **({"texture_openvino_bf16": run(lambda: xfeat_ov_bf16(x)),
                 "semantic_openvino_bf16": run(lambda: sem_ov_bf16(x))} if bf16_ok else {}),
             "branches_sequential": run(lambda: (ext.extractor(x), ext.backbone(x))),
@@ -156,6 +159,8 @@ def run_ablation(maps: Sequence[tuple[int, str]], frames: Sequence[tuple[Any, np
                      ("texture_total", "texture_torch_maxpool", "texture"),
                      ("branches", "branches_sequential", "branches_concurrent"),
                      ("matching", "matching_per_image", f"matching_{default}")]
+            if "texture_openvino_f32" in t:
+                pairs.append(("texture_openvino_f32", "texture_torch", "texture_openvino_f32"))
             if "texture_openvino_bf16" in t:
                 pairs += [("texture_openvino_bf16", "texture_torch", "texture_openvino_bf16"),
                           ("semantic_openvino_bf16", "semantic_chosen_torch", "semantic_openvino_bf16")]

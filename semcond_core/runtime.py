@@ -2,15 +2,17 @@
 
 :func:`accelerate` routes networks of a built method that support it (``set_runtime``: the
 EfficientNet-Lite0 backbone prefix — in the conditioned extractor and in the global describer of the other
-methods — and XFeat's network) through :mod:`semcond_core.semantic.openvino_runtime`. ``auto`` (and
-``openvino``) apply it to every such network; ``bench latency``'s ``stages_before_after`` measures each
-stage torch vs OpenVINO in the same run (``semantic_runtime``, ``texture``). History: XFeat was first left
-on torch (0.69× at load 8–18 in an early run); with the separable NMS max filter (``extract/xfeat.py``) and
-OpenVINO 2026.4 its network runs 3× faster on a quiet machine (64 → 21 ms at 640×480, f32) and on par at
-load 8, so it is included. The features equal torch's within that module's tested tolerance in f32, so
-maps and identities do not depend on it. The localizer (and so the node) uses ``runtime="auto"`` by
-default; library users get torch unless they ask. ``precision="bf16"`` runs the networks with OpenVINO's
-bf16 inference precision (keypoints may differ slightly from f32: measured by localization accuracy).
+methods — and XFeat's network) through :mod:`semcond_core.semantic.openvino_runtime`. ``auto`` applies it
+to the semantic backbone only (2.98× on its stage at load 1–3, ``bench latency``'s
+``stages_before_after.semantic_runtime``); ``openvino`` to every network. XFeat stays on torch under
+``auto``: OpenVINO runs its network 3× faster on a quiet machine (64 → 21 ms at 640×480 f32, load 0.3), but
+on this shared 2-core CPU under load it is the slowest option — at load 19–21, interleaved, full XFeat
+forward: torch 119 ms, OpenVINO f32 395 ms (261 ms with ``ENABLE_CPU_PINNING`` off, 248 ms with one
+thread), OpenVINO bf16 126 ms (an earlier run at load 8–18: 0.69×). A dedicated robot CPU should try
+``runtime=openvino``. The features equal torch's within that module's tested tolerance in f32, so maps and
+identities do not depend on it. The localizer (and so the node) uses ``runtime="auto"`` by default; library
+users get torch unless they ask. ``precision="bf16"`` runs the networks with OpenVINO's bf16 inference
+precision (keypoints may differ slightly from f32: measured by localization accuracy).
 """
 from __future__ import annotations
 
@@ -24,23 +26,24 @@ log = logging.getLogger(__name__)
 RUNTIMES = ("auto", "torch", "openvino")
 
 
-def _networks(method: Any) -> list[Any]:
+def _networks(method: Any, everything: bool) -> list[Any]:
     found: list[Any] = []
     ext = getattr(method, "extractor", None)
     for obj in (ext, getattr(ext, "extractor", None), getattr(ext, "backbone", None),
                 getattr(getattr(method, "global_describer", None), "backbone", None)):
-        if obj is not None and hasattr(obj, "set_runtime") and all(obj is not f for f in found):
+        if obj is not None and hasattr(obj, "set_runtime") and all(obj is not f for f in found) and \
+                (everything or hasattr(obj, "layer_table")):   # auto: the semantic backbone only
             found.append(obj)
     return found
 
 
 def accelerate(method: Any, runtime: str = "auto") -> str:
     """Apply ``runtime`` to ``method``'s networks; returns what they run with: ``torch``, ``openvino`` or
-    ``openvino (partly)``. ``auto`` / ``openvino``: OpenVINO for every network that supports it — on the CPU
-    when importable, else torch (logged; a warning when ``openvino`` was asked for)."""
+    ``openvino (partly)``. ``auto``: OpenVINO for the semantic backbone, ``openvino``: for every network — on
+    the CPU when importable, else torch (logged)."""
     if runtime not in RUNTIMES:
         raise InputError(f"runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
-    nets = _networks(method)
+    nets = _networks(method, everything=runtime == "openvino")
     device = getattr(method, "device", None)
     if runtime == "torch" or not nets or getattr(device, "type", "cpu") != "cpu":
         return "torch"

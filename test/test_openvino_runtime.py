@@ -75,8 +75,8 @@ def test_accelerate_method_and_bad_runtime(ov_cache):
 
     m = build_method("conditioned", max_keypoints=256, reasoning=False, device="cpu")
     assert accelerate(m, "torch") == "torch" and m.extractor.backbone._runtime is None
-    assert accelerate(m, "auto") == "openvino"                 # auto: every network (both pay, issue #12)
-    assert m.extractor.backbone._runtime is not None and m.extractor.extractor._runtime is not None
+    assert accelerate(m, "auto") == "openvino"                 # auto: the semantic backbone only (it pays)
+    assert m.extractor.backbone._runtime is not None and m.extractor.extractor._runtime is None
     assert accelerate(m, "openvino") == "openvino" and m.extractor.extractor._runtime is not None
     with pytest.raises(InputError, match="runtime"):
         accelerate(m, "tensorrt")
