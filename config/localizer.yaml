@@ -19,6 +19,7 @@
     map_frame: map
     camera_frame: ""           # empty = the image header's frame_id
     queue_size: 1
+    overlap: false             # extract frame t+1 while frame t is matched (second thread); see README Performance
     feature_cache_size: 16
     publish_tf: true
     warmup: true

@@ -3,11 +3,16 @@
 :func:`accelerate` routes networks of a built method that support it (``set_runtime``: the
 EfficientNet-Lite0 backbone prefix — in the conditioned extractor and in the global describer of the other
 methods — and XFeat's network) through :mod:`semcond_core.semantic.openvino_runtime`. ``auto`` applies it
-only where it paid ≥ 1.5× on its stage in ``bench latency``'s ``stages_before_after``: the semantic backbone
-(1.54× at 1024 keypoints, load ≈ 17); XFeat was *slower* with OpenVINO (0.69×), so it stays on torch unless
-``openvino`` is asked for explicitly. The features equal
-torch's within that module's tested tolerance, so maps and identities do not depend on it. The localizer
-(and so the node) uses ``runtime="auto"`` by default; library users get torch unless they ask.
+to the semantic backbone only (2.98× on its stage at load 1–3, ``bench latency``'s
+``stages_before_after.semantic_runtime``); ``openvino`` to every network. XFeat stays on torch under
+``auto``: OpenVINO runs its network 3× faster on a quiet machine (64 → 21 ms at 640×480 f32, load 0.3), but
+on this shared 2-core CPU under load it is the slowest option — at load 19–21, interleaved, full XFeat
+forward: torch 119 ms, OpenVINO f32 395 ms (261 ms with ``ENABLE_CPU_PINNING`` off, 248 ms with one
+thread), OpenVINO bf16 126 ms (an earlier run at load 8–18: 0.69×). A dedicated robot CPU should try
+``runtime=openvino``. The features equal torch's within that module's tested tolerance in f32, so maps and
+identities do not depend on it. The localizer (and so the node) uses ``runtime="auto"`` by default; library
+users get torch unless they ask. ``precision="bf16"`` runs the networks with OpenVINO's bf16 inference
+precision (keypoints may differ slightly from f32: measured by localization accuracy).
 """
 from __future__ import annotations
 
