@@ -27,7 +27,9 @@ from .mapbundle import (DATABASE, FEATURES, FORMAT, MAP_YAML, SFM_DIR, VERSION, 
                         MethodSettings, camera_to_pycolmap, file_records, identity_diff, identity_sha, pose_to_rigid3d,
                         quiet_colmap, write_map_yaml)
 from .retrieval import retrieve, tiny_image_descriptor, topk_neighbours
-from .sfm_cameras import camera_ids_for, camera_summary, colmap_prior_cameras, describe_camera, refined_cameras
+from .focal_estimation import FocalSearchConfig, focal_check, two_view_focal_estimates
+from .sfm_cameras import (camera_ids_for, camera_summary, colmap_prior_cameras, describe_camera, focal_search_cameras,
+                          refined_cameras)
 from .types import Camera, Features, Matches, Pose
 
 log = logging.getLogger(__name__)
@@ -68,6 +70,7 @@ class MapBuildConfig:
     camera_model: str = "SIMPLE_RADIAL"  # model of cameras estimated from a prior (SIMPLE_RADIAL | RADIAL)
     per_image_cameras: bool = False      # prior cameras: one per image instead of one per image size
     refine_intrinsics: bool = True       # prior cameras: refine focal + distortion in bundle adjustment
+    focal_search: FocalSearchConfig = field(default_factory=FocalSearchConfig)  # two-view check of guessed focals
     feature_cache_size: int = 256        # images whose descriptors are kept in RAM while matching
     progress: bool = True
 
@@ -393,6 +396,7 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
                                                               focal_priors, dict(enumerate(cam_ids)), ratio)
         n_inl = int(sum(len(v.inlier_matches) for v in verified.values()))
         log.info("%d/%d pairs verified (%d inlier matches)", len(verified), len(pairs), n_inl)
+        two_view = two_view_focal_estimates(verified, cam_ids, focal_search_cameras(cams), config.focal_search)
         timings["match"] = time.perf_counter() - t
         if not verified:
             raise MapError(f"no image pair of the dataset has {config.min_verified_matches} geometrically "
@@ -492,7 +496,14 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
     else:
         frame = frame_record(FRAME_ALIGNED, fit, f"{dataset.kind}:{dataset.root}") if fit is not None \
             else frame_record(FRAME_UP_TO_SCALE)
-    summaries = tuple(camera_summary(cid, c, cams[cid - 1]) for cid, c in map_cams.items())
+    checks = {cid: focal_check(c.K[0, 0], two_view[cid], config.focal_search.check_tolerance)
+              for cid, c in map_cams.items() if cid in two_view and mode == "sfm"}
+    for cid, chk in checks.items():
+        if not chk["agrees"]:
+            log.warning("camera %d: the SfM focal length %.1f px is %+.0f %% from the two-view self-calibration "
+                        "(%.1f px from %d pairs): the reconstruction may be wrong", cid, map_cams[cid].K[0, 0],
+                        100 * chk["sfm_vs_two_view"], chk["focal"], chk["pairs"])
+    summaries = tuple(camera_summary(cid, c, cams[cid - 1], checks.get(cid)) for cid, c in map_cams.items())
     report = MapBuildReport(
         out_dir=out, mode=mode, num_images=len(images), num_registered=num_reg,
         num_points=int(rec.num_points3D()), mean_track_length=float(rec.compute_mean_track_length()),

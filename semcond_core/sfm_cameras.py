@@ -77,12 +77,26 @@ def refined_cameras(rec, cams: Sequence[BuildCamera]) -> dict[int, Camera]:
             for cid, bc in enumerate(cams, start=1)}
 
 
-def camera_summary(cid: int, camera: Camera, build: BuildCamera) -> dict:
-    """The ``map.yaml`` camera entry: id, model, size, params (+ how it was obtained)."""
+def camera_summary(cid: int, camera: Camera, build: BuildCamera, two_view: dict | None = None) -> dict:
+    """The ``map.yaml`` camera entry: id, model, size, params (+ how it was obtained and, for an estimated
+    camera, the two-view focal-length check of :func:`~semcond_core.focal_estimation.focal_check`)."""
     d = {"id": int(cid), **camera.to_dict(), "intrinsics": ESTIMATED if build.estimated else FIXED}
     if build.prior is not None:
         d["prior"] = {"source": build.prior.source, "params": list(build.camera.params)}
+    if two_view is not None:
+        d["two_view_focal"] = two_view
     return d
+
+
+def focal_search_cameras(cams: Sequence[BuildCamera]) -> dict[int, tuple[int, int, tuple[float, float]]]:
+    """Camera id → (W, H, principal point in COLMAP's convention) of the cameras whose focal length is a
+    guess (estimated, no EXIF): the ones :func:`~semcond_core.focal_estimation.two_view_focal_estimates` checks."""
+    out = {}
+    for cid, bc in enumerate(cams, start=1):
+        if bc.prior is not None and not bc.prior.has_prior_focal_length:
+            K = bc.camera.K
+            out[cid] = (bc.camera.width, bc.camera.height, (float(K[0, 2]) + 0.5, float(K[1, 2]) + 0.5))
+    return out
 
 
 def describe_camera(summary: dict) -> str:
@@ -96,6 +110,11 @@ def describe_camera(summary: dict) -> str:
     if summary.get("intrinsics") == ESTIMATED and prior:
         f0 = float(prior["params"][0])
         line += f" (estimated by SfM from a prior f={f0:.2f} [{prior['source']}], {cam.K[0, 0] / f0 - 1:+.1%})"
+        check = summary.get("two_view_focal")
+        if check:
+            verdict = "agrees" if check.get("agrees") else "DISAGREES: the reconstruction may be wrong"
+            line += (f"; two-view self-calibration f={float(check['focal']):.2f} from {check['pairs']} pairs, "
+                     f"SfM {float(check['sfm_vs_two_view']):+.1%} ({verdict})")
     else:
         line += " (fixed)"
     return line

@@ -218,6 +218,8 @@ def test_sfm_without_intrinsics_recovers_focal_and_centres(sfm_loop, tmp_path, m
     (cam,) = report.cameras
     assert cam["intrinsics"] == "estimated" and cam["model"] == "SIMPLE_RADIAL"
     assert cam["params"][0] == pytest.approx(f_true, rel=0.02)
+    check = cam["two_view_focal"]            # the two-view self-calibration confirms the SfM focal length
+    assert check["agrees"] and check["focal"] == pytest.approx(f_true, rel=0.05), check
     meta = read_map_yaml(out)
     assert meta["frame"]["kind"] == FRAME_UP_TO_SCALE
     with MapBundle.load(out) as b:           # the refined camera is what the map (and the node) uses
