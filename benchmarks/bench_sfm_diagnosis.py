@@ -1,0 +1,166 @@
+"""Why an SfM map from images alone is wrong: the same verified matches, other cameras (issue #16).
+
+``python -m benchmarks.bench_sfm_diagnosis WORK --json OUT [--scenes a,b]`` takes the maps an
+``sfm-accuracy`` run built in ``WORK`` (one folder per scene with its ``database.db``) and re-runs only the
+incremental SfM on copies of each database, changing one thing at a time:
+
+* ``as_built``: the database as the build wrote it (one shared camera, the focal length guessed);
+* ``gt_focal_prior``: the ground-truth focal length (mean over images) given as a trusted prior, refined;
+* ``gt_focal_fixed``: the ground-truth focal length, fixed (not refined): if this is still wrong, the focal
+  length is not what breaks the map;
+* ``per_image``: one camera per image (``--camera-per-image``), started from the guess.
+
+Each variant is scored as ``sfm-accuracy`` scores a map (:func:`benchmarks.bench_sfm_accuracy.sfm_accuracy`),
+and the two-view self-calibration (:mod:`semcond_core.focal_estimation`) of the database's pairs is
+reported beside the ground truth. Features and matches are not recomputed, so the variants see exactly
+the same pairs; COLMAP's RANSAC is randomly seeded, so ``as_built`` also shows the run-to-run spread.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.bench_sfm import shared_data
+from benchmarks.bench_sfm_accuracy import SCENES, Scene, sfm_accuracy
+from benchmarks.common import load_average, machine_info, passive_omp_wait, set_threads, write_json
+
+log = logging.getLogger(__name__)
+
+VARIANTS = ("as_built", "gt_focal_prior", "gt_focal_fixed", "per_image")
+
+
+def _edit_cameras(db_path: Path, variant: str, gt_focal: float) -> None:
+    """Rewrite the cameras of a database copy for ``variant``."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        cams = db.read_all_cameras()
+        if variant in ("gt_focal_prior", "gt_focal_fixed"):
+            for c in cams:
+                p = np.array(c.params, np.float64)
+                p[0] = gt_focal
+                c.params = p
+                c.has_prior_focal_length = True
+                db.update_camera(c)
+        elif variant == "per_image":
+            base = {c.camera_id: c for c in cams}
+            next_id = max(base) + 1
+            for im in db.read_all_images()[1:]:
+                src = base[im.camera_id]
+                c = pycolmap.Camera(model=src.model, width=src.width, height=src.height, params=src.params,
+                                    camera_id=next_id)
+                c.has_prior_focal_length = src.has_prior_focal_length
+                db.write_camera(c, use_camera_id=True)
+                im.camera_id = next_id
+                db.update_image(im)
+                next_id += 1
+    finally:
+        db.close()
+
+
+def _run_variant(db_src: Path, variant: str, gt_focal: float, gt, work: Path) -> dict:
+    import pycolmap
+
+    from semcond_core.colmap_glue import quiet_colmap
+
+    tmp = Path(tempfile.mkdtemp(dir=work, prefix=variant + "_"))
+    try:
+        db = tmp / "database.db"
+        shutil.copy(db_src, db)
+        _edit_cameras(db, variant, gt_focal)
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.extract_colors = False
+        fixed = variant == "gt_focal_fixed"
+        opts.ba_refine_focal_length = not fixed
+        opts.ba_refine_principal_point = False
+        opts.ba_refine_extra_params = True
+        opts.mapper.abs_pose_refine_focal_length = not fixed
+        opts.mapper.abs_pose_refine_extra_params = True
+        t0 = time.perf_counter()
+        with quiet_colmap():
+            recs = pycolmap.incremental_mapping(str(db), str(tmp), str(tmp), opts)
+        wall = time.perf_counter() - t0
+        if not recs:
+            return {"variant": variant, "error": "no reconstruction", "sfm_s": round(wall, 1)}
+        rec = max(recs.values(), key=lambda r: r.num_reg_images())
+        acc = sfm_accuracy(rec, gt).to_dict()
+        return {"variant": variant, "accuracy": acc, "sfm_s": round(wall, 1),
+                "mean_reprojection_error": float(rec.compute_mean_reprojection_error()),
+                "focals": [float(c.params[0]) for c in rec.cameras.values()]}
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def two_view_check(db_path: Path) -> dict | None:
+    """The two-view self-calibration of the database's single guessed camera (None for several cameras)."""
+    import pycolmap
+
+    from semcond_core.focal_estimation import UNCALIBRATED, estimate_shared_focal
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        cams = db.read_all_cameras()
+        if len(cams) != 1:
+            return None
+        c = cams[0]
+        _, tvgs = db.read_two_view_geometries()
+        pp = tuple(float(v) for v in np.asarray(c.params)[list(c.principal_point_idxs())])
+        est = estimate_shared_focal([t.F for t in tvgs if int(t.config) == UNCALIBRATED], c.width, c.height, pp)
+    finally:
+        db.close()
+    return None if est is None else est.to_dict()
+
+
+def diagnose_scene(scene: Scene, root: Path, maps: Path, work: Path, variants=VARIANTS) -> dict:
+    from semcond_core.datasets import load_dataset
+
+    kind, _, rel = scene.spec.partition(":")
+    gt = load_dataset(f"{kind}:{root / rel}", scene.frames)
+    db = maps / scene.name / "database.db"
+    gt_focal = float(np.mean([np.mean(np.diag(im.camera.K)[:2]) for im in gt.images]))
+    out = {"scene": scene.name, "frames": scene.frames, "pairs": scene.pairs, "gt_focal_mean": gt_focal,
+           "two_view": two_view_check(db), "variants": []}
+    if out["two_view"]:
+        out["two_view"]["error_vs_gt"] = out["two_view"]["focal"] / gt_focal - 1.0
+    for v in variants:
+        res = _run_variant(db, v, gt_focal, gt, work)
+        a = res.get("accuracy")
+        if a:
+            log.info("%s %-15s %d/%d registered, centre median %.2f %% of radius, focal error median %.2f %% "
+                     "(%.0f s)", scene.name, v, a["num_registered"], a["num_images"],
+                     100 * a["centre_error_median_frac"], 100 * a["focal_error_median"], res["sfm_s"])
+        out["variants"].append(res)
+    out["load_avg"] = load_average()
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("work", type=Path, help="folder of an sfm-accuracy run's maps (one folder per scene)")
+    ap.add_argument("--json", required=True)
+    ap.add_argument("--scenes", default=None, help="comma-separated scene names (default: every one found)")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    passive_omp_wait()
+    set_threads(2)
+    root = shared_data()
+    wanted = set(args.scenes.split(",")) if args.scenes else None
+    scenes = [s for s in SCENES if (wanted is None or s.name in wanted) and (args.work / s.name / "database.db").is_file()]
+    results = []
+    with tempfile.TemporaryDirectory(prefix="sfm_diagnosis_") as tmp:
+        for scene in scenes:
+            results.append(diagnose_scene(scene, root, args.work, Path(tmp)))
+            write_json(args.json, {"benchmark": "sfm-diagnosis", "maps": str(args.work), "results": results,
+                                   "machine": machine_info()})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
