@@ -27,6 +27,7 @@ from .mapbundle import (DATABASE, FEATURES, FORMAT, MAP_YAML, SFM_DIR, VERSION, 
                         MethodSettings, camera_to_pycolmap, file_records, identity_diff, identity_sha, pose_to_rigid3d,
                         quiet_colmap, write_map_yaml)
 from .retrieval import retrieve, tiny_image_descriptor, topk_neighbours
+from .pair_chance import ChanceTestConfig, beats_chance
 from .focal_estimation import FocalSearchConfig, focal_check, two_view_focal_estimates
 from .sfm_cameras import (camera_ids_for, camera_summary, colmap_prior_cameras, describe_camera, focal_search_cameras,
                           refined_cameras)
@@ -60,9 +61,11 @@ class MapBuildConfig:
     ransac_max_error: float = 4.0        # px, two-view geometry when poses are unknown
     min_verified_matches: int = 15       # a pair with fewer inliers is dropped
     min_inlier_ratio: float = 0.1        # ... and so is one where fewer than this fraction of matches verify
-    sfm_min_inlier_ratio: float = 0.3    # the same for SfM with estimated intrinsics: MNN matches of two images that do not
-                                         # overlap fit some F at 4 px ~15-20 % of the time (measured), and SfM
-                                         # fails when such pairs outnumber the real ones
+    sfm_min_inlier_ratio: float = 0.1    # the same for SfM with estimated intrinsics, where pairs must also beat chance:
+    chance_test: ChanceTestConfig = field(default_factory=ChanceTestConfig)  # (pair_chance.py) MNN matches of two
+                                         # images that do not overlap fit some F at 4 px 11-20 % of the time
+    sfm_abs_pose_min_num_inliers: int = 15       # registering an image (estimated intrinsics; COLMAP: 30) ...
+    sfm_abs_pose_min_inlier_ratio: float = 0.1   # ... and its inlier ratio (COLMAP: 0.25): wide-baseline pairs
     use_known_poses: bool = True         # False: run SfM even when the dataset has poses
     align_sfm: bool = True               # SfM map of a dataset with (some) poses: similarity-align it to them
     keep_two_view_tracks: bool = True    # triangulate points seen in two images only
@@ -213,9 +216,15 @@ def verify_pair(m: Matches, kp0: np.ndarray, kp1: np.ndarray, cam0: Camera, cam1
     opts = pycolmap.TwoViewGeometryOptions()
     opts.ransac.max_error = float(config.ransac_max_error)
     opts.min_num_inliers = int(config.min_verified_matches)
-    tvg = pycolmap.estimate_two_view_geometry(col[0], kp0.astype(np.float64) + 0.5, col[1],
-                                              kp1.astype(np.float64) + 0.5, mm.astype(np.uint32), opts)
-    return tvg if len(tvg.inlier_matches) >= need else None
+    p0, p1 = kp0.astype(np.float64) + 0.5, kp1.astype(np.float64) + 0.5
+    tvg = pycolmap.estimate_two_view_geometry(col[0], p0, col[1], p1, mm.astype(np.uint32), opts)
+    n = len(tvg.inlier_matches)
+    if n < need:
+        return None
+    if config.chance_test.enabled and not all(focal_priors) and \
+            not beats_chance(n, p0, p1, mm, config.ransac_max_error, config.chance_test):
+        return None  # a guessed focal length verifies uncalibrated (F): the pair must beat shuffled matches
+    return tvg
 
 
 # ------------------------------------------------------------------------------------------- build
@@ -309,7 +318,7 @@ def _match_and_verify(pairs: list[tuple[int, int]], images: Sequence, feats: _Fe
     names = [im.name for im in images]
     ctx = context_sha({"identity": identity_sha(identity), "known": known,
                        "verify": [config.epipolar_max_error, config.ransac_max_error, config.min_verified_matches,
-                                  min_inlier_ratio],
+                                  min_inlier_ratio, config.chance_test.to_list()],
                        "images": [(im.name, cameras[k].to_dict(), focal_priors[k], camera_ids[k], None if im.cam_from_world is None
                                    else np.round(im.cam_from_world.matrix, 12).tolist()) for k, im in enumerate(images)]})
     with PairStore(out / PAIRS_FILE, ctx) as cache:
@@ -442,6 +451,9 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
         opts.ba_refine_extra_params = refine
         opts.mapper.abs_pose_refine_focal_length = refine
         opts.mapper.abs_pose_refine_extra_params = refine
+        if estimate:
+            opts.mapper.abs_pose_min_num_inliers = int(config.sfm_abs_pose_min_num_inliers)
+            opts.mapper.abs_pose_min_inlier_ratio = float(config.sfm_abs_pose_min_inlier_ratio)
         image_dir = str(image_root) if image_root is not None else str(out)
         if known:
             rec = pycolmap.Reconstruction()
