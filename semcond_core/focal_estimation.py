@@ -36,7 +36,7 @@ class FocalSearchConfig:
     max_factor: float = 5.0
     steps: int = 600
     min_pairs: int = 3
-    check_tolerance: float = 0.15
+    check_tolerance: float = 0.3
 
 
 @dataclass(frozen=True)
