@@ -23,11 +23,11 @@ import numpy as np
 
 from .alignment import FRAME_ALIGNED, FRAME_DATASET, FRAME_UP_TO_SCALE, frame_record, umeyama  # noqa: F401
 from .errors import DatasetError, InputError, MapError
+from .feature_writer import FeatureWriter
 from .focal_estimation import FocalSearchConfig, focal_check, two_view_focal_estimates
 from .mapbundle import (DATABASE, FEATURES, FORMAT, MAP_YAML, SFM_DIR, VERSION, FeatureStore, MapBundle,
                         MethodSettings, camera_to_pycolmap, file_records, identity_diff, identity_sha, pose_to_rigid3d,
                         quiet_colmap, write_map_yaml)
-from .feature_writer import FeatureWriter
 from .pair_chance import ChanceTestConfig, beats_chance
 from .retrieval import retrieve, tiny_image_descriptor, topk_neighbours
 from .sfm_cameras import (camera_ids_for, camera_summary, colmap_prior_cameras, describe_camera, focal_search_cameras,
