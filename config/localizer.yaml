@@ -8,7 +8,7 @@
     max_keypoints: 0           # 0 = the map's setting
     retrieval_k: 10
     matching: segments         # segments | union | points | per_image (2D-3D matching strategy)
-    runtime: auto              # CNNs on the CPU: auto (OpenVINO when installed) | torch | openvino
+    runtime: auto              # CNNs on the CPU: auto (OpenVINO for both CNNs in fp32, the semantic one in bf16) | torch | openvino
     ransac_max_error: 12.0     # px
     min_inliers: 30
     max_rate_hz: 0.0           # 0 = as fast as possible

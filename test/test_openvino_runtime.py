@@ -75,9 +75,12 @@ def test_accelerate_method_and_bad_runtime(ov_cache):
 
     m = build_method("conditioned", max_keypoints=256, reasoning=False, device="cpu")
     assert accelerate(m, "torch") == "torch" and m.extractor.backbone._runtime is None
-    assert accelerate(m, "auto") == "openvino"                 # auto: the semantic backbone only (it pays)
-    assert m.extractor.backbone._runtime is not None and m.extractor.extractor._runtime is None
-    assert accelerate(m, "openvino") == "openvino" and m.extractor.extractor._runtime is not None
+    assert accelerate(m, "auto") == "openvino"                 # auto, fp32: both CNNs (each pays >= 1.5x)
+    assert m.extractor.backbone._runtime is not None and m.extractor.extractor._runtime is not None
+    b = build_method("conditioned", max_keypoints=256, reasoning=False, device="cpu", precision="bf16")
+    assert accelerate(b, "auto") == "openvino"                 # auto, bf16: XFeat stays on torch (autocast)
+    assert b.extractor.backbone._runtime is not None and b.extractor.extractor._runtime is None
+    assert accelerate(b, "openvino") == "openvino" and b.extractor.extractor._runtime is not None
     with pytest.raises(InputError, match="runtime"):
         accelerate(m, "tensorrt")
     lg = build_method("xfeat-mnn", max_keypoints=256, device="cpu")
