@@ -4,7 +4,8 @@
 for every (layers, dim) of the grid on one image's worth of keypoints (XFeat 64-d texture + EfficientNet-Lite0
 152-d semantic descriptors, random unit vectors: the time does not depend on the values), at 1 and 2 torch
 threads, fp32 and bf16 autocast, interleaved round-robin so that a noisy neighbour slows all variants alike.
-The reference is the paper's 5 layers × 256. The JSON records the load average before and after, and the
+The reference is the paper's 5 layers × 256 with every keypoint as a key; ``xK<M>`` variants attend to the
+best-scored M keypoints only (``ReasoningConfig.attention_keypoints``). The JSON records the load average before and after, and the
 parameter count and fp16 file size of each variant. Accuracy of the variants comes from training runs
 (``benchmarks/results/training_v2/``), not from here.
 """
@@ -21,19 +22,26 @@ from benchmarks.common import machine_info, time_interleaved, write_json
 
 log = logging.getLogger(__name__)
 
-GRID = ((1, 256), (2, 256), (3, 256), (5, 256), (1, 128), (2, 128), (3, 128), (5, 128))
-REFERENCE = (5, 256)
+# (layers, dim, attention keys: the best-scored M keypoints as keys/values, None = all N)
+GRID = ((1, 256, None), (2, 256, None), (3, 256, None), (5, 256, None), (1, 128, None), (2, 128, None),
+        (3, 128, None), (5, 128, None), (5, 256, 512), (5, 256, 256), (2, 256, 256))
+REFERENCE = (5, 256, None)
 
 
 def _loadavg() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
-def _variant(layers: int, dim: int, texture_dim: int, semantic_dim: int):
+def _name(layers: int, dim: int, keys: int | None) -> str:
+    return f"L{layers}xD{dim}" + (f"xK{keys}" if keys else "")
+
+
+def _variant(layers: int, dim: int, keys: int | None, texture_dim: int, semantic_dim: int):
     from semcond_core.reasoning import ReasoningConfig, ReasoningModule
 
     torch.manual_seed(0)
-    cfg = ReasoningConfig(texture_dim=texture_dim, semantic_dim=semantic_dim, dim=dim, layers=layers)
+    cfg = ReasoningConfig(texture_dim=texture_dim, semantic_dim=semantic_dim, dim=dim, layers=layers,
+                          attention_keypoints=keys)
     return ReasoningModule(cfg).eval().requires_grad_(False)
 
 
@@ -42,9 +50,9 @@ def run(args: argparse.Namespace) -> int:
     gen = torch.Generator().manual_seed(0)
     desc_t = torch.nn.functional.normalize(torch.randn(1, n, dt, generator=gen), dim=-1)
     desc_s = torch.nn.functional.normalize(torch.randn(1, n, dsem, generator=gen), dim=-1)
-    models = {f"L{l}xD{d}": _variant(l, d, dt, dsem) for l, d in GRID}
+    models = {_name(*g): _variant(*g, dt, dsem) for g in GRID}
     out: dict[str, Any] = {"benchmark": "reasoning_size", "machine": machine_info(), "keypoints": n,
-                           "texture_dim": dt, "semantic_dim": dsem, "reference": f"L{REFERENCE[0]}xD{REFERENCE[1]}",
+                           "texture_dim": dt, "semantic_dim": dsem, "reference": _name(*REFERENCE),
                            "note": "ms per image (one forward of the single-image module); dims below the raw "
                                    f"semantic size ({dsem}) cannot start as the weight-free variant (identity init)",
                            "load_before": _loadavg(), "runs": []}
@@ -63,10 +71,11 @@ def run(args: argparse.Namespace) -> int:
             times = time_interleaved(fns, repeats=int(args.repeats), warmup=2)
             ref = times[out["reference"]].median_ms
             rows = []
-            for (layers, dim), (name, t) in zip(GRID, times.items()):
+            for (layers, dim, keys), (name, t) in zip(GRID, times.items()):
                 m = models[name]
                 params = sum(p.numel() for p in m.parameters())
-                rows.append({"variant": name, "layers": layers, "dim": dim, "params": params,
+                rows.append({"variant": name, "layers": layers, "dim": dim, "attention_keypoints": keys,
+                             "params": params,
                              "fp16_mb": round(params * 2 / 2**20, 2), "identity_init_exact": dim >= max(dt, dsem),
                              **t.to_dict(), "ratio_to_reference": t.median_ms / ref if ref else None})
                 log.info("threads %d %s %s: %.1f ms (%.2fx of %s)", threads, precision, name, t.median_ms,

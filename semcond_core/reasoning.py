@@ -40,11 +40,16 @@ class ReasoningConfig:
     mlp_ratio: int = 2        # MLP hidden size = mlp_ratio * dim (LightGlue: 2)
     dropout: float = 0.0
     init: str = "identity"    # "identity": starts as the weight-free product of raw cosines; "default": PyTorch's
+    #: keys/values of every attention layer: only the first (best-scored) this many keypoints; None = all.
+    #: Attention then costs N·M instead of N², every keypoint still gets a refined descriptor.
+    attention_keypoints: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("texture_dim", "semantic_dim", "dim", "layers", "heads", "mlp_ratio"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"ReasoningConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.attention_keypoints is not None and int(self.attention_keypoints) < 1:
+            raise ValueError(f"ReasoningConfig.attention_keypoints must be >= 1 or None, got {self.attention_keypoints}")
         if self.dim % self.heads:
             raise ValueError(f"ReasoningConfig.dim ({self.dim}) must be divisible by heads ({self.heads})")
         if not 0.0 <= self.dropout < 1.0:
@@ -158,15 +163,18 @@ class ReasoningModule(nn.Module):
             # A batch entry without any real keypoint would give an all -inf attention row (NaN): let it
             # attend to its padding, whose outputs are zeroed below anyway.
             key_mask = mask | ~mask.any(dim=1, keepdim=True)
+        m = N if cfg.attention_keypoints is None else min(N, int(cfg.attention_keypoints))
+        if key_mask is not None and m < N:  # keys = the first m keypoints (inputs come best-scored first)
+            key_mask = key_mask[:, :m] | ~key_mask[:, :m].any(dim=1, keepdim=True)
 
         t0 = self.proj_texture(F.normalize(desc_t, dim=-1))
         s0 = self.proj_semantic(F.normalize(desc_s, dim=-1))
-        sources = {"semantic": s0, "texture": t0}
         t, s = t0, s0
         outputs: list[tuple[torch.Tensor, torch.Tensor]] = []
         for i in range(cfg.layers):
-            t = self.texture_layers[i](t, sources[self.texture_source(i)], key_mask)
-            s = self.semantic_layers[i](s, s0, key_mask)
+            source = s0 if self.texture_source(i) == "semantic" else t0
+            t = self.texture_layers[i](t, source[:, :m], key_mask)
+            s = self.semantic_layers[i](s, s0[:, :m], key_mask)
             dt, ds = F.normalize(t, dim=-1), F.normalize(s, dim=-1)
             if mask is not None:
                 keep = mask[..., None].to(dt.dtype)

@@ -199,3 +199,18 @@ def test_stage_ablation_tiny():
         assert out[stage]["before_ms"] > 0 and out[stage]["after_ms"] > 0 and out[stage]["speedup"] > 0
     assert out["matching"]["before"] == "matching_per_image" and out["default_matching"] == "segments"
     assert set(out["matching_all_strategies_ms"]) == set(STRATEGIES)
+
+
+def test_reasoning_size_benchmark_tiny(tmp_path):
+    """Every variant of the grid is timed, the key-subsampled ones say so, and the reference ratio is 1."""
+    from benchmarks import bench_reasoning_size
+
+    out = tmp_path / "rsize.json"
+    assert bench_reasoning_size.main(["--json", str(out), "--keypoints", "64", "--threads", "1",
+                                      "--precisions", "fp32", "--repeats", "1"]) == 0
+    rows = json.loads(out.read_text())["runs"][0]["rows"]
+    assert len(rows) == len(bench_reasoning_size.GRID)
+    by = {r["variant"]: r for r in rows}
+    assert by["L5xD256"]["ratio_to_reference"] == 1.0 and by["L5xD256"]["attention_keypoints"] is None
+    assert by["L5xD256xK256"]["attention_keypoints"] == 256 and by["L5xD256xK256"]["params"] == by["L5xD256"]["params"]
+    assert all(r["median_ms"] > 0 for r in rows)

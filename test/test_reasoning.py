@@ -84,6 +84,34 @@ def test_mask_equals_unpadded_and_handles_all_padding():
     assert all(torch.isfinite(dt).all() and torch.all(dt[0] == 0) for dt, _ in out)
 
 
+def _module_m(m_keys: int | None, seed: int = 0) -> ReasoningModule:
+    torch.manual_seed(seed)
+    return ReasoningModule(ReasoningConfig(TD, SD, dim=32, layers=3, init="default",
+                                           attention_keypoints=m_keys)).eval()
+
+
+def test_attention_keypoints_limits_the_keys_only():
+    """With attention_keypoints = M, keypoints beyond the first M are queries only: changing them moves their
+    own outputs and nobody else's; M >= N is the full module; every keypoint still gets an output."""
+    t, s = _inputs(B=1, N=20)
+    full, sub = _module_m(None), _module_m(8)
+    torch.testing.assert_close(_module_m(20)(t, s)[-1][0], full(t, s)[-1][0])
+    out = sub(t, s)
+    assert out[-1][0].shape == (1, 20, 32) and not torch.allclose(out[-1][0], full(t, s)[-1][0])
+    t2, s2 = t.clone(), s.clone()
+    t2[0, 15], s2[0, 15] = torch.randn(TD), torch.randn(SD)          # a keypoint outside the keys
+    moved = _changed_rows(sub(t2, s2)[-1][0], out[-1][0])
+    assert moved.nonzero().flatten().tolist() == [15]
+    t3 = t.clone()
+    t3[0, 3] = torch.randn(TD)                                       # a key: everyone's output moves
+    assert _changed_rows(sub(t3, s)[-1][0], out[-1][0]).all()
+    mask = torch.ones(1, 20, dtype=torch.bool)
+    mask[0, 12:] = False                                             # padding after the keys: as unpadded
+    torch.testing.assert_close(sub(t, s, mask)[-1][0][:, :12], sub(t[:, :12], s[:, :12])[-1][0], atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="attention_keypoints"):
+        ReasoningConfig(TD, SD, attention_keypoints=0)
+
+
 def _changed_rows(a: torch.Tensor, b: torch.Tensor, tol: float = 1e-6) -> torch.Tensor:
     return ((a - b).abs().amax(dim=-1) > tol)[0]
 

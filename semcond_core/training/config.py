@@ -144,6 +144,7 @@ class ModelConfig:
     mlp_ratio: int = 2
     dropout: float = 0.0
     init: str = "identity"             # see ReasoningModule.reset_to_identity; "default" = PyTorch's init
+    attention_keypoints: int | None = None  # keys/values: the best-scored this many keypoints (None = all)
 
 
 @dataclass(frozen=True)
