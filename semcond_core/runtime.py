@@ -5,8 +5,8 @@ EfficientNet-Lite0 backbone prefix — in the conditioned extractor and in the g
 methods — and XFeat's network) through :mod:`semcond_core.semantic.openvino_runtime`. ``auto`` applies it
 to the semantic backbone always (2.98× on its stage at load 1–3, ``bench latency``'s
 ``stages_before_after.semantic_runtime``; 3.9× at load 1.5–2) and to XFeat in fp32 (2.25× on its stage,
-84 → 37.5 ms at 640×480, same run, load 1.5–2; in a standalone A/B 74 → 32 ms quiet, 162 → 96 ms beside two
-busy loops, 464 → 283 ms beside eight, 492–606 → 177–288 ms beside six busy loops in other sessions; poses
+84 → 37.5 ms at 640×480 in the same run, load 1.5–2, ``stages_before_after.texture_openvino_f32`` of
+``benchmarks/results/latency_quiet_torch_xfeat.json``; poses
 identical to torch's on fountain-P11 and llff-fern). Under heavy load from many multi-threaded processes
 (load 19–21) an earlier run measured OpenVINO *slower* on XFeat (395 vs 119 ms); ``runtime=torch`` is the
 switch for such machines. With ``precision="bf16"`` XFeat stays on torch (autocast) under ``auto``, since
