@@ -46,6 +46,12 @@ class Scene:
     spec: str      # KIND:relative path under shared data
     frames: str    # subsampling (every=K) or all
     pairs: str = "auto"
+    gt_note: str = ""   # why this scene's ground truth cannot score a map (empty: it can)
+
+
+BEER_GT_NOTE = ("ground truth is itself a folded reconstruction: consecutive video frames 0013/0014, 0034/0035 and "
+                "0052/0053 (the same wall and socket in view) are 167-174 deg apart in it, every other consecutive "
+                "step 1-14 deg; scores against it are not a measure of correctness")
 
 
 SCENES: tuple[Scene, ...] = (
@@ -54,7 +60,7 @@ SCENES: tuple[Scene, ...] = (
     Scene("llff-fern", "colmap:scenes/llff-fern", "all"),
     Scene("Herz-Jesus-P25", "strecha:strecha/Herz-Jesus-P25", "all", "sequential=6"),
     Scene("ngp-kangaroo", "colmap:scenes/ngp-kangaroo", "every=2"),
-    Scene("nerf-beer", "colmap:scenes/nerf-beer", "every=4", "sequential=5"),
+    Scene("nerf-beer", "colmap:scenes/nerf-beer", "every=4", "sequential=5", BEER_GT_NOTE),
     Scene("nerf-bird", "colmap:scenes/nerf-bird", "every=8", "sequential=5"),
     Scene("statue-of-liberty", "colmap:scenes/statue-of-liberty", "every=6"),
 )
@@ -124,6 +130,40 @@ def sfm_accuracy(rec, gt) -> SfmAccuracy:
                        float(np.median(f_err)), float(np.max(f_err)), fit.similarity.scale)
 
 
+def pair_labels(map_dir: Path, gt, max_error: float = 4.0) -> dict[tuple[str, str], bool]:
+    """Every verified pair of a built map (its ``database.db``) → whether it is real by the ground truth:
+    at least half of its inliers within ``max_error`` px Sampson distance under the GT cameras and poses."""
+    import pycolmap
+
+    from semcond_core.mapping import sampson_error_px
+
+    db = pycolmap.Database.open(str(map_dir / "database.db"))
+    try:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, tvgs = db.read_two_view_geometries()
+        out = {}
+        for pid, tvg in zip(pair_ids, tvgs):
+            a, b = pycolmap.pair_id_to_image_pair(pid)
+            m = np.asarray(tvg.inlier_matches, np.int64)
+            A, B = gt.by_name(names[a]), gt.by_name(names[b])
+            k0, k1 = db.read_keypoints(a)[:, :2] - 0.5, db.read_keypoints(b)[:, :2] - 0.5
+            err = sampson_error_px(k0[m[:, 0]], k1[m[:, 1]], A.camera, B.camera, A.cam_from_world, B.cam_from_world)
+            out[(names[a], names[b])] = bool(np.mean(np.nan_to_num(err, nan=np.inf) < max_error) >= 0.5)
+    finally:
+        db.close()
+    return out
+
+
+def view_graph_filter_score(labels: dict[tuple[str, str], bool], consistency: dict | None) -> dict:
+    """Precision / recall of the pairs the view-graph check dropped, against the ground-truth labels."""
+    dropped = {tuple(sorted(p)) for p in (consistency or {}).get("pairs_dropped", [])}
+    false = {tuple(sorted(p)) for p, real in labels.items() if not real}
+    hit = len(dropped & false)
+    return {"verified_pairs": len(labels), "gt_false_pairs": len(false), "dropped": len(dropped),
+            "dropped_gt_false": hit, "precision": hit / len(dropped) if dropped else None,
+            "recall": hit / len(false) if false else None}
+
+
 def run_scene(scene: Scene, root: Path, work: Path, reuse: bool = False) -> dict:
     import pycolmap
 
@@ -144,7 +184,7 @@ def run_scene(scene: Scene, root: Path, work: Path, reuse: bool = False) -> dict
 
         meta = read_map_yaml(out)
         build = {"timings_s": meta.get("build_timings_s"), "cameras": meta["cameras"],
-                 "num_points": meta["counts"]["points"],
+                 "consistency": meta.get("consistency"), "num_points": meta["counts"]["points"],
                  "mean_reprojection_error": meta["counts"]["mean_reprojection_error"], "reused_map": True}
         mem: dict = {}
     else:
@@ -153,12 +193,14 @@ def run_scene(scene: Scene, root: Path, work: Path, reuse: bool = False) -> dict
             ds, out, method, MapBuildConfig(settings=settings, pairs=scene.pairs, progress=False))))
         report = holder["report"]
         build = {"timings_s": report.timings_s, "cameras": list(report.cameras), "num_points": report.num_points,
-                 "mean_reprojection_error": report.mean_reprojection_error}
+                 "consistency": report.consistency, "mean_reprojection_error": report.mean_reprojection_error}
     wall = time.perf_counter() - t0
     rec = pycolmap.Reconstruction(str(out / "sfm"))
     acc = sfm_accuracy(rec, gt)
     gt_f = [float(np.mean(np.diag(im.camera.K)[:2])) for im in gt.images]
+    build["view_graph_vs_gt"] = view_graph_filter_score(pair_labels(out, gt), build.get("consistency"))
     res = {"scene": scene.name, "dataset": scene.spec, "frames": scene.frames, "pairs": scene.pairs,
+           **({"gt_note": scene.gt_note} if scene.gt_note else {}),
            "accuracy": acc.to_dict(), "build_s": round(wall, 1), **build,
            "gt_focal_min_max": [min(gt_f), max(gt_f)], "load_avg": load_average(), **mem}
     a = res["accuracy"]

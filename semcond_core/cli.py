@@ -158,6 +158,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--executor", choices=("local", "ray"), default="local",
                    help="mapping: local only, or local + Ray with 1..--workers workers on a local Ray instance")
     p.add_argument("--workers", type=int, default=2, help="mapping: most Ray workers to measure (default 2)")
+    p.add_argument("--scenes", default=None, help="sfm-accuracy: comma-separated scene names (default: all)")
+    p.add_argument("--work", default=None, help="sfm-accuracy: folder for the maps (kept; a finished map is re-scored)")
+    p.add_argument("--no-localize", dest="localize", action="store_false",
+                   help="sfm-accuracy: skip the localization comparison")
     p.set_defaults(func=_handler("benchmarks.cli:cli_bench"))
 
     p = sub.add_parser("demo", help="synthetic scene → map → localizer node → bag replay → error table")

@@ -29,6 +29,7 @@ from .mapbundle import (DATABASE, FEATURES, FORMAT, MAP_YAML, SFM_DIR, VERSION, 
                         MethodSettings, camera_to_pycolmap, file_records, identity_diff, identity_sha, pose_to_rigid3d,
                         quiet_colmap, write_map_yaml)
 from .pair_chance import ChanceTestConfig, beats_chance
+from .pair_consistency import ConsistencyConfig, describe_consistency
 from .retrieval import retrieve, tiny_image_descriptor, topk_neighbours
 from .sfm_cameras import (camera_ids_for, camera_summary, colmap_prior_cameras, describe_camera, focal_search_cameras,
                           refined_cameras)
@@ -75,6 +76,7 @@ class MapBuildConfig:
     per_image_cameras: bool = False      # prior cameras: one per image instead of one per image size
     refine_intrinsics: bool = True       # prior cameras: refine focal + distortion in bundle adjustment
     focal_search: FocalSearchConfig = field(default_factory=FocalSearchConfig)  # two-view check of guessed focals
+    consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)  # SfM vs its pairs (pair_consistency.py)
     feature_cache_size: int = 256        # images whose descriptors are kept in RAM while matching
     progress: bool = True
 
@@ -97,6 +99,7 @@ class MapBuildReport:
     cameras: tuple[dict, ...] = ()  # the map's cameras (refined when estimated), see sfm_cameras.camera_summary
     frame: str = FRAME_DATASET      # dataset | aligned | up_to_scale (alignment.py)
     num_pairs_cached: int = 0       # pairs whose matches + verification came from pairs.h5
+    consistency: dict | None = None  # SfM: verified pairs the reconstruction contradicts (pair_consistency.py)
 
     def to_dict(self) -> dict:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -244,6 +247,49 @@ def _align_to_known_poses(rec, dataset):
     log.info("SfM map aligned to %d known camera centres (scale %.4g, RMS %.3g)", fit.num_images,
              fit.similarity.scale, fit.rms)
     return fit
+
+
+def _incremental_sfm(db_path: Path, image_dir: str, tmp: Path, opts):
+    """COLMAP's incremental mapping of the database; the reconstruction with most images, or None."""
+    import pycolmap
+
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        with quiet_colmap():
+            recs = pycolmap.incremental_mapping(str(db_path), image_dir, str(tmp), opts)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return max(recs.values(), key=lambda r: r.num_reg_images()) if recs else None
+
+
+def _check_view_graph(rec, kps, verified, db_path: Path, image_dir: str, tmp: Path, opts, config):
+    """:func:`~semcond_core.pair_consistency.refine_view_graph` of an SfM reconstruction: pairs it
+    contradicts are removed from a copy of the database and SfM runs again on it (``database.db`` keeps
+    every verified pair; ``map.yaml`` lists the dropped ones)."""
+    import pycolmap
+
+    from .pair_consistency import refine_view_graph
+
+    work_db = db_path.with_name("database_view_graph.db")
+
+    def drop_and_rebuild(pairs):
+        if not work_db.exists():
+            shutil.copyfile(db_path, work_db)
+        db = pycolmap.Database.open(str(work_db))
+        try:
+            for i, j in pairs:
+                db.delete_two_view_geometry(i + 1, j + 1)
+        finally:
+            db.close()
+        return _incremental_sfm(work_db, image_dir, tmp, opts)
+
+    inliers = {p: np.asarray(g.inlier_matches) for p, g in verified.items()}
+    try:
+        return refine_view_graph(rec, kps, inliers, list(range(1, len(kps) + 1)), drop_and_rebuild, config)
+    finally:
+        work_db.unlink(missing_ok=True)
 
 
 def _image_root(dataset) -> Path | None:
@@ -457,7 +503,7 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
 
         # ---- reconstruction
         t = time.perf_counter()
-        fit = None
+        fit = view_graph = None
         sfm = out / SFM_DIR
         if sfm.exists():
             shutil.rmtree(sfm)
@@ -492,16 +538,13 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
         else:
             log.info("running incremental SfM (the dataset has no poses%s)",
                      "" if not dataset.has_poses else ": use_known_poses=False")
-            tmp = out / "sfm_models"
-            if tmp.exists():
-                shutil.rmtree(tmp)
-            tmp.mkdir()
-            with quiet_colmap():
-                recs = pycolmap.incremental_mapping(str(db_path), image_dir, str(tmp), opts)
-            if not recs:
+            rec = _incremental_sfm(db_path, image_dir, out / "sfm_models", opts)
+            if rec is None:
                 raise MapError("incremental SfM registered no images: the images do not overlap enough")
-            rec = max(recs.values(), key=lambda r: r.num_reg_images())
-            shutil.rmtree(tmp)
+            if config.consistency.enabled:
+                view_graph = _check_view_graph(rec, kps, verified, db_path, image_dir, out / "sfm_models", opts,
+                                               config.consistency)
+                rec = view_graph.reconstruction
             mode = "sfm"
             fit = _align_to_known_poses(rec, dataset) if config.align_sfm else None
         rec.write(str(sfm))
@@ -537,13 +580,19 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
                         "(%.1f px from %d pairs): the reconstruction may be wrong", cid, map_cams[cid].K[0, 0],
                         100 * chk["sfm_vs_two_view"], chk["focal"], chk["pairs"])
     summaries = tuple(camera_summary(cid, c, cams[cid - 1], checks.get(cid)) for cid, c in map_cams.items())
+    consistency = None if view_graph is None else view_graph.to_dict([im.name for im in images])
+    if view_graph is not None and view_graph.suspicious:
+        log.warning("the first SfM reconstruction contradicted %d of %d verified pairs (%.0f %% > %.0f %%): the "
+                    "scene may be symmetric or repetitive and the map may be wrong", view_graph.first.num_contradicted,
+                    view_graph.first.num_checked, 100 * view_graph.first.contradicted_fraction,
+                    100 * config.consistency.warn_fraction)
     report = MapBuildReport(
         out_dir=out, mode=mode, num_images=len(images), num_registered=num_reg,
         num_points=int(rec.num_points3D()), mean_track_length=float(rec.compute_mean_track_length()),
         mean_reprojection_error=float(rec.compute_mean_reprojection_error()),
         num_pairs=len(pairs), num_verified_pairs=len(verified), num_verified_matches=n_inl,
         num_extracted=n_extracted, num_cached=n_cached, timings_s=timings, cameras=summaries,
-        frame=frame["kind"], num_pairs_cached=n_pairs_cached)
+        frame=frame["kind"], num_pairs_cached=n_pairs_cached, consistency=consistency)
     timings["total"] = time.perf_counter() - t_start
     meta = {
         "format": FORMAT,
@@ -559,6 +608,7 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
                   "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")},
         "cameras": list(summaries),
         "frame": frame,
+        **({"consistency": consistency} if consistency is not None else {}),
         "counts": {"images": num_reg, "dataset_images": len(images), "points": report.num_points,
                    "mean_track_length": round(report.mean_track_length, 4),
                    "mean_reprojection_error": round(report.mean_reprojection_error, 4),
@@ -623,6 +673,8 @@ def cli_map_build(args) -> int:
         f"{report.num_cached} from cache)\n")
     for cam in report.cameras:
         sys.stdout.write(f"camera {describe_camera(cam)}\n")
+    if report.consistency is not None:
+        sys.stdout.write(f"{describe_consistency(report.consistency)}\n")
     if report.frame == FRAME_UP_TO_SCALE:
         sys.stdout.write("frame: up to scale (SfM without known poses); give it one with "
                          "`semcond map align MAP --to DATASET_WITH_POSES`\n")

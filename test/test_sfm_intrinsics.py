@@ -222,6 +222,9 @@ def test_sfm_without_intrinsics_recovers_focal_and_centres(sfm_loop, tmp_path, m
     assert check["agrees"] and check["focal"] == pytest.approx(f_true, rel=0.05), check
     meta = read_map_yaml(out)
     assert meta["frame"]["kind"] == FRAME_UP_TO_SCALE
+    vg = meta["consistency"]                 # the reconstruction agrees with (almost) all of its verified pairs
+    assert vg["pairs_checked"] >= len(gt) and vg["agrees"] and vg["final_pairs_contradicted"] == 0, vg
+    assert report.consistency == vg
     with MapBundle.load(out) as b:           # the refined camera is what the map (and the node) uses
         assert b.cameras[0].K[0, 0] == pytest.approx(cam["params"][0])
         _, src, dst = matching_poses(b.reconstruction, gt)
