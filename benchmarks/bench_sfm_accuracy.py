@@ -211,14 +211,19 @@ def run_scene(scene: Scene, root: Path, work: Path, reuse: bool = False) -> dict
     return res
 
 
-def _localize_errors(map_dir: Path, queries) -> dict:
+def _localize_errors(map_dir: Path, queries, map_camera: bool = False) -> dict:
+    """Localize every query (with its own true camera, or ``map_camera``: the map's first camera)."""
     from semcond_core.evaluation import pose_error
     from semcond_core.localization import Localizer, LocalizerConfig
+    from semcond_core.mapbundle import MapBundle
 
     loc = Localizer.from_map(map_dir, LocalizerConfig(device="cpu"))
+    if map_camera:
+        with MapBundle.load(map_dir) as bundle:
+            camera = bundle.cameras[0]
     dts, drs = [], []
     for im in queries.images:
-        res = loc.localize(im.load_image(), im.camera)
+        res = loc.localize(im.load_image(), camera if map_camera else im.camera)
         dt, dr = pose_error(res.pose, im.cam_from_world) if res.success else (float("inf"), float("inf"))
         dts.append(dt)
         drs.append(dr)
@@ -226,9 +231,37 @@ def _localize_errors(map_dir: Path, queries) -> dict:
             "rotation_error_median_deg": float(np.median(drs)), "centre_errors": dts, "rotation_errors_deg": drs}
 
 
+def ba_drift_from_ground_truth(map_dir: Path, gt) -> dict:
+    """Free the poses of a map triangulated with the ground-truth poses and cameras, bundle-adjust them
+    (intrinsics fixed) and measure how far they move (camera centres after a similarity): how well these
+    features and tracks determine the geometry at all, whatever SfM does."""
+    import pycolmap
+
+    from semcond_core.alignment import fit_similarity, matching_poses
+    from semcond_core.colmap_glue import quiet_colmap
+
+    rec = pycolmap.Reconstruction(str(map_dir / "sfm"))
+    before = float(rec.compute_mean_reprojection_error())
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = opts.refine_principal_point = opts.refine_extra_params = False
+    with quiet_colmap():
+        pycolmap.bundle_adjustment(rec, opts)
+    _, src, dst = matching_poses(rec, gt)
+    fit = fit_similarity(np.array([p.center for p in src]), np.array([p.center for p in dst]))
+    return {"centre_rms": fit.rms, "centre_max": fit.max_error, "reprojection_error_before": before,
+            "reprojection_error_after": float(rec.compute_mean_reprojection_error())}
+
+
 def localization_comparison(root: Path, work: Path, spec: str = LOCALIZE_SPEC) -> dict:
     """Map = even frames, queries = odd frames: a map triangulated with the ground-truth poses against an
-    SfM map built from the even images alone and then aligned (``map align``) to their poses."""
+    SfM map built from the even images alone and then aligned (``map align``) to their poses. Diagnostics
+    beside it: the queries localized with the SfM map's refined camera instead of their own; the same SfM
+    with the ground-truth intrinsics given (calibrated, poses withheld: is the estimated camera what costs
+    accuracy?); and :func:`ba_drift_from_ground_truth`."""
+    from dataclasses import replace
+
+    from semcond_core.datasets.base import Dataset
+
     from semcond_core.alignment import align_map
     from semcond_core.camera_priors import withhold_calibration
     from semcond_core.datasets import load_dataset
@@ -244,15 +277,26 @@ def localization_comparison(root: Path, work: Path, spec: str = LOCALIZE_SPEC) -
     build_map(mapping, work / "gt_map", method, cfg)
     build_map(withhold_calibration(mapping), work / "sfm_map", method, cfg)
     fit = align_map(work / "sfm_map", mapping, source=f"{spec} even (ground truth)")
+    calibrated = Dataset(mapping.kind, mapping.root, tuple(replace(im, cam_from_world=None) for im in mapping.images),
+                         mapping.splits)
+    build_map(calibrated, work / "sfm_map_gt_intrinsics", method, cfg)
+    fit_k = align_map(work / "sfm_map_gt_intrinsics", mapping, source=f"{spec} even (ground truth)")
     gt_res = _localize_errors(work / "gt_map", queries)
     sfm_res = _localize_errors(work / "sfm_map", queries)
+    k_res = _localize_errors(work / "sfm_map_gt_intrinsics", queries)
+    m_res = _localize_errors(work / "sfm_map", queries, map_camera=True)
     ratio = sfm_res["centre_error_median"] / max(gt_res["centre_error_median"], 1e-300)
     ratio_rot = sfm_res["rotation_error_median_deg"] / max(gt_res["rotation_error_median_deg"], 1e-300)
     log.info("localization %s: GT-pose map %.2f cm / %.3f°, aligned SfM map %.2f cm / %.3f° (ratio %.2f / %.2f)",
              spec, 100 * gt_res["centre_error_median"], gt_res["rotation_error_median_deg"],
              100 * sfm_res["centre_error_median"], sfm_res["rotation_error_median_deg"], ratio, ratio_rot)
     return {"dataset": spec, "map_frames": "even", "query_frames": "odd", "gt_pose_map": gt_res,
-            "aligned_sfm_map": sfm_res, "alignment_fit": fit.to_dict(), "centre_error_ratio": ratio,
+            "aligned_sfm_map": sfm_res, "alignment_fit": fit.to_dict(),
+            "aligned_sfm_map_gt_intrinsics": {**k_res, "alignment_fit": fit_k.to_dict(), "centre_error_ratio":
+                                              k_res["centre_error_median"] / max(gt_res["centre_error_median"], 1e-300)},
+            "aligned_sfm_map_queries_with_map_camera": {**m_res, "centre_error_ratio": m_res["centre_error_median"]
+                                                        / max(gt_res["centre_error_median"], 1e-300)},
+            "gt_map_ba_drift": ba_drift_from_ground_truth(work / "gt_map", mapping), "centre_error_ratio": ratio,
             "rotation_error_ratio": ratio_rot, "target_ratio_le_1_5": bool(ratio <= 1.5 and ratio_rot <= 1.5),
             "load_avg": load_average()}
 

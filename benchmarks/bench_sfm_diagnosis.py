@@ -8,7 +8,9 @@ incremental SfM on copies of each database, changing one thing at a time:
 * ``gt_focal_prior``: the ground-truth focal length (mean over images) given as a trusted prior, refined;
 * ``gt_focal_fixed``: the ground-truth focal length, fixed (not refined): if this is still wrong, the focal
   length is not what breaks the map;
-* ``per_image``: one camera per image (``--camera-per-image``), started from the guess.
+* ``per_image``: one camera per image (``--camera-per-image``), started from the guess;
+* ``radial``: the shared camera as RADIAL (k1, k2) instead of SIMPLE_RADIAL (``--camera-model RADIAL``);
+* ``principal_point``: SIMPLE_RADIAL with the principal point refined in bundle adjustment as well.
 
 Each variant is scored as ``sfm-accuracy`` scores a map (:func:`benchmarks.bench_sfm_accuracy.sfm_accuracy`),
 and the two-view self-calibration (:mod:`semcond_core.focal_estimation`) of the database's pairs is
@@ -32,7 +34,7 @@ from benchmarks.common import load_average, machine_info, passive_omp_wait, set_
 
 log = logging.getLogger(__name__)
 
-VARIANTS = ("as_built", "gt_focal_prior", "gt_focal_fixed", "per_image")
+VARIANTS = ("as_built", "gt_focal_prior", "gt_focal_fixed", "per_image", "radial", "principal_point")
 
 
 def _edit_cameras(db_path: Path, variant: str, gt_focal: float) -> None:
@@ -49,6 +51,13 @@ def _edit_cameras(db_path: Path, variant: str, gt_focal: float) -> None:
                 c.params = p
                 c.has_prior_focal_length = True
                 db.update_camera(c)
+        elif variant == "radial":
+            for c in cams:
+                p = np.array(c.params, np.float64)
+                r = pycolmap.Camera(model="RADIAL", width=c.width, height=c.height,
+                                    params=[p[0], p[1], p[2], 0.0, 0.0], camera_id=c.camera_id)
+                r.has_prior_focal_length = c.has_prior_focal_length
+                db.update_camera(r)
         elif variant == "per_image":
             base = {c.camera_id: c for c in cams}
             next_id = max(base) + 1
@@ -79,8 +88,10 @@ def _run_variant(db_src: Path, variant: str, gt_focal: float, gt, work: Path) ->
         opts.extract_colors = False
         fixed = variant == "gt_focal_fixed"
         opts.ba_refine_focal_length = not fixed
-        opts.ba_refine_principal_point = False
+        opts.ba_refine_principal_point = variant == "principal_point"
         opts.ba_refine_extra_params = True
+        opts.mapper.abs_pose_min_num_inliers = 15      # as the build does for estimated intrinsics
+        opts.mapper.abs_pose_min_inlier_ratio = 0.1
         opts.mapper.abs_pose_refine_focal_length = not fixed
         opts.mapper.abs_pose_refine_extra_params = True
         t0 = time.perf_counter()
@@ -146,6 +157,8 @@ def main(argv=None) -> int:
     ap.add_argument("work", type=Path, help="folder of an sfm-accuracy run's maps (one folder per scene)")
     ap.add_argument("--json", required=True)
     ap.add_argument("--scenes", default=None, help="comma-separated scene names (default: every one found)")
+    ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated variants (default: all)")
+    ap.add_argument("--repeats", type=int, default=1, help="runs of each variant (COLMAP's RANSAC is random)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     passive_omp_wait()
@@ -156,7 +169,8 @@ def main(argv=None) -> int:
     results = []
     with tempfile.TemporaryDirectory(prefix="sfm_diagnosis_") as tmp:
         for scene in scenes:
-            results.append(diagnose_scene(scene, root, args.work, Path(tmp)))
+            for _ in range(args.repeats):
+                results.append(diagnose_scene(scene, root, args.work, Path(tmp), tuple(args.variants.split(","))))
             write_json(args.json, {"benchmark": "sfm-diagnosis", "maps": str(args.work), "results": results,
                                    "machine": machine_info()})
     return 0

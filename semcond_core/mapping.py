@@ -582,10 +582,11 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
     summaries = tuple(camera_summary(cid, c, cams[cid - 1], checks.get(cid)) for cid, c in map_cams.items())
     consistency = None if view_graph is None else view_graph.to_dict([im.name for im in images])
     if view_graph is not None and view_graph.suspicious:
-        log.warning("the first SfM reconstruction contradicted %d of %d verified pairs (%.0f %% > %.0f %%): the "
-                    "scene may be symmetric or repetitive and the map may be wrong", view_graph.first.num_contradicted,
-                    view_graph.first.num_checked, 100 * view_graph.first.contradicted_fraction,
-                    100 * config.consistency.warn_fraction)
+        log.warning("the SfM reconstruction contradicted %d of %d verified pairs (%.0f %%; after %d re-run(s) "
+                    "without them %d of %d; warning above %.0f %%): the scene may be symmetric or repetitive and the "
+                    "map may be wrong", view_graph.first.num_contradicted, view_graph.first.num_checked,
+                    100 * view_graph.first.contradicted_fraction, view_graph.rounds, view_graph.final.num_contradicted,
+                    view_graph.final.num_checked, 100 * config.consistency.warn_fraction)
     report = MapBuildReport(
         out_dir=out, mode=mode, num_images=len(images), num_registered=num_reg,
         num_points=int(rec.num_points3D()), mean_track_length=float(rec.compute_mean_track_length()),

@@ -14,9 +14,10 @@ ground truth).
 database and SfM is re-run without them (at most ``max_rounds`` times, until no pair is contradicted);
 on the scenes with a trustworthy ground truth every pair it dropped was false by the ground-truth
 epipolar geometry (fountain-P11 5/5, Herz-Jesus-P25 8/8, nerf-bird 1/1) and the maps got slightly better.
-As **evidence**: the fraction of the verified pairs the first reconstruction contradicted is recorded in
-``map.yaml`` (``consistency``); above ``warn_fraction`` the build warns that the map may be wrong (correct
-maps here: 0-9 %; the folded nerf-beer and statue-of-liberty maps: 44 % and 73 %).
+As **evidence**: the fraction of the verified pairs the first reconstruction contradicted (and the one the
+kept reconstruction still contradicts) is recorded in ``map.yaml`` (``consistency``); above
+``warn_fraction`` the build warns that the map may be wrong (correct maps here: 0-9 %; the wrong
+nerf-beer and statue-of-liberty maps: 44-49 % and 28-73 % over two runs).
 """
 from __future__ import annotations
 
@@ -131,7 +132,8 @@ class ViewGraphResult:
 
     @property
     def suspicious(self) -> bool:
-        return self.first.suspicious
+        """The first reconstruction contradicted too many pairs, or the kept one still does."""
+        return self.first.suspicious or self.final.suspicious
 
     def to_dict(self, names: Sequence[str] | None = None) -> dict:
         def pairs(ps):
@@ -139,8 +141,9 @@ class ViewGraphResult:
 
         first = self.first.to_dict(names)
         first.pop("contradicted")
-        return {**first, "rounds": self.rounds, "pairs_dropped": pairs(self.dropped),
-                "final_pairs_contradicted": self.final.num_contradicted}
+        return {**first, "agrees": not self.suspicious, "rounds": self.rounds, "pairs_dropped": pairs(self.dropped),
+                "final_pairs_checked": self.final.num_checked, "final_pairs_contradicted": self.final.num_contradicted,
+                "final_contradicted_fraction": round(self.final.contradicted_fraction, 4)}
 
 
 def refine_view_graph(rec, keypoints: Sequence[np.ndarray], inliers: Mapping[tuple[int, int], np.ndarray],
@@ -180,7 +183,8 @@ def describe_consistency(record: Mapping) -> str:
     line = (f"view graph: the reconstruction contradicted {bad}/{n} verified pairs "
             f"({100 * float(record['contradicted_fraction']):.1f} %)")
     if record.get("rounds"):
-        line += f"; SfM re-run {record['rounds']}x without them, {record['final_pairs_contradicted']} contradicted after"
+        line += (f"; SfM re-run {record['rounds']}x without them: {record['final_pairs_contradicted']}"
+                 f"/{record.get('final_pairs_checked', '?')} contradicted after")
     if not record.get("agrees", True):
         line += f" -- above {100 * float(record['warn_fraction']):.0f} %: THE MAP MAY BE WRONG (symmetric or repetitive scene?)"
     return line
