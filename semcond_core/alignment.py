@@ -189,14 +189,21 @@ def frame_kind(meta: Mapping[str, Any]) -> str:
 
 
 def describe_frame(meta: Mapping[str, Any]) -> str:
-    """One line for logs and diagnostics: what units/frame the map's poses are in."""
+    """One line for logs and diagnostics: what units/frame the map's poses are in (and, for an SfM map whose
+    reconstruction contradicted its verified pairs, that it may be wrong: ``pair_consistency.py``)."""
     kind = frame_kind(meta)
     if kind == FRAME_UP_TO_SCALE:
-        return "up to scale (SfM map, not aligned: poses are in arbitrary units)"
-    if kind == FRAME_ALIGNED:
+        line = "up to scale (SfM map, not aligned: poses are in arbitrary units)"
+    elif kind == FRAME_ALIGNED:
         src = (meta.get("frame") or {}).get("aligned_to")
-        return f"aligned to known poses{f' ({src})' if src else ''}"
-    return "the mapping dataset's poses"
+        line = f"aligned to known poses{f' ({src})' if src else ''}"
+    else:
+        line = "the mapping dataset's poses"
+    check = meta.get("consistency")
+    if isinstance(check, Mapping) and check.get("agrees") is False:
+        line += (f"; MAY BE WRONG: the SfM reconstruction contradicted {check.get('pairs_contradicted')}/"
+                 f"{check.get('pairs_checked')} of its verified pairs")
+    return line
 
 
 def align_map(map_dir: str | Path, dataset, source: str | None = None) -> AlignmentFit:

@@ -144,6 +144,11 @@ def test_frame_descriptions():
     assert frame_kind({"build": {"mode": "triangulation"}}) == FRAME_DATASET
     assert describe_frame({"frame": {"kind": FRAME_UP_TO_SCALE}}).startswith("up to scale")
     assert "aligned" in describe_frame({"frame": {"kind": FRAME_ALIGNED, "aligned_to": "x"}})
+    suspicious = {"frame": {"kind": FRAME_UP_TO_SCALE}, "consistency": {"agrees": False, "pairs_checked": 63,
+                                                                         "pairs_contradicted": 31}}
+    assert describe_frame(suspicious).startswith("up to scale") and "MAY BE WRONG" in describe_frame(suspicious)
+    assert "31/63" in describe_frame(suspicious)
+    assert "WRONG" not in describe_frame({"frame": {"kind": FRAME_ALIGNED}, "consistency": {"agrees": True}})
 
 
 # ------------------------------------------------------------------------------------------- map align
