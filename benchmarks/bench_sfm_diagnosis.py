@@ -10,7 +10,9 @@ incremental SfM on copies of each database, changing one thing at a time:
   length is not what breaks the map;
 * ``per_image``: one camera per image (``--camera-per-image``), started from the guess;
 * ``radial``: the shared camera as RADIAL (k1, k2) instead of SIMPLE_RADIAL (``--camera-model RADIAL``);
-* ``principal_point``: SIMPLE_RADIAL with the principal point refined in bundle adjustment as well.
+* ``principal_point``: SIMPLE_RADIAL with the principal point refined in bundle adjustment as well;
+* ``shared_then_per_image``: SfM with the shared camera as built, then one copy of it per image and a
+  global bundle adjustment that refines each image's focal length and distortion.
 
 Each variant is scored as ``sfm-accuracy`` scores a map (:func:`benchmarks.bench_sfm_accuracy.sfm_accuracy`),
 and the two-view self-calibration (:mod:`semcond_core.focal_estimation`) of the database's pairs is
@@ -34,7 +36,8 @@ from benchmarks.common import load_average, machine_info, passive_omp_wait, set_
 
 log = logging.getLogger(__name__)
 
-VARIANTS = ("as_built", "gt_focal_prior", "gt_focal_fixed", "per_image", "radial", "principal_point")
+VARIANTS = ("as_built", "gt_focal_prior", "gt_focal_fixed", "per_image", "radial", "principal_point",
+            "shared_then_per_image")
 
 
 def _edit_cameras(db_path: Path, variant: str, gt_focal: float) -> None:
@@ -74,6 +77,30 @@ def _edit_cameras(db_path: Path, variant: str, gt_focal: float) -> None:
         db.close()
 
 
+def split_cameras(rec):
+    """The same reconstruction with one camera per registered image (copies of its camera)."""
+    import pycolmap
+
+    out = pycolmap.Reconstruction()
+    for iid, im in sorted(rec.images.items()):
+        if not im.has_pose:
+            continue
+        c = rec.cameras[im.camera_id]
+        out.add_camera_with_trivial_rig(pycolmap.Camera(model=c.model, width=c.width, height=c.height,
+                                                        params=c.params, camera_id=iid))
+        pts = pycolmap.Point2DList([pycolmap.Point2D(p.xy) for p in im.points2D])
+        out.add_image_with_trivial_frame(pycolmap.Image(name=im.name, points2D=pts, camera_id=iid, image_id=iid),
+                                         im.cam_from_world())
+    for p in rec.points3D.values():
+        track = pycolmap.Track()
+        for e in p.track.elements:
+            if e.image_id in out.images:
+                track.add_element(e.image_id, e.point2D_idx)
+        if track.length() >= 2:
+            out.add_point3D(p.xyz, track, p.color)
+    return out
+
+
 def _run_variant(db_src: Path, variant: str, gt_focal: float, gt, work: Path) -> dict:
     import pycolmap
 
@@ -101,6 +128,12 @@ def _run_variant(db_src: Path, variant: str, gt_focal: float, gt, work: Path) ->
         if not recs:
             return {"variant": variant, "error": "no reconstruction", "sfm_s": round(wall, 1)}
         rec = max(recs.values(), key=lambda r: r.num_reg_images())
+        if variant == "shared_then_per_image":
+            rec = split_cameras(rec)
+            ba = pycolmap.BundleAdjustmentOptions()
+            ba.refine_focal_length, ba.refine_extra_params, ba.refine_principal_point = True, True, False
+            with quiet_colmap():
+                pycolmap.bundle_adjustment(rec, ba)
         acc = sfm_accuracy(rec, gt).to_dict()
         return {"variant": variant, "accuracy": acc, "sfm_s": round(wall, 1),
                 "mean_reprojection_error": float(rec.compute_mean_reprojection_error()),
