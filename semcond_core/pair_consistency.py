@@ -13,11 +13,12 @@ ground truth).
 :func:`refine_view_graph` uses it twice. As a **filter**: the contradicted pairs are dropped from the
 database and SfM is re-run without them (at most ``max_rounds`` times, until no pair is contradicted);
 on the scenes with a trustworthy ground truth every pair it dropped was false by the ground-truth
-epipolar geometry (fountain-P11 5/5, Herz-Jesus-P25 8/8, nerf-bird 1/1) and the maps got slightly better.
+epipolar geometry (fountain-P11 5/5, Herz-Jesus-P25 8/8, nerf-bird 1/1), and on the same databases the maps
+did not get worse (centre error median 0.29 → 0.23 %, 0.43 → 0.40 %, 3.29 → 2.98 % of the trajectory radius).
 As **evidence**: the fraction of the verified pairs the first reconstruction contradicted (and the one the
 kept reconstruction still contradicts) is recorded in ``map.yaml`` (``consistency``); above
 ``warn_fraction`` the build warns that the map may be wrong (correct maps here: 0-9 %; the wrong
-nerf-beer and statue-of-liberty maps: 44-49 % and 28-73 % over two runs).
+nerf-beer and statue-of-liberty maps: 43-49 % and 28-73 % over three runs).
 """
 from __future__ import annotations
 

@@ -39,7 +39,7 @@ def posed(tmp_path_factory, synthetic_small):
     finally:
         db.close()
     assert [im.image_id for im in ims] == list(range(1, len(ims) + 1))
-    return out / "sfm", kps, inliers
+    return out / "sfm", kps, inliers, ds
 
 
 def _rec(sfm):
@@ -58,14 +58,14 @@ def _false_pair(kps, inliers):
 
 
 def test_a_correct_map_agrees_with_its_pairs(posed):
-    sfm, kps, inliers = posed
+    sfm, kps, inliers, _ = posed
     rep = check_reconstruction(_rec(sfm), kps, inliers, range(1, len(kps) + 1))
     assert rep.num_checked == len(inliers) >= 5 and rep.num_unregistered == 0
     assert rep.num_contradicted == 0 and not rep.suspicious
 
 
 def test_a_false_pair_is_contradicted_and_dropped(posed):
-    sfm, kps, inliers = posed
+    sfm, kps, inliers, _ = posed
     fake, m = _false_pair(kps, inliers)
     pairs = {**inliers, fake: m}
     ids = range(1, len(kps) + 1)
@@ -91,7 +91,7 @@ def test_a_false_pair_is_contradicted_and_dropped(posed):
 
 def test_many_contradicted_pairs_say_the_map_may_be_wrong(posed):
     """A reconstruction that contradicts more than ``warn_fraction`` of its pairs is flagged."""
-    sfm, kps, inliers = posed
+    sfm, kps, inliers, _ = posed
     rec = _rec(sfm)
     some = list(inliers)[: max(2, len(inliers) // 2)]
     moved = {}                      # swapped indices: real keypoints, wrong correspondences
@@ -106,7 +106,7 @@ def test_many_contradicted_pairs_say_the_map_may_be_wrong(posed):
 
 
 def test_a_rebuild_that_loses_images_does_not_replace_a_sound_map(posed):
-    sfm, kps, inliers = posed
+    sfm, kps, inliers, _ = posed
     fake, m = _false_pair(kps, inliers)
     pairs = {**inliers, fake: m}
 
@@ -117,3 +117,18 @@ def test_a_rebuild_that_loses_images_does_not_replace_a_sound_map(posed):
 
     res = refine_view_graph(_rec(sfm), kps, pairs, range(1, len(kps) + 1), rebuild_smaller)
     assert res.reconstruction.num_reg_images() == len(kps) and res.dropped == (fake,)
+
+
+def test_benchmark_labels_pairs_with_the_ground_truth(posed):
+    """bench sfm-accuracy's pair labels: every pair of a map triangulated with the true poses is real, and
+    the precision / recall of dropped pairs are counted against those labels."""
+    from benchmarks.bench_sfm_accuracy import pair_labels, view_graph_filter_score
+
+    sfm, _, inliers, ds = posed
+    labels = pair_labels(sfm.parent, ds)
+    assert len(labels) == len(inliers) and all(labels.values())
+    (a, b), *_ = labels
+    labels[(a, b)] = False
+    score = view_graph_filter_score(labels, {"pairs_dropped": [[b, a], list(next(iter(list(labels)[1:])))]})
+    assert score["gt_false_pairs"] == 1 and score["dropped"] == 2 and score["dropped_gt_false"] == 1
+    assert score["precision"] == 0.5 and score["recall"] == 1.0
