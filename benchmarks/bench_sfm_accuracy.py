@@ -257,10 +257,14 @@ def localization_comparison(root: Path, work: Path, spec: str = LOCALIZE_SPEC) -
     SfM map built from the even images alone and then aligned (``map align``) to their poses. Diagnostics
     beside it: the queries localized with the SfM map's refined camera instead of their own; the same SfM
     with the ground-truth intrinsics given (calibrated, poses withheld: is the estimated camera what costs
-    accuracy?); and :func:`ba_drift_from_ground_truth`."""
+    accuracy?); :func:`ba_drift_from_ground_truth`; and the SfM map after ``map align --refine`` (known
+    poses held fixed, estimated camera and points re-fitted: :mod:`semcond_core.pose_refinement`)."""
     from dataclasses import replace
 
+    import shutil
+
     from semcond_core.datasets.base import Dataset
+    from semcond_core.mapbundle import read_map_yaml
 
     from semcond_core.alignment import align_map
     from semcond_core.camera_priors import withhold_calibration
@@ -285,6 +289,10 @@ def localization_comparison(root: Path, work: Path, spec: str = LOCALIZE_SPEC) -
     sfm_res = _localize_errors(work / "sfm_map", queries)
     k_res = _localize_errors(work / "sfm_map_gt_intrinsics", queries)
     m_res = _localize_errors(work / "sfm_map", queries, map_camera=True)
+    shutil.copytree(work / "sfm_map", work / "sfm_map_refined", dirs_exist_ok=True)
+    align_map(work / "sfm_map_refined", mapping, source=f"{spec} even (ground truth)", refine=True)
+    r_res = _localize_errors(work / "sfm_map_refined", queries)
+    refined_cam = read_map_yaml(work / "sfm_map_refined")["cameras"][0]["params"]
     ratio = sfm_res["centre_error_median"] / max(gt_res["centre_error_median"], 1e-300)
     ratio_rot = sfm_res["rotation_error_median_deg"] / max(gt_res["rotation_error_median_deg"], 1e-300)
     log.info("localization %s: GT-pose map %.2f cm / %.3f°, aligned SfM map %.2f cm / %.3f° (ratio %.2f / %.2f)",
@@ -296,6 +304,9 @@ def localization_comparison(root: Path, work: Path, spec: str = LOCALIZE_SPEC) -
                                               k_res["centre_error_median"] / max(gt_res["centre_error_median"], 1e-300)},
             "aligned_sfm_map_queries_with_map_camera": {**m_res, "centre_error_ratio": m_res["centre_error_median"]
                                                         / max(gt_res["centre_error_median"], 1e-300)},
+            "aligned_and_refined_sfm_map": {**r_res, "camera": refined_cam, "gt_camera": list(mapping.images[0].camera.params),
+                                            "centre_error_ratio": r_res["centre_error_median"]
+                                            / max(gt_res["centre_error_median"], 1e-300)},
             "gt_map_ba_drift": ba_drift_from_ground_truth(work / "gt_map", mapping), "centre_error_ratio": ratio,
             "rotation_error_ratio": ratio_rot, "target_ratio_le_1_5": bool(ratio <= 1.5 and ratio_rot <= 1.5),
             "load_avg": load_average()}

@@ -206,8 +206,11 @@ def describe_frame(meta: Mapping[str, Any]) -> str:
     return line
 
 
-def align_map(map_dir: str | Path, dataset, source: str | None = None) -> AlignmentFit:
-    """Rewrite the map bundle in ``map_dir`` in the frame of ``dataset``'s poses (same image names)."""
+def align_map(map_dir: str | Path, dataset, source: str | None = None, refine: bool = False) -> AlignmentFit:
+    """Rewrite the map bundle in ``map_dir`` in the frame of ``dataset``'s poses (same image names).
+
+    ``refine``: then hold the known poses fixed and re-fit the estimated cameras and the points to them
+    (:mod:`semcond_core.pose_refinement`; for exact poses only)."""
     from .mapbundle import MAP_YAML, SFM_DIR, _read_reconstruction, file_records, read_map_yaml, write_map_yaml
 
     path = Path(map_dir).expanduser()
@@ -216,9 +219,12 @@ def align_map(map_dir: str | Path, dataset, source: str | None = None) -> Alignm
     meta = read_map_yaml(path)
     rec = _read_reconstruction(path / SFM_DIR)
     fit = align_reconstruction(rec, dataset)
+    refinement = _refine_to_dataset(rec, dataset, meta) if refine else None
     rec.write(str(path / SFM_DIR))
     previous = meta.get("frame")
     meta["frame"] = frame_record(FRAME_ALIGNED, fit, source or f"{dataset.kind}:{dataset.root}")
+    if refinement is not None:
+        meta["frame"]["refined_to_known_poses"] = refinement.to_dict()
     if isinstance(previous, Mapping) and previous.get("kind") == FRAME_ALIGNED:
         meta["frame"]["previous"] = dict(previous)
     meta["files"] = file_records(path)  # sizes + SHA-256 of the rewritten files
@@ -226,6 +232,22 @@ def align_map(map_dir: str | Path, dataset, source: str | None = None) -> Alignm
     log.info("map %s aligned to %d known camera centres: scale %.6g, RMS %.4g, max %.4g (target units)",
              path, fit.num_images, fit.similarity.scale, fit.rms, fit.max_error)
     return fit
+
+
+def _refine_to_dataset(rec, dataset, meta: dict):
+    """:func:`~semcond_core.pose_refinement.refine_to_known_poses` with ``dataset``'s poses; the refined
+    cameras are written into ``meta['cameras']`` (the map's record of them)."""
+    from .pose_refinement import refine_to_known_poses
+
+    names, _, dst = matching_poses(rec, dataset)
+    cams = meta.get("cameras") or []
+    estimated = [int(c["id"]) for c in cams if c.get("intrinsics") == "estimated"]
+    res = refine_to_known_poses(rec, dict(zip(names, dst)), estimated)
+    for c in cams:
+        new = res.cameras_after.get(int(c["id"]))
+        if new is not None:
+            c["params"] = list(new.params)
+    return res
 
 
 def cli_map_align(args) -> int:
@@ -242,8 +264,13 @@ def cli_map_align(args) -> int:
     dataset = load_dataset(args.to, args.frames)
     if not any(im.cam_from_world is not None for im in dataset.images):
         raise InputError(f"dataset {args.to} has no poses to align the map to")
-    fit = align_map(args.map, dataset, source=args.to)
+    fit = align_map(args.map, dataset, source=args.to, refine=bool(getattr(args, "refine", False)))
     s = fit.similarity
     sys.stdout.write(f"map {args.map} aligned to {args.to}: {fit.num_images} images, scale {s.scale:.6g}, "
                      f"centre residual RMS {fit.rms:.4g} / max {fit.max_error:.4g} (units of {args.to})\n")
+    if getattr(args, "refine", False):
+        from .sfm_cameras import describe_camera
+
+        for cam in read_map_yaml(Path(args.map).expanduser())["cameras"]:
+            sys.stdout.write(f"camera {describe_camera(cam)} (refined to the known poses)\n")
     return 0

@@ -83,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("map", help="map directory (rewritten in place)")
     p.add_argument("--to", required=True, help="KIND:PATH with poses of (some of) the map's images, same names")
     p.add_argument("--frames", default="all", help=FRAMES_HELP)
+    p.add_argument("--refine", action="store_true",
+                   help="then hold the known poses fixed and re-fit the estimated intrinsics (principal point "
+                        "included) and the points to them: for exact poses (ground truth, motion capture)")
     p.set_defaults(func=_handler("semcond_core.alignment:cli_map_align"))
 
     p = sub.add_parser("localize", help="localize dataset frames against a map; writes hloc results")

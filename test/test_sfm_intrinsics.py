@@ -252,6 +252,20 @@ def test_sfm_without_intrinsics_recovers_focal_and_centres(sfm_loop, tmp_path, m
                    for name, pose in zip(b.names, b.poses)]
     assert np.median(aligned) <= CENTRE_MEDIAN_FRAC * radius
 
+    # map align --refine: the known poses are held fixed, the estimated camera and the points re-fitted to them
+    f_sfm = read_map_yaml(out)["cameras"][0]["params"][0]
+    assert cli_main(["map", "align", str(out), "--to", "synthetic:sfm", "--refine"]) == 0
+    assert "refined to the known poses" in capsys.readouterr().out
+    meta = read_map_yaml(out)
+    refined = meta["frame"]["refined_to_known_poses"]
+    assert refined["images_fixed"] == len(gt) and refined["images_free"] == 0
+    f_ref = meta["cameras"][0]["params"][0]
+    assert abs(f_ref / f_true - 1) <= max(abs(f_sfm / f_true - 1), 0.002), (f_sfm, f_ref, f_true)
+    with MapBundle.load(out) as b:           # the map (and its validation) carries the refined camera
+        assert b.cameras[0].params == pytest.approx(meta["cameras"][0]["params"])
+        for name, pose in zip(b.names, b.poses):
+            assert np.allclose(pose.matrix, gt.by_name(name).cam_from_world.matrix, atol=1e-6)
+
 
 def test_sfm_accuracy_of_a_ground_truth_map_is_zero(posed_map):
     """The benchmark's scoring on a map triangulated with the true poses and camera: no error."""
