@@ -327,12 +327,19 @@ def run(args: argparse.Namespace) -> int:
     results = []
     localization = None
     work_arg = getattr(args, "work", None)
+
+    def save() -> None:
+        write_json(args.json, {"benchmark": "sfm-accuracy", "method": "conditioned, no reasoning",
+                               "max_keypoints": MAX_KEYPOINTS, "results": results, "localization": localization,
+                               "machine": machine_info()})
+
     with tempfile.TemporaryDirectory(prefix="sfm_accuracy_") as tmp_dir:
         tmp = work_arg or tmp_dir
         if getattr(args, "localize", True):
             loc_work = Path(tmp) / "localize"
             loc_work.mkdir(exist_ok=True)
             localization = localization_comparison(root, loc_work)
+            save()
         for scene in scenes:
             try:
                 results.append(run_scene(scene, root, Path(tmp), reuse=work_arg is not None))
@@ -340,8 +347,5 @@ def run(args: argparse.Namespace) -> int:
                 log.warning("%s failed: %s", scene.name, err)
                 results.append({"scene": scene.name, "dataset": scene.spec, "frames": scene.frames,
                                 "error": str(err), "load_avg": load_average()})
-            write_json(args.json, {"benchmark": "sfm-accuracy", "method": "conditioned, no reasoning",
-                                   "max_keypoints": MAX_KEYPOINTS, "results": results,
-                                   "localization": localization,
-                                   "machine": machine_info()})
+            save()
     return 0
