@@ -189,6 +189,37 @@ def test_map_align_recovers_a_known_similarity(posed_map, tmp_path):
             assert np.allclose(pose.center, moved.by_name(name).cam_from_world.center, atol=1e-6)
 
 
+def test_refine_holds_known_poses_and_keeps_calibrated_cameras(posed_map, tmp_path):
+    """``map align --refine`` with poses for half of the images: those are held exactly, the others stay free
+    (and close, the map was right), and a calibrated camera is not re-fitted."""
+    import shutil
+
+    src, ds = posed_map
+    out = tmp_path / "map"
+    shutil.copytree(src, out)
+    cams_before = read_map_yaml(out)["cameras"]
+    assert all(c["intrinsics"] == "fixed" for c in cams_before)
+    known = replace(ds, images=tuple(im if k % 2 == 0 else replace(im, cam_from_world=None)
+                                     for k, im in enumerate(ds.images)))
+    align_map(out, known, source="half of the poses", refine=True)
+    meta = read_map_yaml(out)
+    refined = meta["frame"]["refined_to_known_poses"]
+    n_known = sum(1 for im in known.images if im.cam_from_world is not None)
+    assert refined["images_fixed"] == n_known and refined["images_free"] == len(ds) - n_known
+    assert refined["cameras"] == {} and meta["cameras"] == cams_before
+    centres = np.array([im.cam_from_world.center for im in ds.images])
+    radius = float(np.median(np.linalg.norm(centres - centres.mean(0), axis=1)))
+    free = []
+    with MapBundle.load(out) as b:
+        for name, pose in zip(b.names, b.poses):
+            err = np.linalg.norm(pose.center - ds.by_name(name).cam_from_world.center)
+            if known.by_name(name).cam_from_world is not None:
+                assert err < 1e-6, name
+            else:
+                free.append(err / radius)
+    assert len(free) == len(ds) - n_known and np.median(free) < 0.02, free
+
+
 def test_cli_map_align_errors(posed_map, tmp_path, capsys):
     assert cli_main(["map", "align", str(tmp_path / "nope"), "--to", "synthetic:small"]) == 2
     assert "does not exist" in capsys.readouterr().err
