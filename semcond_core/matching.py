@@ -92,6 +92,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from . import match_kernels
 from .errors import InputError
 from .types import Features, Matches
 
@@ -542,28 +543,34 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
     bufs = [_workspace(k, (chunk, n1p), b.out_dtype, dev) for k, b in enumerate(branches)]
     G_buf = _workspace(2, (chunk, n1p), torch.float32, dev)
     F_buf = _workspace(3, (chunk, n1p), torch.float32, dev) if len(branches) > 1 else None
+    use_kernel = approx == "bf16" and len(branches) == 2 and dev.type == "cpu" and match_kernels.available()
+    pad_np = np.zeros(0, np.int64) if pad_idx is None else pad_idx.cpu().numpy()
     for r0 in range(0, n0p, chunk):
         r1 = min(n0p, r0 + chunk)
         ch = r1 - r0
         with _threads(gemm_threads):
             raws = [b.raw(r0, r1, out=buf[:ch]) for b, buf in zip(branches, bufs)]
         G = G_buf[:ch]
-        G.copy_(raws[0])
-        for r in raws[1:]:
-            if r.dtype != torch.float32:                       # mixed-dtype mul_ is 4× slower than
-                r = F_buf[:ch].copy_(r)                        # converting first
-            G.mul_(r)
-        if row_scale is not None:
-            G.mul_(row_scale[r0:r1, None]).mul_(col_scale[None, :])
-        if pad_idx is not None:
-            G.index_fill_(1, pad_idx, _NEG_INF)
         nreal = min(r1, n0) - r0
-        if nreal < ch:
-            G[nreal:] = _NEG_INF
+        if use_kernel:                                         # one compiled pass (same values)
+            Bc, Bm = _bf16_blocks(raws, nreal, pad_np, G, cb, rb)
+        else:
+            G.copy_(raws[0])
+            for r in raws[1:]:
+                if r.dtype != torch.float32:                   # mixed-dtype mul_ is 4× slower than
+                    r = F_buf[:ch].copy_(r)                    # converting first
+                G.mul_(r)
+            if row_scale is not None:
+                G.mul_(row_scale[r0:r1, None]).mul_(col_scale[None, :])
+            if pad_idx is not None:
+                G.index_fill_(1, pad_idx, _NEG_INF)
+            if nreal < ch:
+                G[nreal:] = _NEG_INF
+            Bm = G[:nreal].view(nreal, nbc, rb).amax(dim=2)
+            Bc = G.view(ch // cb, cb, n1p).amax(dim=1)
         Gflat = G.view(-1)
 
         # rows: maxima of 32-column blocks -> per-segment row max -> candidate blocks -> entries
-        Bm = G[:nreal].view(nreal, nbc, rb).amax(dim=2)
         if K == 1:
             thr = Bm.amax(dim=1, keepdim=True) - w_row[r0:r0 + nreal, None]
             bi, bj = (Bm >= thr).nonzero(as_tuple=True)
@@ -584,7 +591,6 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
             lst.append(raw.view(-1).index_select(0, f))
 
         # columns: maxima of 16-row blocks, running column max, entries within the running window
-        Bc = G.view(ch // cb, cb, n1p).amax(dim=1)
         col_max = torch.maximum(col_max, Bc.amax(dim=0))
         thr_c = col_max - w_col + inf_pad
         bi, bj = (Bc >= thr_c[None, :]).nonzero(as_tuple=True)
@@ -626,6 +632,20 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
     C_i, C_j = refine(C_f, C_v, C_b, False)
     norms = [(nb_["na"][:n0], nb_["nb"]) for nb_ in np_br]
     return _resolve(A_list, B_list, R_i, R_j, C_i, C_j, n0, n1p, K, seg_col, colmap, seg_bounds, norms)
+
+
+def _bf16_blocks(raws: list[torch.Tensor], nreal: int, pad: np.ndarray, G: torch.Tensor, cb: int, rb: int
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """G (the float32 product of the two bf16 GEMM outputs, −inf in padded columns and rows), its column
+    maxima per ``cb`` rows and row maxima per ``rb`` columns, in one compiled pass
+    (:func:`semcond_core.match_kernels` ``product_blocks``; the same values as the torch ops it replaces,
+    ~2× faster)."""
+    ch, n1 = G.shape
+    Bc = torch.empty((ch // cb, n1), dtype=torch.float32)
+    Bm = torch.empty((nreal, n1 // rb), dtype=torch.float32)
+    u = [r.view(torch.int16).numpy().view(np.uint16) for r in raws]
+    match_kernels.kernels()["product_blocks"](u[0], u[1], nreal, pad, G.numpy(), Bc.numpy(), cb, Bm.numpy(), rb)
+    return Bc, Bm
 
 
 def _pair_dots(a: np.ndarray, b: np.ndarray, i: np.ndarray, j: np.ndarray, dtype, step: int = 2048) -> np.ndarray:
@@ -721,25 +741,14 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
     """Image-0 branch tensors vs K images' branch tensors: drops non-finite rows, skips empty images,
     runs one fast (or exact) pass over the concatenation, maps indices back."""
     results: list[Matches] = [_empty() for _ in Bs]
-    idx0 = torch.nonzero(_finite_rows(A_list)).flatten()
-    if idx0.numel() == 0:
+    gemm_threads = torch.get_num_threads()
+    # CPU: the input checks and copies run single-threaded like the fast path's bookkeeping (a parallel
+    # region per small tensor costs a thread wake-up: measured 0.23 ms per check at load 2.5)
+    with _threads(1 if A_list[0].device.type == "cpu" else gemm_threads):
+        prep = _prepare(A_list, Bs)
+    if prep is None:
         return results
-    live, idx1s, seg_bounds, parts = [], [], [], [[] for _ in A_list]
-    pos = 0
-    for k, B_list in enumerate(Bs):
-        idx1 = torch.nonzero(_finite_rows(B_list)).flatten()
-        if idx1.numel() == 0:
-            continue
-        for p, b in zip(parts, B_list):
-            p.append(b if idx1.numel() == b.shape[0] else b[idx1])
-        live.append(k)
-        idx1s.append(idx1.cpu().numpy())
-        seg_bounds.append((pos, pos + idx1.numel()))
-        pos += idx1.numel()
-    if not live:
-        return results
-    A_sub = A_list if idx0.numel() == A_list[0].shape[0] else [a[idx0] for a in A_list]
-    B_sub = [torch.cat(p) if len(p) > 1 else p[0] for p in parts]
+    A_sub, B_sub, idx0, live, idx1s, seg_bounds = prep
     chunk = int(config.chunk_size)
     core = None
     small = config.approx == "auto" and A_sub[0].device.type == "cpu" and \
@@ -749,7 +758,6 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
             # CPU: only the GEMMs use the caller's intra-op threads; the bookkeeping between them runs
             # single-threaded (faster on small tensors, and every parallel region costs a thread
             # wake-up that takes milliseconds on a loaded CPU with OpenMP's default active waiting)
-            gemm_threads = torch.get_num_threads()
             with _threads(1 if A_sub[0].device.type == "cpu" else gemm_threads):
                 core = _fast_core(A_sub, B_sub, seg_bounds, chunk, config.approx, gemm_threads)
         except _Fallback:
@@ -763,6 +771,31 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
             i, j, sc = i[keep], j[keep], sc[keep]
         results[k] = Matches(i0[i].astype(np.int64), idx1[j].astype(np.int64), sc.astype(np.float32))
     return results
+
+
+def _prepare(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]]):
+    """Finite rows of image 0 and of every image, the live images and their segments in the concatenation:
+    (A_sub, B_sub, idx0, live, idx1s, seg_bounds), or None when nothing can match."""
+    idx0 = torch.nonzero(_finite_rows(A_list)).flatten()
+    if idx0.numel() == 0:
+        return None
+    live, idx1s, seg_bounds, parts = [], [], [], [[] for _ in A_list]
+    pos = 0
+    for k, B_list in enumerate(Bs):
+        idx1 = torch.nonzero(_finite_rows(B_list)).flatten()
+        if idx1.numel() == 0:
+            continue
+        for p, b in zip(parts, B_list):
+            p.append(b if idx1.numel() == b.shape[0] else b[idx1])
+        live.append(k)
+        idx1s.append(idx1.cpu().numpy())
+        seg_bounds.append((pos, pos + idx1.numel()))
+        pos += idx1.numel()
+    if not live:
+        return None
+    A_sub = A_list if idx0.numel() == A_list[0].shape[0] else [a[idx0] for a in A_list]
+    B_sub = [torch.cat(p) if len(p) > 1 else p[0] for p in parts]
+    return A_sub, B_sub, idx0, live, idx1s, seg_bounds
 
 
 def _finite_rows(tensors: list[torch.Tensor]) -> torch.Tensor:

@@ -1,0 +1,109 @@
+"""The compiled chunk kernel of the fast matcher (numba, ``semcond_core.match_kernels``): its outputs equal
+the torch ops it replaces entry for entry, and the matcher gives the definition's matches with the kernel,
+without it (numba "absent") and on the exact path — across sizes that exercise padded rows and columns,
+one-vs-many segments of odd widths, chunking, ties and near-ties. No timing here."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import semcond_core.match_kernels as mk
+import semcond_core.matching as mm
+from semcond_core.matching import MatcherConfig, match_one_to_many, mnn_match, mnn_reference
+from semcond_core.types import Features, Matches
+
+pytestmark = pytest.mark.skipif(not mk.available(), reason="numba is not installed")
+torch.set_num_threads(1)
+
+
+def unit(x: np.ndarray) -> np.ndarray:
+    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+
+
+def near_ties(rng, n0: int, n1: int, dt: int = 64, ds: int = 24) -> tuple[np.ndarray, ...]:
+    """Image 1 = noisy copies of image 0 plus, for a third of its rows, a twin that differs by one float32
+    ulp in one entry (a near-tie far below the bf16 bound) or not at all (an exact tie)."""
+    t0, s0 = unit(rng.standard_normal((n0, dt))), unit(rng.standard_normal((n0, ds)))
+    src = rng.integers(0, n0, n1)
+    t1 = unit(t0[src] + 0.05 * rng.standard_normal((n1, dt)))
+    s1 = unit(s0[src] + 0.05 * rng.standard_normal((n1, ds)))
+    twins = rng.choice(n1, n1 // 3, replace=False)
+    half = len(twins) // 2
+    t1[twins[half:]] = t1[twins[:len(twins) - half]]
+    s1[twins[half:]] = s1[twins[:len(twins) - half]]
+    t1[twins[half:], 0] = np.nextafter(t1[twins[half:], 0], np.float32(2))
+    t1[twins[:half // 2]] = t1[twins[half // 2:2 * (half // 2)]]          # exact duplicates as well
+    s1[twins[:half // 2]] = s1[twins[half // 2:2 * (half // 2)]]
+    return t0, t1, s0, s1
+
+
+def assert_same(a: Matches, b: Matches) -> None:
+    np.testing.assert_array_equal(a.idx0, b.idx0)
+    np.testing.assert_array_equal(a.idx1, b.idx1)
+    np.testing.assert_array_equal(a.scores, b.scores)
+
+
+def feats(t: np.ndarray, s: np.ndarray) -> Features:
+    return Features(np.zeros((len(t), 2), np.float32), np.ones(len(t), np.float32), t, s, (640, 480))
+
+
+def test_product_blocks_equals_torch_ops():
+    rng = np.random.default_rng(0)
+    ch, n1, cb, rb, nreal = 48, 96, 16, 32, 37
+    a = torch.from_numpy(rng.standard_normal((ch, 8)).astype(np.float32)).bfloat16()
+    b = torch.from_numpy(rng.standard_normal((n1, 8)).astype(np.float32)).bfloat16()
+    c = torch.from_numpy(rng.standard_normal((ch, 5)).astype(np.float32)).bfloat16()
+    d = torch.from_numpy(rng.standard_normal((n1, 5)).astype(np.float32)).bfloat16()
+    rt, rs = a @ b.T, c @ d.T
+    pad = np.array([3, 40, 95], np.int64)
+    G = rt.float() * rs.float()                               # what matching._fast_core does in torch
+    G[:, torch.from_numpy(pad)] = float("-inf")
+    G[nreal:] = float("-inf")
+    want_c = G.view(ch // cb, cb, n1).amax(dim=1)
+    want_m = G[:nreal].view(nreal, n1 // rb, rb).amax(dim=2)
+    out = np.empty((ch, n1), np.float32)
+    got_c, got_m = np.empty((ch // cb, n1), np.float32), np.empty((nreal, n1 // rb), np.float32)
+    u = [x.contiguous().view(torch.int16).numpy().view(np.uint16) for x in (rt, rs)]
+    mk.kernels()["product_blocks"](u[0], u[1], nreal, pad, out, got_c, cb, got_m, rb)
+    np.testing.assert_array_equal(out, G.numpy())
+    np.testing.assert_array_equal(got_m, want_m.numpy())
+    real = np.setdiff1d(np.arange(n1), pad)                   # padded columns' column maxima: unused
+    np.testing.assert_array_equal(got_c[:, real], want_c.numpy()[:, real])
+
+
+@pytest.mark.parametrize("n0,n1", [(17, 23), (200, 333), (700, 650), (1030, 900)])
+def test_kernel_torch_and_exact_paths_agree_across_sizes(monkeypatch, n0, n1):
+    rng = np.random.default_rng(n0 * 7 + n1)
+    t0, t1, s0, s1 = near_ties(rng, n0, n1)
+    ref = mnn_reference(t0, t1, s0, s1)
+    assert len(ref) > 5
+    used = []
+    real = mm._bf16_blocks
+
+    def spy(*args):
+        used.append(args[1])
+        return real(*args)
+
+    monkeypatch.setattr(mm, "_bf16_blocks", spy)
+    bf16 = MatcherConfig(approx="bf16")
+    assert_same(mnn_match(t0, t1, s0, s1, bf16), ref)                        # compiled kernel
+    assert used, "the bf16 fast path did not use the compiled kernel"
+    for chunk in (16, 100):
+        assert_same(mnn_match(t0, t1, s0, s1, MatcherConfig(approx="bf16", chunk_size=chunk)), ref)
+    monkeypatch.setattr(mk, "available", lambda: False)                      # numba "absent": torch ops
+    n_used = len(used)
+    assert_same(mnn_match(t0, t1, s0, s1, bf16), ref)
+    assert len(used) == n_used
+    assert_same(mnn_match(t0, t1, s0, s1), ref)                              # default, torch only
+    assert_same(mnn_match(t0, t1, s0, s1, MatcherConfig(fast=False)), ref)
+
+
+def test_one_to_many_segments_with_kernel_equal_per_image_reference():
+    rng = np.random.default_rng(5)
+    t0, t1, s0, s1 = near_ties(rng, 600, 1400)
+    cuts = [0, 33, 250, 251, 700, 1101, 1400]                 # odd widths: padding inside the concatenation
+    refs = [feats(t1[a:b], s1[a:b]) for a, b in zip(cuts[:-1], cuts[1:])]
+    got = match_one_to_many(feats(t0, s0), refs, MatcherConfig(approx="bf16"))
+    for r, m in zip(refs, got):
+        assert_same(m, mnn_reference(t0, r.desc_texture, s0, r.desc_semantic))
