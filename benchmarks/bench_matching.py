@@ -235,13 +235,26 @@ def bench_matching(feats: list[dict], repeats: int, dims_label: str, lift: tuple
 SWEEP_KEYPOINTS = (128, 256, 512, 640, 768, 1024, 1536, 2048)
 
 
+def _without_kernels(fn):
+    """Run ``fn`` as if numba were not installed (the matcher's torch paths)."""
+    from semcond_core import match_kernels
+
+    real = match_kernels.available
+    match_kernels.available = lambda: False
+    try:
+        return fn()
+    finally:
+        match_kernels.available = real
+
+
 def size_sweep(feats: list[dict], repeats: int, device: str = "cpu") -> list[dict]:
     """The default (exact) matcher vs the naive fp32 GEMM at every size, round-robin: which path
-    ``approx="auto"`` takes (exact float64 below ``SMALL_EXACT_MAX_ENTRIES``, else the fast path) and
-    whether it is ever slower than the naive GEMM."""
+    ``approx="auto"`` takes (:func:`semcond_core.matching.auto_path`: the small-problem path, exact float64,
+    or the fast path) and whether it is ever slower than the naive GEMM; ``auto_torch`` is the default
+    without the compiled kernels (numba absent)."""
     import torch
 
-    from semcond_core.matching import SMALL_EXACT_MAX_ENTRIES, MatcherConfig, _resolve_approx, mnn_match
+    from semcond_core.matching import MatcherConfig, auto_path, mnn_match
 
     f0, f1 = feats
     rows = []
@@ -253,9 +266,9 @@ def size_sweep(feats: list[dict], repeats: int, device: str = "cpu") -> list[dic
                "exact": lambda: mnn_match(at, bt, as_, bs, MatcherConfig(fast=False))}
         for a in ("int8", "bf16", "fp32"):
             fns[f"fast_{a}"] = lambda a=a: mnn_match(at, bt, as_, bs, MatcherConfig(approx=a))
+        fns["auto_torch"] = lambda: _without_kernels(lambda: mnn_match(at, bt, as_, bs))
         t = time_interleaved(fns, repeats=repeats if n <= 1024 else max(3, repeats // 2), warmup=1)
-        path = "exact" if (device == "cpu" and n * n <= SMALL_EXACT_MAX_ENTRIES) else \
-            f"fast_{_resolve_approx('auto', at.device)}"
+        path = auto_path(n, n, 1, at.device)
         row = {"keypoints": n, "auto_path": path, **{f"{k}_ms": round(v.median_ms, 3) for k, v in t.items()}}
         row["auto_over_naive"] = round(t["auto"].median_ms / t["naive"].median_ms, 3)
         rows.append(row)

@@ -7,6 +7,8 @@ ops (identical results). Kernels are compiled on first use and cached on disk by
   GEMM outputs (viewed as ``uint16``), −inf fills of padded rows/columns, and the maxima of row blocks and
   column blocks that the block scan reads — what torch does in two conversions, a product, two fills and
   two reductions (~2× faster per chunk on this CPU, same values: every step is exact or one rounding).
+* ``top2`` — best and second-best of every row and column of a float32 product in one pass: the small
+  problems' screen (:func:`semcond_core.matching._small_core`), where torch's column arg-max is slow.
 """
 from __future__ import annotations
 
@@ -91,4 +93,36 @@ def kernels() -> dict:
                     row_blocks[r, q] = m
             col_blocks[b, :] = acc
 
-    return {"product_blocks": product_blocks}
+    @njit
+    def top2(gt, gs, two, row_arg, row_v, col_arg, col_v):
+        """Best and second-best of every row and column of C̃ = gt·gs (float32 matrices; ``two`` false:
+        C̃ = gt): row_arg/col_arg the first index of the maximum, row_v/col_v (n, 2) the two largest values
+        (a tie shows as equal values)."""
+        n0, n1 = gt.shape
+        for j in range(n1):
+            col_v[j, 0] = -np.inf
+            col_v[j, 1] = -np.inf
+            col_arg[j] = -1
+        for i in range(n0):
+            m1 = np.float32(-np.inf)
+            m2 = np.float32(-np.inf)
+            a1 = -1
+            for j in range(n1):
+                x = gt[i, j] * gs[i, j] if two else gt[i, j]
+                if x > m1:
+                    m2 = m1
+                    m1 = x
+                    a1 = j
+                elif x > m2:
+                    m2 = x
+                if x > col_v[j, 0]:
+                    col_v[j, 1] = col_v[j, 0]
+                    col_v[j, 0] = x
+                    col_arg[j] = i
+                elif x > col_v[j, 1]:
+                    col_v[j, 1] = x
+            row_arg[i] = a1
+            row_v[i, 0] = m1
+            row_v[i, 1] = m2
+
+    return {"product_blocks": product_blocks, "top2": top2}

@@ -398,6 +398,10 @@ class _Fallback(Exception):
 #: "auto" on CPU: problems of at most this many similarity entries (n0 × n1) run the exact float64 path —
 #: below it the fast path's fixed bookkeeping costs more than it saves (``bench matching``'s size sweep)
 SMALL_EXACT_MAX_ENTRIES = 640 * 640
+#: "auto" on CPU with numba, one reference: up to this many entries the small-problem path
+#: (:func:`_small_core`: float32 GEMMs, a compiled best/second-best pass, rigorous certificate) beats the
+#: fast path (``bench matching``'s size sweep: 7.3 vs 7.7 ms at 768, 10.4 vs 9.4 ms at 896 keypoints)
+SMALL_KERNEL_MAX_ENTRIES = 768 * 768
 
 
 @functools.lru_cache(maxsize=1)
@@ -410,6 +414,18 @@ def _cpu_flags() -> frozenset[str]:
     except OSError:
         pass
     return frozenset()
+
+
+def auto_path(n0: int, n1: int, segments: int, device: torch.device | str = "cpu") -> str:
+    """Which path ``approx="auto"`` takes for n0 × n1 similarities over ``segments`` references:
+    ``small`` (:func:`_small_core`), ``exact`` (float64 chunked) or ``fast_<first stage>``."""
+    dev = torch.device(device)
+    if dev.type == "cpu":
+        if segments == 1 and match_kernels.available() and n0 * n1 <= SMALL_KERNEL_MAX_ENTRIES:
+            return "small"
+        if n0 * n1 <= SMALL_EXACT_MAX_ENTRIES:
+            return "exact"
+    return f"fast_{_resolve_approx('auto', dev)}"
 
 
 def _resolve_approx(approx: str, dev: torch.device) -> str:
@@ -508,21 +524,7 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
 
     # coarse windows (per row over all columns, per column over all rows) for the block scan:
     # 2 × the largest possible error, so the exact argmax and all its ties are inside
-    if len(branches) == 1:
-        b = branches[0]
-        err_row, err_col = b.err_row, b.err_col
-        mag_row, mag_col = b.gmag0 * b.gmag1.max(), b.gmag0.max() * b.gmag1
-    else:
-        t, s = branches
-        err_row = t.err_row * s.mag0 * s.mag1.max() + t.gmag0 * t.gmag1.max() * s.err_row
-        err_col = t.err_col * s.mag0.max() * s.mag1 + t.gmag0.max() * t.gmag1 * s.err_col
-        mag_row = t.gmag0 * t.gmag1.max() * s.gmag0 * s.gmag1.max()
-        mag_col = t.gmag0.max() * t.gmag1 * s.gmag0.max() * s.gmag1
-    if not float(torch.maximum(mag_row.max(), mag_col.max())) <= 1e30:     # (NaN-safe)
-        raise _Fallback()                                      # float32 could overflow: exact path
-    # + 1e-36: float32 underflow (subnormal results) for descriptors of tiny magnitude
-    w_row = (2 * (err_row + 16 * _U32 * mag_row + 1e-36)).float().to(dev) * (1 + 1e-5)
-    w_col = (2 * (err_col + 16 * _U32 * mag_col + 1e-36)).float().to(dev) * (1 + 1e-5)
+    w_row, w_col = (w.float().to(dev) for w in _windows(branches))
     inf_pad = torch.where(real, 0.0, float("inf"))           # padded columns never qualify
 
     row_scale = col_scale = None
@@ -648,6 +650,65 @@ def _bf16_blocks(raws: list[torch.Tensor], nreal: int, pad: np.ndarray, G: torch
     return Bc, Bm
 
 
+def _small_core(A_list, B_list, gemm_threads: int = 1):
+    """Exact MNN of one reference (one segment) for small problems: float32 GEMMs (the naive matcher's),
+    best and second-best of every row and column in one compiled pass, and the winners certified by the
+    rigorous float32 bound — rows or columns whose two best lie within it are recomputed exactly (float64);
+    scores are exact. Same return as ``_exact_core`` (one segment)."""
+    branches = [_Fp32Branch(A, B) for A, B in zip(A_list, B_list)]
+    w_row, w_col = (w.numpy() for w in _windows(branches))
+    n0, n1 = A_list[0].shape[0], B_list[0].shape[0]
+    with _threads(gemm_threads):
+        raws = [torch.mm(b.a, b.bT).numpy() for b in branches]
+    row_arg, row_v = np.empty(n0, np.int64), np.empty((n0, 2), np.float32)
+    col_arg, col_v = np.empty(n1, np.int64), np.empty((n1, 2), np.float32)
+    match_kernels.kernels()["top2"](raws[0], raws[-1], len(raws) > 1, row_arg, row_v, col_arg, col_v)
+    A_np = [a.numpy() for a in A_list]
+    B_np = [b.numpy() for b in B_list]
+
+    def exact_lines(X, Y, idx):                               # float64 lines, one rounding: the definition
+        C = None
+        for x, y in zip(X, Y):
+            S = x[idx].astype(np.float64) @ y.astype(np.float64).T
+            C = S if C is None else C * S
+        return C.astype(np.float32).argmax(axis=1)            # first maximal index
+
+    undecided = np.flatnonzero(row_v[:, 0].astype(np.float64) - row_v[:, 1] <= w_row)
+    if len(undecided):
+        row_arg[undecided] = exact_lines(A_np, B_np, undecided)
+    undecided = np.flatnonzero(col_v[:, 0].astype(np.float64) - col_v[:, 1] <= w_col)
+    if len(undecided):
+        col_arg[undecided] = exact_lines(B_np, A_np, undecided)
+    i = np.flatnonzero(col_arg[row_arg] == np.arange(n0))
+    j = row_arg[i]
+    sc = None
+    for a, b in zip(A_np, B_np):
+        d = _pair_dots(a, b, i, j, np.float64)
+        sc = d if sc is None else sc * d
+    return [(i, j, sc.astype(np.float32))]
+
+
+def _windows(branches: list[_Branch]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per row and per column of the product C̃: 2 × the largest possible |C − C̃| over the other side
+    (float64), so the exact argmax and all its ties lie within it of the approximate maximum. Raises
+    :class:`_Fallback` when float32 could overflow."""
+    if len(branches) == 1:
+        b = branches[0]
+        err_row, err_col = b.err_row, b.err_col
+        mag_row, mag_col = b.gmag0 * b.gmag1.max(), b.gmag0.max() * b.gmag1
+    else:
+        t, s = branches
+        err_row = t.err_row * s.mag0 * s.mag1.max() + t.gmag0 * t.gmag1.max() * s.err_row
+        err_col = t.err_col * s.mag0.max() * s.mag1 + t.gmag0.max() * t.gmag1 * s.err_col
+        mag_row = t.gmag0 * t.gmag1.max() * s.gmag0 * s.gmag1.max()
+        mag_col = t.gmag0.max() * t.gmag1 * s.gmag0.max() * s.gmag1
+    if not float(torch.maximum(mag_row.max(), mag_col.max())) <= 1e30:     # (NaN-safe)
+        raise _Fallback()                                      # float32 could overflow: exact path
+    # + 1e-36: float32 underflow (subnormal results) for descriptors of tiny magnitude
+    return (2 * (err_row + 16 * _U32 * mag_row + 1e-36) * (1 + 1e-5),
+            2 * (err_col + 16 * _U32 * mag_col + 1e-36) * (1 + 1e-5))
+
+
 def _pair_dots(a: np.ndarray, b: np.ndarray, i: np.ndarray, j: np.ndarray, dtype, step: int = 2048) -> np.ndarray:
     """a[i]·b[j] per pair, accumulated in ``dtype`` (chunked gathers stay in cache)."""
     out = np.empty(len(i), dtype)
@@ -751,9 +812,16 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
     A_sub, B_sub, idx0, live, idx1s, seg_bounds = prep
     chunk = int(config.chunk_size)
     core = None
-    small = config.approx == "auto" and A_sub[0].device.type == "cpu" and \
-        A_sub[0].shape[0] * B_sub[0].shape[0] <= SMALL_EXACT_MAX_ENTRIES
-    if config.fast and not small:
+    path = auto_path(A_sub[0].shape[0], B_sub[0].shape[0], len(seg_bounds), A_sub[0].device) \
+        if config.approx == "auto" else "fast"
+    small = path in ("small", "exact")
+    if config.fast and path == "small":
+        try:
+            with _threads(1):
+                core = _small_core(A_sub, B_sub, gemm_threads)
+        except _Fallback:
+            pass
+    elif config.fast and not small:
         try:
             # CPU: only the GEMMs use the caller's intra-op threads; the bookkeeping between them runs
             # single-threaded (faster on small tensors, and every parallel region costs a thread

@@ -107,3 +107,24 @@ def test_one_to_many_segments_with_kernel_equal_per_image_reference():
     got = match_one_to_many(feats(t0, s0), refs, MatcherConfig(approx="bf16"))
     for r, m in zip(refs, got):
         assert_same(m, mnn_reference(t0, r.desc_texture, s0, r.desc_semantic))
+
+
+@pytest.mark.parametrize("n0,n1", [(3, 5), (90, 120), (700, 650)])
+def test_small_path_is_exact_and_chosen_by_size(monkeypatch, n0, n1):
+    """auto on a small single pair: float32 GEMMs + the compiled best/second-best pass + the certificate;
+    exact ties (duplicates) and one-ulp near-ties must come out as the definition says."""
+    rng = np.random.default_rng(n0 + 3 * n1)
+    t0, t1, s0, s1 = near_ties(rng, n0, n1)
+    t0[: n0 // 3] = t0[n0 // 3: 2 * (n0 // 3)]                 # duplicate query rows: column ties
+    s0[: n0 // 3] = s0[n0 // 3: 2 * (n0 // 3)]
+    calls = []
+    real = mm._small_core
+    monkeypatch.setattr(mm, "_small_core", lambda *a: calls.append(1) or real(*a))
+    assert mm.auto_path(n0, n1, 1) == "small"
+    assert_same(mnn_match(t0, t1, s0, s1), mnn_reference(t0, t1, s0, s1))
+    assert calls == [1]
+    assert_same(mnn_match(t0, t1, s0, s1, MatcherConfig(mode="texture")), mnn_reference(t0, t1, mode="texture"))
+    monkeypatch.setattr(mk, "available", lambda: False)
+    assert mm.auto_path(n0, n1, 1) in ("exact", "fast_bf16", "fast_int8")
+    assert_same(mnn_match(t0, t1, s0, s1), mnn_reference(t0, t1, s0, s1))
+    assert calls == [1, 1]                                    # (the texture-only call above)
