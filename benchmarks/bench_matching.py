@@ -42,7 +42,7 @@ import numpy as np
 from tqdm import tqdm
 
 from benchmarks.common import (load_average, machine_info, measure_peak_rss, passive_omp_wait, set_threads,
-                               time_call, time_interleaved, write_json)
+                               time_call, time_interleaved, without_kernels, write_json)
 
 # torch is imported inside the functions: run() first calls passive_omp_wait(), which only works
 # before torch (libgomp) is loaded
@@ -235,18 +235,6 @@ def bench_matching(feats: list[dict], repeats: int, dims_label: str, lift: tuple
 SWEEP_KEYPOINTS = (128, 256, 512, 640, 768, 1024, 1536, 2048)
 
 
-def _without_kernels(fn):
-    """Run ``fn`` as if numba were not installed (the matcher's torch paths)."""
-    from semcond_core import match_kernels
-
-    real = match_kernels.available
-    match_kernels.available = lambda: False
-    try:
-        return fn()
-    finally:
-        match_kernels.available = real
-
-
 def size_sweep(feats: list[dict], repeats: int, device: str = "cpu") -> list[dict]:
     """The default (exact) matcher vs the naive fp32 GEMM at every size, round-robin: which path
     ``approx="auto"`` takes (:func:`semcond_core.matching.auto_path`: the small-problem path, exact float64,
@@ -266,7 +254,7 @@ def size_sweep(feats: list[dict], repeats: int, device: str = "cpu") -> list[dic
                "exact": lambda: mnn_match(at, bt, as_, bs, MatcherConfig(fast=False))}
         for a in ("int8", "bf16", "fp32"):
             fns[f"fast_{a}"] = lambda a=a: mnn_match(at, bt, as_, bs, MatcherConfig(approx=a))
-        fns["auto_torch"] = lambda: _without_kernels(lambda: mnn_match(at, bt, as_, bs))
+        fns["auto_torch"] = lambda: without_kernels(lambda: mnn_match(at, bt, as_, bs))
         t = time_interleaved(fns, repeats=repeats if n <= 1024 else max(3, repeats // 2), warmup=1)
         path = auto_path(n, n, 1, at.device)
         row = {"keypoints": n, "auto_path": path, **{f"{k}_ms": round(v.median_ms, 3) for k, v in t.items()}}

@@ -247,3 +247,16 @@ def save_figure(fig: Any, path: str | os.PathLike, dpi: int = 120) -> Path:
     fig.savefig(p, dpi=dpi)
     plt.close(fig)
     return p
+
+
+def without_kernels(fn):
+    """Run ``fn`` as if numba were not installed (the matcher's torch paths): the same-run "before" of the
+    compiled matcher kernels (:mod:`semcond_core.match_kernels`)."""
+    from semcond_core import match_kernels
+
+    real = match_kernels.available
+    match_kernels.available = lambda: False
+    try:
+        return fn()
+    finally:
+        match_kernels.available = real

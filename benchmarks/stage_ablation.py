@@ -16,6 +16,8 @@ For every keypoint count, on the benchmark's own test frames and map, each pair 
   (``concurrent``, one torch thread each) — kept only if faster;
 * ``matching``: 2D–3D correspondences per retrieved image with all keypoints (``per_image``, before) vs
   the default strategy, and every other strategy of :mod:`semcond_core.correspondence`;
+  ``matching_kernels``: the default strategy with the matcher's torch ops only (numba absent) vs with its
+  compiled kernels (:mod:`semcond_core.match_kernels`);
 * ``pnp``: unchanged (reported by the node rows' ``stages_ms``).
 """
 from __future__ import annotations
@@ -27,7 +29,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
-from benchmarks.common import time_interleaved
+from benchmarks.common import time_interleaved, without_kernels
 
 log = logging.getLogger(__name__)
 
@@ -123,6 +125,8 @@ def matching_fns(loc: Any, feats: Any, candidates: Sequence[int]) -> dict[str, C
         m = CorrespondenceMatcher(loc.bundle, loc.method, s)
         m(feats, candidates)   # fill its cache
         out[f"matching_{s}"] = (lambda m=m: m(feats, candidates))
+        if s == loc.config.matching:                          # before the compiled kernels: torch only
+            out[f"matching_{s}_torch"] = (lambda m=m: without_kernels(lambda: m(feats, candidates)))
     return out
 
 
@@ -158,7 +162,8 @@ def run_ablation(maps: Sequence[tuple[int, str]], frames: Sequence[tuple[Any, np
                      ("texture_nms", "texture_torch_maxpool", "texture_torch"),
                      ("texture_total", "texture_torch_maxpool", "texture"),
                      ("branches", "branches_sequential", "branches_concurrent"),
-                     ("matching", "matching_per_image", f"matching_{default}")]
+                     ("matching", "matching_per_image", f"matching_{default}"),
+                     ("matching_kernels", f"matching_{default}_torch", f"matching_{default}")]
             if "texture_openvino_f32" in t:
                 pairs.append(("texture_openvino_f32", "texture_torch", "texture_openvino_f32"))
             if "texture_openvino_bf16" in t:
@@ -167,7 +172,8 @@ def run_ablation(maps: Sequence[tuple[int, str]], frames: Sequence[tuple[Any, np
             res = _pairs(t, pairs)
             res["runtime"] = loc.runtime
             res["matching_all_strategies_ms"] = {k[len("matching_"):]: round(v.median_ms, 2)
-                                                 for k, v in t.items() if k.startswith("matching_")}
+                                                 for k, v in t.items()
+                                                 if k.startswith("matching_") and not k.endswith("_torch")}
             res["default_matching"] = default
             res["frames"] = min(n_frames, len(frames))
             res["repeats"] = repeats
