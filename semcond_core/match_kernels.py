@@ -7,8 +7,11 @@ ops (identical results). Kernels are compiled on first use and cached on disk by
   GEMM outputs (viewed as ``uint16``), −inf fills of padded rows/columns, and the maxima of row blocks and
   column blocks that the block scan reads — what torch does in two conversions, a product, two fills and
   two reductions (~2× faster per chunk on this CPU, same values: every step is exact or one rounding).
-* ``top2`` — best and second-best of every row and column of a float32 product in one pass: the small
-  problems' screen (:func:`semcond_core.matching._small_core`), where torch's column arg-max is slow.
+* ``screen`` — the screen of :func:`semcond_core.matching._screen_core` (float32 GEMM outputs; bf16 bits also
+  compile): per
+  row and segment the maximum and whether it is the only entry within the row's error window, per column
+  the best and second best — one pass of vectorised reductions and branch-free selects, where torch's
+  column arg-max alone costs more than the GEMMs.
 """
 from __future__ import annotations
 
@@ -42,7 +45,7 @@ def kernels() -> dict:
         raise RuntimeError("numba is not installed")
     from llvmlite import ir
     from numba import types
-    from numba.extending import intrinsic
+    from numba.extending import intrinsic, overload
 
     @intrinsic
     def _bits_to_f32(typingctx, x):
@@ -57,6 +60,15 @@ def kernels() -> dict:
     @njit
     def bf16(u):
         return _bits_to_f32(np.uint32(u) << np.uint32(16))
+
+    def as_f32(x):                                            # (typed below: bf16 bits or float32)
+        raise NotImplementedError
+
+    @overload(as_f32)
+    def _as_f32(x):
+        if x == types.uint16:
+            return lambda x: bf16(x)
+        return lambda x: x
 
     @njit
     def product_blocks(rt, rs, nreal, pad, out, col_blocks, cb, row_blocks, rb):
@@ -94,35 +106,69 @@ def kernels() -> dict:
             col_blocks[b, :] = acc
 
     @njit
-    def top2(gt, gs, two, row_arg, row_v, col_arg, col_v):
-        """Best and second-best of every row and column of C̃ = gt·gs (float32 matrices; ``two`` false:
-        C̃ = gt): row_arg/col_arg the first index of the maximum, row_v/col_v (n, 2) the two largest values
-        (a tie shows as equal values)."""
-        n0, n1 = gt.shape
-        for j in range(n1):
-            col_v[j, 0] = -np.inf
-            col_v[j, 1] = -np.inf
-            col_arg[j] = -1
-        for i in range(n0):
-            m1 = np.float32(-np.inf)
-            m2 = np.float32(-np.inf)
-            a1 = -1
-            for j in range(n1):
-                x = gt[i, j] * gs[i, j] if two else gt[i, j]
-                if x > m1:
-                    m2 = m1
-                    m1 = x
-                    a1 = j
-                elif x > m2:
-                    m2 = x
-                if x > col_v[j, 0]:
-                    col_v[j, 1] = col_v[j, 0]
-                    col_v[j, 0] = x
-                    col_arg[j] = i
-                elif x > col_v[j, 1]:
-                    col_v[j, 1] = x
-            row_arg[i] = a1
-            row_v[i, 0] = m1
-            row_v[i, 1] = m2
+    def lane_max(v, s, e):
+        """max of v[s:e] in 16 lanes of elementwise maxima (a local lane array: the compiler vectorises it;
+        a single running maximum it does not)."""
+        acc = np.empty(16, np.float32)
+        for lane in range(16):
+            acc[lane] = -np.inf
+        j = s
+        while j + 16 <= e:
+            for lane in range(16):
+                x = v[j + lane]
+                acc[lane] = x if x > acc[lane] else acc[lane]
+            j += 16
+        m = np.float32(-np.inf)
+        while j < e:
+            x = v[j]
+            m = x if x > m else m
+            j += 1
+        for lane in range(16):
+            m = acc[lane] if acc[lane] > m else m
+        return m
 
-    return {"product_blocks": product_blocks, "top2": top2}
+    @njit
+    def count_at_least(v, s, e, low):
+        """(how many of v[s:e] are >= low, the sum of their indices): a pure reduction, so it vectorises."""
+        c = 0
+        js = 0
+        for j in range(s, e):
+            h = np.int64(v[j] >= low)
+            c += h
+            js += h * j
+        return c, js
+
+    @njit
+    def screen(gt, gs, two, r0, seg, win, row_arg, c1, c2, ca):
+        """One pass over rows r0.. of C̃ = gt·gs (the GEMM outputs of a row chunk: float32, or bf16 bits as
+        uint16; the product in float32; ``two`` false: C̃ = gt). Rows, per segment (seg: column bounds): ``row_arg[i, k]`` = the column of the maximum
+        when it is the only entry within ``win[i]`` of it, else −1 (undecided). Columns: running best
+        ``c1``, second best ``c2`` (a tie shows as equal values) and the first row of the best ``ca``
+        (int32), all updated with branch-free selects so that the loop vectorises."""
+        ch, n1 = gt.shape
+        K = seg.shape[0] - 1
+        v = np.empty(n1, np.float32)
+        for r in range(ch):
+            i = r0 + r
+            ii = np.int32(i)
+            if two:
+                for j in range(n1):
+                    v[j] = as_f32(gt[r, j]) * as_f32(gs[r, j])
+            else:
+                for j in range(n1):
+                    v[j] = as_f32(gt[r, j])
+            for j in range(n1):
+                x = v[j]
+                a = c1[j]
+                m = a if a < x else x
+                c2[j] = c2[j] if c2[j] > m else m
+                up = x > a                                    # strict: the lowest row stays first
+                c1[j] = x if up else a
+                ca[j] = ii if up else ca[j]
+            for k in range(K):
+                s, e = seg[k], seg[k + 1]
+                m = lane_max(v, s, e)
+                c, js = count_at_least(v, s, e, m - win[i])
+                row_arg[i, k] = js if c == 1 else -1
+
+    return {"product_blocks": product_blocks, "screen": screen}

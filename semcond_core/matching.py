@@ -44,17 +44,27 @@ which on a loaded CPU with OpenMP's default active waiting takes milliseconds (m
 load 3 on 2 cores, 2048 keypoints — 1.27 s per pair with every op parallel, 0.12 s like this, 23 ms
 with ``OMP_WAIT_POLICY=PASSIVE``, which we recommend for processes sharing a CPU).
 
-**Path by size** (``approx="auto"``, the default): on CPU, problems of at most
-``SMALL_EXACT_MAX_ENTRIES`` similarities run the exact float64 path directly (below that the fast path's
-fixed bookkeeping costs more than it saves); larger ones the fast path with a bf16 first stage on CPUs with
-AMX (bf16 GEMMs beat int8 VNNI there) and int8 elsewhere; CUDA uses fp32. ``bench matching``'s
+**Path by size** (``approx="auto"``, the default; :func:`auto_path` names it): on CPU, problems of at most
+``TINY_EXACT_MAX_ENTRIES`` similarities run the exact float64 path; with numba, a single pair of at most
+``SCREEN_MAX_ENTRIES`` runs :func:`_screen_core` (the naive matcher's float32 GEMMs, one compiled pass for
+every row's maximum and window count and every column's best two, winners certified by the rigorous float32
+bound, exact float64 lines for the rare undecided ones, exact scores); otherwise problems of at most
+``SMALL_EXACT_MAX_ENTRIES`` run the exact float64 path (below that the fast path's fixed bookkeeping costs
+more than it saves); larger ones the fast path with a bf16 first stage on CPUs with AMX (bf16 GEMMs beat
+int8 VNNI there) and int8 elsewhere; CUDA uses fp32. ``bench matching``'s
 ``size_sweep`` measures every path against the naive fp32 GEMM at 128–2048 keypoints.
+
+**Compiled kernels** (:mod:`semcond_core.match_kernels`, numba, optional): with a bf16 first stage, each
+chunk's float32 product of the two GEMM outputs, the −inf fills of padded rows/columns and both block-maxima
+reductions are one compiled pass instead of seven torch ops (same values, tested; 1.1–1.3× on the whole
+matcher, ``bench matching``'s ``default_torch`` variant and ``stage_ablation``'s ``matching_kernels``).
+Without numba every path runs its torch ops.
 
 One-vs-many (:func:`match_one_to_many`) concatenates the references' descriptors (each padded to whole
 32-column blocks): one GEMM per branch and chunk, row maxima per reference segment, column maxima as
 usual; identical to the loop of one-vs-one calls.
 
-Measured (``benchmarks/bench_matching.py``; 2-core AMD EPYC Zen 4 with avx512_bf16/VNNI, no AMX; torch
+An earlier round, on another machine (``benchmarks/bench_matching.py``; 2-core AMD EPYC Zen 4 with avx512_bf16/VNNI, no AMX; torch
 2.13 CPU, 2 threads, ``OMP_WAIT_POLICY=PASSIVE`` because the machine was shared, load 1.6–3; fountain
 pair, 2048 keypoints; median ms per pair, two runs):
 
@@ -398,10 +408,14 @@ class _Fallback(Exception):
 #: "auto" on CPU: problems of at most this many similarity entries (n0 × n1) run the exact float64 path —
 #: below it the fast path's fixed bookkeeping costs more than it saves (``bench matching``'s size sweep)
 SMALL_EXACT_MAX_ENTRIES = 640 * 640
-#: "auto" on CPU with numba, one reference: up to this many entries the small-problem path
-#: (:func:`_small_core`: float32 GEMMs, a compiled best/second-best pass, rigorous certificate) beats the
-#: fast path (``bench matching``'s size sweep: 7.3 vs 7.7 ms at 768, 10.4 vs 9.4 ms at 896 keypoints)
-SMALL_KERNEL_MAX_ENTRIES = 768 * 768
+#: "auto" on CPU with numba, one reference: from above ``TINY_EXACT_MAX_ENTRIES`` up to this many entries the
+#: float32 screen (:func:`_screen_core`: float32 GEMMs, one compiled screening pass, rigorous certificate)
+#: beats both the exact and the fast path (``bench matching``'s size sweep; at load 3–5: 9.2 vs 11.2 ms at
+#: 1024, 16.6 vs 19.1 ms at 1536 keypoints; the fast path wins from 2048 on)
+SCREEN_MAX_ENTRIES = 1536 * 1536
+#: ... and below this the exact float64 path is cheapest (0.70 vs 0.98 ms at 128, 1.32 vs 1.46 ms at 256)
+TINY_EXACT_MAX_ENTRIES = 256 * 256
+_SCREEN_CHUNK_ENTRIES = 1 << 21  # rows per chunk of a screen: ~this many similarities (8 MB per float32 GEMM)
 
 
 @functools.lru_cache(maxsize=1)
@@ -418,11 +432,13 @@ def _cpu_flags() -> frozenset[str]:
 
 def auto_path(n0: int, n1: int, segments: int, device: torch.device | str = "cpu") -> str:
     """Which path ``approx="auto"`` takes for n0 × n1 similarities over ``segments`` references:
-    ``small`` (:func:`_small_core`), ``exact`` (float64 chunked) or ``fast_<first stage>``."""
+    ``screen_f32`` (:func:`_screen_core`), ``exact`` (float64 chunked) or ``fast_<first stage>``."""
     dev = torch.device(device)
     if dev.type == "cpu":
-        if segments == 1 and match_kernels.available() and n0 * n1 <= SMALL_KERNEL_MAX_ENTRIES:
-            return "small"
+        if n0 * n1 <= TINY_EXACT_MAX_ENTRIES:
+            return "exact"
+        if segments == 1 and match_kernels.available() and n0 * n1 <= SCREEN_MAX_ENTRIES:
+            return "screen_f32"
         if n0 * n1 <= SMALL_EXACT_MAX_ENTRIES:
             return "exact"
     return f"fast_{_resolve_approx('auto', dev)}"
@@ -650,42 +666,75 @@ def _bf16_blocks(raws: list[torch.Tensor], nreal: int, pad: np.ndarray, G: torch
     return Bc, Bm
 
 
-def _small_core(A_list, B_list, gemm_threads: int = 1):
-    """Exact MNN of one reference (one segment) for small problems: float32 GEMMs (the naive matcher's),
-    best and second-best of every row and column in one compiled pass, and the winners certified by the
-    rigorous float32 bound — rows or columns whose two best lie within it are recomputed exactly (float64);
-    scores are exact. Same return as ``_exact_core`` (one segment)."""
+def _screen_core(A_list, B_list, seg_bounds, gemm_threads: int = 1):
+    """Exact MNN from the float32 GEMMs (the naive matcher's arithmetic) and a rigorous certificate, for
+    segments ``[s, e)`` of B; same return as ``_exact_core``.
+
+    Per branch ``|C − G| <= γ_D ‖a‖‖b‖`` (float32 GEMM, any summation order), combined for the product as
+    in the fast path (:func:`_windows`): a row's maximum is its exact winner when no other entry of its
+    segment lies within ``w_i`` of it; a column's when its second best lies more than ``w_j`` below. Both
+    come from one compiled pass per chunk (``match_kernels`` ``screen``). The few rows and columns left
+    undecided (near-ties, ties) get their exact float64 line (first maximal index); only columns some row
+    picked are resolved, since only they can be in a mutual pair; scores are exact."""
     branches = [_Fp32Branch(A, B) for A, B in zip(A_list, B_list)]
     w_row, w_col = (w.numpy() for w in _windows(branches))
     n0, n1 = A_list[0].shape[0], B_list[0].shape[0]
-    with _threads(gemm_threads):
-        raws = [torch.mm(b.a, b.bT).numpy() for b in branches]
-    row_arg, row_v = np.empty(n0, np.int64), np.empty((n0, 2), np.float32)
-    col_arg, col_v = np.empty(n1, np.int64), np.empty((n1, 2), np.float32)
-    match_kernels.kernels()["top2"](raws[0], raws[-1], len(raws) > 1, row_arg, row_v, col_arg, col_v)
+    seg = np.array([s for s, _ in seg_bounds] + [seg_bounds[-1][1]], np.int64)
+    K = len(seg_bounds)
+    row_arg = np.empty((n0, K), np.int64)
+    c1, c2 = np.full(n1, -np.inf, np.float32), np.full(n1, -np.inf, np.float32)
+    ca = np.full(n1, -1, np.int32)
+    screen = match_kernels.kernels()["screen"]
+    win = w_row.astype(np.float32)
+    chunk = max(16, min(n0, _SCREEN_CHUNK_ENTRIES // max(1, n1)))
+    bufs = [_workspace(k, (chunk, n1), torch.float32, torch.device("cpu")) for k in range(len(branches))]
+    for r0 in range(0, n0, chunk):
+        r1 = min(n0, r0 + chunk)
+        with _threads(gemm_threads):
+            raws = [torch.mm(b.a[r0:r1], b.bT, out=buf[:r1 - r0]).numpy() for b, buf in zip(branches, bufs)]
+        screen(raws[0], raws[-1], len(raws) > 1, r0, seg, win, row_arg, c1, c2, ca)
     A_np = [a.numpy() for a in A_list]
     B_np = [b.numpy() for b in B_list]
 
-    def exact_lines(X, Y, idx):                               # float64 lines, one rounding: the definition
-        C = None
-        for x, y in zip(X, Y):
-            S = x[idx].astype(np.float64) @ y.astype(np.float64).T
-            C = S if C is None else C * S
-        return C.astype(np.float32).argmax(axis=1)            # first maximal index
+    keys = np.flatnonzero(row_arg.ravel() < 0)                 # undecided (row, segment): exact rows
+    if len(keys):
+        rows, where = np.unique(keys // K, return_inverse=True)
+        lines = _exact_lines(A_np, B_np, rows)
+        for q, key in enumerate(keys):
+            k = key % K
+            row_arg.flat[key] = seg[k] + int(np.argmax(lines[where[q], seg[k]:seg[k + 1]]))
+    cols = np.unique(row_arg)
+    col_arg = np.full(n1, -1, np.int64)
+    col_arg[cols] = ca[cols]
+    und = cols[c1[cols].astype(np.float64) - c2[cols] <= w_col[cols]]
+    if len(und):
+        col_arg[und] = np.argmax(_exact_lines(B_np, A_np, und), axis=1)   # first maximal index
+    out = []
+    ar = np.arange(n0)
+    for k in range(K):
+        j = row_arg[:, k]
+        i = np.flatnonzero(col_arg[j] == ar)
+        j = j[i]
+        sc = None
+        for a, b in zip(A_np, B_np):
+            d = _pair_dots(a, b, i, j, np.float64)
+            sc = d if sc is None else sc * d
+        out.append((i, j - seg[k], sc.astype(np.float32)))
+    return out
 
-    undecided = np.flatnonzero(row_v[:, 0].astype(np.float64) - row_v[:, 1] <= w_row)
-    if len(undecided):
-        row_arg[undecided] = exact_lines(A_np, B_np, undecided)
-    undecided = np.flatnonzero(col_v[:, 0].astype(np.float64) - col_v[:, 1] <= w_col)
-    if len(undecided):
-        col_arg[undecided] = exact_lines(B_np, A_np, undecided)
-    i = np.flatnonzero(col_arg[row_arg] == np.arange(n0))
-    j = row_arg[i]
-    sc = None
-    for a, b in zip(A_np, B_np):
-        d = _pair_dots(a, b, i, j, np.float64)
-        sc = d if sc is None else sc * d
-    return [(i, j, sc.astype(np.float32))]
+
+def _exact_lines(X: list[np.ndarray], Y: list[np.ndarray], idx: np.ndarray, step: int = 256) -> np.ndarray:
+    """Rows ``idx`` of the definition's C_f between X and Y (float64 GEMMs, product, one float32
+    rounding), (len(idx), len(Y[0])) float32; in chunks (degenerate inputs may need many)."""
+    out = np.empty((len(idx), Y[0].shape[0]), np.float32)
+    Y64 = [y.astype(np.float64) for y in Y]
+    for p in range(0, len(idx), step):
+        C = None
+        for x, y in zip(X, Y64):
+            S = x[idx[p:p + step]].astype(np.float64) @ y.T
+            C = S if C is None else C * S
+        out[p:p + step] = C
+    return out
 
 
 def _windows(branches: list[_Branch]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -814,11 +863,11 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
     core = None
     path = auto_path(A_sub[0].shape[0], B_sub[0].shape[0], len(seg_bounds), A_sub[0].device) \
         if config.approx == "auto" else "fast"
-    small = path in ("small", "exact")
-    if config.fast and path == "small":
+    small = path in ("screen_f32", "exact")
+    if config.fast and path == "screen_f32":
         try:
             with _threads(1):
-                core = _small_core(A_sub, B_sub, gemm_threads)
+                core = _screen_core(A_sub, B_sub, seg_bounds, gemm_threads)
         except _Fallback:
             pass
     elif config.fast and not small:

@@ -109,18 +109,18 @@ def test_one_to_many_segments_with_kernel_equal_per_image_reference():
         assert_same(m, mnn_reference(t0, r.desc_texture, s0, r.desc_semantic))
 
 
-@pytest.mark.parametrize("n0,n1", [(3, 5), (90, 120), (700, 650)])
+@pytest.mark.parametrize("n0,n1", [(300, 240), (700, 650), (1100, 1000)])
 def test_small_path_is_exact_and_chosen_by_size(monkeypatch, n0, n1):
-    """auto on a small single pair: float32 GEMMs + the compiled best/second-best pass + the certificate;
+    """auto on a single pair up to 1536²: float32 GEMMs + the compiled screening pass + the certificate;
     exact ties (duplicates) and one-ulp near-ties must come out as the definition says."""
     rng = np.random.default_rng(n0 + 3 * n1)
     t0, t1, s0, s1 = near_ties(rng, n0, n1)
     t0[: n0 // 3] = t0[n0 // 3: 2 * (n0 // 3)]                 # duplicate query rows: column ties
     s0[: n0 // 3] = s0[n0 // 3: 2 * (n0 // 3)]
     calls = []
-    real = mm._small_core
-    monkeypatch.setattr(mm, "_small_core", lambda *a: calls.append(1) or real(*a))
-    assert mm.auto_path(n0, n1, 1) == "small"
+    real = mm._screen_core
+    monkeypatch.setattr(mm, "_screen_core", lambda *a: calls.append(1) or real(*a))
+    assert mm.auto_path(n0, n1, 1) == "screen_f32"
     assert_same(mnn_match(t0, t1, s0, s1), mnn_reference(t0, t1, s0, s1))
     assert calls == [1]
     assert_same(mnn_match(t0, t1, s0, s1, MatcherConfig(mode="texture")), mnn_reference(t0, t1, mode="texture"))
@@ -128,3 +128,16 @@ def test_small_path_is_exact_and_chosen_by_size(monkeypatch, n0, n1):
     assert mm.auto_path(n0, n1, 1) in ("exact", "fast_bf16", "fast_int8")
     assert_same(mnn_match(t0, t1, s0, s1), mnn_reference(t0, t1, s0, s1))
     assert calls == [1, 1]                                    # (the texture-only call above)
+
+
+def test_screen_core_segments_equal_per_image_reference():
+    """The float32 screen with several reference segments (row winners per segment, columns shared)."""
+    rng = np.random.default_rng(9)
+    t0, t1, s0, s1 = near_ties(rng, 150, 420)
+    cuts = [0, 7, 200, 201, 420]
+    A = [torch.from_numpy(t0), torch.from_numpy(s0)]
+    B = [torch.from_numpy(t1), torch.from_numpy(s1)]
+    core = mm._screen_core(A, B, list(zip(cuts[:-1], cuts[1:])))
+    for (a, b), (i, j, sc) in zip(zip(cuts[:-1], cuts[1:]), core):
+        assert_same(Matches(i.astype(np.int64), j.astype(np.int64), sc),
+                    mnn_reference(t0, t1[a:b], s0, s1[a:b]))

@@ -337,13 +337,14 @@ def test_huge_finite_values_are_not_mistaken_for_nan():
 
 
 def test_auto_path_by_size_and_cpu(monkeypatch):
-    """"auto" on CPU: small problems go to the exact path, larger ones to the fast path with the first stage
-    this CPU does best (bf16 with AMX, else int8); results equal the definition either way."""
+    """"auto" on CPU: small problems go to the exact path (or, with numba, single pairs up to 1536² to the
+    float32 screen), larger ones to the fast path with the first stage this CPU does best (bf16 with AMX,
+    else int8); results equal the definition either way."""
     import semcond_core.matching as mm
 
     rng = np.random.default_rng(11)
     small = clustered_pair(rng, 200, 180)
-    big = clustered_pair(rng, 900, 800)
+    big = clustered_pair(rng, 1600, 1500)
     used = []
     real_fast = mm._fast_core
 
@@ -353,7 +354,7 @@ def test_auto_path_by_size_and_cpu(monkeypatch):
 
     monkeypatch.setattr(mm, "_fast_core", spy)
     assert_same(mnn_match(*small), mnn_reference(*small))
-    assert used == []                                     # 200 × 180 <= SMALL_EXACT_MAX_ENTRIES: exact
+    assert used == []                                     # 200 × 180: exact (or the float32 screen)
     assert_same(mnn_match(*big), mnn_reference(*big))
     want = "bf16" if "amx_bf16" in mm._cpu_flags() else "int8"
     assert used == [want]
