@@ -8,6 +8,9 @@ rotation error, recall at (5 cm, 5°), localized count and the median matching t
 nothing" when it localizes as many queries, its recall at 5 cm is not lower and its median error is within
 ``TOLERANCE`` of the reference (``per_image``).
 
+A variant ``<strategy>_torch`` runs that strategy with the matcher's torch ops only (numba absent): the
+before/after of the compiled matcher kernels (``poses_sha1`` equal = identical poses).
+
 ``--runtimes torch,auto --precisions fp32,bf16 --variants segments`` (issue #12): the queries are also
 extracted with every CNN runtime × precision (:mod:`semcond_core.runtime`; the map stays as built), each
 combination one row ``<strategy>@<runtime>-<precision>``, compared with the first one
@@ -27,7 +30,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from benchmarks.common import load_average, passive_omp_wait, set_threads, write_json
+from benchmarks.common import load_average, passive_omp_wait, set_threads, without_kernels, write_json
 
 log = logging.getLogger(__name__)
 
@@ -88,10 +91,12 @@ def localize_variants(map_dir: Path, dataset: str, variants: Sequence[str], max_
     out: dict[str, Any] = {"queries": len(queries)}
     try:
         for v in variants:
-            loc._matcher = CorrespondenceMatcher(loc.bundle, loc.method, v)
+            torch_only = v.endswith("_torch")                 # the matcher without its compiled kernels
+            loc._matcher = CorrespondenceMatcher(loc.bundle, loc.method, v[:-len("_torch")] if torch_only else v)
             est, ms, inl = {}, [], []
             for q, f in feats:
-                r = loc.localize_features(f, q.camera)
+                r = without_kernels(lambda: loc.localize_features(f, q.camera)) if torch_only else \
+                    loc.localize_features(f, q.camera)
                 ms.append(r.timings_ms.get("matching", math.nan))
                 inl.append(r.num_inliers)
                 est[q.name] = r.pose if r.success else None
@@ -101,10 +106,22 @@ def localize_variants(map_dir: Path, dataset: str, variants: Sequence[str], max_
                       "median_error_m": d["median_translation_m"], "median_error_deg": d["median_rotation_deg"],
                       "recall_5cm_5deg": ev.recall[recall_key(0.05, 5.0)],
                       "recall_1cm_1deg": ev.recall[recall_key(0.01, 1.0)],
-                      "median_inliers": float(np.median(inl)), "matching_ms_median": round(float(np.median(ms)), 2)}
+                      "median_inliers": float(np.median(inl)), "matching_ms_median": round(float(np.median(ms)), 2),
+                      "poses_sha1": _pose_digest(est)}
     finally:
         loc.bundle.close()
     return out
+
+
+def _pose_digest(est: dict[str, Any]) -> str:
+    """sha1 over the estimated poses (float64 bytes, by query name): equal digests = identical poses."""
+    h = hashlib.sha1()
+    for name in sorted(est):
+        p = est[name]
+        h.update(name.encode())
+        if p is not None:
+            h.update(np.asarray(p.matrix, np.float64).tobytes())
+    return h.hexdigest()
 
 
 def loses_nothing(ref: dict, alt: dict) -> bool:

@@ -141,8 +141,9 @@ def kernels() -> dict:
     @njit
     def screen(gt, gs, two, r0, seg, win, row_arg, c1, c2, ca):
         """One pass over rows r0.. of C̃ = gt·gs (the GEMM outputs of a row chunk: float32, or bf16 bits as
-        uint16; the product in float32; ``two`` false: C̃ = gt). Rows, per segment (seg: column bounds): ``row_arg[i, k]`` = the column of the maximum
-        when it is the only entry within ``win[i]`` of it, else −1 (undecided). Columns: running best
+        uint16; the product in float32; ``two`` false: C̃ = gt). Rows, per segment (seg: column bounds):
+        ``row_arg[i, k]`` = the column of the maximum when it is the only entry within ``win[i]`` of it,
+        else −1 (undecided). Columns: running best
         ``c1``, second best ``c2`` (a tie shows as equal values) and the first row of the best ``ca``
         (int32), all updated with branch-free selects so that the loop vectorises."""
         ch, n1 = gt.shape

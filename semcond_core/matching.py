@@ -64,9 +64,9 @@ One-vs-many (:func:`match_one_to_many`) concatenates the references' descriptors
 32-column blocks): one GEMM per branch and chunk, row maxima per reference segment, column maxima as
 usual; identical to the loop of one-vs-one calls.
 
-An earlier round, on another machine (``benchmarks/bench_matching.py``; 2-core AMD EPYC Zen 4 with avx512_bf16/VNNI, no AMX; torch
-2.13 CPU, 2 threads, ``OMP_WAIT_POLICY=PASSIVE`` because the machine was shared, load 1.6–3; fountain
-pair, 2048 keypoints; median ms per pair, two runs):
+An earlier round, on another machine (``benchmarks/bench_matching.py``; 2-core AMD EPYC Zen 4 with
+avx512_bf16/VNNI, no AMX; torch 2.13 CPU, 2 threads, ``OMP_WAIT_POLICY=PASSIVE`` because the machine was
+shared, load 1.6–3; fountain pair, 2048 keypoints; median ms per pair, two runs):
 
     ==========================================  =============  =============
     method                                      64+152 dims    256+256 dims
