@@ -44,19 +44,29 @@ which on a loaded CPU with OpenMP's default active waiting takes milliseconds (m
 load 3 on 2 cores, 2048 keypoints — 1.27 s per pair with every op parallel, 0.12 s like this, 23 ms
 with ``OMP_WAIT_POLICY=PASSIVE``, which we recommend for processes sharing a CPU).
 
-**Path by size** (``approx="auto"``, the default): on CPU, problems of at most
-``SMALL_EXACT_MAX_ENTRIES`` similarities run the exact float64 path directly (below that the fast path's
-fixed bookkeeping costs more than it saves); larger ones the fast path with a bf16 first stage on CPUs with
-AMX (bf16 GEMMs beat int8 VNNI there) and int8 elsewhere; CUDA uses fp32. ``bench matching``'s
+**Path by size** (``approx="auto"``, the default; :func:`auto_path` names it): on CPU, problems of at most
+``TINY_EXACT_MAX_ENTRIES`` similarities run the exact float64 path; with numba, a single pair of at most
+``SCREEN_MAX_ENTRIES`` runs :func:`_screen_core` (the naive matcher's float32 GEMMs, one compiled pass for
+every row's maximum and window count and every column's best two, winners certified by the rigorous float32
+bound, exact float64 lines for the rare undecided ones, exact scores); otherwise problems of at most
+``SMALL_EXACT_MAX_ENTRIES`` run the exact float64 path (below that the fast path's fixed bookkeeping costs
+more than it saves); larger ones the fast path with a bf16 first stage on CPUs with AMX (bf16 GEMMs beat
+int8 VNNI there) and int8 elsewhere; CUDA uses fp32. ``bench matching``'s
 ``size_sweep`` measures every path against the naive fp32 GEMM at 128–2048 keypoints.
+
+**Compiled kernels** (:mod:`semcond_core.match_kernels`, numba, optional): with a bf16 first stage, each
+chunk's float32 product of the two GEMM outputs, the −inf fills of padded rows/columns and both block-maxima
+reductions are one compiled pass instead of seven torch ops (same values, tested; 1.1–1.3× on the whole
+matcher, ``bench matching``'s ``default_torch`` variant and ``stage_ablation``'s ``matching_kernels``).
+Without numba every path runs its torch ops.
 
 One-vs-many (:func:`match_one_to_many`) concatenates the references' descriptors (each padded to whole
 32-column blocks): one GEMM per branch and chunk, row maxima per reference segment, column maxima as
 usual; identical to the loop of one-vs-one calls.
 
-Measured (``benchmarks/bench_matching.py``; 2-core AMD EPYC Zen 4 with avx512_bf16/VNNI, no AMX; torch
-2.13 CPU, 2 threads, ``OMP_WAIT_POLICY=PASSIVE`` because the machine was shared, load 1.6–3; fountain
-pair, 2048 keypoints; median ms per pair, two runs):
+An earlier round, on another machine (``benchmarks/bench_matching.py``; 2-core AMD EPYC Zen 4 with
+avx512_bf16/VNNI, no AMX; torch 2.13 CPU, 2 threads, ``OMP_WAIT_POLICY=PASSIVE`` because the machine was
+shared, load 1.6–3; fountain pair, 2048 keypoints; median ms per pair, two runs):
 
     ==========================================  =============  =============
     method                                      64+152 dims    256+256 dims
@@ -92,6 +102,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from . import match_kernels
 from .errors import InputError
 from .types import Features, Matches
 
@@ -397,6 +408,14 @@ class _Fallback(Exception):
 #: "auto" on CPU: problems of at most this many similarity entries (n0 × n1) run the exact float64 path —
 #: below it the fast path's fixed bookkeeping costs more than it saves (``bench matching``'s size sweep)
 SMALL_EXACT_MAX_ENTRIES = 640 * 640
+#: "auto" on CPU with numba, one reference: from above ``TINY_EXACT_MAX_ENTRIES`` up to this many entries the
+#: float32 screen (:func:`_screen_core`: float32 GEMMs, one compiled screening pass, rigorous certificate)
+#: beats both the exact and the fast path (``bench matching``'s size sweep; at load 3–5: 9.2 vs 11.2 ms at
+#: 1024, 16.6 vs 19.1 ms at 1536 keypoints; the fast path wins from 2048 on)
+SCREEN_MAX_ENTRIES = 1536 * 1536
+#: ... and below this the exact float64 path is cheapest (0.70 vs 0.98 ms at 128, 1.32 vs 1.46 ms at 256)
+TINY_EXACT_MAX_ENTRIES = 256 * 256
+_SCREEN_CHUNK_ENTRIES = 1 << 21  # rows per chunk of a screen: ~this many similarities (8 MB per float32 GEMM)
 
 
 @functools.lru_cache(maxsize=1)
@@ -409,6 +428,20 @@ def _cpu_flags() -> frozenset[str]:
     except OSError:
         pass
     return frozenset()
+
+
+def auto_path(n0: int, n1: int, segments: int, device: torch.device | str = "cpu") -> str:
+    """Which path ``approx="auto"`` takes for n0 × n1 similarities over ``segments`` references:
+    ``screen_f32`` (:func:`_screen_core`), ``exact`` (float64 chunked) or ``fast_<first stage>``."""
+    dev = torch.device(device)
+    if dev.type == "cpu":
+        if n0 * n1 <= TINY_EXACT_MAX_ENTRIES:
+            return "exact"
+        if segments == 1 and match_kernels.available() and n0 * n1 <= SCREEN_MAX_ENTRIES:
+            return "screen_f32"
+        if n0 * n1 <= SMALL_EXACT_MAX_ENTRIES:
+            return "exact"
+    return f"fast_{_resolve_approx('auto', dev)}"
 
 
 def _resolve_approx(approx: str, dev: torch.device) -> str:
@@ -507,21 +540,7 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
 
     # coarse windows (per row over all columns, per column over all rows) for the block scan:
     # 2 × the largest possible error, so the exact argmax and all its ties are inside
-    if len(branches) == 1:
-        b = branches[0]
-        err_row, err_col = b.err_row, b.err_col
-        mag_row, mag_col = b.gmag0 * b.gmag1.max(), b.gmag0.max() * b.gmag1
-    else:
-        t, s = branches
-        err_row = t.err_row * s.mag0 * s.mag1.max() + t.gmag0 * t.gmag1.max() * s.err_row
-        err_col = t.err_col * s.mag0.max() * s.mag1 + t.gmag0.max() * t.gmag1 * s.err_col
-        mag_row = t.gmag0 * t.gmag1.max() * s.gmag0 * s.gmag1.max()
-        mag_col = t.gmag0.max() * t.gmag1 * s.gmag0.max() * s.gmag1
-    if not float(torch.maximum(mag_row.max(), mag_col.max())) <= 1e30:     # (NaN-safe)
-        raise _Fallback()                                      # float32 could overflow: exact path
-    # + 1e-36: float32 underflow (subnormal results) for descriptors of tiny magnitude
-    w_row = (2 * (err_row + 16 * _U32 * mag_row + 1e-36)).float().to(dev) * (1 + 1e-5)
-    w_col = (2 * (err_col + 16 * _U32 * mag_col + 1e-36)).float().to(dev) * (1 + 1e-5)
+    w_row, w_col = (w.float().to(dev) for w in _windows(branches))
     inf_pad = torch.where(real, 0.0, float("inf"))           # padded columns never qualify
 
     row_scale = col_scale = None
@@ -542,28 +561,34 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
     bufs = [_workspace(k, (chunk, n1p), b.out_dtype, dev) for k, b in enumerate(branches)]
     G_buf = _workspace(2, (chunk, n1p), torch.float32, dev)
     F_buf = _workspace(3, (chunk, n1p), torch.float32, dev) if len(branches) > 1 else None
+    use_kernel = approx == "bf16" and len(branches) == 2 and dev.type == "cpu" and match_kernels.available()
+    pad_np = np.zeros(0, np.int64) if pad_idx is None else pad_idx.cpu().numpy()
     for r0 in range(0, n0p, chunk):
         r1 = min(n0p, r0 + chunk)
         ch = r1 - r0
         with _threads(gemm_threads):
             raws = [b.raw(r0, r1, out=buf[:ch]) for b, buf in zip(branches, bufs)]
         G = G_buf[:ch]
-        G.copy_(raws[0])
-        for r in raws[1:]:
-            if r.dtype != torch.float32:                       # mixed-dtype mul_ is 4× slower than
-                r = F_buf[:ch].copy_(r)                        # converting first
-            G.mul_(r)
-        if row_scale is not None:
-            G.mul_(row_scale[r0:r1, None]).mul_(col_scale[None, :])
-        if pad_idx is not None:
-            G.index_fill_(1, pad_idx, _NEG_INF)
         nreal = min(r1, n0) - r0
-        if nreal < ch:
-            G[nreal:] = _NEG_INF
+        if use_kernel:                                         # one compiled pass (same values)
+            Bc, Bm = _bf16_blocks(raws, nreal, pad_np, G, cb, rb)
+        else:
+            G.copy_(raws[0])
+            for r in raws[1:]:
+                if r.dtype != torch.float32:                   # mixed-dtype mul_ is 4× slower than
+                    r = F_buf[:ch].copy_(r)                    # converting first
+                G.mul_(r)
+            if row_scale is not None:
+                G.mul_(row_scale[r0:r1, None]).mul_(col_scale[None, :])
+            if pad_idx is not None:
+                G.index_fill_(1, pad_idx, _NEG_INF)
+            if nreal < ch:
+                G[nreal:] = _NEG_INF
+            Bm = G[:nreal].view(nreal, nbc, rb).amax(dim=2)
+            Bc = G.view(ch // cb, cb, n1p).amax(dim=1)
         Gflat = G.view(-1)
 
         # rows: maxima of 32-column blocks -> per-segment row max -> candidate blocks -> entries
-        Bm = G[:nreal].view(nreal, nbc, rb).amax(dim=2)
         if K == 1:
             thr = Bm.amax(dim=1, keepdim=True) - w_row[r0:r0 + nreal, None]
             bi, bj = (Bm >= thr).nonzero(as_tuple=True)
@@ -584,7 +609,6 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
             lst.append(raw.view(-1).index_select(0, f))
 
         # columns: maxima of 16-row blocks, running column max, entries within the running window
-        Bc = G.view(ch // cb, cb, n1p).amax(dim=1)
         col_max = torch.maximum(col_max, Bc.amax(dim=0))
         thr_c = col_max - w_col + inf_pad
         bi, bj = (Bc >= thr_c[None, :]).nonzero(as_tuple=True)
@@ -626,6 +650,112 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
     C_i, C_j = refine(C_f, C_v, C_b, False)
     norms = [(nb_["na"][:n0], nb_["nb"]) for nb_ in np_br]
     return _resolve(A_list, B_list, R_i, R_j, C_i, C_j, n0, n1p, K, seg_col, colmap, seg_bounds, norms)
+
+
+def _bf16_blocks(raws: list[torch.Tensor], nreal: int, pad: np.ndarray, G: torch.Tensor, cb: int, rb: int
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """G (the float32 product of the two bf16 GEMM outputs, −inf in padded columns and rows), its column
+    maxima per ``cb`` rows and row maxima per ``rb`` columns, in one compiled pass
+    (:func:`semcond_core.match_kernels` ``product_blocks``; the same values as the torch ops it replaces,
+    ~2× faster)."""
+    ch, n1 = G.shape
+    Bc = torch.empty((ch // cb, n1), dtype=torch.float32)
+    Bm = torch.empty((nreal, n1 // rb), dtype=torch.float32)
+    u = [r.view(torch.int16).numpy().view(np.uint16) for r in raws]
+    match_kernels.kernels()["product_blocks"](u[0], u[1], nreal, pad, G.numpy(), Bc.numpy(), cb, Bm.numpy(), rb)
+    return Bc, Bm
+
+
+def _screen_core(A_list, B_list, seg_bounds, gemm_threads: int = 1):
+    """Exact MNN from the float32 GEMMs (the naive matcher's arithmetic) and a rigorous certificate, for
+    segments ``[s, e)`` of B; same return as ``_exact_core``.
+
+    Per branch ``|C − G| <= γ_D ‖a‖‖b‖`` (float32 GEMM, any summation order), combined for the product as
+    in the fast path (:func:`_windows`): a row's maximum is its exact winner when no other entry of its
+    segment lies within ``w_i`` of it; a column's when its second best lies more than ``w_j`` below. Both
+    come from one compiled pass per chunk (``match_kernels`` ``screen``). The few rows and columns left
+    undecided (near-ties, ties) get their exact float64 line (first maximal index); only columns some row
+    picked are resolved, since only they can be in a mutual pair; scores are exact."""
+    branches = [_Fp32Branch(A, B) for A, B in zip(A_list, B_list)]
+    w_row, w_col = (w.numpy() for w in _windows(branches))
+    n0, n1 = A_list[0].shape[0], B_list[0].shape[0]
+    seg = np.array([s for s, _ in seg_bounds] + [seg_bounds[-1][1]], np.int64)
+    K = len(seg_bounds)
+    row_arg = np.empty((n0, K), np.int64)
+    c1, c2 = np.full(n1, -np.inf, np.float32), np.full(n1, -np.inf, np.float32)
+    ca = np.full(n1, -1, np.int32)
+    screen = match_kernels.kernels()["screen"]
+    win = w_row.astype(np.float32)
+    chunk = max(16, min(n0, _SCREEN_CHUNK_ENTRIES // max(1, n1)))
+    bufs = [_workspace(k, (chunk, n1), torch.float32, torch.device("cpu")) for k in range(len(branches))]
+    for r0 in range(0, n0, chunk):
+        r1 = min(n0, r0 + chunk)
+        with _threads(gemm_threads):
+            raws = [torch.mm(b.a[r0:r1], b.bT, out=buf[:r1 - r0]).numpy() for b, buf in zip(branches, bufs)]
+        screen(raws[0], raws[-1], len(raws) > 1, r0, seg, win, row_arg, c1, c2, ca)
+    A_np = [a.numpy() for a in A_list]
+    B_np = [b.numpy() for b in B_list]
+
+    keys = np.flatnonzero(row_arg.ravel() < 0)                 # undecided (row, segment): exact rows
+    if len(keys):
+        rows, where = np.unique(keys // K, return_inverse=True)
+        lines = _exact_lines(A_np, B_np, rows)
+        for q, key in enumerate(keys):
+            k = key % K
+            row_arg.flat[key] = seg[k] + int(np.argmax(lines[where[q], seg[k]:seg[k + 1]]))
+    cols = np.unique(row_arg)
+    col_arg = np.full(n1, -1, np.int64)
+    col_arg[cols] = ca[cols]
+    und = cols[c1[cols].astype(np.float64) - c2[cols] <= w_col[cols]]
+    if len(und):
+        col_arg[und] = np.argmax(_exact_lines(B_np, A_np, und), axis=1)   # first maximal index
+    out = []
+    ar = np.arange(n0)
+    for k in range(K):
+        j = row_arg[:, k]
+        i = np.flatnonzero(col_arg[j] == ar)
+        j = j[i]
+        sc = None
+        for a, b in zip(A_np, B_np):
+            d = _pair_dots(a, b, i, j, np.float64)
+            sc = d if sc is None else sc * d
+        out.append((i, j - seg[k], sc.astype(np.float32)))
+    return out
+
+
+def _exact_lines(X: list[np.ndarray], Y: list[np.ndarray], idx: np.ndarray, step: int = 256) -> np.ndarray:
+    """Rows ``idx`` of the definition's C_f between X and Y (float64 GEMMs, product, one float32
+    rounding), (len(idx), len(Y[0])) float32; in chunks (degenerate inputs may need many)."""
+    out = np.empty((len(idx), Y[0].shape[0]), np.float32)
+    Y64 = [y.astype(np.float64) for y in Y]
+    for p in range(0, len(idx), step):
+        C = None
+        for x, y in zip(X, Y64):
+            S = x[idx[p:p + step]].astype(np.float64) @ y.T
+            C = S if C is None else C * S
+        out[p:p + step] = C
+    return out
+
+
+def _windows(branches: list[_Branch]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per row and per column of the product C̃: 2 × the largest possible |C − C̃| over the other side
+    (float64), so the exact argmax and all its ties lie within it of the approximate maximum. Raises
+    :class:`_Fallback` when float32 could overflow."""
+    if len(branches) == 1:
+        b = branches[0]
+        err_row, err_col = b.err_row, b.err_col
+        mag_row, mag_col = b.gmag0 * b.gmag1.max(), b.gmag0.max() * b.gmag1
+    else:
+        t, s = branches
+        err_row = t.err_row * s.mag0 * s.mag1.max() + t.gmag0 * t.gmag1.max() * s.err_row
+        err_col = t.err_col * s.mag0.max() * s.mag1 + t.gmag0.max() * t.gmag1 * s.err_col
+        mag_row = t.gmag0 * t.gmag1.max() * s.gmag0 * s.gmag1.max()
+        mag_col = t.gmag0.max() * t.gmag1 * s.gmag0.max() * s.gmag1
+    if not float(torch.maximum(mag_row.max(), mag_col.max())) <= 1e30:     # (NaN-safe)
+        raise _Fallback()                                      # float32 could overflow: exact path
+    # + 1e-36: float32 underflow (subnormal results) for descriptors of tiny magnitude
+    return (2 * (err_row + 16 * _U32 * mag_row + 1e-36) * (1 + 1e-5),
+            2 * (err_col + 16 * _U32 * mag_col + 1e-36) * (1 + 1e-5))
 
 
 def _pair_dots(a: np.ndarray, b: np.ndarray, i: np.ndarray, j: np.ndarray, dtype, step: int = 2048) -> np.ndarray:
@@ -721,35 +851,30 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
     """Image-0 branch tensors vs K images' branch tensors: drops non-finite rows, skips empty images,
     runs one fast (or exact) pass over the concatenation, maps indices back."""
     results: list[Matches] = [_empty() for _ in Bs]
-    idx0 = torch.nonzero(_finite_rows(A_list)).flatten()
-    if idx0.numel() == 0:
+    gemm_threads = torch.get_num_threads()
+    # CPU: the input checks and copies run single-threaded like the fast path's bookkeeping (a parallel
+    # region per small tensor costs a thread wake-up: measured 0.23 ms per check at load 2.5)
+    with _threads(1 if A_list[0].device.type == "cpu" else gemm_threads):
+        prep = _prepare(A_list, Bs)
+    if prep is None:
         return results
-    live, idx1s, seg_bounds, parts = [], [], [], [[] for _ in A_list]
-    pos = 0
-    for k, B_list in enumerate(Bs):
-        idx1 = torch.nonzero(_finite_rows(B_list)).flatten()
-        if idx1.numel() == 0:
-            continue
-        for p, b in zip(parts, B_list):
-            p.append(b if idx1.numel() == b.shape[0] else b[idx1])
-        live.append(k)
-        idx1s.append(idx1.cpu().numpy())
-        seg_bounds.append((pos, pos + idx1.numel()))
-        pos += idx1.numel()
-    if not live:
-        return results
-    A_sub = A_list if idx0.numel() == A_list[0].shape[0] else [a[idx0] for a in A_list]
-    B_sub = [torch.cat(p) if len(p) > 1 else p[0] for p in parts]
+    A_sub, B_sub, idx0, live, idx1s, seg_bounds = prep
     chunk = int(config.chunk_size)
     core = None
-    small = config.approx == "auto" and A_sub[0].device.type == "cpu" and \
-        A_sub[0].shape[0] * B_sub[0].shape[0] <= SMALL_EXACT_MAX_ENTRIES
-    if config.fast and not small:
+    path = auto_path(A_sub[0].shape[0], B_sub[0].shape[0], len(seg_bounds), A_sub[0].device) \
+        if config.approx == "auto" else "fast"
+    small = path in ("screen_f32", "exact")
+    if config.fast and path == "screen_f32":
+        try:
+            with _threads(1):
+                core = _screen_core(A_sub, B_sub, seg_bounds, gemm_threads)
+        except _Fallback:
+            pass
+    elif config.fast and not small:
         try:
             # CPU: only the GEMMs use the caller's intra-op threads; the bookkeeping between them runs
             # single-threaded (faster on small tensors, and every parallel region costs a thread
             # wake-up that takes milliseconds on a loaded CPU with OpenMP's default active waiting)
-            gemm_threads = torch.get_num_threads()
             with _threads(1 if A_sub[0].device.type == "cpu" else gemm_threads):
                 core = _fast_core(A_sub, B_sub, seg_bounds, chunk, config.approx, gemm_threads)
         except _Fallback:
@@ -763,6 +888,31 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
             i, j, sc = i[keep], j[keep], sc[keep]
         results[k] = Matches(i0[i].astype(np.int64), idx1[j].astype(np.int64), sc.astype(np.float32))
     return results
+
+
+def _prepare(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]]):
+    """Finite rows of image 0 and of every image, the live images and their segments in the concatenation:
+    (A_sub, B_sub, idx0, live, idx1s, seg_bounds), or None when nothing can match."""
+    idx0 = torch.nonzero(_finite_rows(A_list)).flatten()
+    if idx0.numel() == 0:
+        return None
+    live, idx1s, seg_bounds, parts = [], [], [], [[] for _ in A_list]
+    pos = 0
+    for k, B_list in enumerate(Bs):
+        idx1 = torch.nonzero(_finite_rows(B_list)).flatten()
+        if idx1.numel() == 0:
+            continue
+        for p, b in zip(parts, B_list):
+            p.append(b if idx1.numel() == b.shape[0] else b[idx1])
+        live.append(k)
+        idx1s.append(idx1.cpu().numpy())
+        seg_bounds.append((pos, pos + idx1.numel()))
+        pos += idx1.numel()
+    if not live:
+        return None
+    A_sub = A_list if idx0.numel() == A_list[0].shape[0] else [a[idx0] for a in A_list]
+    B_sub = [torch.cat(p) if len(p) > 1 else p[0] for p in parts]
+    return A_sub, B_sub, idx0, live, idx1s, seg_bounds
 
 
 def _finite_rows(tensors: list[torch.Tensor]) -> torch.Tensor:
