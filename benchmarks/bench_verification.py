@@ -6,6 +6,13 @@ query features with each variant of :class:`~semcond_core.verification.Verificat
 run (round-robin per query, so machine load hits all variants alike). ``today`` is verification off —
 the localizer before issue #11; ``support-only`` the verification before the whole-map scoring. Latency is the ``localize_features`` time (retrieval → matching →
 PnP → verification) plus the shared extraction time, so ratios are end-to-end per query.
+
+``--sequence`` adds the node's view (:class:`semcond_core.tracking.Tracker`, the code the node runs): the
+queries localized in trajectory order (dataset order) with the last published pose as the tracking prior —
+it narrows retrieval, picks the one prior-consistent place of an ambiguous query and gates — with stamps
+``Δt`` apart, ``Δt`` the smallest at which the trajectory's fastest step (translation and rotation) stays
+within ``--sequence-speed-fraction`` of the gate's ``max_speed_mps`` / ``max_angular_dps``. Sequence
+variants: ``seq-default`` (as the node), ``seq-no-disambiguation`` (prior retrieval and gate only).
 """
 from __future__ import annotations
 
@@ -18,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from semcond_core.gating import GateConfig
 from semcond_core.verification import VerificationConfig
 
 from .common import load_average, peak_rss_mb
@@ -36,6 +44,65 @@ VARIANTS: dict[str, VerificationConfig] = {
     "per-image": VerificationConfig(min_group_shared=10 ** 9),       # one hypothesis per retrieved image
     "default": VerificationConfig(),
 }
+
+
+#: name → (gate, prior retrieval): ``seq-before`` is the node before the prior disambiguated (it retrieved
+#: the map images near the prior)
+SEQUENCE_VARIANTS: dict[str, tuple[GateConfig, bool]] = {
+    "seq-before": (GateConfig(disambiguate=False), True),
+    "seq-no-disambiguation": (GateConfig(disambiguate=False), False),
+    "seq-default": (GateConfig(), False),
+}
+
+
+def sequence_dt(poses: list, gate: GateConfig, fraction: float) -> tuple[float, float, float]:
+    """(Δt s, fastest speed m/s, fastest rotation deg/s): the smallest Δt at which every step between
+    consecutive ``poses`` moves at most ``fraction`` of the gate's maximum speeds."""
+    from semcond_core.verification import pose_distance
+
+    steps = np.array([pose_distance(a, b) for a, b in zip(poses, poses[1:])]).reshape(-1, 2)
+    if not len(steps):
+        return 1.0, 0.0, 0.0
+    dt = max(steps[:, 0].max() / (fraction * gate.max_speed_mps), steps[:, 1].max() / (fraction * gate.max_angular_dps),
+             1e-3)
+    return float(dt), float(steps[:, 0].max() / dt), float(steps[:, 1].max() / dt)
+
+
+def run_sequence(loc, queries, feats: list, gate: GateConfig, fraction: float, prior_retrieval: bool = False) -> dict:
+    """Localize ``queries`` in order as the node does (module doc); published poses scored like the rest."""
+    from semcond_core.evaluation import evaluate_localization
+    from semcond_core.gating import PoseGate
+    from semcond_core.tracking import Tracker
+    from semcond_core.verification import pose_distance
+
+    dt, v, w = sequence_dt([im.cam_from_world for im in queries], gate, fraction)
+    tracker = Tracker(loc, PoseGate(gate), prior_retrieval=prior_retrieval)
+    est, cov, why, frames, ms = {}, {}, {}, [], []
+    for k, (im, f) in enumerate(zip(queries, feats)):
+        t = time.perf_counter()
+        tr = tracker.step(f, im.camera, k * dt)
+        ms.append((time.perf_counter() - t) * 1e3)
+        r = tr.result
+        err = pose_distance(r.pose, im.cam_from_world) if r.success else None
+        frames.append({"name": im.name, "published": r.success, "gate": tr.gate_state,
+                       "disambiguated": tr.disambiguated, "reason": r.reason[:300],
+                       "error_m": None if err is None else round(err[0], 4),
+                       "error_deg": None if err is None else round(err[1], 2)})
+        if r.success:
+            est[im.name], cov[im.name] = r.pose, r.covariance
+        else:
+            why[im.name] = r.reason
+    j = evaluate_localization(est, {im.name: im.cam_from_world for im in queries}, cov, why).to_json()
+    n = len(queries)
+    return {"gate": asdict(gate), "prior_retrieval": prior_retrieval, "dt_s": dt, "fastest_mps": v, "fastest_dps": w, "speed_fraction": fraction,
+            "localized_fraction": j["localized_fraction"], "wrong_count": j["wrong_count"],
+            "wrong_names": j["wrong_names"], "correct_fraction": j["localized_fraction"] - j["wrong_count"] / n,
+            "held": sum(f["gate"] == "held" for f in frames),
+            "disambiguated": sum(f["disambiguated"] for f in frames),
+            "refused": sum(not f["published"] and f["gate"] != "held" for f in frames),
+            "median_translation_m": j["median_translation_m"], "recall_5cm_5deg": j["recall"]["0.05m,5deg"],
+            "nees_median": j["nees_median"], "within_3sigma_fraction": j["within_3sigma_fraction"],
+            "localize_ms_median": float(np.median(ms)), "frames": frames}
 
 
 def _build_map(dataset: str, frames: str, out: Path, method: str, max_keypoints: int) -> None:
@@ -84,17 +151,20 @@ def explain(loc, feats, camera, gt) -> list[dict]:
 
 
 def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
-              variants: dict[str, VerificationConfig]) -> dict:
+              variants: dict[str, VerificationConfig], sequence: dict[str, tuple[GateConfig, bool]] | None = None,
+              speed_fraction: float = 0.75) -> dict:
     from semcond_core.datasets import load_dataset
     from semcond_core.evaluation import evaluate_localization
     from semcond_core.localization import Localizer, LocalizerConfig
 
-    dataset, map_frames, query_frames = spec.split("@")
-    map_dir = work / f"{name}-{method}-{max_keypoints}"
+    dataset, map_frames, query_frames, *other = spec.split("@")
+    query_dataset = other[0] if other else dataset          # e.g. a camera track through the mapped room
+    slug = "".join(c if c.isalnum() else "_" for c in f"{dataset}@{map_frames}")[-60:]
+    map_dir = work / f"{slug}-{method}-{max_keypoints}"
     _build_map(dataset, map_frames, map_dir, method, max_keypoints)
     base = Localizer.from_map(map_dir, LocalizerConfig())
     locs = {k: Localizer(base.bundle, base.method, replace(base.config, verification=v)) for k, v in variants.items()}
-    queries = load_dataset(dataset, query_frames).images
+    queries = load_dataset(query_dataset, query_frames).images
     gt = {im.name: im.cam_from_world for im in queries}
     est: dict[str, dict] = {k: {} for k in variants}
     cov: dict[str, dict] = {k: {} for k in variants}
@@ -118,7 +188,8 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
                 cov[k][im.name] = res.covariance
             else:
                 why[k][im.name] = res.reason
-    out = {"dataset": dataset, "map_frames": map_frames, "query_frames": query_frames, "method": method,
+    out = {"dataset": dataset, "map_frames": map_frames, "query_frames": query_frames, "query_dataset": query_dataset,
+           "method": method,
            "max_keypoints": max_keypoints, "queries": len(queries),
            "extract_ms_median": float(np.median(extract_ms)), "variants": {}}
     e0 = float(np.median(extract_ms))
@@ -146,20 +217,32 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
             cams = {im.name: im.camera for im in queries}
             out["variants"][k]["refusal_evidence"] = {
                 n: explain(locs[k], feats_of[n], cams[n], gt[n]) for n in why[k] if why[k][n].startswith("ambiguous")}
+            out["variants"][k]["correct_fraction"] = j["localized_fraction"] - j["wrong_count"] / len(queries)
         log.info("%s %-22s localized %.3f wrong %d within3σ %s median %.2f cm  total %.0f ms (extract %.0f)",
                  name, k, j["localized_fraction"], j["wrong_count"], j["within_3sigma_fraction"],
                  100 * (j["median_translation_m"] or np.inf), total, e0)
+    seq_loc = Localizer(base.bundle, base.method, base.config)     # default verification, as the node
+    for k, (gate, by_prior) in (sequence or {}).items():
+        r = out.setdefault("sequence", {})[k] = run_sequence(seq_loc, queries, query_feats, gate, speed_fraction,
+                                                             by_prior)
+        log.info("%s %-22s dt %.3f s (≤ %.2f m/s, %.0f deg/s): correct %.3f wrong %d held %d refused %d "
+                 "disambiguated %d", name, k, r["dt_s"], r["fastest_mps"], r["fastest_dps"], r["correct_fraction"],
+                 r["wrong_count"], r["held"], r["refused"], r["disambiguated"])
     return out
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--scene", action="append", required=True, help="NAME=DATASET@MAP_FRAMES@QUERY_FRAMES")
+    p.add_argument("--scene", action="append", required=True,
+                   help="NAME=DATASET@MAP_FRAMES@QUERY_FRAMES[@QUERY_DATASET] (queries from DATASET by default)")
     p.add_argument("--work", default="out/bench_verification", help="map cache directory")
     p.add_argument("--method", default="conditioned")
     p.add_argument("--max-keypoints", type=int, default=1024)
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--json", required=True)
+    p.add_argument("--sequence", action="store_true", help="also localize the queries in order as the node does")
+    p.add_argument("--sequence-speed-fraction", type=float, default=0.75,
+                   help="the trajectory's fastest step moves this fraction of the gate's max speeds (sets Δt)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     variants = {k: VARIANTS[k] for k in args.variants.split(",")}
@@ -168,7 +251,8 @@ def main(argv=None) -> int:
     result = {"load_average_start": load_average(), "scenes": {}}
     for sc in args.scene:
         name, spec = sc.split("=", 1)
-        result["scenes"][name] = run_scene(name, spec, work, args.method, args.max_keypoints, variants)
+        result["scenes"][name] = run_scene(name, spec, work, args.method, args.max_keypoints, variants,
+                                           SEQUENCE_VARIANTS if args.sequence else None, args.sequence_speed_fraction)
         Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
     result["load_average_end"] = load_average()
     result["peak_rss_mb"] = peak_rss_mb()

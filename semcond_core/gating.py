@@ -7,14 +7,29 @@ each other under the same motion model — a real relocation (the robot was carr
 fix was wrong) — and then it replaces the prior. :meth:`PoseGate.reset` (the node's ``relocalize``
 service) forgets the prior, so the next localized pose is accepted at once. Time is the images'
 stamps, so replaying a bag gates exactly as the live camera would.
+
+The prior also *disambiguates* (:meth:`PoseGate.choose`): when the verification finds a query ambiguous
+(a view that exists in several places of the map), the place the prior points at may be published: the
+only place consistent with the prior under the motion bound above, *and* within ``predict_m`` /
+``predict_deg`` of the pose predicted at constant velocity from the last two published poses
+(:mod:`semcond_core.motion`), every other place being more than twice that far from the prediction. The
+bound alone is not enough: when no retrieved map image shows the true place, every place weighed is a
+period of the structure off, and one of them may still be within ``max_speed · Δt`` of the prior
+(measured on the repeated-structure trajectories: one wrong pose each). So that a wrong prior cannot lock
+itself in, nothing is picked while a held pose is pending (something says the prior may be wrong) or
+when the last pose accepted on its own evidence — not itself picked by the prior — is older than
+``max_prior_age_s``: a chain of prior-picked poses ends that long after the last unambiguous fix.
 """
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
 
+from typing import Sequence
+
+from .motion import predict
 from .types import Pose
-from .verification import pose_distance
+from .verification import Choice, WeighedHypothesis, pose_distance
 
 log = logging.getLogger(__name__)
 
@@ -27,12 +42,19 @@ class GateConfig:
     slack_m: float = 0.15             # allowed on top of the motion bound (localization noise)
     slack_deg: float = 5.0
     confirm_frames: int = 3           # consecutive mutually consistent poses that confirm a relocation
+    disambiguate: bool = True         # an ambiguous query's one prior-consistent place may be published …
+    max_prior_age_s: float = 1.0      # … while the last pose accepted on its own evidence is this recent,
+    predict_m: float = 0.25           # … and it lies this close to the constant-velocity prediction
+    predict_deg: float = 10.0
 
     def __post_init__(self) -> None:
         if self.max_speed_mps <= 0 or self.max_angular_dps <= 0:
             raise ValueError("GateConfig: max_speed_mps and max_angular_dps must be > 0")
         if self.slack_m < 0 or self.slack_deg < 0:
             raise ValueError("GateConfig: slack_m and slack_deg must be ≥ 0")
+        if not (self.max_prior_age_s >= 0 and self.predict_m > 0 and self.predict_deg > 0):
+            raise ValueError(f"GateConfig: max_prior_age_s must be ≥ 0, predict_m and predict_deg > 0, got "
+                             f"{self.max_prior_age_s}, {self.predict_m}, {self.predict_deg}")
         if int(self.confirm_frames) < 1:
             raise ValueError(f"GateConfig.confirm_frames must be ≥ 1, got {self.confirm_frames}")
 
@@ -54,6 +76,8 @@ class PoseGate:
         self.config = config
         self._prior: tuple[Pose, float] | None = None
         self._pending: list[tuple[Pose, float]] = []
+        self._anchor_s: float | None = None    # stamp of the last pose accepted on its own evidence
+        self._published: list[tuple[Pose, float]] = []   # the last two published poses (the velocity)
 
     @property
     def prior(self) -> Pose | None:
@@ -62,6 +86,35 @@ class PoseGate:
     def reset(self) -> None:
         self._prior = None
         self._pending = []
+        self._anchor_s = None
+        self._published = []
+
+    def choose(self, places: Sequence[WeighedHypothesis], stamp_s: float) -> Choice | None:
+        """The one of an ambiguous query's ``places`` consistent with the prior (module doc), or None."""
+        cfg = self.config
+        if not (cfg.enabled and cfg.disambiguate) or self._prior is None or self._pending or \
+                self._anchor_s is None or len(places) < 2:
+            return None
+        age = float(stamp_s) - self._anchor_s
+        if not 0.0 <= age <= cfg.max_prior_age_s or len(self._published) < 2:
+            return None
+        (p0, s0), (p1, s1) = self._published
+        if not s0 < s1 <= float(stamp_s):
+            return None
+        verdicts = [self._consistent(self._prior, (h.pose, float(stamp_s))) for h in places]
+        ok = [i for i, (good, _) in enumerate(verdicts) if good]
+        if len(ok) != 1:
+            return None
+        i = ok[0]
+        pred = predict(p0, s0, p1, s1, float(stamp_s))
+        off = [pose_distance(h.pose, pred) for h in places]
+        if off[i][0] > cfg.predict_m or off[i][1] > cfg.predict_deg:
+            return None
+        if any(d <= 2 * cfg.predict_m and a <= 2 * cfg.predict_deg for j, (d, a) in enumerate(off) if j != i):
+            return None
+        return Choice(i, f"disambiguated_by_prior: place {i + 1} of {len(places)} ({places[i].support} supporting "
+                         f"keypoints) {verdicts[i][1]} and {off[i][0]:.2f} m / {off[i][1]:.1f} deg from the "
+                         f"constant-velocity prediction, the other {len(places) - 1} not")
 
     def _consistent(self, a: tuple[Pose, float], b: tuple[Pose, float]) -> tuple[bool, str]:
         cfg = self.config
@@ -72,18 +125,22 @@ class PoseGate:
         ok = dist <= lim_m and ang <= lim_deg
         return ok, f"moved {dist:.2f} m / {ang:.1f} deg in {dt:.2f} s (limit {lim_m:.2f} m / {lim_deg:.1f} deg)"
 
-    def update(self, pose: Pose, stamp_s: float) -> GateDecision:
-        """Decide on a localized ``pose`` of the image stamped ``stamp_s`` (seconds)."""
+    def update(self, pose: Pose, stamp_s: float, anchor: bool = True) -> GateDecision:
+        """Decide on a localized ``pose`` of the image stamped ``stamp_s`` (seconds); ``anchor=False`` for a
+        pose the prior picked (:meth:`choose`): it becomes the prior but does not renew its age."""
         cur = (pose, float(stamp_s))
         if not self.config.enabled:
             self._prior = cur
             return GateDecision(True, "off")
         if self._prior is None:
-            self._prior, self._pending = cur, []
+            self._prior, self._pending, self._published = cur, [], [cur]
+            self._anchor_s = cur[1] if anchor else None
             return GateDecision(True, "first")
         ok, why = self._consistent(self._prior, cur)
         if ok:
-            self._prior, self._pending = cur, []
+            self._prior, self._pending, self._published = cur, [], self._published[-1:] + [cur]
+            if anchor:
+                self._anchor_s = cur[1]
             return GateDecision(True, "consistent")
         if self._pending and self._consistent(self._pending[-1], cur)[0]:
             self._pending.append(cur)
@@ -91,7 +148,8 @@ class PoseGate:
             self._pending = [cur]
         if len(self._pending) >= self.config.confirm_frames:
             n = len(self._pending)
-            self._prior, self._pending = cur, []
+            self._prior, self._pending, self._published = cur, [], self._pending[-2:]
+            self._anchor_s = cur[1] if anchor else None
             log.info("relocation confirmed by %d consistent frames", n)
             return GateDecision(True, "relocated", f"relocated: confirmed by {n} consistent frames ({why})")
         return GateDecision(False, "held", f"held: inconsistent with the tracking prior, {why}; "

@@ -31,7 +31,7 @@ from .guided import MapPoints, guided_score
 from .mapbundle import MapBundle, camera_to_pycolmap, pose_from_rigid3d
 from .retrieval import prior_candidates, retrieve, tiny_image_descriptor
 from .types import Camera, Features, LocalizationResult, Pose
-from .verification import ImageMatches, VerificationConfig, Verifier, filter_distinctive, merge_best
+from .verification import Chooser, ImageMatches, VerificationConfig, Verifier, filter_distinctive, merge_best
 
 log = logging.getLogger(__name__)
 
@@ -115,9 +115,11 @@ class Localizer:
         timings["total"] = (time.perf_counter() - t0) * 1e3
         return replace(res, timings_ms=timings)
 
-    def localize_features(self, features: Features, camera: Camera,
-                          prior: Pose | None = None) -> LocalizationResult:
-        """Localize from already extracted query features (see :meth:`extract`)."""
+    def localize_features(self, features: Features, camera: Camera, prior: Pose | None = None,
+                          choose: Chooser | None = None) -> LocalizationResult:
+        """Localize from already extracted query features (see :meth:`extract`). ``choose`` may pick one
+        place of a query the verification finds ambiguous (:class:`~semcond_core.verification.Verifier`;
+        the node's tracking prior, :meth:`semcond_core.gating.PoseGate.choose`)."""
         t0 = time.perf_counter()
         self._check_camera(camera, tuple(features.image_size))
         timings = {"retrieval": 0.0, "matching": 0.0, "pnp": 0.0}
@@ -128,7 +130,7 @@ class Localizer:
             t = time.perf_counter()
             cand = prior_candidates(self.bundle, prior, self.config.prior_k)
             timings["retrieval"] += (time.perf_counter() - t) * 1e3
-            res = self._attempt(features, camera, cand, timings, t0)
+            res = self._attempt(features, camera, cand, timings, t0, choose)
             if res.success or not self.config.fallback_to_retrieval:
                 return res
             notes = f"pose prior failed ({res.reason}); used global retrieval"
@@ -138,7 +140,7 @@ class Localizer:
         t = time.perf_counter()
         cand = retrieve(features.global_descriptor, self.bundle.global_descriptors, self.config.retrieval_k)
         timings["retrieval"] += (time.perf_counter() - t) * 1e3
-        res = self._attempt(features, camera, cand, timings, t0)
+        res = self._attempt(features, camera, cand, timings, t0, choose)
         if notes:
             res = replace(res, reason=f"{notes}: {res.reason}" if res.reason else notes)
         return res
@@ -226,7 +228,7 @@ class Localizer:
             return None
 
     def _attempt(self, features: Features, camera: Camera, candidates: np.ndarray, timings: dict,
-                 t0: float) -> LocalizationResult:
+                 t0: float, choose: Chooser | None = None) -> LocalizationResult:
         cfg = self.config
         vcfg = cfg.verification
         names = tuple(self.bundle.names[int(i)] for i in candidates)
@@ -274,7 +276,8 @@ class Localizer:
             verdict = self.verifier.verify(groups, features.keypoints, camera, self.bundle.points_xyz,
                                            lambda a, b, final: self._solve_pose(a, b, camera, final), pose,
                                            self._shared_points,
-                                           self._guided_scorer(features, camera) if vcfg.whole_map else None)
+                                           self._guided_scorer(features, camera) if vcfg.whole_map else None,
+                                           choose)
             if verdict.accepted and verdict.q is not None:   # another hypothesis won: its own solution
                 pose, q = verdict.pose, verdict.q
                 p2d, p3d = features.keypoints[q].astype(np.float64), self.bundle.points_xyz(verdict.pids)
@@ -306,7 +309,8 @@ class Localizer:
             cov = cov * factor
         timings["pnp"] += (time.perf_counter() - t) * 1e3
         timings["total"] = (time.perf_counter() - t0) * 1e3
-        return LocalizationResult(True, pose, n_inl, n, cov, dict(timings), names, "")
+        return LocalizationResult(True, pose, n_inl, n, cov, dict(timings), names, "",
+                                  verdict.disambiguated if vcfg.enabled else "")
 
     def map_points(self) -> MapPoints:
         """The map's points indexed for whole-map scoring (built on first use: reads every map image's

@@ -250,3 +250,4 @@ class LocalizationResult:
     timings_ms: dict[str, float] = field(default_factory=dict)
     retrieved: tuple[str, ...] = ()
     reason: str = ""
+    disambiguated: str = ""           # accepted by the tracking prior's pick of an ambiguous query: why (verification.py)

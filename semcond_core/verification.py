@@ -114,6 +114,33 @@ class Hypothesis:
 
 
 @dataclass(frozen=True)
+class WeighedHypothesis:
+    """One *place* the verifier weighed for a query: the best-supported of the hypotheses that agree
+    with each other (``members`` of them). ``near``: in the decision (the best place, or at least
+    ``1/ignore_margin`` of its support); ``contradiction_rate``: whole-map score (None when not scored)."""
+
+    pose: Pose
+    support: int
+    source: str
+    members: int = 1
+    near: bool = False
+    contradiction_rate: float | None = None
+
+
+@dataclass(frozen=True)
+class Choice:
+    """A caller's pick among the places of an ambiguous query (:attr:`Verdict.hypotheses` order)."""
+
+    index: int
+    reason: str
+
+
+#: the caller's pick among an ambiguous query's places (e.g. the one place consistent with the tracking
+#: prior, :meth:`semcond_core.gating.PoseGate.choose`), or None to let the refusal stand
+Chooser = Callable[[tuple[WeighedHypothesis, ...]], "Choice | None"]
+
+
+@dataclass(frozen=True)
 class Verdict:
     """Outcome of :meth:`Verifier.verify`. ``pose``/``p2d``/``p3d`` are the winner and its inliers."""
 
@@ -127,6 +154,8 @@ class Verdict:
     runner_up_support: int = 0
     num_hypotheses: int = 0
     stats: dict[str, float] = field(default_factory=dict)
+    hypotheses: tuple[WeighedHypothesis, ...] = ()   # the places weighed, best supported first
+    disambiguated: str = ""              # accepted by the caller's Choice of an ambiguous query: its reason
 
 
 def merge_best(groups: Sequence[ImageMatches]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -232,6 +261,17 @@ class Candidates:
         return Hypothesis(pose, n, source, frozenset(np.flatnonzero(err <= support_px).tolist()))
 
 
+def _cached(guided: Callable[[Pose], GuidedScore]) -> Callable[[Pose], GuidedScore]:
+    """``guided`` computed once per pose object (the refusal rule and the places share the scores)."""
+    scores: dict[int, tuple[Pose, GuidedScore]] = {}
+
+    def score(pose: Pose) -> GuidedScore:
+        if id(pose) not in scores:
+            scores[id(pose)] = (pose, guided(pose))
+        return scores[id(pose)][1]
+    return score
+
+
 class Verifier:
     """Runs the stages of :class:`VerificationConfig` on one query's candidate correspondences.
 
@@ -246,10 +286,12 @@ class Verifier:
                points_xyz: Callable[[np.ndarray], np.ndarray],
                solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
                merged_pose: Pose, shared: Callable[[int], dict[int, int]],
-               guided: Callable[[Pose], GuidedScore] | None = None) -> Verdict:
+               guided: Callable[[Pose], GuidedScore] | None = None, choose: Chooser | None = None) -> Verdict:
         """Score the merged pose and one PnP hypothesis per covisibility group of the retrieved images
         on all candidate correspondences; accept the best only when it clearly beats every disagreeing
-        one (see module doc); ``guided`` scores a pose against the whole map (:mod:`semcond_core.guided`)."""
+        one (see module doc); ``guided`` scores a pose against the whole map (:mod:`semcond_core.guided`).
+        An ambiguous query's places go to ``choose`` (when given): a place it picks is accepted instead
+        of the refusal, provided it is a near one the whole map does not clearly contradict (:meth:`_chosen`)."""
         cfg = self.config
         cands = Candidates.of(groups, keypoints, points_xyz)
         support = lambda pose: cands.support(pose, camera, cfg.support_px)  # noqa: E731
@@ -261,9 +303,22 @@ class Verifier:
         s2 = rivals[0].support if rivals else 0
         stats = {"hypotheses": float(len(hyps)), "winner_support": float(win.support), "runner_up_support": float(s2)}
         common = dict(winner_support=win.support, runner_up_support=s2, num_hypotheses=len(hyps), stats=stats)
-        reason = self._refusal(win, rivals, guided)
+        scored = None if guided is None else _cached(guided)
+        reason = self._refusal(win, rivals, scored)
+        note = ""
         if reason:
-            return Verdict(False, f"ambiguous: {len(hyps)} pose hypotheses, {reason}", **common)
+            reason = f"ambiguous: {len(hyps)} pose hypotheses, {reason}"
+            places = self._places(hyps)
+            weighed = self._weighed(places, scored)
+            choice = choose(weighed) if choose is not None and len(places) > 1 else None
+            why_not = self._chosen(choice, weighed) if choice is not None else "no choice"
+            if why_not:
+                if choice is not None:
+                    reason = f"{reason}; {choice.reason}, but {why_not}"
+                return Verdict(False, reason, hypotheses=weighed, **common)
+            win, note = places[choice.index][0], f"{choice.reason} ({reason})"
+        else:
+            weighed = ()
         # the winner's own correspondences: per keypoint its best-fitting candidate
         pose = win.pose
         if win.source != "merged":
@@ -275,13 +330,58 @@ class Verifier:
             qq, pp = qq[first], pp[first]
             ret = solve(keypoints[qq].astype(np.float64), points_xyz(pp), True) if len(qq) >= 4 else None
             if ret is None:
-                return Verdict(False, "ambiguous: the winning hypothesis does not re-solve", **common)
+                return Verdict(False, "ambiguous: the winning hypothesis does not re-solve", hypotheses=weighed,
+                               **common)
             pose, inl = ret
             q_w, p_w = qq[inl], pp[inl]
         else:
             q_w = p_w = None
         factor = cfg.covariance_scale * (1.0 + cfg.ambiguity_inflation * s2 / max(win.support, 1))
-        return Verdict(True, "", pose, q_w, p_w, factor, **common)
+        return Verdict(True, "", pose, q_w, p_w, factor, hypotheses=weighed, disambiguated=note, **common)
+
+    def _places(self, hyps: Sequence[Hypothesis]) -> list[list[Hypothesis]]:
+        """Hypotheses (best supported first) grouped into places: each joins the first place whose best
+        hypothesis it agrees with (:meth:`_agree`)."""
+        places: list[list[Hypothesis]] = []
+        for h in hyps:
+            for pl in places:
+                if self._agree(h, pl[0]):
+                    pl.append(h)
+                    break
+            else:
+                places.append([h])
+        return places
+
+    def _weighed(self, places: Sequence[Sequence[Hypothesis]],
+                 scored: Callable[[Pose], GuidedScore] | None) -> tuple[WeighedHypothesis, ...]:
+        best = places[0][0].support
+        out = []
+        for pl in places:
+            h = pl[0]
+            near = best < self.config.ignore_margin * h.support
+            rate = scored(h.pose).contradiction_rate if scored is not None and near else None
+            out.append(WeighedHypothesis(h.pose, h.support, h.source, len(pl), near, rate))
+        return tuple(out)
+
+    def _chosen(self, choice: Choice, weighed: Sequence[WeighedHypothesis]) -> str:
+        """'' when the caller's ``choice`` may be accepted: a near place that the whole map does not
+        contradict clearly more than another near place (``min_contradiction_rate`` and
+        ``contradiction_margin``× its rate); else why not."""
+        cfg = self.config
+        if not 0 <= choice.index < len(weighed):
+            return f"choice {choice.index} is not one of the {len(weighed)} places"
+        c = weighed[choice.index]
+        if not c.near:
+            return (f"its hypothesis has {c.support} supporting keypoints, less than 1/{cfg.ignore_margin:g} "
+                    f"of the best's {weighed[0].support}")
+        if c.contradiction_rate is None:
+            return ""
+        rates = [w.contradiction_rate for w in weighed if w.near and w is not c and w.contradiction_rate is not None]
+        low = min(rates, default=None)
+        if low is not None and c.contradiction_rate >= cfg.min_contradiction_rate and \
+                c.contradiction_rate >= cfg.contradiction_margin * low:
+            return f"the whole map contradicts it ({c.contradiction_rate:.3f} vs {low:.3f})"
+        return ""
 
     def hypotheses(self, groups: Sequence[ImageMatches], cands: "Candidates", keypoints: np.ndarray,
                    camera: Camera, points_xyz: Callable[[np.ndarray], np.ndarray],

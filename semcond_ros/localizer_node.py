@@ -38,7 +38,7 @@ import sys
 import threading
 import time
 from collections import OrderedDict, deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
@@ -82,6 +82,11 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "max_speed_mps": (2.0, "gate: fastest plausible camera motion, metres per second"),
     "max_angular_dps": (120.0, "gate: fastest plausible camera rotation, degrees per second"),
     "confirm_frames": (3, "gate: consecutive mutually consistent held poses that confirm a relocation"),
+    "disambiguate": (True, "gate: publish the one place of an ambiguous frame that is consistent with the prior"),
+    "max_prior_age_s": (1.0, "gate: disambiguate only while the last pose accepted on its own evidence is this "
+                             "recent (image stamps, seconds)"),
+    "prior_retrieval": (False, "retrieve the map images near the last published pose instead of by appearance "
+                               "(unsafe with repeated structure: the other places go unseen by the verification)"),
 }
 
 #: map images whose features the warm-up reads into memory (the bundle's LRU keeps up to 64 by default)
@@ -137,6 +142,7 @@ class Stats:
     refused_by_kind: dict[str, int] = field(default_factory=dict)   # verification refusals (verification.py)
     gate_held: int = 0
     gate_relocated: int = 0
+    disambiguated_by_prior: int = 0
 
     def count_malformed(self, reason: str) -> None:
         with self.lock:
@@ -249,7 +255,9 @@ def _make_node_class():
                                       matching=str(p["matching"]), runtime=str(p["runtime"]))
                 self.gate = PoseGate(GateConfig(enabled=bool(p["gate"]), max_speed_mps=float(p["max_speed_mps"]),
                                                 max_angular_dps=float(p["max_angular_dps"]),
-                                                confirm_frames=int(p["confirm_frames"])))
+                                                confirm_frames=int(p["confirm_frames"]),
+                                                disambiguate=bool(p["disambiguate"]),
+                                                max_prior_age_s=float(p["max_prior_age_s"])))
                 self.localizer = Localizer.from_map(p["map"], cfg)
             except ValueError as err:
                 raise StartupError(f"invalid gating parameter: {err}") from None
@@ -275,7 +283,10 @@ def _make_node_class():
             self.stop_event = threading.Event()
             self.features = LRU(int(p["feature_cache_size"]))
             self.prior_lock = threading.Lock()
-            self.prior = None
+            from semcond_core.tracking import Tracker
+
+            self.tracker = Tracker(self.localizer, self.gate, self.prior_lock,  # prior: the gate's
+                                   prior_retrieval=bool(p["prior_retrieval"]))
             self._warned_map_camera = False
             self._last_accept = 0.0
             self._last_diag = (time.monotonic(), 0, 0)
@@ -395,8 +406,7 @@ def _make_node_class():
 
         def _on_relocalize(self, request, response):
             with self.prior_lock:
-                had = self.prior is not None
-                self.prior = None
+                had = self.gate.prior is not None
                 self.gate.reset()
             response.success = True
             response.message = "tracking prior cleared" if had else "no tracking prior was set"
@@ -487,16 +497,16 @@ def _make_node_class():
 
         def _finish(self, frame: Frame, camera, camera_note: str, feats, timings: dict) -> None:
             """Localization stage: match, PnP, gate, publish, count."""
-            with self.prior_lock:
-                prior = self.prior
-            loc = self.localizer
-            if feats is not None:
-                result = loc.localize_features(feats, camera, prior)
+            stamp_s = frame.stamp_ns * 1e-9
+            if feats is not None:   # prior, disambiguation, gate (semcond_core.tracking)
+                tracked = self.tracker.step(feats, camera, stamp_s)
             else:
-                result = loc.localize(frame.image, camera, prior)
+                with self.prior_lock:
+                    prior = self.gate.prior if self.tracker.prior_retrieval else None
+                tracked = self.tracker.gated(self.localizer.localize(frame.image, camera, prior), stamp_s)
+            result, gate_state = tracked.result, tracked.gate_state
             for k, v in (result.timings_ms or {}).items():
                 timings.setdefault(k, float(v))
-            result, gate_state = self._gated(result, frame)
             if result.success and result.pose is not None:
                 frame_id = self.params["map_frame"]
                 self.pub_pose.publish(conv.pose_stamped_msg(result.pose, frame_id, frame.stamp))
@@ -505,8 +515,6 @@ def _make_node_class():
                 if self.tf is not None:
                     child = self.params["camera_frame"] or frame.frame_id or "camera"
                     self.tf.sendTransform(conv.transform_msg(result.pose, frame_id, child, frame.stamp))
-                with self.prior_lock:
-                    self.prior = result.pose
             latency = 1e3 * (time.monotonic() - frame.received)
             with self.stats.lock:
                 s = self.stats
@@ -524,21 +532,12 @@ def _make_node_class():
                         s.refused_by_kind[kind] = s.refused_by_kind.get(kind, 0) + 1
                 s.gate_held += gate_state == "held"
                 s.gate_relocated += gate_state == "relocated"
+                s.disambiguated_by_prior += tracked.disambiguated
                 s.latencies_ms.append(latency)
                 s.inliers.append(int(result.num_inliers))
                 for k, v in timings.items():
                     s.stage_ms.setdefault(k, deque(maxlen=50)).append(v)
             self._publish_status(frame, result, s.last_reason, timings, latency, gate_state)
-
-        def _gated(self, result, frame: Frame):
-            """Motion gate (semcond_core.gating): a held pose becomes a failure with the gate's reason."""
-            if not (result.success and result.pose is not None):
-                return result, ""
-            with self.prior_lock:
-                decision = self.gate.update(result.pose, frame.stamp_ns * 1e-9)
-            if decision.publish:
-                return (replace(result, reason=decision.reason) if decision.reason else result), decision.state
-            return replace(result, success=False, pose=None, covariance=None, reason=decision.reason), decision.state
 
         def _publish_status(self, frame: Frame, result, reason: str, timings: dict, latency_ms: float,
                             gate_state: str = "") -> None:
@@ -551,6 +550,8 @@ def _make_node_class():
                            KeyValue(key="num_matches", value=str(int(result.num_matches)))]
             if gate_state:
                 values.append(KeyValue(key="gate", value=gate_state))
+            if ok and result.disambiguated:
+                values.append(KeyValue(key="disambiguated", value="prior"))
             kind = refusal_kind(reason) if not ok else ""
             if kind:
                 values.append(KeyValue(key="refusal", value=kind))
@@ -587,7 +588,8 @@ def _make_node_class():
                     "map_frame": self.map_frame,
                 }
                 vals.update({f"malformed_{k}": v for k, v in sorted(s.malformed_by_reason.items())})
-                vals.update({"gate_held": s.gate_held, "gate_relocated": s.gate_relocated})
+                vals.update({"gate_held": s.gate_held, "gate_relocated": s.gate_relocated,
+                             "disambiguated_by_prior": s.disambiguated_by_prior})
                 vals.update({f"refused_{k}": v for k, v in sorted(s.refused_by_kind.items())})
                 vals.update({f"time_{k}_ms": f"{np.mean(v):.2f}" for k, v in sorted(s.stage_ms.items())})
                 if s.errors and not s.last_success:

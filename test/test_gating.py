@@ -72,3 +72,82 @@ def test_reset_clears_the_prior_and_disabled_gate_publishes_everything():
 def test_invalid_gate_config(kw):
     with pytest.raises(ValueError):
         GateConfig(**kw)
+
+
+# ------------------------------------------------------------------ disambiguation by the prior (choose)
+
+def _places(*xs: float, support: int = 300):
+    from semcond_core.verification import WeighedHypothesis
+
+    return tuple(WeighedHypothesis(at(x), support, f"h{x}", near=True) for x in xs)
+
+
+def _tracked(cfg: GateConfig = CFG) -> PoseGate:
+    """A gate that published a track along x at 0.5 m/s: x = 0 at 0 s, 0.05 at 0.1 s."""
+    g = PoseGate(cfg)
+    g.update(at(0.0), 0.0)
+    g.update(at(0.05), 0.1)
+    return g
+
+
+def test_choose_picks_the_one_place_the_prior_points_at():
+    g = _tracked()                                          # predicted at 0.2 s: x = 0.10
+    c = g.choose(_places(1.5, 0.12, -1.2), 0.2)             # limit 0.2 m in 0.1 s: only the place at 0.12 m
+    assert c is not None and c.index == 1 and c.reason.startswith("disambiguated_by_prior: place 2 of 3")
+    assert "0.02 m / 0.0 deg from the constant-velocity prediction" in c.reason
+    assert g.choose(_places(1.5, -1.2), 0.2) is None        # none consistent
+    assert g.choose(_places(0.1, 0.2), 0.2) is None         # two consistent: never guess
+    assert g.choose(_places(0.1), 0.2) is None              # one place is no ambiguity
+    # the only place within the motion bound but 0.3 m from where the track is going (e.g. the true place
+    # was not among them and this one is a period of the structure off): not picked
+    assert g.choose(_places(-0.2, 1.5), 0.2) is None
+    assert g.choose(_places(0.1, 3.0), 0.2) is not None
+
+
+def test_choose_needs_a_velocity_and_a_recent_own_evidence_fix_and_no_pending_relocation():
+    cfg = GateConfig(max_speed_mps=1.0, max_angular_dps=90.0, slack_m=0.1, slack_deg=5.0, max_prior_age_s=0.5)
+    g = PoseGate(cfg)
+    assert g.choose(_places(0.0, 3.0), 0.0) is None        # no prior (first frame, after relocalize)
+    g.update(at(0.0), 0.0)
+    assert g.choose(_places(0.05, 3.0), 0.1) is None       # one pose: no velocity yet
+    g.update(at(0.05), 0.1)
+    assert g.choose(_places(0.25, 3.0), 0.5) is not None
+    # a pose picked by the prior does not renew its age: the chain ends 0.5 s after the last own fix
+    g.update(at(0.25), 0.5, anchor=False)
+    assert g.choose(_places(0.325, 3.0), 0.5) is not None  # still 0.4 s after the own fix at 0.1 s …
+    assert g.choose(_places(0.325, 3.0), 0.65) is None     # … but not 0.55 s after it
+    g.update(at(0.325), 0.65)                               # an own fix renews it
+    assert g.choose(_places(0.375, 3.0), 0.75) is not None
+    # a held pose says the prior may be wrong: no choice until it is resolved
+    assert not g.update(at(4.0), 0.8).publish
+    assert g.choose(_places(0.4, 3.0), 0.85) is None
+    g.reset()
+    assert g.choose(_places(0.0, 3.0), 0.9) is None
+    off = PoseGate(GateConfig(disambiguate=False))
+    off.update(at(0.0), 0.0)
+    off.update(at(0.05), 0.1)
+    assert off.choose(_places(0.1, 3.0), 0.2) is None
+
+
+@pytest.mark.parametrize("kw", [{"max_prior_age_s": -1.0}, {"predict_m": 0.0}, {"predict_deg": -1.0}])
+def test_invalid_disambiguation_config(kw):
+    with pytest.raises(ValueError):
+        GateConfig(**kw)
+
+
+def test_constant_velocity_prediction_by_hand():
+    from semcond_core.motion import predict
+    from semcond_core.verification import pose_distance
+
+    # a camera on the unit circle, looking along it, turning 0.3 rad per second: predicted exactly
+    def on_circle(a: float) -> Pose:
+        c, yaw = np.array([math.cos(a), math.sin(a), 0.0]), a + math.pi / 2
+        R_wc = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]])
+        return Pose(R_wc.T, -R_wc.T @ c)
+
+    d = pose_distance(predict(on_circle(0.0), 0.0, on_circle(0.3), 1.0, 2.5), on_circle(0.75))
+    assert d[0] < 1e-9 and d[1] < 1e-6
+    d = pose_distance(predict(at(0.0), 0.0, at(0.1, yaw_deg=10.0), 1.0, 1.0), at(0.1, yaw_deg=10.0))
+    assert d[0] < 1e-12 and d[1] < 1e-6
+    with pytest.raises(ValueError):
+        predict(at(0.0), 1.0, at(0.1), 1.0, 2.0)

@@ -88,3 +88,31 @@ def test_refusal_rule(win, rival, rates, accepted):
 
     reason = Verifier(VerificationConfig())._refusal(w, [r], guided)
     assert (reason == "") == accepted
+
+
+def _weighed(rates, supports=(400, 380, 100)):
+    from semcond_core.verification import WeighedHypothesis
+
+    return tuple(WeighedHypothesis(Pose(np.eye(3), np.array([float(i), 0.0, 0.0])), s, f"h{i}",
+                                   near=400 < 3 * s, contradiction_rate=r if 400 < 3 * s else None)
+                 for i, (s, r) in enumerate(zip(supports, rates)))
+
+
+@pytest.mark.parametrize("index,rates,accepted", [
+    (1, (0.02, 0.03, 0.0), True),    # the runner-up, about as (un)contradicted as the best: may be picked
+    (0, (0.02, 0.03, 0.0), True),
+    (1, (0.02, 0.10, 0.0), False),   # the whole map clearly contradicts the picked place (≥ 0.08 and ≥ 2x)
+    (2, (0.02, 0.03, 0.0), False),   # below 1/3 of the best's support: never picked
+    (5, (0.02, 0.03, 0.0), False),   # not a place
+])
+def test_a_callers_choice_needs_a_near_place_the_map_does_not_contradict(index, rates, accepted):
+    from semcond_core.verification import Choice
+
+    why = Verifier(VerificationConfig())._chosen(Choice(index, "test"), _weighed(rates))
+    assert (why == "") == accepted, why
+
+
+def test_places_group_agreeing_hypotheses():
+    hyps = [_hyp(0.0, 400), _hyp(0.1, 390), _hyp(1.0, 380), _hyp(1.05, 100)]
+    places = Verifier(VerificationConfig())._places(hyps)
+    assert [[h.support for h in pl] for pl in places] == [[400, 390], [380, 100]]

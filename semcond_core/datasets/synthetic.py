@@ -48,6 +48,9 @@ PRESETS: dict[str, dict] = {
     # repeated structure: identical posters along every wall, three distinct boxes
     "repeated": {"n_map": 40, "n_test": 24, "repeated": True, "n_boxes": 3, "n_cylinders": 0},
     "repeated-small": {"n_map": 24, "n_test": 12, "repeated": True, "n_boxes": 3, "n_cylinders": 0},
+    # the same room, no map frames: a test loop 8x denser than repeated-small's (~0.1 m, ~6 deg a frame) for
+    # localizing a camera track against the repeated / repeated-small maps (bench_verification --sequence)
+    "repeated-track": {"n_map": 1, "n_test": 96, "repeated": True, "n_boxes": 3, "n_cylinders": 0},
     "sfm": {"n_map": 36, "n_test": 0},   # dense loop for SfM without intrinsics
 }
 
