@@ -43,6 +43,9 @@ VARIANTS: dict[str, VerificationConfig] = {
     "support-only": VerificationConfig(whole_map=False),             # the default before the whole-map scoring
     "per-image": VerificationConfig(min_group_shared=10 ** 9),       # one hypothesis per retrieved image
     "default": VerificationConfig(),
+    "refined": VerificationConfig(refine_hypotheses=True),
+    "extra10": VerificationConfig(extra_images=10),
+    "refined+extra10": VerificationConfig(refine_hypotheses=True, extra_images=10),
 }
 
 

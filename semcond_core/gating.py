@@ -4,7 +4,8 @@ A localized pose that the camera could not have reached from the last accepted p
 elapsed (``max_speed_mps``, ``max_angular_dps`` plus a small slack for localization noise) is *held
 back*, not published. It is published only when ``confirm_frames`` consecutive held poses agree with
 each other under the same motion model — a real relocation (the robot was carried or the previous
-fix was wrong) — and then it replaces the prior. :meth:`PoseGate.reset` (the node's ``relocalize``
+fix was wrong) — and then it replaces the prior. A pose consistent with the prior *and* with a pending
+held pose is held too: when the bound has grown loose (an old prior), it may be the held pose's place. :meth:`PoseGate.reset` (the node's ``relocalize``
 service) forgets the prior, so the next localized pose is accepted at once. Time is the images'
 stamps, so replaying a bag gates exactly as the live camera would.
 
@@ -17,8 +18,10 @@ bound alone is not enough: when no retrieved map image shows the true place, eve
 period of the structure off, and one of them may still be within ``max_speed · Δt`` of the prior
 (measured on the repeated-structure trajectories: one wrong pose each). So that a wrong prior cannot lock
 itself in, nothing is picked while a held pose is pending (something says the prior may be wrong) or
-when the last pose accepted on its own evidence — not itself picked by the prior — is older than
-``max_prior_age_s``: a chain of prior-picked poses ends that long after the last unambiguous fix.
+when the last *anchor* — a pose accepted on its own evidence (not picked by the prior) that agreed with
+the prior before it — is older than ``max_prior_age_s``: a chain of prior-picked poses ends that long
+after the last unambiguous fix. A first pose or a confirmed relocation is no anchor: under periodic
+structure a wrong place moves with the camera, so wrong poses can confirm each other.
 """
 from __future__ import annotations
 
@@ -134,9 +137,12 @@ class PoseGate:
             return GateDecision(True, "off")
         if self._prior is None:
             self._prior, self._pending, self._published = cur, [], [cur]
-            self._anchor_s = cur[1] if anchor else None
+            self._anchor_s = None         # an anchor is a fix its predecessor agreed with (not a first pose)
             return GateDecision(True, "first")
         ok, why = self._consistent(self._prior, cur)
+        if ok and self._pending and self._consistent(self._pending[-1], cur)[0]:
+            ok = False        # it fits the held pose too (a loose bound: an old prior): it may be that other place
+            why = f"{why}, but also consistent with the held pose"
         if ok:
             self._prior, self._pending, self._published = cur, [], self._published[-1:] + [cur]
             if anchor:
@@ -149,7 +155,7 @@ class PoseGate:
         if len(self._pending) >= self.config.confirm_frames:
             n = len(self._pending)
             self._prior, self._pending, self._published = cur, [], self._pending[-2:]
-            self._anchor_s = cur[1] if anchor else None
+            self._anchor_s = None         # periodic structure gives consistent wrong poses too: wait for a fix
             log.info("relocation confirmed by %d consistent frames", n)
             return GateDecision(True, "relocated", f"relocated: confirmed by {n} consistent frames ({why})")
         return GateDecision(False, "held", f"held: inconsistent with the tracking prior, {why}; "

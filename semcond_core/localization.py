@@ -138,9 +138,10 @@ class Localizer:
         if features.global_descriptor is None:
             raise InputError("query features have no global descriptor: extract them with Localizer.extract()")
         t = time.perf_counter()
-        cand = retrieve(features.global_descriptor, self.bundle.global_descriptors, self.config.retrieval_k)
+        k, more = self.config.retrieval_k, self.config.verification.extra_images if self.config.verification.enabled else 0
+        cand = retrieve(features.global_descriptor, self.bundle.global_descriptors, k + more)
         timings["retrieval"] += (time.perf_counter() - t) * 1e3
-        res = self._attempt(features, camera, cand, timings, t0, choose)
+        res = self._attempt(features, camera, cand[:k], timings, t0, choose, cand[k:])
         if notes:
             res = replace(res, reason=f"{notes}: {res.reason}" if res.reason else notes)
         return res
@@ -215,11 +216,13 @@ class Localizer:
 
     def _solve_pose(self, p2d: np.ndarray, p3d: np.ndarray, camera: Camera,
                     final: bool = True) -> tuple[Pose, np.ndarray] | None:
-        """(pose, inlier mask) or None; ``final=False`` (a hypothesis): no refinement, capped RANSAC."""
+        """(pose, inlier mask) or None; ``final=False`` (a hypothesis): capped RANSAC, refined only with
+        ``verification.refine_hypotheses``."""
         if len(p2d) < 4:
             return None
+        vcfg = self.config.verification
         ret = self._solve(p2d, p3d, camera) if final else self._solve(
-            p2d, p3d, camera, refine=False, max_trials=self.config.verification.hypothesis_max_trials)
+            p2d, p3d, camera, refine=vcfg.refine_hypotheses, max_trials=vcfg.hypothesis_max_trials)
         if ret is None:
             return None
         try:
@@ -228,7 +231,7 @@ class Localizer:
             return None
 
     def _attempt(self, features: Features, camera: Camera, candidates: np.ndarray, timings: dict,
-                 t0: float, choose: Chooser | None = None) -> LocalizationResult:
+                 t0: float, choose: Chooser | None = None, extra: Sequence[int] = ()) -> LocalizationResult:
         cfg = self.config
         vcfg = cfg.verification
         names = tuple(self.bundle.names[int(i)] for i in candidates)
@@ -273,11 +276,12 @@ class Localizer:
         factor = 1.0
         if vcfg.enabled:
             t = time.perf_counter()
+            extra_groups = self.image_matches(features, extra) if len(extra) else []
             verdict = self.verifier.verify(groups, features.keypoints, camera, self.bundle.points_xyz,
                                            lambda a, b, final: self._solve_pose(a, b, camera, final), pose,
                                            self._shared_points,
                                            self._guided_scorer(features, camera) if vcfg.whole_map else None,
-                                           choose)
+                                           choose, extra_groups)
             if verdict.accepted and verdict.q is not None:   # another hypothesis won: its own solution
                 pose, q = verdict.pose, verdict.q
                 p2d, p3d = features.keypoints[q].astype(np.float64), self.bundle.points_xyz(verdict.pids)

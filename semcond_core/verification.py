@@ -62,6 +62,9 @@ class VerificationConfig:
     min_group_shared: int = 15            # map images sharing ≥ this many 3D points are one group
     min_group_matches: int = 12           # a group needs this many 2D–3D matches for its own PnP
     hypothesis_max_trials: int = 2000     # RANSAC trials of a group's PnP (no refinement: it is only scored)
+    refine_hypotheses: bool = False       # … refined (the caller's solve; a rival's whole-map score fits its place)
+    extra_images: int = 0                 # map images of retrieval ranks k+1..k+this: hypotheses of their own
+                                          # covisibility groups (never merged with the first k's), scored like all
     support_px: float = 6.0               # reprojection error for a keypoint to support a hypothesis
     agree_m: float = 0.25                 # hypotheses closer than this (and agree_deg) agree
     agree_deg: float = 5.0
@@ -286,16 +289,17 @@ class Verifier:
                points_xyz: Callable[[np.ndarray], np.ndarray],
                solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
                merged_pose: Pose, shared: Callable[[int], dict[int, int]],
-               guided: Callable[[Pose], GuidedScore] | None = None, choose: Chooser | None = None) -> Verdict:
+               guided: Callable[[Pose], GuidedScore] | None = None, choose: Chooser | None = None,
+               extra: Sequence[ImageMatches] = ()) -> Verdict:
         """Score the merged pose and one PnP hypothesis per covisibility group of the retrieved images
         on all candidate correspondences; accept the best only when it clearly beats every disagreeing
         one (see module doc); ``guided`` scores a pose against the whole map (:mod:`semcond_core.guided`).
         An ambiguous query's places go to ``choose`` (when given): a place it picks is accepted instead
         of the refusal, provided it is a near one the whole map does not clearly contradict (:meth:`_chosen`)."""
         cfg = self.config
-        cands = Candidates.of(groups, keypoints, points_xyz)
+        cands = Candidates.of(list(groups) + list(extra), keypoints, points_xyz)
         support = lambda pose: cands.support(pose, camera, cfg.support_px)  # noqa: E731
-        hyps = self.hypotheses(groups, cands, keypoints, camera, points_xyz, solve, merged_pose, shared)
+        hyps = self.hypotheses(groups, cands, keypoints, camera, points_xyz, solve, merged_pose, shared, extra)
         all_q, all_p = cands.q, cands.p
         hyps.sort(key=lambda h: -h.support)
         win = hyps[0]
@@ -386,16 +390,21 @@ class Verifier:
     def hypotheses(self, groups: Sequence[ImageMatches], cands: "Candidates", keypoints: np.ndarray,
                    camera: Camera, points_xyz: Callable[[np.ndarray], np.ndarray],
                    solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
-                   merged_pose: Pose, shared: Callable[[int], dict[int, int]]) -> list[Hypothesis]:
-        """The merged pose and one PnP pose per covisibility group of ``groups``' map images, each scored
-        on all candidate correspondences ``cands``."""
+                   merged_pose: Pose, shared: Callable[[int], dict[int, int]],
+                   extra: Sequence[ImageMatches] = ()) -> list[Hypothesis]:
+        """The merged pose and one PnP pose per covisibility group of ``groups``' map images (and, apart,
+        of ``extra``'s), each scored on all candidate correspondences ``cands``."""
         cfg = self.config
         groups = [g for g in groups if len(g.q)]
         hyps = [cands.hypothesis(merged_pose, "merged", camera, cfg.support_px)]
+        comps: list[tuple[list[int], dict[int, ImageMatches]]] = []
+        for gs, alone_ok in ((groups, False), ([g for g in extra if len(g.q)], True)):
+            by_image = {g.image: g for g in gs}
+            cs = group_images(list(by_image), shared, cfg.min_group_shared)
+            if len(cs) > 1 or alone_ok:                      # one group of the first k = the merged hypothesis
+                comps += [(c, by_image) for c in cs]
         if cfg.hypotheses:
-            by_image = {g.image: g for g in groups}
-            comps = group_images(list(by_image), shared, cfg.min_group_shared)
-            for comp in comps if len(comps) > 1 else []:      # one group = the merged hypothesis already
+            for comp, by_image in comps:
                 q, p = merge_best([by_image[i] for i in comp])[:2]
                 if len(q) < cfg.min_group_matches:
                     continue

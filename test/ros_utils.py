@@ -51,6 +51,12 @@ def scene(frames: str = "all"):
 
 def map_dir() -> Path:
     """A map of the scene's mapping frames (built once per settings and cached)."""
+    return cached_map(SCENE_NAME, SCENE_CONFIG, scene)
+
+
+def cached_map(scene_name: str, scene_config: dict, frames_of) -> Path:
+    """A map of ``frames_of("train")`` (the mapping frames of the synthetic scene ``scene_name`` with
+    ``scene_config``), built once per settings and cached."""
     import json
 
     import torch
@@ -59,7 +65,9 @@ def map_dir() -> Path:
     from semcond_core.mapbundle import MethodSettings
 
     torch.set_num_threads(2)
-    key = json.dumps({"scene": SCENE_CONFIG, "map": MAP_SETTINGS}, sort_keys=True)
+    key = json.dumps({"scene": scene_config, "map": MAP_SETTINGS}, sort_keys=True)
+    if scene_name != SCENE_NAME:
+        key = json.dumps({"name": scene_name, "scene": scene_config, "map": MAP_SETTINGS}, sort_keys=True)
     out = CACHE / f"map-{hashlib.sha1(key.encode()).hexdigest()[:10]}"
     stamp = out / ".semcond-test-key"
     if (out / "map.yaml").is_file() and stamp.is_file() and stamp.read_text() == key:
@@ -74,7 +82,7 @@ def map_dir() -> Path:
 
     settings = MethodSettings(**MAP_SETTINGS)
     method = settings.build(device="cpu")
-    build_map(scene("train"), out, method, MapBuildConfig(settings=settings, progress=False))
+    build_map(frames_of("train"), out, method, MapBuildConfig(settings=settings, progress=False))
     stamp.write_text(key)
     return out
 

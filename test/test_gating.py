@@ -32,6 +32,16 @@ def test_consistent_track_is_published_and_planted_wrong_frame_is_held():
     assert d.publish and d.state == "consistent" and d.pending == 0
 
 
+def test_a_pose_consistent_with_the_prior_and_a_held_pose_is_held():
+    g = PoseGate(CFG)
+    g.update(at(0.0), 0.0)
+    assert not g.update(at(1.0), 0.1).publish                      # 1 m in 0.1 s: held
+    d = g.update(at(0.9), 1.0)          # 0.9 m in 1 s from the prior (≤ 1.1 m), 0.1 m in 0.9 s from the held one
+    assert not d.publish and d.state == "held" and d.pending == 2 and "also consistent with the held pose" in d.reason
+    d = g.update(at(0.95), 1.05)                                   # a third: the relocation is confirmed
+    assert d.publish and d.state == "relocated"
+
+
 def test_rotation_alone_can_be_implausible():
     g = PoseGate(CFG)
     g.update(at(0.0), 0.0)
@@ -121,8 +131,14 @@ def test_choose_needs_a_velocity_and_a_recent_own_evidence_fix_and_no_pending_re
     # a held pose says the prior may be wrong: no choice until it is resolved
     assert not g.update(at(4.0), 0.8).publish
     assert g.choose(_places(0.4, 3.0), 0.85) is None
+    # a confirmed relocation is no anchor (wrong places under periodic structure confirm each other): the
+    # first own fix that agrees with it is
+    for k in range(2):                                      # with the held one: 3 consistent frames
+        d = g.update(at(4.0 + 0.05 * k), 0.85 + 0.05 * k)
+    assert d.state == "relocated" and g.choose(_places(4.15, 0.0), 1.0) is None
+    assert g.update(at(4.15), 1.0).state == "consistent" and g.choose(_places(4.2, 0.0), 1.05) is not None
     g.reset()
-    assert g.choose(_places(0.0, 3.0), 0.9) is None
+    assert g.choose(_places(0.0, 3.0), 1.1) is None
     off = PoseGate(GateConfig(disambiguate=False))
     off.update(at(0.0), 0.0)
     off.update(at(0.05), 0.1)

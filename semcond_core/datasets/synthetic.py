@@ -48,9 +48,10 @@ PRESETS: dict[str, dict] = {
     # repeated structure: identical posters along every wall, three distinct boxes
     "repeated": {"n_map": 40, "n_test": 24, "repeated": True, "n_boxes": 3, "n_cylinders": 0},
     "repeated-small": {"n_map": 24, "n_test": 12, "repeated": True, "n_boxes": 3, "n_cylinders": 0},
-    # the same room, no map frames: a test loop 8x denser than repeated-small's (~0.1 m, ~6 deg a frame) for
-    # localizing a camera track against the repeated / repeated-small maps (bench_verification --sequence)
-    "repeated-track": {"n_map": 1, "n_test": 96, "repeated": True, "n_boxes": 3, "n_cylinders": 0},
+    # repeated-small (its seed: the same room and map frames) with its test loop sampled 8x denser (96 frames,
+    # ~5 cm / ~4 deg apart; every 8th is a repeated-small test pose): a camera track at video rate
+    "repeated-track": {"seed": zlib.crc32(b"repeated-small") & 0x7FFFFFFF, "n_map": 24, "n_test": 12,
+                       "test_density": 8, "repeated": True, "n_boxes": 3, "n_cylinders": 0},
     "sfm": {"n_map": 36, "n_test": 0},   # dense loop for SfM without intrinsics
 }
 
@@ -71,9 +72,12 @@ class SyntheticConfig:
     #: and a few objects tell them apart
     repeated: bool = False
     repeat_period: float = 1.0      # metres between identical panels
+    #: test frames per ``n_test`` step along the same test loop (the room, objects included, is the one of
+    #: ``test_density=1``): a denser camera track through the same scene
+    test_density: int = 1
 
     def __post_init__(self) -> None:
-        if self.n_map < 1 or self.n_test < 0 or self.width < 16 or self.height < 16:
+        if self.n_map < 1 or self.n_test < 0 or self.width < 16 or self.height < 16 or self.test_density < 1:
             raise ValueError(f"invalid synthetic config {self}")
         object.__setattr__(self, "room", tuple(float(v) for v in self.room))
 
@@ -88,12 +92,14 @@ class SyntheticConfig:
         if not self.repeated:   # the default scene keeps its identity (and its cache) from before the option
             cfg.pop("repeated")
             cfg.pop("repeat_period")
+        if self.test_density == 1:   # likewise
+            cfg.pop("test_density")
         return json.dumps({"generator_version": GENERATOR_VERSION, "config": cfg}, sort_keys=True)
 
 
 def config_for_name(name: str) -> SyntheticConfig:
     """Preset for a cache name: ``small`` → 20 mapping + 10 test frames, else defaults; seed = crc32(name)."""
-    return SyntheticConfig(seed=zlib.crc32(name.encode()) & 0x7FFFFFFF, **PRESETS.get(name, {}))
+    return SyntheticConfig(**{"seed": zlib.crc32(name.encode()) & 0x7FFFFFFF, **PRESETS.get(name, {})})
 
 
 # ----------------------------------------------------------------------------------------- textures
@@ -659,8 +665,10 @@ def _look_at(center: np.ndarray, forward: np.ndarray, roll: float = 0.0) -> Pose
     return Pose(R, -R @ center)
 
 
-def trajectories(config: SyntheticConfig) -> tuple[list[Pose], list[Pose]]:
-    """Mapping loop (dense) and test loop (smaller radius, other heights, in-between angles)."""
+def trajectories(config: SyntheticConfig, density: int | None = None) -> tuple[list[Pose], list[Pose]]:
+    """Mapping loop (dense) and test loop (smaller radius, other heights, in-between angles) with
+    ``n_test · density`` frames (``density``: ``config.test_density`` by default)."""
+    d = config.test_density if density is None else int(density)
     rng = np.random.default_rng([config.seed, 1])
     lx, ly, _ = config.room
     c0 = np.array([lx / 2, ly / 2])
@@ -680,7 +688,7 @@ def trajectories(config: SyntheticConfig) -> tuple[list[Pose], list[Pose]]:
         return poses
 
     mapping = loop(config.n_map, 1.0, 0.0, lambda th: 1.45 + 0.1 * np.sin(2 * th), 0.2, -0.36, 2)
-    test = loop(config.n_test, 0.7, 0.5, lambda th: 1.35 + 0.2 * np.sin(3 * th + 1), 0.25, -0.3, 1)
+    test = loop(config.n_test * d, 0.7, 0.5 * d, lambda th: 1.35 + 0.2 * np.sin(3 * th + 1), 0.25, -0.3, 1)
     return mapping, test
 
 
@@ -714,7 +722,7 @@ def build_scene(config: SyntheticConfig = SyntheticConfig()) -> SyntheticScene:
     scene.prims.append(room)
     scene.labels.update({i + 1: n for i, n in enumerate(names)})
     # --- objects, kept clear of both camera paths
-    mapping, test = trajectories(config)
+    mapping, test = trajectories(config, density=1)      # the same room whatever the test density
     cams = np.array([p.center[:2] for p in mapping + test])
     n_obj = config.n_boxes + config.n_cylinders
     hues = (rng.random() + np.arange(n_obj) / n_obj) % 1.0
