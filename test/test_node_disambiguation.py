@@ -17,8 +17,8 @@ from semcond_core.evaluation import pose_error  # noqa: E402
 from semcond_ros.harness import LocalizerProcess, RosClient  # noqa: E402
 
 TRACK = "repeated-track"
-AMBIGUOUS = 0          # index of the frame in the track (measured with bench_verification --sequence)
-DT_NS = 56_000_000     # the bench's frame interval: the track's fastest step at 75 % of the gate's max speeds
+AMBIGUOUS = 18         # a frame of the track refused on its own (bench_verification --sequence: disambiguated)
+DT_NS = 57_000_000     # the bench's frame interval: the track's fastest step at 75 % of the gate's max speeds
 T0 = 1_770_000_000 * 1_000_000_000
 #: the prior must come from a fix at most this old: more than one frame interval, less than two
 MAX_PRIOR_AGE_S = 1.5 * DT_NS * 1e-9
@@ -29,8 +29,8 @@ def track():
     from semcond_core.datasets.synthetic import load_synthetic
 
     cache = ros_utils.CACHE / "synthetic"
-    frames_of = lambda sel: load_synthetic(TRACK, sel, cache=cache).images  # noqa: E731
-    return frames_of("test"), ros_utils.cached_map(TRACK, {"preset": TRACK}, frames_of)
+    frames_of = lambda sel: load_synthetic(TRACK, sel, cache=cache)  # noqa: E731
+    return frames_of("test").images, ros_utils.cached_map(TRACK, {"preset": TRACK}, frames_of)
 
 
 def _values(status) -> dict[str, str]:
@@ -64,7 +64,7 @@ def test_ambiguous_frame_published_with_a_recent_prior_refused_without(track):
         st = send(AMBIGUOUS, ns)
         vals = _values(st)
         assert vals["localized"] == "true" and vals.get("disambiguated") == "prior", st.message
-        assert st.message.startswith("disambiguated_by_prior: place ") and "(ambiguous: " in st.message
+        assert st.message.startswith("disambiguated_by_prior: place ") and "constant-velocity prediction" in st.message
         assert client.wait_for(lambda: ns in io.poses and ns in io.poses_cov, 10)
         from semcond_ros import conversions as conv
 
