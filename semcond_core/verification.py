@@ -31,7 +31,11 @@ the wrong one with many inliers. The stages here, each switchable in :class:`Ver
   ``1 + ambiguity_inflation · s2 / s1``.
 
 A refusal is ``Verdict(accepted=False, reason=...)`` whose ``reason`` starts with one of
-:data:`REFUSAL_KINDS`; the localizer turns it into a failed ``LocalizationResult``.
+:data:`REFUSAL_KINDS`; the localizer turns it into a failed ``LocalizationResult``. An ``ambiguous``
+verdict carries the places it weighed (``Verdict.hypotheses``, :class:`WeighedHypothesis`); a caller's
+``choose`` (the node's tracking prior, :meth:`semcond_core.gating.PoseGate.choose`) may pick one of them,
+which is then accepted like a winner (``Verdict.disambiguated`` says why) when it is a near place the whole
+map does not clearly contradict.
 """
 from __future__ import annotations
 
