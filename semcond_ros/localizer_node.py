@@ -5,11 +5,11 @@ script, or ``python -m semcond_ros.localizer_node``); ``localizer --help`` lists
 
 Data flow: the image callback only converts the message (zero-copy for bgr8/mono8) and stores it as
 the latest frame (a bounded queue that drops the oldest frame, counted); a worker thread extracts
-features (recent frames' features stay in a small LRU cache), localizes against the map with the
-last published pose as the tracking prior, verifies the pose (``semcond_core.verification``; a refusal
-is a failure with its reason) and gates it against that prior and the time elapsed
-(``semcond_core.gating``: an implausible jump is held back until ``confirm_frames`` consistent frames
-confirm it), and publishes. The ``relocalize`` service (std_srvs/Trigger) forgets the prior. With
+features (recent frames' features stay in a small LRU cache), localizes against the map, verifies the
+pose (``semcond_core.verification``; a refusal is a failure with its reason), lets the last published pose
+— the tracking prior — pick the place of an ambiguous frame, and gates the pose against that prior and the
+time elapsed (``semcond_core.gating``: an implausible jump is held back until ``confirm_frames`` consistent
+frames confirm it; ``semcond_core.tracking`` runs these steps), and publishes. The ``relocalize`` service (std_srvs/Trigger) forgets the prior. With
 ``overlap`` the worker only extracts and a second thread localizes and publishes, handing frames over
 through a one-slot :class:`~semcond_ros.handoff.Handoff` (extraction of frame t+1 overlaps matching of t).
 
