@@ -37,6 +37,8 @@ class GuidedConfig:
     max_scale_ratio: float = 2.0      # … and from a distance within this factor
     max_contradiction_similarity: float = 0.3  # a point near keypoints all below this contradicts the pose
     max_points: int = 20000           # at most this many predicted points are tested (nearest first)
+    twin_separation: float = 0.1      # a look-alike point (C_f ≥ min_similarity) farther than this × the point's
+                                      # nearest observation distance is its *twin* (repeated structure elsewhere)
 
     def __post_init__(self) -> None:
         if self.radius_px <= 0 or self.max_scale_ratio < 1 or not 0 < self.max_view_angle_deg <= 180:
@@ -49,6 +51,7 @@ class GuidedScore:
     matched: int            # of those, points with a similar-looking query keypoint within radius_px
     keypoints: int          # distinct query keypoints that matched a predicted point
     contradicted: int = 0   # predicted points with query keypoints within radius_px, none of them similar
+    distinct: int = -1      # matched points without a twin elsewhere in the map (-1: not computed)
 
     @property
     def contradiction_rate(self) -> float:
@@ -77,6 +80,7 @@ class MapPoints:
         self.obs_point = np.asarray(obs_point, np.int64)[order]     # point row per observation (sorted)
         self.obs_dir = np.asarray(obs_dir, np.float64)[order]      # unit vector point → observing camera
         self.obs_dist = np.asarray(obs_dist, np.float64)[order]
+        self._twins: dict[tuple[float, float], np.ndarray] = {}
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -141,6 +145,28 @@ class MapPoints:
             rows = rows[np.argsort(pc[rows, 2], kind="stable")[:config.max_points]]
         return rows, uv[rows]
 
+    def twins(self, min_similarity: float, separation: float, chunk: int = 2048) -> np.ndarray:
+        """(N,) bool: the point has a look-alike elsewhere in the map — another point whose ``C_f`` with it is
+        at least ``min_similarity`` and whose distance from it exceeds ``separation`` × the point's nearest
+        observation distance (scale-free: a repeated poster one period away, not a duplicate of the same
+        surface point). Computed once per setting (chunked product of the descriptor Gram matrices)."""
+        key = (float(min_similarity), float(separation))
+        if key not in self._twins:
+            n = len(self.xyz)
+            near = np.full(n, np.inf)
+            np.minimum.at(near, self.obs_point, self.obs_dist)
+            out = np.zeros(n, bool)
+            for s in range(0, n, chunk):
+                e = min(n, s + chunk)
+                sim = self.dt[s:e] @ self.dt.T
+                if self.ds.shape[1]:
+                    sim *= self.ds[s:e] @ self.ds.T
+                i, j = np.nonzero(sim >= min_similarity)
+                far = np.sum((self.xyz[s + i] - self.xyz[j]) ** 2, axis=1) > (separation * near[s + i]) ** 2
+                out[s + i[far]] = True
+            self._twins[key] = out
+        return self._twins[key]
+
     def similarity(self, rows: np.ndarray, features: Features, kp: np.ndarray) -> np.ndarray:
         """C_f between map points ``rows`` and query keypoints ``kp`` (pairwise, same length)."""
         qt = np.asarray(features.desc_texture[kp], np.float32)
@@ -182,17 +208,21 @@ def _pairs_within(uv: np.ndarray, keypoints: np.ndarray, radius: float) -> tuple
 
 
 def guided_score(pose: Pose, camera: Camera, features: Features, points: MapPoints,
-                 config: GuidedConfig = GuidedConfig()) -> GuidedScore:
-    """Score ``pose`` by guided matching of the query against the whole map (module doc)."""
+                 config: GuidedConfig = GuidedConfig(), distinct: bool = True) -> GuidedScore:
+    """Score ``pose`` by guided matching of the query against the whole map (module doc); ``distinct``
+    also counts the matched points that have no twin (:meth:`MapPoints.twins`)."""
     rows, uv = points.predicted_visible(pose, camera, config)
     kps = np.asarray(features.keypoints, np.float64)
     a, b = _pairs_within(uv, kps, config.radius_px)
     if not len(a):
-        return GuidedScore(int(len(rows)), 0, 0)
+        return GuidedScore(int(len(rows)), 0, 0, 0, 0 if distinct else -1)
     sim = points.similarity(rows[a], features, b)
     ok = sim >= config.min_similarity
     best = np.full(len(rows), -np.inf)
     np.maximum.at(best, a, sim)
     near = np.isfinite(best)
     bad = int(np.sum(near & (best < config.max_contradiction_similarity)))
-    return GuidedScore(int(len(rows)), int(len(np.unique(a[ok]))), int(len(np.unique(b[ok]))), bad)
+    matched = np.unique(a[ok])
+    n_distinct = int(np.sum(~points.twins(config.min_similarity, config.twin_separation)[rows[matched]])) \
+        if distinct else -1
+    return GuidedScore(int(len(rows)), int(len(matched)), int(len(np.unique(b[ok]))), bad, n_distinct)

@@ -79,6 +79,10 @@ class VerificationConfig:
     guided: GuidedConfig = GuidedConfig()  # … with these settings (False: support counts only, as before)
     min_contradiction_rate: float = 0.08  # … a rival the map contradicts this much (and contradiction_margin×
     contradiction_margin: float = 2.0     #     the winner's rate) loses whatever its support
+    min_rival_contradiction_rate: float = 0.02  # the support margin wins only over a rival the map contradicts
+                                          # at least this much (below it, neither place is contradicted)
+    min_distinct: int = 15                # the winner needs this many whole-map matched points without a twin
+                                          # (guided.MapPoints.twins); fewer: its view is repeated structure
     # geometric sanity
     min_spread: float = 0.0               # share of 4×4 image cells holding an inlier; 0 = off
     max_median_residual_px: float | None = None
@@ -313,12 +317,13 @@ class Verifier:
         common = dict(winner_support=win.support, runner_up_support=s2, num_hypotheses=len(hyps), stats=stats)
         scored = None if guided is None else _cached(guided)
         reason = self._refusal(win, rivals, scored)
+        repeated = "" if reason else self._repeated_only(win, scored)
         note = ""
-        if reason:
-            reason = f"ambiguous: {len(hyps)} pose hypotheses, {reason}"
+        if reason or repeated:
+            reason = f"ambiguous: {len(hyps)} pose hypotheses, {reason or repeated}"
             places = self._places(hyps)
             weighed = self._weighed(places, scored)
-            choice = choose(weighed) if choose is not None and len(places) > 1 else None
+            choice = choose(weighed) if choose is not None and (len(places) > 1 or repeated) else None
             why_not = self._chosen(choice, weighed) if choice is not None else "no choice"
             if why_not:
                 if choice is not None:
@@ -434,15 +439,31 @@ class Verifier:
         gw = guided(win.pose)
         for r in near:
             gr = guided(r.pose)
-            if win.support >= cfg.min_margin * r.support and gr.contradiction_rate > gw.contradiction_rate:
-                continue      # more support, and the whole map contradicts the rival more
+            if win.support >= cfg.min_margin * r.support and gr.contradiction_rate > gw.contradiction_rate and \
+                    gr.contradiction_rate >= cfg.min_rival_contradiction_rate:
+                continue      # more support, and the whole map contradicts the rival (more than the winner)
             if gr.contradiction_rate >= cfg.min_contradiction_rate and \
                     gr.contradiction_rate >= cfg.contradiction_margin * gw.contradiction_rate:
                 continue      # the whole map clearly contradicts the rival
             return (f"best {win.support} vs competing {r.support} supporting keypoints, whole-map "
                     f"contradiction rate {gw.contradiction_rate:.3f} vs {gr.contradiction_rate:.3f} "
-                    f"(neither a {cfg.min_margin:g}x margin with a higher rival rate nor a rival rate "
-                    f">= {cfg.min_contradiction_rate:g} and {cfg.contradiction_margin:g}x the best's)")
+                    f"(neither a {cfg.min_margin:g}x margin with a higher rival rate >= "
+                    f"{cfg.min_rival_contradiction_rate:g} nor a rival rate >= {cfg.min_contradiction_rate:g} "
+                    f"and {cfg.contradiction_margin:g}x the best's)")
+        return ""
+
+    def _repeated_only(self, win: Hypothesis, guided: Callable[[Pose], GuidedScore] | None) -> str:
+        """'' unless the winner's whole-map evidence is repeated structure: fewer than ``min_distinct`` of the
+        map points it matches lack a look-alike elsewhere in the map, so another place would explain the
+        view as well — whether or not that place's images were retrieved."""
+        cfg = self.config
+        if guided is None or cfg.min_distinct <= 0:
+            return ""
+        g = guided(win.pose)
+        if 0 <= g.distinct < cfg.min_distinct:
+            return (f"best {win.support} supporting keypoints, but only {g.distinct} of its {g.matched} whole-map "
+                    f"matched points have no look-alike elsewhere in the map (< {cfg.min_distinct}): repeated "
+                    f"structure")
         return ""
 
     def _agree(self, a: Hypothesis, b: Hypothesis) -> bool:

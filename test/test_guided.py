@@ -77,6 +77,11 @@ def _hyp(x: float, support: int) -> Hypothesis:
     (400, 380, (0.01, 0.10), True),     # near-tie in support, the map clearly contradicts the rival
     (400, 380, (0.06, 0.10), False),    # … but not twice as often as the winner
     (400, 380, (0.0, 0.05), False),     # … or not often enough (< 0.08)
+    # repeated-track frame 47 (recorded): a pose 0.8 m / 90 deg off won 310 to 172 over the true one on the
+    # 1.5x margin because the map contradicted the true pose at 1 of 82 points and the wrong one at 1 of 291:
+    # neither is contradicted (< 0.02), so the margin is no evidence
+    (310, 172, (1 / 291, 1 / 82), False),
+    (310, 172, (1 / 291, 0.05), True),  # … the margin counts once the map does contradict the rival
 ])
 def test_refusal_rule(win, rival, rates, accepted):
     w, r = _hyp(0.0, win), _hyp(1.0, rival)
@@ -116,3 +121,40 @@ def test_places_group_agreeing_hypotheses():
     hyps = [_hyp(0.0, 400), _hyp(0.1, 390), _hyp(1.0, 380), _hyp(1.05, 100)]
     places = Verifier(VerificationConfig())._places(hyps)
     assert [[h.support for h in pl] for pl in places] == [[400, 390], [380, 100]]
+
+
+def test_twins_are_look_alikes_elsewhere_not_duplicates_of_the_same_point():
+    # points 0 and 1 look the same and lie 1 m apart (a repeated poster, seen from 5 m): twins; point 2 is
+    # a duplicate of point 0's look 1 cm from it (the same surface point triangulated twice): not a twin of
+    # it, but of point 1; point 3 looks like nothing else
+    xyz = np.array([[0, 0, 5], [1, 0, 5], [0.01, 0, 5], [0, 1, 5]], float)
+    dt = np.array([[1, 0], [1, 0], [1, 0], [0, 1]], np.float32)
+    ray = -xyz
+    dist = np.linalg.norm(ray, axis=1)
+    pts = MapPoints(xyz, dt, np.ones((4, 1), np.float32), np.arange(4), ray / dist[:, None], dist)
+    assert pts.twins(0.8, 0.1).tolist() == [True, True, True, False]
+    assert pts.twins(0.8, 0.5).tolist() == [False, False, False, False]   # 1 m < 0.5 x 5 m: not elsewhere
+    pts3 = MapPoints(xyz[[0, 2, 3]], dt[[0, 2, 3]], np.ones((3, 1), np.float32), np.arange(3),
+                     ray[[0, 2, 3]] / dist[[0, 2, 3], None], dist[[0, 2, 3]])
+    assert pts3.twins(0.8, 0.1).tolist() == [False, False, False]
+
+
+def test_guided_score_counts_the_matched_points_without_a_twin():
+    pts = _points()        # orthonormal descriptors: no point has a twin
+    proj = [CAM.project(p[None])[0] for p in pts.xyz]
+    f = _query([[1, 0, 0, 0, 0, 0, 0, 0], [0, 1, 0, 0, 0, 0, 0, 0]], [proj[0], proj[1]])
+    assert guided_score(Pose.identity(), CAM, f, pts).distinct == 2
+    twin = MapPoints(np.vstack([pts.xyz, [[5.0, 0, 5]]]), np.vstack([pts.dt, pts.dt[:1]]),
+                     np.vstack([pts.ds, pts.ds[:1]]), np.arange(5), np.vstack([[[0, 0, -1.0]]] * 5), np.full(5, 5.0))
+    s = guided_score(Pose.identity(), CAM, f, twin)   # point 0 now has a look-alike 5 m away
+    assert (s.matched, s.distinct) == (2, 1)
+
+
+@pytest.mark.parametrize("distinct,refused", [(3, True), (14, True), (15, False), (-1, False)])
+def test_a_winner_whose_whole_map_evidence_is_repeated_structure_is_refused(distinct, refused):
+    # repeated-track frames 83 / 84 (recorded): the true place's images were not retrieved and a pose one
+    # poster period (1 m) off won with 345 / 316 whole-map matched points, of which 12 / 5 have no twin
+    win = _hyp(0.0, 400)
+    reason = Verifier(VerificationConfig())._repeated_only(
+        win, lambda pose: GuidedScore(predicted=600, matched=345, keypoints=345, contradicted=0, distinct=distinct))
+    assert bool(reason) == refused, reason
