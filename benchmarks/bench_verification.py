@@ -42,7 +42,9 @@ VARIANTS: dict[str, VerificationConfig] = {
     "margin1.3": VerificationConfig(min_margin=1.3, whole_map=False),
     "support-only": VerificationConfig(whole_map=False),             # the default before the whole-map scoring
     "per-image": VerificationConfig(min_group_shared=10 ** 9),       # one hypothesis per retrieved image
-    "default": VerificationConfig(),
+    "previous": VerificationConfig(min_rival_contradiction_rate=0.0, min_distinct=0),  # the default before #11b
+    "rival-rate": VerificationConfig(min_distinct=0),                  # … + the contradicted-rival margin rule
+    "default": VerificationConfig(),                                   # … + the distinct-evidence rule
     "refined": VerificationConfig(refine_hypotheses=True),
     "extra10": VerificationConfig(extra_images=10),
     "refined+extra10": VerificationConfig(refine_hypotheses=True, extra_images=10),

@@ -317,10 +317,13 @@ class Localizer:
                                   verdict.disambiguated if vcfg.enabled else "")
 
     def map_points(self) -> MapPoints:
-        """The map's points indexed for whole-map scoring (built on first use: reads every map image's
-        features once; the node calls it in its warm-up)."""
+        """The map's points indexed for whole-map scoring, with their twins (built on first use: reads every
+        map image's features once; the node calls it in its warm-up)."""
         if self._map_points is None:
             self._map_points = MapPoints.from_bundle(self.bundle)
+            g = self.config.verification.guided
+            if self.config.verification.min_distinct > 0:       # the distinct-evidence rule's index, up front
+                self._map_points.twins(g.min_similarity, g.twin_separation)
         return self._map_points
 
     def _guided_scorer(self, features: Features, camera: Camera):
