@@ -131,15 +131,19 @@ class MapPoints:
         uv[front] = camera.project(pc[front])
         inside = front & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] <= camera.width - 1) & \
             (uv[:, 1] <= camera.height - 1)
-        ray = pose.center[None] - self.xyz
-        dist = np.linalg.norm(ray, axis=1)
-        ray = ray / np.maximum(dist, 1e-12)[:, None]
-        cos_ok = np.einsum("ij,ij->i", self.obs_dir, ray[self.obs_point]) >= math.cos(
-            math.radians(config.max_view_angle_deg))
-        ratio = dist[self.obs_point] / np.maximum(self.obs_dist, 1e-12)
+        cand = np.flatnonzero(inside)                    # only the points inside the image need their rays
+        obs = np.flatnonzero(inside[self.obs_point])     # … and only their observations
+        ray = pose.center[None] - self.xyz[cand]
+        dist = np.zeros(len(self.xyz))
+        dist[cand] = np.linalg.norm(ray, axis=1)
+        unit = np.zeros((len(self.xyz), 3))
+        unit[cand] = ray / np.maximum(dist[cand], 1e-12)[:, None]
+        op = self.obs_point[obs]
+        cos_ok = np.einsum("ij,ij->i", self.obs_dir[obs], unit[op]) >= math.cos(math.radians(config.max_view_angle_deg))
+        ratio = dist[op] / np.maximum(self.obs_dist[obs], 1e-12)
         obs_ok = cos_ok & (ratio <= config.max_scale_ratio) & (ratio >= 1.0 / config.max_scale_ratio)
         seen = np.zeros(len(self.xyz), bool)
-        seen[self.obs_point[obs_ok]] = True
+        seen[op[obs_ok]] = True
         rows = np.flatnonzero(inside & seen)
         if len(rows) > config.max_points:
             rows = rows[np.argsort(pc[rows, 2], kind="stable")[:config.max_points]]
@@ -177,29 +181,38 @@ class MapPoints:
 
 
 def _pairs_within(uv: np.ndarray, keypoints: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """(index into uv, index into keypoints) of all pairs closer than ``radius`` px (grid buckets)."""
+    """(index into uv, index into keypoints) of all pairs closer than ``radius`` px: keypoints bucketed in a
+    dense grid of ``radius``-sized cells (start offsets per cell), each uv looks in its 3×3 cells."""
     if not len(uv) or not len(keypoints):
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     cell = float(radius)
     kc = np.floor(keypoints / cell).astype(np.int64)
-    key = kc[:, 0] * 1_000_003 + kc[:, 1]
+    lo = kc.min(axis=0) - 1
+    kc -= lo
+    w, h = kc[:, 0].max() + 2, kc[:, 1].max() + 2
+    key = kc[:, 0] * h + kc[:, 1]
     order = np.argsort(key, kind="stable")
-    skey = key[order]
-    pc = np.floor(uv / cell).astype(np.int64)
+    start = np.zeros(w * h + 1, np.int64)
+    np.cumsum(np.bincount(key, minlength=w * h), out=start[1:])
+    pc = np.floor(uv / cell).astype(np.int64) - lo
+    ok = (pc[:, 0] >= 0) & (pc[:, 1] >= 0) & (pc[:, 0] < w) & (pc[:, 1] < h)   # else no keypoint within a cell
+    idx = np.flatnonzero(ok)
+    pc = pc[idx]
     out_a, out_b = [], []
     for dx in (-1, 0, 1):
         for dy in (-1, 0, 1):
-            k = (pc[:, 0] + dx) * 1_000_003 + (pc[:, 1] + dy)
-            lo = np.searchsorted(skey, k, "left")
-            hi = np.searchsorted(skey, k, "right")
-            cnt = hi - lo
-            if not cnt.any():
+            x, y = pc[:, 0] + dx, pc[:, 1] + dy
+            inb = (x >= 0) & (y >= 0) & (x < w) & (y < h)
+            c = np.where(inb, x * h + y, 0)
+            s = start[c]
+            cnt = np.where(inb, start[c + 1] - s, 0)
+            tot = int(cnt.sum())
+            if not tot:
                 continue
-            a = np.repeat(np.arange(len(uv)), cnt)
-            starts = np.repeat(lo - np.r_[0, np.cumsum(cnt)[:-1]], cnt)
-            b = order[np.arange(len(a)) + starts]
+            a = np.repeat(idx, cnt)
+            off = np.arange(tot) - np.repeat(np.cumsum(cnt) - cnt, cnt)
             out_a.append(a)
-            out_b.append(b)
+            out_b.append(order[np.repeat(s, cnt) + off])
     if not out_a:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     a, b = np.concatenate(out_a), np.concatenate(out_b)
