@@ -14,6 +14,8 @@ distance (``max_scale_ratio``) — and counts the points that find a query keypo
 whose similarity to the point's descriptor (the method's product ``C_t · C_s``, or ``C_t`` alone when
 the features have no semantic part) is at least ``min_similarity``. Occlusion is not modelled, so the
 score compares hypotheses of one query with each other; it is not an absolute probability.
+``GuidedScore.distinct`` counts the matched points that have no *twin* (a point elsewhere in the map that
+looks the same, :meth:`MapPoints.twins`): the evidence that only this place explains.
 """
 from __future__ import annotations
 

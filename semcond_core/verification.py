@@ -13,14 +13,18 @@ the wrong one with many inliers. The stages here, each switchable in :class:`Ver
   ``support_px``). Hypotheses more than ``agree_m`` / ``agree_deg`` apart and sharing less than
   ``agree_overlap`` of their consistent correspondences (the scale-free test for maps without metric
   scale) disagree. The best-supported hypothesis wins only when every disagreeing one with at least
-  ``1/ignore_margin`` of its support is beaten: either by ``min_margin`` in support *and* a higher
-  whole-map contradiction rate than the winner's, or — whatever the supports — by a contradiction rate of
-  at least ``min_contradiction_rate`` and ``contradiction_margin`` × the winner's. The contradiction rate
+  ``1/ignore_margin`` of its support is beaten: either by ``min_margin`` in support *and* a whole-map
+  contradiction rate higher than the winner's and at least ``min_rival_contradiction_rate`` (a margin over a
+  place the map does not contradict is no evidence: both may be the view), or — whatever the supports — by a
+  contradiction rate of at least ``min_contradiction_rate`` and ``contradiction_margin`` × the winner's. The contradiction rate
   comes from :func:`semcond_core.guided.guided_score`: the share of the map points predicted visible at
   the pose (from the *whole* map, not only the retrieved images) that land on query keypoints that look
   nothing like them. Otherwise the query is refused as ``ambiguous``: a view that exists in two places
-  is not guessed. With ``whole_map=False`` only the support margin is used (the rule before). The
-  winner is re-solved on its own consistent correspondences.
+  is not guessed. A winner is also refused as ``ambiguous`` when its whole-map evidence is repeated
+  structure: fewer than ``min_distinct`` of the map points it matches lack a *twin* — a look-alike point
+  elsewhere in the map (:meth:`semcond_core.guided.MapPoints.twins`) — so another place explains the view as
+  well, whether or not that place's images were retrieved. With ``whole_map=False`` only the support margin
+  is used (the rule before). The winner is re-solved on its own consistent correspondences.
 * **geometric sanity** of the winner — inlier spread over the image (``min_spread``, share of a
   4×4 grid of cells holding an inlier), median reprojection residual (``max_median_residual_px``),
   and viewing-direction consistency with the map images whose points are inliers
