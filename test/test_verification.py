@@ -83,8 +83,9 @@ def test_config_validation():
 
 # ------------------------------------------------------------------------------------------- real pipeline
 
-#: localized fraction measured with the default verification (README): 18 of 24, 7 of 12 — none wrong
-MIN_LOCALIZED = {"repeated": 0.7, "repeated-small": 0.55}
+#: localized fraction measured with the default verification (README): 16 of 24, 4 of 12 — none wrong (18 and 7
+#: before the distinct-evidence rule, which refuses views made of repeated structure only)
+MIN_LOCALIZED = {"repeated": 0.65, "repeated-small": 0.3}
 
 
 @pytest.fixture(scope="module", params=sorted(MIN_LOCALIZED))
