@@ -151,17 +151,19 @@ class MapPoints:
             rows = rows[np.argsort(pc[rows, 2], kind="stable")[:config.max_points]]
         return rows, uv[rows]
 
-    def twins(self, min_similarity: float, separation: float, chunk: int = 2048) -> np.ndarray:
+    def twins(self, min_similarity: float, separation: float, block_entries: int = 1 << 24) -> np.ndarray:
         """(N,) bool: the point has a look-alike elsewhere in the map — another point whose ``C_f`` with it is
         at least ``min_similarity`` and whose distance from it exceeds ``separation`` × the point's nearest
         observation distance (scale-free: a repeated poster one period away, not a duplicate of the same
-        surface point). Computed once per setting (chunked product of the descriptor Gram matrices)."""
+        surface point). Computed once per setting, in row blocks of the descriptor Gram matrices (O(N²) time,
+        ``block_entries`` similarities of memory at a time)."""
         key = (float(min_similarity), float(separation))
         if key not in self._twins:
             n = len(self.xyz)
             near = np.full(n, np.inf)
             np.minimum.at(near, self.obs_point, self.obs_dist)
             out = np.zeros(n, bool)
+            chunk = max(1, block_entries // max(n, 1))     # rows per block: at most block_entries similarities
             for s in range(0, n, chunk):
                 e = min(n, s + chunk)
                 sim = self.dt[s:e] @ self.dt.T

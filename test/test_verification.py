@@ -162,3 +162,24 @@ def test_refusal_evidence_lists_every_hypothesis_and_the_truth(repeated_scene):
     assert len(ev) >= 3 and ev[-1]["source"] == "ground truth" and ev[-1]["error_m"] == 0.0
     assert [h["support"] for h in ev[:-1]] == sorted((h["support"] for h in ev[:-1]), reverse=True)
     assert all(0.0 <= h["contradiction_rate"] <= 1.0 and h["map_predicted"] > 0 for h in ev)
+
+
+#: repeated-track frames the previous default published ~1 m off without a prior (README: 47 lost on support to
+#: an uncontradicted place, 83 / 84 had the true place's images not retrieved)
+TRACK_WRONG = (47, 83, 84)
+
+
+def test_repeated_track_frames_once_published_wrong_are_not(repeated_scene, tmp_path_factory):
+    """repeated-track is repeated-small's room and map with the test loop at video rate: the same map serves."""
+    from semcond_core.datasets.synthetic import load_synthetic
+
+    loc, _, _, name = repeated_scene
+    if name != "repeated-small":
+        pytest.skip("repeated-track shares repeated-small's map")
+    track = load_synthetic("repeated-track", "test", cache=tmp_path_factory.mktemp("track_cache")).images
+    frames = [track[i] for i in TRACK_WRONG]
+    feats = {im.name: loc.extract(im.load_image()) for im in frames}
+    before = _run(loc, frames, feats, name, VerificationConfig(min_rival_contradiction_rate=0.0, min_distinct=0))
+    assert before.wrong_count >= 2                    # measured: all three
+    now = _run(loc, frames, feats, name, VerificationConfig())
+    assert now.wrong_count == 0 and all(r.startswith("ambiguous: ") for r in now.reasons.values())
