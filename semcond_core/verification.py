@@ -16,8 +16,8 @@ the wrong one with many inliers. The stages here, each switchable in :class:`Ver
   ``1/ignore_margin`` of its support is beaten: either by ``min_margin`` in support *and* a whole-map
   contradiction rate higher than the winner's and at least ``min_rival_contradiction_rate`` (a margin over a
   place the map does not contradict is no evidence: both may be the view), or — whatever the supports — by a
-  contradiction rate of at least ``min_contradiction_rate`` and ``contradiction_margin`` × the winner's. The contradiction rate
-  comes from :func:`semcond_core.guided.guided_score`: the share of the map points predicted visible at
+  contradiction rate of at least ``min_contradiction_rate`` and ``contradiction_margin`` × the winner's. The
+  contradiction rate comes from :func:`semcond_core.guided.guided_score`: the share of the map points predicted visible at
   the pose (from the *whole* map, not only the retrieved images) that land on query keypoints that look
   nothing like them. Otherwise the query is refused as ``ambiguous``: a view that exists in two places
   is not guessed. A winner is also refused as ``ambiguous`` when its whole-map evidence is repeated
@@ -103,6 +103,9 @@ class VerificationConfig:
             raise ValueError(f"VerificationConfig needs ignore_margin >= min_margin, contradiction_margin >= 1 and "
                              f"min_contradiction_rate in [0, 1], got {self.ignore_margin}, "
                              f"{self.contradiction_margin}, {self.min_contradiction_rate}")
+        if not 0.0 <= self.min_rival_contradiction_rate <= 1.0 or self.min_distinct < 0:
+            raise ValueError(f"VerificationConfig needs min_rival_contradiction_rate in [0, 1] and min_distinct >= 0, "
+                             f"got {self.min_rival_contradiction_rate}, {self.min_distinct}")
         if self.covariance_scale <= 0:
             raise ValueError(f"VerificationConfig.covariance_scale must be > 0, got {self.covariance_scale}")
         if self.max_ratio is not None and not 0 < self.max_ratio <= 1:

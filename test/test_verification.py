@@ -79,6 +79,10 @@ def test_config_validation():
         VerificationConfig(ignore_margin=1.2)
     with pytest.raises(ValueError):
         VerificationConfig(min_contradiction_rate=1.5)
+    with pytest.raises(ValueError):
+        VerificationConfig(min_rival_contradiction_rate=-0.1)
+    with pytest.raises(ValueError):
+        VerificationConfig(min_distinct=-1)
 
 
 # ------------------------------------------------------------------------------------------- real pipeline
