@@ -22,7 +22,8 @@ the wrong one with many inliers. The stages here, each switchable in :class:`Ver
   nothing like them. Otherwise the query is refused as ``ambiguous``: a view that exists in two places
   is not guessed. A winner is also refused as ``ambiguous`` when its whole-map evidence is repeated
   structure: fewer than ``min_distinct`` of the map points it matches lack a *twin* — a look-alike point
-  elsewhere in the map (:meth:`semcond_core.guided.MapPoints.twins`) — so another place explains the view as
+  elsewhere in the map (:meth:`semcond_core.guided.MapPoints.twins`) — and they are a minority
+  (``min_distinct_fraction``) of its matched points, so another place explains the view as
   well, whether or not that place's images were retrieved. With ``whole_map=False`` only the support margin
   is used (the rule before). The winner is re-solved on its own consistent correspondences.
 * **geometric sanity** of the winner — inlier spread over the image (``min_spread``, share of a
@@ -86,7 +87,9 @@ class VerificationConfig:
     min_rival_contradiction_rate: float = 0.02  # the support margin wins only over a rival the map contradicts
                                           # at least this much (below it, neither place is contradicted)
     min_distinct: int = 15                # the winner needs this many whole-map matched points without a twin
-                                          # (guided.MapPoints.twins); fewer: its view is repeated structure
+                                          # (guided.MapPoints.twins) …
+    min_distinct_fraction: float = 0.5    # … unless they are at least this share of its matched points (few
+                                          # matches, but not of repeated structure: weak evidence, not ambiguous)
     # geometric sanity
     min_spread: float = 0.0               # share of 4×4 image cells holding an inlier; 0 = off
     max_median_residual_px: float | None = None
@@ -103,7 +106,8 @@ class VerificationConfig:
             raise ValueError(f"VerificationConfig needs ignore_margin >= min_margin, contradiction_margin >= 1 and "
                              f"min_contradiction_rate in [0, 1], got {self.ignore_margin}, "
                              f"{self.contradiction_margin}, {self.min_contradiction_rate}")
-        if not 0.0 <= self.min_rival_contradiction_rate <= 1.0 or self.min_distinct < 0:
+        if not 0.0 <= self.min_rival_contradiction_rate <= 1.0 or self.min_distinct < 0 or \
+                not 0.0 <= self.min_distinct_fraction <= 1.0:
             raise ValueError(f"VerificationConfig needs min_rival_contradiction_rate in [0, 1] and min_distinct >= 0, "
                              f"got {self.min_rival_contradiction_rate}, {self.min_distinct}")
         if self.covariance_scale <= 0:
@@ -461,13 +465,14 @@ class Verifier:
 
     def _repeated_only(self, win: Hypothesis, guided: Callable[[Pose], GuidedScore] | None) -> str:
         """'' unless the winner's whole-map evidence is repeated structure: fewer than ``min_distinct`` of the
-        map points it matches lack a look-alike elsewhere in the map, so another place would explain the
-        view as well — whether or not that place's images were retrieved."""
+        map points it matches lack a look-alike elsewhere in the map, and they are less than
+        ``min_distinct_fraction`` of its matched points, so another place would explain the view as well —
+        whether or not that place's images were retrieved."""
         cfg = self.config
         if guided is None or cfg.min_distinct <= 0:
             return ""
         g = guided(win.pose)
-        if 0 <= g.distinct < cfg.min_distinct:
+        if 0 <= g.distinct < cfg.min_distinct and g.distinct < cfg.min_distinct_fraction * g.matched:
             return (f"best {win.support} supporting keypoints, but only {g.distinct} of its {g.matched} whole-map "
                     f"matched points have no look-alike elsewhere in the map (< {cfg.min_distinct}): repeated "
                     f"structure")

@@ -150,11 +150,16 @@ def test_guided_score_counts_the_matched_points_without_a_twin():
     assert (s.matched, s.distinct) == (2, 1)
 
 
-@pytest.mark.parametrize("distinct,refused", [(3, True), (14, True), (15, False), (-1, False)])
-def test_a_winner_whose_whole_map_evidence_is_repeated_structure_is_refused(distinct, refused):
+@pytest.mark.parametrize("distinct,matched,refused", [
+    (3, 345, True), (14, 345, True), (15, 345, False), (-1, 345, False),
+    (6, 6, False),     # few whole-map matches, none of repeated structure (a small image): weak, not ambiguous
+    (6, 13, True),     # … most of them repeated
+])
+def test_a_winner_whose_whole_map_evidence_is_repeated_structure_is_refused(distinct, matched, refused):
     # repeated-track frames 83 / 84 (recorded): the true place's images were not retrieved and a pose one
     # poster period (1 m) off won with 345 / 316 whole-map matched points, of which 12 / 5 have no twin
     win = _hyp(0.0, 400)
     reason = Verifier(VerificationConfig())._repeated_only(
-        win, lambda pose: GuidedScore(predicted=600, matched=345, keypoints=345, contradicted=0, distinct=distinct))
+        win, lambda pose: GuidedScore(predicted=600, matched=matched, keypoints=matched, contradicted=0,
+                                      distinct=distinct))
     assert bool(reason) == refused, reason
