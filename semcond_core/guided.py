@@ -41,6 +41,8 @@ class GuidedConfig:
     max_points: int = 20000           # at most this many predicted points are tested (nearest first)
     twin_separation: float = 0.1      # a look-alike point (C_f ≥ min_similarity) farther than this × the point's
                                       # nearest observation distance is its *twin* (repeated structure elsewhere)
+    twins_up_front_max_points: int = 20000  # maps up to this size index every point's twins at start-up (O(N²));
+                                      # larger ones only the points they score, each once (O(N) per point)
 
     def __post_init__(self) -> None:
         if self.radius_px <= 0 or self.max_scale_ratio < 1 or not 0 < self.max_view_angle_deg <= 180:
@@ -82,7 +84,8 @@ class MapPoints:
         self.obs_point = np.asarray(obs_point, np.int64)[order]     # point row per observation (sorted)
         self.obs_dir = np.asarray(obs_dir, np.float64)[order]      # unit vector point → observing camera
         self.obs_dist = np.asarray(obs_dist, np.float64)[order]
-        self._twins: dict[tuple[float, float], np.ndarray] = {}
+        self._twins: dict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = {}
+        self._near: np.ndarray | None = None   # nearest observation distance per point (for twins)
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -151,29 +154,36 @@ class MapPoints:
             rows = rows[np.argsort(pc[rows, 2], kind="stable")[:config.max_points]]
         return rows, uv[rows]
 
-    def twins(self, min_similarity: float, separation: float, block_entries: int = 1 << 24) -> np.ndarray:
-        """(N,) bool: the point has a look-alike elsewhere in the map — another point whose ``C_f`` with it is
-        at least ``min_similarity`` and whose distance from it exceeds ``separation`` × the point's nearest
-        observation distance (scale-free: a repeated poster one period away, not a duplicate of the same
-        surface point). Computed once per setting, in row blocks of the descriptor Gram matrices (O(N²) time,
-        ``block_entries`` similarities of memory at a time)."""
+    def twins(self, min_similarity: float, separation: float, rows: np.ndarray | None = None,
+              block_entries: int = 1 << 24) -> np.ndarray:
+        """bool per point of ``rows`` (default: every point): the point has a look-alike elsewhere in the map —
+        another point whose ``C_f`` with it is at least ``min_similarity`` and whose distance from it exceeds
+        ``separation`` × the point's nearest observation distance (scale-free: a repeated poster one period
+        away, not a duplicate of the same surface point). Each row is computed once per setting and cached
+        (a row costs one pass over the map's descriptors: O(N) per row, O(N²) for the whole map), in blocks
+        of at most ``block_entries`` similarities; so a large map pays only for the points scored."""
         key = (float(min_similarity), float(separation))
+        n = len(self.xyz)
         if key not in self._twins:
-            n = len(self.xyz)
-            near = np.full(n, np.inf)
-            np.minimum.at(near, self.obs_point, self.obs_dist)
-            out = np.zeros(n, bool)
+            self._twins[key] = (np.zeros(n, bool), np.zeros(n, bool))      # (twin, computed)
+        twin, done = self._twins[key]
+        want = np.arange(n) if rows is None else np.asarray(rows, np.int64)
+        todo = np.unique(want[~done[want]])
+        if len(todo):
+            if self._near is None:
+                self._near = np.full(n, np.inf)
+                np.minimum.at(self._near, self.obs_point, self.obs_dist)
             chunk = max(1, block_entries // max(n, 1))     # rows per block: at most block_entries similarities
-            for s in range(0, n, chunk):
-                e = min(n, s + chunk)
-                sim = self.dt[s:e] @ self.dt.T
+            for s in range(0, len(todo), chunk):
+                r = todo[s:s + chunk]
+                sim = self.dt[r] @ self.dt.T
                 if self.ds.shape[1]:
-                    sim *= self.ds[s:e] @ self.ds.T
+                    sim *= self.ds[r] @ self.ds.T
                 i, j = np.nonzero(sim >= min_similarity)
-                far = np.sum((self.xyz[s + i] - self.xyz[j]) ** 2, axis=1) > (separation * near[s + i]) ** 2
-                out[s + i[far]] = True
-            self._twins[key] = out
-        return self._twins[key]
+                far = np.sum((self.xyz[r[i]] - self.xyz[j]) ** 2, axis=1) > (separation * self._near[r[i]]) ** 2
+                twin[r[i[far]]] = True
+            done[todo] = True
+        return twin[want]
 
     def similarity(self, rows: np.ndarray, features: Features, kp: np.ndarray) -> np.ndarray:
         """C_f between map points ``rows`` and query keypoints ``kp`` (pairwise, same length)."""
@@ -240,6 +250,6 @@ def guided_score(pose: Pose, camera: Camera, features: Features, points: MapPoin
     near = np.isfinite(best)
     bad = int(np.sum(near & (best < config.max_contradiction_similarity)))
     matched = np.unique(a[ok])
-    n_distinct = int(np.sum(~points.twins(config.min_similarity, config.twin_separation)[rows[matched]])) \
+    n_distinct = int(np.sum(~points.twins(config.min_similarity, config.twin_separation, rows[matched]))) \
         if distinct else -1
     return GuidedScore(int(len(rows)), int(len(matched)), int(len(np.unique(b[ok]))), bad, n_distinct)

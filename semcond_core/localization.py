@@ -322,7 +322,9 @@ class Localizer:
         if self._map_points is None:
             self._map_points = MapPoints.from_bundle(self.bundle)
             g = self.config.verification.guided
-            if self.config.verification.min_distinct > 0:       # the distinct-evidence rule's index, up front
+            # the distinct-evidence rule's index, up front for maps small enough (a large map computes the
+            # twins of the points it scores, once each: the whole index is O(N²))
+            if self.config.verification.min_distinct > 0 and len(self._map_points) <= g.twins_up_front_max_points:
                 self._map_points.twins(g.min_similarity, g.twin_separation)
         return self._map_points
 

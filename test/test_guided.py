@@ -139,6 +139,29 @@ def test_twins_are_look_alikes_elsewhere_not_duplicates_of_the_same_point():
     assert pts3.twins(0.8, 0.1).tolist() == [False, False, False]
 
 
+def test_twins_of_some_rows_equal_the_whole_index_and_compute_only_those_rows():
+    rng = np.random.default_rng(3)
+    base = rng.standard_normal((20, 64)).astype(np.float32)
+    dt = np.concatenate([base, base + 0.01 * rng.standard_normal((20, 64)).astype(np.float32),
+                         rng.standard_normal((10, 64)).astype(np.float32)])       # 20 look-alike pairs + 10 loners
+    xyz = np.concatenate([rng.uniform(-1, 1, (20, 3)), rng.uniform(-1, 1, (20, 3)) + [3, 0, 0],
+                          rng.uniform(-1, 1, (10, 3))]) + [0, 0, 6]
+    ray = -xyz
+    dist = np.linalg.norm(ray, axis=1)
+
+    def points():
+        return MapPoints(xyz, dt, np.ones((50, 1), np.float32), np.arange(50), ray / dist[:, None], dist)
+
+    whole = points().twins(0.8, 0.1)
+    assert whole[:40].all() and not whole[40:].any()
+    lazy = points()
+    rows = np.array([45, 3, 3, 27, 41])
+    assert lazy.twins(0.8, 0.1, rows).tolist() == whole[rows].tolist()
+    _, done = lazy._twins[(0.8, 0.1)]
+    assert np.flatnonzero(done).tolist() == [3, 27, 41, 45]             # only the rows asked for
+    assert lazy.twins(0.8, 0.1, block_entries=60).tolist() == whole.tolist()   # the rest, in small blocks
+
+
 def test_guided_score_counts_the_matched_points_without_a_twin():
     pts = _points()        # orthonormal descriptors: no point has a twin
     proj = [CAM.project(p[None])[0] for p in pts.xyz]
