@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.bench_pairs import CachedExtract, _add_ratios, format_rows
-from benchmarks.common import machine_info, set_threads, write_json
+from benchmarks.common import load_average, machine_info, set_threads, write_json
 
 log = logging.getLogger(__name__)
 
@@ -41,9 +41,6 @@ HELD_OUT: dict[str, tuple[str, tuple[int, int]]] = {  # scene → (dataset, resi
 BANDS = ("narrow", "medium", "wide")
 WEIGHT_FREE = "weight-free (no reasoning)"
 
-
-def _load() -> list[float]:
-    return [round(x, 2) for x in os.getloadavg()]
 
 
 # short name (--methods) → (label, build_method spec, matcher mode override); the weight-free variant always runs
@@ -88,7 +85,7 @@ def run_pairs(args: argparse.Namespace) -> int:
     ckpt = Path(args.checkpoint)
     out: dict[str, Any] = {"benchmark": "heldout_pairs", "machine": machine_info(), "checkpoint": str(ckpt),
                            "methods": list(args.methods),
-                           "max_keypoints": int(args.max_keypoints), "load_before": _load(),
+                           "max_keypoints": int(args.max_keypoints), "load_before": load_average(),
                            "protocol": "LO-RANSAC essential matrix (pycolmap); auc_best oracle over 0.5/1/2/3 px, "
                                        "auc_fixed at 1 px; bands = terciles of the camera-centre distance",
                            "sets": []}
@@ -110,7 +107,7 @@ def run_pairs(args: argparse.Namespace) -> int:
                 kw = dict(vspec)
                 built[key] = build_method(kw.pop("name"), max_keypoints=int(args.max_keypoints), device="cpu", **kw)
             method = CachedExtract(built[key], mode, caches.setdefault(key, {}))
-            log.info("%s: %s on %d pairs (load %s)", scene, label, len(pairs), _load())
+            log.info("%s: %s on %d pairs (load %s)", scene, label, len(pairs), load_average())
             rep = evaluate_pairs(pairs, folder, method, resize=resize)
             row = {**{k: v for k, v in rep.to_json().items() if k not in ("per_pair", "method")}, "method": label}
             ext = method.extract_ms()
@@ -137,7 +134,7 @@ def run_pairs(args: argparse.Namespace) -> int:
                 _vs_weight_free(band_rows)
                 out["sets"].append({"name": f"{scene} {band} baseline", "num_pairs": band_rows[0]["num_pairs"],
                                     "rows": band_rows})
-        out["load_after"] = _load()
+        out["load_after"] = load_average()
         write_json(args.json, out)
     if "xfeat-mnn" in args.methods:
         log.info("\n%s", "\n\n".join(format_rows(s["name"], s["rows"]) for s in out["sets"]))
@@ -155,7 +152,7 @@ def run_localize(args: argparse.Namespace) -> int:
                            "checkpoint": str(args.checkpoint), "max_keypoints": int(args.max_keypoints),
                            "protocol": "map of the even frames (known poses), odd frames localized",
                            "methods": list(args.methods), "scenes": {},
-                           "load_before": _load()}
+                           "load_before": load_average()}
     work = Path(args.work or tempfile.mkdtemp(prefix="heldout-"))
     for scene in args.scenes:
         dataset = HELD_OUT[scene][0].format(data=DATA)
@@ -171,7 +168,7 @@ def run_localize(args: argparse.Namespace) -> int:
             _cli("evaluate", str(r), dataset, "--frames", "odd", "--json", str(j))
             res[label] = json.loads(j.read_text())
         out["scenes"][scene] = res
-        out["load_after"] = _load()
+        out["load_after"] = load_average()
         write_json(args.json, out)
     return 0
 

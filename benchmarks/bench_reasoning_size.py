@@ -13,12 +13,11 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 from typing import Any
 
 import torch
 
-from benchmarks.common import machine_info, time_interleaved, write_json
+from benchmarks.common import load_average, machine_info, time_interleaved, write_json
 
 log = logging.getLogger(__name__)
 
@@ -27,9 +26,6 @@ GRID = ((1, 256, None), (2, 256, None), (3, 256, None), (5, 256, None), (1, 128,
         (3, 128, None), (5, 128, None), (5, 256, 512), (5, 256, 256), (2, 256, 256))
 REFERENCE = (5, 256, None)
 
-
-def _loadavg() -> list[float]:
-    return [round(x, 2) for x in os.getloadavg()]
 
 
 def _name(layers: int, dim: int, keys: int | None) -> str:
@@ -55,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
                            "texture_dim": dt, "semantic_dim": dsem, "reference": _name(*REFERENCE),
                            "note": "ms per image (one forward of the single-image module); dims below the raw "
                                    f"semantic size ({dsem}) cannot start as the weight-free variant (identity init)",
-                           "load_before": _loadavg(), "runs": []}
+                           "load_before": load_average(), "runs": []}
     for threads in args.threads:
         torch.set_num_threads(int(threads))
         for precision in args.precisions:
@@ -67,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
                     return m(desc_t, desc_s)
 
             fns = {name: (lambda m=m: call(m)) for name, m in models.items()}
-            load0 = _loadavg()
+            load0 = load_average()
             times = time_interleaved(fns, repeats=int(args.repeats), warmup=2)
             ref = times[out["reference"]].median_ms
             rows = []
@@ -81,9 +77,9 @@ def run(args: argparse.Namespace) -> int:
                 log.info("threads %d %s %s: %.1f ms (%.2fx of %s)", threads, precision, name, t.median_ms,
                          t.median_ms / ref, out["reference"])
             out["runs"].append({"threads": int(threads), "precision": precision, "load_before": load0,
-                                "load_after": _loadavg(), "rows": rows})
+                                "load_after": load_average(), "rows": rows})
             write_json(args.json, out)
-    out["load_after"] = _loadavg()
+    out["load_after"] = load_average()
     write_json(args.json, out)
     return 0
 
