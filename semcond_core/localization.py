@@ -257,6 +257,13 @@ class Localizer:
         n = len(q)
         if n < max(cfg.min_inliers, 4):
             return self._fail(f"only {n} 2D-3D matches (< {max(cfg.min_inliers, 4)})", n, 0, timings, t0, names)
+        solve = lambda a, b, final: self._solve_pose(a, b, camera, final)  # noqa: E731
+        prepared, pre_ms = None, 0.0
+        if vcfg.enabled and not len(extra):   # the group PnPs run on the verifier's threads during the merged PnP
+            t = time.perf_counter()
+            prepared = self.verifier.prepare(groups, features.keypoints, self.bundle.points_xyz, solve,
+                                             self._shared_points)
+            pre_ms = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
         p2d = features.keypoints[q].astype(np.float64)
         p3d = self.bundle.points_xyz(pids)
@@ -277,11 +284,10 @@ class Localizer:
         if vcfg.enabled:
             t = time.perf_counter()
             extra_groups = self.image_matches(features, extra) if len(extra) else []
-            verdict = self.verifier.verify(groups, features.keypoints, camera, self.bundle.points_xyz,
-                                           lambda a, b, final: self._solve_pose(a, b, camera, final), pose,
+            verdict = self.verifier.verify(groups, features.keypoints, camera, self.bundle.points_xyz, solve, pose,
                                            self._shared_points,
                                            self._guided_scorer(features, camera) if vcfg.whole_map else None,
-                                           choose, extra_groups)
+                                           choose, extra_groups, prepared)
             if verdict.accepted and verdict.q is not None:   # another hypothesis won: its own solution
                 pose, q = verdict.pose, verdict.q
                 p2d, p3d = features.keypoints[q].astype(np.float64), self.bundle.points_xyz(verdict.pids)
@@ -293,7 +299,7 @@ class Localizer:
                 verdict_reason = reason
             else:
                 verdict_reason = verdict.reason
-            timings["verify"] = (time.perf_counter() - t) * 1e3
+            timings["verify"] = (time.perf_counter() - t) * 1e3 + pre_ms
             if verdict_reason:
                 return self._fail(verdict_reason, n, n_inl, timings, t0, names)
             factor = verdict.covariance_factor

@@ -52,6 +52,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .guided import GuidedConfig, GuidedScore
+from .solve_pool import Pending, SolvePool
 from .types import Camera, Pose
 
 log = logging.getLogger(__name__)
@@ -71,6 +72,8 @@ class VerificationConfig:
     min_group_shared: int = 15            # map images sharing ≥ this many 3D points are one group
     min_group_matches: int = 12           # a group needs this many 2D–3D matches for its own PnP
     hypothesis_max_trials: int = 2000     # RANSAC trials of a group's PnP (no refinement: it is only scored)
+    threads: int = 2                      # the group PnPs run on this many threads (solve_pool; 1 = inline),
+                                          # submitted before the merged PnP: same hypotheses, in the same order
     refine_hypotheses: bool = False       # … refined (the caller's solve; a rival's whole-map score fits its place)
     extra_images: int = 0                 # map images of retrieval ranks k+1..k+this: hypotheses of their own
                                           # covisibility groups (never merged with the first k's), scored like all
@@ -110,6 +113,8 @@ class VerificationConfig:
                 not 0.0 <= self.min_distinct_fraction <= 1.0:
             raise ValueError(f"VerificationConfig needs min_rival_contradiction_rate in [0, 1] and min_distinct >= 0, "
                              f"got {self.min_rival_contradiction_rate}, {self.min_distinct}")
+        if self.threads < 1:
+            raise ValueError(f"VerificationConfig.threads must be >= 1, got {self.threads}")
         if self.covariance_scale <= 0:
             raise ValueError(f"VerificationConfig.covariance_scale must be > 0, got {self.covariance_scale}")
         if self.max_ratio is not None and not 0 < self.max_ratio <= 1:
@@ -125,6 +130,15 @@ class ImageMatches:
     pids: np.ndarray        # (M,) point3D ids
     scores: np.ndarray      # (M,) C_f of the match
     ratio: np.ndarray | None = None  # (M,) second-best / best C_f (None when not computed)
+
+
+@dataclass(frozen=True)
+class PreparedHypotheses:
+    """The group PnPs of one query, submitted ahead (:meth:`Verifier.prepare`): one source and one pending
+    ``(pose, inlier mask) | None`` per covisibility group with enough matches, in group order."""
+
+    sources: tuple[str, ...] = ()
+    solves: tuple[Pending, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -283,14 +297,19 @@ class Candidates:
         return Hypothesis(pose, n, source, frozenset(np.flatnonzero(err <= support_px).tolist()))
 
 
-def _cached(guided: Callable[[Pose], GuidedScore]) -> Callable[[Pose], GuidedScore]:
-    """``guided`` computed once per pose object (the refusal rule and the places share the scores)."""
-    scores: dict[int, tuple[Pose, GuidedScore]] = {}
+def _cached(guided: Callable[[Pose], GuidedScore], pool: SolvePool | None = None,
+            ahead: Sequence[Pose] = ()) -> Callable[[Pose], GuidedScore]:
+    """``guided`` computed once per pose object (the refusal rule and the places share the scores); the
+    scores of ``ahead`` are submitted to ``pool`` at once (they run on its threads while others are used)."""
+    scores: dict[int, tuple[Pose, Pending]] = {}
+    for pose in ahead:
+        if pool is not None and id(pose) not in scores:
+            scores[id(pose)] = (pose, pool.submit(guided, pose))
 
     def score(pose: Pose) -> GuidedScore:
         if id(pose) not in scores:
-            scores[id(pose)] = (pose, guided(pose))
-        return scores[id(pose)][1]
+            scores[id(pose)] = (pose, Pending(call=lambda: guided(pose)))
+        return scores[id(pose)][1].result()
     return score
 
 
@@ -303,30 +322,37 @@ class Verifier:
 
     def __init__(self, config: VerificationConfig = VerificationConfig()) -> None:
         self.config = config
+        self.pool = SolvePool(config.threads)
 
     def verify(self, groups: Sequence[ImageMatches], keypoints: np.ndarray, camera: Camera,
                points_xyz: Callable[[np.ndarray], np.ndarray],
                solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
                merged_pose: Pose, shared: Callable[[int], dict[int, int]],
                guided: Callable[[Pose], GuidedScore] | None = None, choose: Chooser | None = None,
-               extra: Sequence[ImageMatches] = ()) -> Verdict:
+               extra: Sequence[ImageMatches] = (), prepared: PreparedHypotheses | None = None) -> Verdict:
         """Score the merged pose and one PnP hypothesis per covisibility group of the retrieved images
         on all candidate correspondences; accept the best only when it clearly beats every disagreeing
         one (see module doc); ``guided`` scores a pose against the whole map (:mod:`semcond_core.guided`).
         An ambiguous query's places go to ``choose`` (when given): a place it picks is accepted instead
-        of the refusal, provided it is a near one the whole map does not clearly contradict (:meth:`_chosen`)."""
+        of the refusal, provided it is a near one the whole map does not clearly contradict (:meth:`_chosen`).
+        ``prepared``: the group PnPs of these ``groups`` / ``extra`` submitted ahead (:meth:`prepare`)."""
         cfg = self.config
         cands = Candidates.of(list(groups) + list(extra), keypoints, points_xyz)
-        support = lambda pose: cands.support(pose, camera, cfg.support_px)  # noqa: E731
-        hyps = self.hypotheses(groups, cands, keypoints, camera, points_xyz, solve, merged_pose, shared, extra)
-        all_q, all_p = cands.q, cands.p
+        hyps = self.hypotheses(groups, cands, keypoints, camera, points_xyz, solve, merged_pose, shared, extra,
+                               prepared)
         hyps.sort(key=lambda h: -h.support)
         win = hyps[0]
         rivals = [h for h in hyps[1:] if not self._agree(h, win)]
         s2 = rivals[0].support if rivals else 0
         stats = {"hypotheses": float(len(hyps)), "winner_support": float(win.support), "runner_up_support": float(s2)}
         common = dict(winner_support=win.support, runner_up_support=s2, num_hypotheses=len(hyps), stats=stats)
-        scored = None if guided is None else _cached(guided)
+        # what the decision may need, submitted at once to the pool's threads (read in the sequential order)
+        # while the caller's thread scores the winner on the whole map: the near rivals' whole-map scores and
+        # the re-solve of a winning group
+        near = [r for r in rivals if win.support < cfg.ignore_margin * r.support]
+        scored = None if guided is None else _cached(guided, self.pool, [h.pose for h in near])
+        resolved = {id(win): self._resolve(win, cands, camera, keypoints, points_xyz, solve)} \
+            if win.source != "merged" else {}
         reason = self._refusal(win, rivals, scored)
         repeated = "" if reason else self._repeated_only(win, scored)
         note = ""
@@ -346,13 +372,8 @@ class Verifier:
         # the winner's own correspondences: per keypoint its best-fitting candidate
         pose = win.pose
         if win.source != "merged":
-            _, err = support(pose)
-            ok = err <= cfg.support_px
-            order = np.lexsort((err[ok], all_q[ok]))
-            qq, pp = all_q[ok][order], all_p[ok][order]
-            first = np.r_[True, qq[1:] != qq[:-1]] if len(qq) else np.zeros(0, bool)
-            qq, pp = qq[first], pp[first]
-            ret = solve(keypoints[qq].astype(np.float64), points_xyz(pp), True) if len(qq) >= 4 else None
+            pending = resolved.get(id(win)) or self._resolve(win, cands, camera, keypoints, points_xyz, solve)
+            qq, pp, ret = pending.result()
             if ret is None:
                 return Verdict(False, "ambiguous: the winning hypothesis does not re-solve", hypotheses=weighed,
                                **common)
@@ -362,6 +383,22 @@ class Verifier:
             q_w = p_w = None
         factor = cfg.covariance_scale * (1.0 + cfg.ambiguity_inflation * s2 / max(win.support, 1))
         return Verdict(True, "", pose, q_w, p_w, factor, hypotheses=weighed, disambiguated=note, **common)
+
+    def _resolve(self, win: Hypothesis, cands: Candidates, camera: Camera, keypoints: np.ndarray,
+                 points_xyz: Callable[[np.ndarray], np.ndarray],
+                 solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None]) -> Pending:
+        """The winner's own correspondences — per keypoint its best-fitting candidate within ``support_px`` —
+        and the final solve on them, submitted to the pool: pending ``(query idx, point ids, solve's result)``."""
+        _, err = cands.support(win.pose, camera, self.config.support_px)
+        ok = err <= self.config.support_px
+        order = np.lexsort((err[ok], cands.q[ok]))
+        qq, pp = cands.q[ok][order], cands.p[ok][order]
+        first = np.r_[True, qq[1:] != qq[:-1]] if len(qq) else np.zeros(0, bool)
+        qq, pp = qq[first], pp[first]
+        if len(qq) < 4:
+            return Pending(call=lambda: (qq, pp, None))
+        p2d, p3d = keypoints[qq].astype(np.float64), points_xyz(pp)
+        return self.pool.submit(lambda: (qq, pp, solve(p2d, p3d, True)))
 
     def _places(self, hyps: Sequence[Hypothesis]) -> list[list[Hypothesis]]:
         """Hypotheses (best supported first) grouped into places: each joins the first place whose best
@@ -411,29 +448,44 @@ class Verifier:
                    camera: Camera, points_xyz: Callable[[np.ndarray], np.ndarray],
                    solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
                    merged_pose: Pose, shared: Callable[[int], dict[int, int]],
-                   extra: Sequence[ImageMatches] = ()) -> list[Hypothesis]:
+                   extra: Sequence[ImageMatches] = (), prepared: PreparedHypotheses | None = None) -> list[Hypothesis]:
         """The merged pose and one PnP pose per covisibility group of ``groups``' map images (and, apart,
-        of ``extra``'s), each scored on all candidate correspondences ``cands``."""
+        of ``extra``'s), each scored on all candidate correspondences ``cands`` (``prepared``: the group
+        PnPs already submitted by :meth:`prepare` for the same arguments)."""
         cfg = self.config
-        groups = [g for g in groups if len(g.q)]
+        if prepared is None:
+            prepared = self.prepare(groups, keypoints, points_xyz, solve, shared, extra)
         hyps = [cands.hypothesis(merged_pose, "merged", camera, cfg.support_px)]
+        for source, pending in zip(prepared.sources, prepared.solves):
+            ret = pending.result()
+            if ret is not None:
+                hyps.append(cands.hypothesis(ret[0], source, camera, cfg.support_px))
+        return hyps
+
+    def prepare(self, groups: Sequence[ImageMatches], keypoints: np.ndarray,
+                points_xyz: Callable[[np.ndarray], np.ndarray],
+                solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
+                shared: Callable[[int], dict[int, int]], extra: Sequence[ImageMatches] = ()) -> PreparedHypotheses:
+        """Submit the PnP of every covisibility group of ``groups``' map images (and, apart, of ``extra``'s)
+        with at least ``min_group_matches`` matches to the verifier's :class:`SolvePool`. They need neither
+        the merged pose nor each other, so the localizer calls this before its merged PnP."""
+        cfg = self.config
+        if not cfg.hypotheses:
+            return PreparedHypotheses()
         comps: list[tuple[list[int], dict[int, ImageMatches]]] = []
-        for gs, alone_ok in ((groups, False), ([g for g in extra if len(g.q)], True)):
+        for gs, alone_ok in (([g for g in groups if len(g.q)], False), ([g for g in extra if len(g.q)], True)):
             by_image = {g.image: g for g in gs}
             cs = group_images(list(by_image), shared, cfg.min_group_shared)
             if len(cs) > 1 or alone_ok:                      # one group of the first k = the merged hypothesis
                 comps += [(c, by_image) for c in cs]
-        if cfg.hypotheses:
-            for comp, by_image in comps:
-                q, p = merge_best([by_image[i] for i in comp])[:2]
-                if len(q) < cfg.min_group_matches:
-                    continue
-                ret = solve(keypoints[q].astype(np.float64), points_xyz(p), False)
-                if ret is None:
-                    continue
-                hyps.append(cands.hypothesis(ret[0], "group:" + ",".join(map(str, sorted(comp))), camera,
-                                             cfg.support_px))
-        return hyps
+        sources, solves = [], []
+        for comp, by_image in comps:
+            q, p = merge_best([by_image[i] for i in comp])[:2]
+            if len(q) < cfg.min_group_matches:
+                continue
+            sources.append("group:" + ",".join(map(str, sorted(comp))))
+            solves.append(self.pool.submit(solve, keypoints[q].astype(np.float64), points_xyz(p), False))
+        return PreparedHypotheses(tuple(sources), tuple(solves))
 
     def _refusal(self, win: Hypothesis, rivals: Sequence[Hypothesis],
                  guided: Callable[[Pose], GuidedScore] | None) -> str:

@@ -187,3 +187,35 @@ def test_repeated_track_frames_once_published_wrong_are_not(repeated_scene, tmp_
     assert before.wrong_count >= 2                    # measured: all three
     now = _run(loc, frames, feats, name, VerificationConfig())
     assert now.wrong_count == 0 and all(r.startswith("ambiguous: ") for r in now.reasons.values())
+
+
+def test_threaded_verification_gives_the_sequential_verdicts(repeated_scene):
+    """The group PnPs (submitted before the merged PnP), whole-map scores and re-solve on the verifier's
+    threads (``threads=2``, the default) give bit-identical results to one thread, on queries where groups
+    compete, rivals are scored and groups win; and the group PnPs do run on the pool's threads."""
+    import threading
+
+    from semcond_core.localization import Localizer
+
+    loc, test, feats, _ = repeated_scene
+    seq = Localizer(loc.bundle, loc.method, replace(loc.config, verification=VerificationConfig(threads=1)))
+    par = Localizer(loc.bundle, loc.method, replace(loc.config, verification=VerificationConfig(threads=2)))
+    seq._map_points = par._map_points = loc.map_points()
+    where: list[str] = []
+    solve_pose = par._solve_pose
+
+    def recording(*args, **kwargs):
+        where.append(threading.current_thread().name)
+        return solve_pose(*args, **kwargs)
+
+    par._solve_pose = recording
+    outcomes = []
+    for im in test:
+        a, b = seq.localize_features(feats[im.name], im.camera), par.localize_features(feats[im.name], im.camera)
+        assert (a.success, a.reason, a.num_inliers) == (b.success, b.reason, b.num_inliers), im.name
+        if a.success:
+            assert np.array_equal(a.pose.R, b.pose.R) and np.array_equal(a.pose.t, b.pose.t), im.name
+            assert np.array_equal(a.covariance, b.covariance), im.name
+        outcomes.append(a.success)
+    assert any(outcomes) and not all(outcomes)            # accepted and refused queries both compared
+    assert any(n.startswith("semcond-verify") for n in where)

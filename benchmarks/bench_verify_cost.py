@@ -1,0 +1,128 @@
+"""Cost of the verify stage, before/after in the same run: same queries, same map, round-robin.
+
+``python -m benchmarks.bench_verify_cost --scene NAME=DATASET@MAP_FRAMES@QUERY_FRAMES[@QUERY_DATASET] ...
+--json OUT`` builds each map once (``--work DIR``, the cache of :mod:`benchmarks.bench_verification`),
+extracts every query once, then localizes the cached features with each variant, round-robin per query
+(``--repeats`` times), so machine load hits them alike. ``reference`` is the verification as it was
+before issue #11's cost work (group PnPs one after another after the merged PnP, whole-map scores with the
+numpy path); ``default`` is today's. Per variant: median verify-stage and verify+PnP milliseconds (the
+group PnPs of ``default`` run during the merged PnP, so ``pnp+verify`` is the figure that counts), total
+``localize_features`` time, and the decision of every query compared with ``reference``'s: published /
+refused, refusal reason, pose and covariance (``identical`` means bit-equal).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from semcond_core.verification import VerificationConfig
+
+from .bench_verification import _build_map
+from .common import load_average, peak_rss_mb
+
+log = logging.getLogger(__name__)
+
+VARIANTS: dict[str, VerificationConfig] = {
+    "reference": VerificationConfig(threads=1),
+    "default": VerificationConfig(),
+}
+
+
+def _same(a, b) -> dict:
+    """How result ``b`` differs from ``a`` (the reference's)."""
+    out = {"success": a.success == b.success, "reason": a.reason == b.reason}
+    if a.success and b.success:
+        out["pose"] = bool(np.array_equal(a.pose.R, b.pose.R) and np.array_equal(a.pose.t, b.pose.t))
+        out["covariance"] = bool(a.covariance is None and b.covariance is None or
+                                 np.array_equal(a.covariance, b.covariance))
+    return out
+
+
+def run_scene(name: str, spec: str, work: Path, max_keypoints: int, variants: dict[str, VerificationConfig],
+              repeats: int) -> dict:
+    from semcond_core.datasets import load_dataset
+    from semcond_core.localization import Localizer, LocalizerConfig
+
+    dataset, map_frames, query_frames, *other = spec.split("@")
+    query_dataset = other[0] if other else dataset
+    slug = "".join(c if c.isalnum() else "_" for c in f"{dataset}@{map_frames}")[-60:]
+    map_dir = work / f"{slug}-conditioned-{max_keypoints}"
+    _build_map(dataset, map_frames, map_dir, "conditioned", max_keypoints)
+    base = Localizer.from_map(map_dir, LocalizerConfig())
+    locs = {k: Localizer(base.bundle, base.method, replace(base.config, verification=v)) for k, v in variants.items()}
+    for loc in locs.values():
+        loc._map_points = base.map_points()        # one index (and its twins) for all: built once, not timed
+    queries = load_dataset(query_dataset, query_frames).images
+    feats = [base.extract(im.load_image()) for im in queries]
+    for k, loc in locs.items():                    # warm-up: compiled kernels, thread pools
+        loc.localize_features(feats[0], queries[0].camera)
+    ms = {k: {"verify": [], "pnp+verify": [], "total": []} for k in variants}
+    diffs = {k: [] for k in variants}
+    for r in range(repeats):
+        for i, (im, f) in enumerate(zip(queries, feats)):
+            res = {}
+            order = list(locs) if (i + r) % 2 == 0 else list(locs)[::-1]
+            for k in order:
+                t = time.perf_counter()
+                res[k] = locs[k].localize_features(f, im.camera)
+                ms[k]["total"].append((time.perf_counter() - t) * 1e3)
+                ms[k]["verify"].append(res[k].timings_ms.get("verify", 0.0))
+                ms[k]["pnp+verify"].append(res[k].timings_ms.get("verify", 0.0) + res[k].timings_ms.get("pnp", 0.0))
+            if r == 0:
+                ref = res[next(iter(locs))]
+                for k in locs:
+                    d = _same(ref, res[k])
+                    if not all(d.values()):
+                        diffs[k].append({"name": im.name, **d, "reference": ref.reason[:200],
+                                         "this": res[k].reason[:200]})
+    out = {"dataset": dataset, "map_frames": map_frames, "query_frames": query_frames,
+           "query_dataset": query_dataset, "queries": len(queries), "repeats": repeats,
+           "map_points": len(base.map_points()), "variants": {}}
+    first = next(iter(locs))
+    for k in locs:
+        med = {s: float(np.median(v)) for s, v in ms[k].items()}
+        out["variants"][k] = {
+            "config": {f: getattr(variants[k], f) for f in ("threads",)},
+            "verify_ms_median": med["verify"], "pnp_verify_ms_median": med["pnp+verify"],
+            "total_ms_median": med["total"],
+            "ratio_pnp_verify_vs_reference": med["pnp+verify"] / max(np.median(ms[first]["pnp+verify"]), 1e-9),
+            "ratio_verify_vs_reference": med["verify"] / max(np.median(ms[first]["verify"]), 1e-9),
+            "decisions_differing": diffs[k], "identical": not diffs[k]}
+        log.info("%s %-10s verify %.1f ms, pnp+verify %.1f ms, total %.1f ms; %d decisions differ from %s",
+                 name, k, med["verify"], med["pnp+verify"], med["total"], len(diffs[k]), first)
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scene", action="append", required=True, help="NAME=DATASET@MAP_FRAMES@QUERY_FRAMES[@QUERY_DATASET]")
+    p.add_argument("--work", default="out/bench_verification", help="map cache directory")
+    p.add_argument("--max-keypoints", type=int, default=1024)
+    p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--json", required=True)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    variants = {k: VARIANTS[k] for k in args.variants.split(",")}
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    result = {"load_average_start": load_average(), "max_keypoints": args.max_keypoints, "scenes": {}}
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    for sc in args.scene:
+        name, spec = sc.split("=", 1)
+        result["scenes"][name] = run_scene(name, spec, work, args.max_keypoints, variants, args.repeats)
+        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+    result["load_average_end"] = load_average()
+    result["peak_rss_mb"] = peak_rss_mb()
+    Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

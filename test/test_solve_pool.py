@@ -1,0 +1,60 @@
+"""semcond_core.solve_pool: the verifier's threads give back results in the caller's order, and with one
+thread nothing runs until it is read (the sequential path)."""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from semcond_core.solve_pool import SolvePool
+
+
+def _slow_square(x: int, delay: float) -> tuple[int, str]:
+    time.sleep(delay)
+    return x * x, threading.current_thread().name
+
+
+def test_results_come_back_in_submission_order_from_the_pool_threads():
+    pool = SolvePool(2)
+    try:
+        # the first submitted finishes last: the results must still be read in submission order
+        pending = [pool.submit(_slow_square, i, d) for i, d in enumerate((0.05, 0.0, 0.01, 0.0))]
+        values = [p.result() for p in pending]
+    finally:
+        pool.close()
+    assert [v for v, _ in values] == [0, 1, 4, 9]
+    assert all(name.startswith("semcond-verify") for _, name in values)
+
+
+def test_one_thread_runs_nothing_until_read_and_then_in_the_callers_thread():
+    calls: list[int] = []
+    pool = SolvePool(1)
+    pending = [pool.submit(lambda i=i: calls.append(i) or (i, threading.current_thread().name)) for i in range(3)]
+    assert calls == []                                   # lazy: a refused query never pays for unread results
+    assert pending[2].result() == (2, threading.current_thread().name)
+    assert pending[0].result()[0] == 0 and calls == [2, 0]
+    assert pending[0].result()[0] == 0 and calls == [2, 0]   # computed once
+
+
+def test_pycolmap_pnp_on_the_pool_equals_the_inline_solve():
+    """The group PnPs run on the pool: pycolmap must give the same pose there as in the caller's thread
+    (a fixed RANSAC seed, no shared state), and run concurrently (it releases the GIL)."""
+    pycolmap = pytest.importorskip("pycolmap")
+    rng = np.random.default_rng(3)
+    cam = pycolmap.Camera(model="PINHOLE", width=640, height=480, params=[500.0, 500.0, 320.0, 240.0])
+    xyz = rng.uniform(-1, 1, (800, 3)) + [0.0, 0.0, 5.0]
+    uv = xyz[:, :2] / xyz[:, 2:] * 500.0 + [320.0, 240.0]
+    uv[:500] = rng.uniform(0, 480, (500, 2))             # 62 % outliers: RANSAC has to work
+    opts = pycolmap.AbsolutePoseEstimationOptions()
+    opts.ransac.random_seed = 0
+    solve = lambda: pycolmap.estimate_absolute_pose(uv, xyz, cam, opts)["cam_from_world"].matrix()  # noqa: E731
+    inline = solve()
+    pool = SolvePool(2)
+    try:
+        out = [p.result() for p in [pool.submit(solve) for _ in range(6)]]
+    finally:
+        pool.close()
+    for m in out:
+        np.testing.assert_array_equal(m, inline)
