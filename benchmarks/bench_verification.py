@@ -216,6 +216,7 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
             "total_ms_median": total, "latency_ratio_vs_today": total / base_total if base_total else None,
             "refusals": sorted({r.split(":")[0] for r in why[k].values()}),
             "failed": why[k],
+            "errors": {n: [t, r] for n, t, r in m.errors if n in est[k]},   # published queries: (m, deg)
         }
         if k == "default":
             feats_of = dict(zip([im.name for im in queries], query_feats))
