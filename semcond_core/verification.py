@@ -202,7 +202,23 @@ def merge_best(groups: Sequence[ImageMatches]) -> tuple[np.ndarray, np.ndarray, 
     q = np.concatenate([g.q for g in groups])
     p = np.concatenate([g.pids for g in groups])
     s = np.concatenate([g.scores for g in groups])
-    order = np.lexsort((-s, q))            # by query keypoint, best score first
+    if not np.all(np.isfinite(s)):         # the sort's order for NaN scores
+        return _merge_best_sorted(q, p, s)
+    # O(M): per keypoint the best score, then the first row (concatenation order) that reaches it — the rows
+    # the stable sort by (keypoint, -score) keeps, ~5x faster at 3000 rows (test_verification)
+    k = int(q.max()) + 1
+    best = np.full(k, -np.inf, s.dtype)
+    np.maximum.at(best, q, s)
+    top = np.flatnonzero(s == best[q])
+    first = np.full(k, len(q), np.int64)
+    np.minimum.at(first, q[top], top)
+    rows = first[first < len(q)]
+    return q[rows], p[rows], s[rows]
+
+
+def _merge_best_sorted(q: np.ndarray, p: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`merge_best` by a stable sort (by query keypoint, best score first): the reference."""
+    order = np.lexsort((-s, q))
     q, p, s = q[order], p[order], s[order]
     first = np.r_[True, q[1:] != q[:-1]]
     return q[first], p[first], s[first]
@@ -290,7 +306,7 @@ class Candidates:
     def support(self, pose: Pose, camera: Camera, support_px: float) -> tuple[int, np.ndarray]:
         """(query keypoints with a candidate reprojecting within ``support_px``, error per row)."""
         err = reprojection_errors(pose, self.p2d, self.p3d, camera)
-        return int(len(np.unique(self.q[err <= support_px]))), err
+        return int(np.count_nonzero(np.bincount(self.q[err <= support_px]))), err
 
     def hypothesis(self, pose: Pose, source: str, camera: Camera, support_px: float) -> Hypothesis:
         n, err = self.support(pose, camera, support_px)

@@ -21,6 +21,24 @@ def test_merge_best_keeps_the_best_candidate_per_keypoint():
     assert len(merge_best([])[0]) == 0
 
 
+@pytest.mark.parametrize("seed", range(5))
+def test_merge_best_equals_the_stable_sort_with_ties_and_repeated_keypoints(seed):
+    """The O(M) merge keeps exactly the rows of the stable sort by (keypoint, -score): on a tie the first
+    image's candidate (scores drawn from a few values, so ties are frequent; keypoints repeat across images)."""
+    from semcond_core.verification import _merge_best_sorted
+
+    rng = np.random.default_rng(seed)
+    groups = [ImageMatches(i, rng.choice(200, 80, replace=False), rng.integers(0, 10 ** 6, 80),
+                           rng.choice(np.float32([0.5, 0.7, 0.7, 0.9]), 80)) for i in range(6)]
+    cat = [np.concatenate([getattr(g, f) for g in groups]) for f in ("q", "pids", "scores")]
+    ref = _merge_best_sorted(*cat)
+    for got, want in zip(merge_best(groups), ref):
+        assert np.array_equal(got, want)
+    nan = [ImageMatches(0, np.array([0, 0, 1]), np.array([5, 6, 7]), np.float32([np.nan, 0.5, 0.2]))]
+    assert [x.tolist() for x in merge_best(nan)[:2]] == [x.tolist() for x in _merge_best_sorted(
+        nan[0].q, nan[0].pids, nan[0].scores)[:2]]
+
+
 def test_filter_distinctive_drops_near_ties_only_when_asked():
     g = ImageMatches(0, np.arange(4), np.arange(4), np.ones(4, np.float32), np.array([0.5, 0.95, 0.9, 1.0]))
     assert len(filter_distinctive([g], None)[0].q) == 4
