@@ -35,6 +35,11 @@ the wrong one with many inliers. The stages here, each switchable in :class:`Ver
   disagreeing hypothesis has support ``s2`` against the winner's ``s1`` the covariance grows by
   ``1 + ambiguity_inflation · s2 / s1``.
 
+**Cost**: the group PnPs need neither the merged pose nor each other, so the localizer submits them
+(:meth:`Verifier.prepare`) to the verifier's :class:`~semcond_core.solve_pool.SolvePool` (``threads``) before its
+merged PnP; the near rivals' whole-map scores and a winning group's re-solve go there as soon as the winner is
+known. Results are read in the sequential order: the verdict is bit-identical to ``threads=1``.
+
 A refusal is ``Verdict(accepted=False, reason=...)`` whose ``reason`` starts with one of
 :data:`REFUSAL_KINDS`; the localizer turns it into a failed ``LocalizationResult``. An ``ambiguous``
 verdict carries the places it weighed (``Verdict.hypotheses``, :class:`WeighedHypothesis`); a caller's
