@@ -214,3 +214,19 @@ def test_reasoning_size_benchmark_tiny(tmp_path):
     assert by["L5xD256"]["ratio_to_reference"] == 1.0 and by["L5xD256"]["attention_keypoints"] is None
     assert by["L5xD256xK256"]["attention_keypoints"] == 256 and by["L5xD256xK256"]["params"] == by["L5xD256"]["params"]
     assert all(r["median_ms"] > 0 for r in rows)
+
+
+def test_verify_cost_benchmark_tiny(tmp_path):
+    """bench_verify_cost on the small 320×240 scene: both variants localize the same queries with the same
+    decisions (bit-equal poses), and the JSON says so with per-variant stage medians."""
+    import ros_utils
+
+    from benchmarks import bench_verify_cost
+
+    spec = f"7scenes:{ros_utils.scene_root()}@train@test"
+    out = bench_verify_cost.run_scene("tiny", spec, tmp_path, 256, bench_verify_cost.VARIANTS, repeats=1)
+    assert out["queries"] == 6 and set(out["variants"]) == {"reference", "default"}
+    ref, new = out["variants"]["reference"], out["variants"]["default"]
+    assert ref["config"]["threads"] == 1 and new["config"]["threads"] == 2
+    assert new["identical"] and not new["decisions_differing"]
+    assert all(v["total_ms_median"] >= v["pnp_verify_ms_median"] >= v["verify_ms_median"] > 0 for v in (ref, new))
