@@ -12,7 +12,9 @@ queries localized in trajectory order (dataset order) with the last published po
 it narrows retrieval, picks the one prior-consistent place of an ambiguous query and gates — with stamps
 ``Δt`` apart, ``Δt`` the smallest at which the trajectory's fastest step (translation and rotation) stays
 within ``--sequence-speed-fraction`` of the gate's ``max_speed_mps`` / ``max_angular_dps``. Sequence
-variants: ``seq-default`` (as the node), ``seq-no-disambiguation`` (prior retrieval and gate only).
+variants: ``seq-default`` (as the node: choice by the prior and the prior-guided hypothesis source),
+``seq-choose-only`` (without the prior-guided hypotheses: the node before issue #11c), ``seq-no-disambiguation``
+(gate only), ``seq-before`` (prior retrieval and gate).
 """
 from __future__ import annotations
 
@@ -26,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from semcond_core.gating import GateConfig
+from semcond_core.prior_hypothesis import PriorSourceConfig
 from semcond_core.verification import VerificationConfig
 
 from .common import load_average, peak_rss_mb
@@ -51,12 +54,13 @@ VARIANTS: dict[str, VerificationConfig] = {
 }
 
 
-#: name → (gate, prior retrieval): ``seq-before`` is the node before the prior disambiguated (it retrieved
-#: the map images near the prior)
-SEQUENCE_VARIANTS: dict[str, tuple[GateConfig, bool]] = {
-    "seq-before": (GateConfig(disambiguate=False), True),
-    "seq-no-disambiguation": (GateConfig(disambiguate=False), False),
-    "seq-default": (GateConfig(), False),
+#: name → (gate, prior retrieval, prior-guided hypotheses): ``seq-before`` is the node before the prior
+#: disambiguated (it retrieved the map images near the prior)
+SEQUENCE_VARIANTS: dict[str, tuple[GateConfig, bool, PriorSourceConfig | None]] = {
+    "seq-before": (GateConfig(disambiguate=False), True, None),
+    "seq-no-disambiguation": (GateConfig(disambiguate=False), False, None),
+    "seq-choose-only": (GateConfig(), False, None),
+    "seq-default": (GateConfig(), False, PriorSourceConfig()),
 }
 
 
@@ -73,7 +77,8 @@ def sequence_dt(poses: list, gate: GateConfig, fraction: float) -> tuple[float, 
     return float(dt), float(steps[:, 0].max() / dt), float(steps[:, 1].max() / dt)
 
 
-def run_sequence(loc, queries, feats: list, gate: GateConfig, fraction: float, prior_retrieval: bool = False) -> dict:
+def run_sequence(loc, queries, feats: list, gate: GateConfig, fraction: float, prior_retrieval: bool = False,
+                 source: PriorSourceConfig | None = None) -> dict:
     """Localize ``queries`` in order as the node does (module doc); published poses scored like the rest."""
     from semcond_core.evaluation import evaluate_localization
     from semcond_core.gating import PoseGate
@@ -81,25 +86,32 @@ def run_sequence(loc, queries, feats: list, gate: GateConfig, fraction: float, p
     from semcond_core.verification import pose_distance
 
     dt, v, w = sequence_dt([im.cam_from_world for im in queries], gate, fraction)
-    tracker = Tracker(loc, PoseGate(gate), prior_retrieval=prior_retrieval)
-    est, cov, why, frames, ms = {}, {}, {}, [], []
+    tracker = Tracker(loc, PoseGate(gate), prior_retrieval=prior_retrieval, prior_hypotheses=source)
+    est, cov, why, frames, ms, source_ms = {}, {}, {}, [], [], []
     for k, (im, f) in enumerate(zip(queries, feats)):
         t = time.perf_counter()
         tr = tracker.step(f, im.camera, k * dt)
         ms.append((time.perf_counter() - t) * 1e3)
         r = tr.result
+        source_ms.append(float((r.timings_ms or {}).get("prior_source", 0.0)))
         err = pose_distance(r.pose, im.cam_from_world) if r.success else None
         frames.append({"name": im.name, "published": r.success, "gate": tr.gate_state,
                        "disambiguated": tr.disambiguated, "reason": r.reason[:300],
+                       "prior_hypothesis": bool(r.success and "prior-guided hypothesis" in r.disambiguated),
                        "error_m": None if err is None else round(err[0], 4),
-                       "error_deg": None if err is None else round(err[1], 2)})
+                       "error_deg": None if err is None else round(err[1], 2), "prior_source_ms": round(source_ms[-1], 2)})
         if r.success:
             est[im.name], cov[im.name] = r.pose, r.covariance
         else:
             why[im.name] = r.reason
     j = evaluate_localization(est, {im.name: im.cam_from_world for im in queries}, cov, why).to_json()
     n = len(queries)
-    return {"gate": asdict(gate), "prior_retrieval": prior_retrieval, "dt_s": dt, "fastest_mps": v, "fastest_dps": w, "speed_fraction": fraction,
+    ran = [m for m in source_ms if m > 0]
+    return {"gate": asdict(gate), "prior_retrieval": prior_retrieval, "prior_hypotheses": asdict(source) if source else None,
+            "prior_source_runs": len(ran), "prior_source_ms_median_when_run": float(np.median(ran)) if ran else 0.0,
+            "prior_source_ms_mean_per_frame": float(np.mean(source_ms)) if source_ms else 0.0,
+            "prior_hypothesis_published": sum(f["prior_hypothesis"] for f in frames),
+            "dt_s": dt, "fastest_mps": v, "fastest_dps": w, "speed_fraction": fraction,
             "localized_fraction": j["localized_fraction"], "wrong_count": j["wrong_count"],
             "wrong_names": j["wrong_names"], "correct_fraction": j["localized_fraction"] - j["wrong_count"] / n,
             "held": sum(f["gate"] == "held" for f in frames),
@@ -156,7 +168,8 @@ def explain(loc, feats, camera, gt) -> list[dict]:
 
 
 def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
-              variants: dict[str, VerificationConfig], sequence: dict[str, tuple[GateConfig, bool]] | None = None,
+              variants: dict[str, VerificationConfig],
+              sequence: dict[str, tuple[GateConfig, bool, PriorSourceConfig | None]] | None = None,
               speed_fraction: float = 0.75) -> dict:
     from semcond_core.datasets import load_dataset
     from semcond_core.evaluation import evaluate_localization
@@ -227,9 +240,9 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
                  name, k, j["localized_fraction"], j["wrong_count"], j["within_3sigma_fraction"],
                  100 * (j["median_translation_m"] or np.inf), total, e0)
     seq_loc = Localizer(base.bundle, base.method, base.config)     # default verification, as the node
-    for k, (gate, by_prior) in (sequence or {}).items():
+    for k, (gate, by_prior, source) in (sequence or {}).items():
         r = out.setdefault("sequence", {})[k] = run_sequence(seq_loc, queries, query_feats, gate, speed_fraction,
-                                                             by_prior)
+                                                             by_prior, source)
         log.info("%s %-22s dt %.3f s (≤ %.2f m/s, %.0f deg/s): correct %.3f wrong %d held %d refused %d "
                  "disambiguated %d", name, k, r["dt_s"], r["fastest_mps"], r["fastest_dps"], r["correct_fraction"],
                  r["wrong_count"], r["held"], r["refused"], r["disambiguated"])

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 from .motion import predict
+from .prior_hypothesis import Prediction
 from .types import Pose
 from .verification import Choice, WeighedHypothesis, pose_distance
 
@@ -49,13 +50,16 @@ class GateConfig:
     max_prior_age_s: float = 1.0      # … while the last pose accepted on its own evidence is this recent,
     predict_m: float = 0.25           # … and it lies this close to the constant-velocity prediction
     predict_deg: float = 10.0
+    predict_accel_mps2: float = 0.0   # … plus ½ a h² for the time h since the last published pose (an
+    predict_accel_dps2: float = 0.0   #     unmodelled acceleration; 0 = a fixed tolerance)
 
     def __post_init__(self) -> None:
         if self.max_speed_mps <= 0 or self.max_angular_dps <= 0:
             raise ValueError("GateConfig: max_speed_mps and max_angular_dps must be > 0")
         if self.slack_m < 0 or self.slack_deg < 0:
             raise ValueError("GateConfig: slack_m and slack_deg must be ≥ 0")
-        if not (self.max_prior_age_s >= 0 and self.predict_m > 0 and self.predict_deg > 0):
+        if not (self.max_prior_age_s >= 0 and self.predict_m > 0 and self.predict_deg > 0 and
+                self.predict_accel_mps2 >= 0 and self.predict_accel_dps2 >= 0):
             raise ValueError(f"GateConfig: max_prior_age_s must be ≥ 0, predict_m and predict_deg > 0, got "
                              f"{self.max_prior_age_s}, {self.predict_m}, {self.predict_deg}")
         if int(self.confirm_frames) < 1:
@@ -92,28 +96,37 @@ class PoseGate:
         self._anchor_s = None
         self._published = []
 
-    def choose(self, places: Sequence[WeighedHypothesis], stamp_s: float) -> Choice | None:
-        """The one of an ambiguous query's ``places`` consistent with the prior (module doc), or None."""
+    def prediction(self, stamp_s: float) -> Prediction | None:
+        """The constant-velocity pose at ``stamp_s`` and its tolerance, while the prior may be used (module
+        doc: disambiguation on, a recent anchor, no held pose pending, two published poses before ``stamp_s``);
+        else None."""
         cfg = self.config
         if not (cfg.enabled and cfg.disambiguate) or self._prior is None or self._pending or \
-                self._anchor_s is None or len(places) < 2:
+                self._anchor_s is None or len(self._published) < 2:
             return None
-        age = float(stamp_s) - self._anchor_s
-        if not 0.0 <= age <= cfg.max_prior_age_s or len(self._published) < 2:
+        if not 0.0 <= float(stamp_s) - self._anchor_s <= cfg.max_prior_age_s:
             return None
         (p0, s0), (p1, s1) = self._published
         if not s0 < s1 <= float(stamp_s):
+            return None
+        h = float(stamp_s) - s1
+        return Prediction(predict(p0, s0, p1, s1, float(stamp_s)), cfg.predict_m + 0.5 * cfg.predict_accel_mps2 * h * h,
+                          cfg.predict_deg + 0.5 * cfg.predict_accel_dps2 * h * h)
+
+    def choose(self, places: Sequence[WeighedHypothesis], stamp_s: float) -> Choice | None:
+        """The one of an ambiguous query's ``places`` consistent with the prior (module doc), or None."""
+        pred = self.prediction(stamp_s) if len(places) >= 2 else None
+        if pred is None:
             return None
         verdicts = [self._consistent(self._prior, (h.pose, float(stamp_s))) for h in places]
         ok = [i for i, (good, _) in enumerate(verdicts) if good]
         if len(ok) != 1:
             return None
         i = ok[0]
-        pred = predict(p0, s0, p1, s1, float(stamp_s))
-        off = [pose_distance(h.pose, pred) for h in places]
-        if off[i][0] > cfg.predict_m or off[i][1] > cfg.predict_deg:
+        off = [pose_distance(h.pose, pred.pose) for h in places]
+        if off[i][0] > pred.sigma_m or off[i][1] > pred.sigma_deg:
             return None
-        if any(d <= 2 * cfg.predict_m and a <= 2 * cfg.predict_deg for j, (d, a) in enumerate(off) if j != i):
+        if any(d <= 2 * pred.sigma_m and a <= 2 * pred.sigma_deg for j, (d, a) in enumerate(off) if j != i):
             return None
         return Choice(i, f"disambiguated_by_prior: place {i + 1} of {len(places)} ({places[i].support} supporting "
                          f"keypoints) {verdicts[i][1]} and {off[i][0]:.2f} m / {off[i][1]:.1f} deg from the "

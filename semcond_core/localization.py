@@ -21,7 +21,7 @@ import math
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -32,6 +32,10 @@ from .mapbundle import MapBundle, camera_to_pycolmap, pose_from_rigid3d
 from .retrieval import prior_candidates, retrieve, tiny_image_descriptor
 from .types import Camera, Features, LocalizationResult, Pose
 from .verification import Chooser, ImageMatches, VerificationConfig, Verifier, filter_distinctive, merge_best
+
+#: the tracking prior's 2D–3D matches for a query the verification refused (None: no recent prior), see
+#: :class:`semcond_core.prior_hypothesis.PriorHypothesisSource`
+PriorSource = Callable[[Features, Camera], "ImageMatches | None"]
 
 log = logging.getLogger(__name__)
 
@@ -116,10 +120,12 @@ class Localizer:
         return replace(res, timings_ms=timings)
 
     def localize_features(self, features: Features, camera: Camera, prior: Pose | None = None,
-                          choose: Chooser | None = None) -> LocalizationResult:
+                          choose: Chooser | None = None, prior_source: PriorSource | None = None) -> LocalizationResult:
         """Localize from already extracted query features (see :meth:`extract`). ``choose`` may pick one
         place of a query the verification finds ambiguous (:class:`~semcond_core.verification.Verifier`;
-        the node's tracking prior, :meth:`semcond_core.gating.PoseGate.choose`)."""
+        the node's tracking prior, :meth:`semcond_core.gating.PoseGate.choose`). ``prior_source``: for a query
+        refused as ``ambiguous``, matches guided by the tracking prior; the verification runs again with
+        them as one more hypothesis, and a pose it then accepts is marked ``disambiguated`` (never an anchor)."""
         t0 = time.perf_counter()
         self._check_camera(camera, tuple(features.image_size))
         timings = {"retrieval": 0.0, "matching": 0.0, "pnp": 0.0}
@@ -130,7 +136,7 @@ class Localizer:
             t = time.perf_counter()
             cand = prior_candidates(self.bundle, prior, self.config.prior_k)
             timings["retrieval"] += (time.perf_counter() - t) * 1e3
-            res = self._attempt(features, camera, cand, timings, t0, choose)
+            res = self._attempt(features, camera, cand, timings, t0, choose, prior_source=prior_source)
             if res.success or not self.config.fallback_to_retrieval:
                 return res
             notes = f"pose prior failed ({res.reason}); used global retrieval"
@@ -141,7 +147,7 @@ class Localizer:
         k, more = self.config.retrieval_k, self.config.verification.extra_images if self.config.verification.enabled else 0
         cand = retrieve(features.global_descriptor, self.bundle.global_descriptors, k + more)
         timings["retrieval"] += (time.perf_counter() - t) * 1e3
-        res = self._attempt(features, camera, cand[:k], timings, t0, choose, cand[k:])
+        res = self._attempt(features, camera, cand[:k], timings, t0, choose, cand[k:], prior_source)
         if notes:
             res = replace(res, reason=f"{notes}: {res.reason}" if res.reason else notes)
         return res
@@ -231,7 +237,8 @@ class Localizer:
             return None
 
     def _attempt(self, features: Features, camera: Camera, candidates: np.ndarray, timings: dict,
-                 t0: float, choose: Chooser | None = None, extra: Sequence[int] = ()) -> LocalizationResult:
+                 t0: float, choose: Chooser | None = None, extra: Sequence[int] = (),
+                 prior_source: PriorSource | None = None) -> LocalizationResult:
         cfg = self.config
         vcfg = cfg.verification
         names = tuple(self.bundle.names[int(i)] for i in candidates)
@@ -277,11 +284,16 @@ class Localizer:
         if vcfg.enabled:
             t = time.perf_counter()
             extra_groups = self.image_matches(features, extra) if len(extra) else []
-            verdict = self.verifier.verify(groups, features.keypoints, camera, self.bundle.points_xyz,
-                                           lambda a, b, final: self._solve_pose(a, b, camera, final), pose,
-                                           self._shared_points,
-                                           self._guided_scorer(features, camera) if vcfg.whole_map else None,
-                                           choose, extra_groups)
+            scorer = self._guided_scorer(features, camera) if vcfg.whole_map else None
+            verify = lambda prior_matches=None: self.verifier.verify(  # noqa: E731
+                groups, features.keypoints, camera, self.bundle.points_xyz,
+                lambda a, b, final: self._solve_pose(a, b, camera, final), pose, self._shared_points, scorer,
+                choose, extra_groups, prior_matches)
+            verdict = verify()
+            if not verdict.accepted and prior_source is not None and verdict.reason.startswith("ambiguous"):
+                t_prior = time.perf_counter()
+                verdict = self._with_prior_source(verdict, verify, prior_source(features, camera))
+                timings["prior_source"] = (time.perf_counter() - t_prior) * 1e3
             if verdict.accepted and verdict.q is not None:   # another hypothesis won: its own solution
                 pose, q = verdict.pose, verdict.q
                 p2d, p3d = features.keypoints[q].astype(np.float64), self.bundle.points_xyz(verdict.pids)
@@ -315,6 +327,19 @@ class Localizer:
         timings["total"] = (time.perf_counter() - t0) * 1e3
         return LocalizationResult(True, pose, n_inl, n, cov, dict(timings), names, "",
                                   verdict.disambiguated if vcfg.enabled else "")
+
+    @staticmethod
+    def _with_prior_source(verdict, verify: Callable, matches: ImageMatches | None):
+        """The verdict once the prior-guided ``matches`` are weighed too (``verify(matches)``); an accepted pose
+        is marked ``disambiguated``: the prior helped, so it is no anchor."""
+        if matches is None:
+            return verdict
+        again = verify(matches)
+        note = f"with the prior-guided hypothesis ({len(matches.q)} matches)"
+        if again.accepted:
+            return replace(again, disambiguated=f"{again.disambiguated} [{note}]" if again.disambiguated else
+                           f"prior_hypothesis: accepted {note}")
+        return replace(again, reason=f"{again.reason} [{note}]")
 
     def map_points(self) -> MapPoints:
         """The map's points indexed for whole-map scoring, with their twins (built on first use: reads every

@@ -9,7 +9,9 @@ Retrieval stays global (by appearance) unless ``prior_retrieval``: retrieving th
 instead hides the other places from the verification — its hypotheses then all come from around the prior,
 so a view of another wall that looks like the one the prior faces has no rival and is accepted. Measured on
 the repeated-structure trajectories (README, *No confidently wrong pose*): 5 / 10 wrong poses published
-with prior retrieval, none without.
+with prior retrieval, none without. Instead, when the verification refuses a frame as ``ambiguous`` while the
+prior is recent (:meth:`PoseGate.prediction`), ``prior_hypotheses`` adds the place the prior predicts to the
+places it weighs (:mod:`semcond_core.prior_hypothesis`) — next to the retrieved ones, never instead of them.
 """
 from __future__ import annotations
 
@@ -19,8 +21,9 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from .gating import PoseGate
+from .prior_hypothesis import PriorHypothesisSource, PriorSourceConfig
 from .types import Camera, Features, LocalizationResult
-from .verification import Choice, WeighedHypothesis
+from .verification import Choice, ImageMatches, WeighedHypothesis
 
 
 @dataclass(frozen=True)
@@ -42,11 +45,14 @@ class Tracker:
     sequence (stamps in seconds). ``lock`` guards the gate when another thread may reset it."""
 
     def __init__(self, localizer: Any, gate: PoseGate, lock: threading.Lock | None = None,
-                 prior_retrieval: bool = False) -> None:
+                 prior_retrieval: bool = False,
+                 prior_hypotheses: PriorSourceConfig | None = PriorSourceConfig()) -> None:
         self.localizer = localizer
         self.gate = gate
         self.prior_retrieval = prior_retrieval
         self._lock = lock if lock is not None else nullcontext()
+        self.source = None if prior_hypotheses is None or not prior_hypotheses.enabled else \
+            PriorHypothesisSource(localizer, prior_hypotheses)
 
     def step(self, features: Features, camera: Camera, stamp_s: float) -> TrackedFrame:
         with self._lock:
@@ -56,8 +62,13 @@ class Tracker:
             with self._lock:
                 return self.gate.choose(places, stamp_s)
 
+        def from_prior(f: Features, c: Camera) -> ImageMatches | None:
+            with self._lock:
+                pred = self.gate.prediction(stamp_s)
+            return None if pred is None or self.source is None else self.source.matches(pred, f, c)
+
         result = self.localizer.localize_features(features, camera, prior if self.prior_retrieval else None,
-                                                  choose=choose)
+                                                  choose=choose, prior_source=from_prior if self.source else None)
         return self.gated(result, stamp_s)
 
     def gated(self, result: LocalizationResult, stamp_s: float) -> TrackedFrame:

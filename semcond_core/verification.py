@@ -309,16 +309,20 @@ class Verifier:
                solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
                merged_pose: Pose, shared: Callable[[int], dict[int, int]],
                guided: Callable[[Pose], GuidedScore] | None = None, choose: Chooser | None = None,
-               extra: Sequence[ImageMatches] = ()) -> Verdict:
+               extra: Sequence[ImageMatches] = (), prior: ImageMatches | None = None) -> Verdict:
         """Score the merged pose and one PnP hypothesis per covisibility group of the retrieved images
         on all candidate correspondences; accept the best only when it clearly beats every disagreeing
         one (see module doc); ``guided`` scores a pose against the whole map (:mod:`semcond_core.guided`).
         An ambiguous query's places go to ``choose`` (when given): a place it picks is accepted instead
-        of the refusal, provided it is a near one the whole map does not clearly contradict (:meth:`_chosen`)."""
+        of the refusal, provided it is a near one the whole map does not clearly contradict (:meth:`_chosen`).
+        ``prior``: 2D–3D matches guided by the tracking prior (:mod:`semcond_core.prior_hypothesis`): candidates
+        like the others, and one more hypothesis (source ``prior``) weighed next to the retrieval-based ones."""
         cfg = self.config
-        cands = Candidates.of(list(groups) + list(extra), keypoints, points_xyz)
+        added = [prior] if prior is not None else []
+        cands = Candidates.of(list(groups) + list(extra) + added, keypoints, points_xyz)
         support = lambda pose: cands.support(pose, camera, cfg.support_px)  # noqa: E731
-        hyps = self.hypotheses(groups, cands, keypoints, camera, points_xyz, solve, merged_pose, shared, extra)
+        hyps = self.hypotheses(groups, cands, keypoints, camera, points_xyz, solve, merged_pose, shared, extra,
+                               prior)
         all_q, all_p = cands.q, cands.p
         hyps.sort(key=lambda h: -h.support)
         win = hyps[0]
@@ -411,9 +415,10 @@ class Verifier:
                    camera: Camera, points_xyz: Callable[[np.ndarray], np.ndarray],
                    solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
                    merged_pose: Pose, shared: Callable[[int], dict[int, int]],
-                   extra: Sequence[ImageMatches] = ()) -> list[Hypothesis]:
+                   extra: Sequence[ImageMatches] = (), prior: ImageMatches | None = None) -> list[Hypothesis]:
         """The merged pose and one PnP pose per covisibility group of ``groups``' map images (and, apart,
-        of ``extra``'s), each scored on all candidate correspondences ``cands``."""
+        of ``extra``'s, and of the ``prior``-guided matches), each scored on all candidate correspondences
+        ``cands``."""
         cfg = self.config
         groups = [g for g in groups if len(g.q)]
         hyps = [cands.hypothesis(merged_pose, "merged", camera, cfg.support_px)]
@@ -433,6 +438,10 @@ class Verifier:
                     continue
                 hyps.append(cands.hypothesis(ret[0], "group:" + ",".join(map(str, sorted(comp))), camera,
                                              cfg.support_px))
+        if prior is not None and len(prior.q) >= cfg.min_group_matches:
+            ret = solve(keypoints[prior.q].astype(np.float64), points_xyz(prior.pids), False)
+            if ret is not None:
+                hyps.append(cands.hypothesis(ret[0], "prior", camera, cfg.support_px))
         return hyps
 
     def _refusal(self, win: Hypothesis, rivals: Sequence[Hypothesis],
