@@ -78,14 +78,19 @@ def sequence_dt(poses: list, gate: GateConfig, fraction: float) -> tuple[float, 
 
 
 def run_sequence(loc, queries, feats: list, gate: GateConfig, fraction: float, prior_retrieval: bool = False,
-                 source: PriorSourceConfig | None = None) -> dict:
-    """Localize ``queries`` in order as the node does (module doc); published poses scored like the rest."""
+                 source: PriorSourceConfig | None = None, dt: float | None = None) -> dict:
+    """Localize ``queries`` in order as the node does (module doc); published poses scored like the rest.
+    ``dt``: the frame interval (default: from the trajectory's fastest step, :func:`sequence_dt`)."""
     from semcond_core.evaluation import evaluate_localization
     from semcond_core.gating import PoseGate
     from semcond_core.tracking import Tracker
     from semcond_core.verification import pose_distance
 
-    dt, v, w = sequence_dt([im.cam_from_world for im in queries], gate, fraction)
+    dt0, v, w = sequence_dt([im.cam_from_world for im in queries], gate, fraction)
+    if dt is None:
+        dt = dt0
+    else:
+        v, w = v * dt0 / dt, w * dt0 / dt
     tracker = Tracker(loc, PoseGate(gate), prior_retrieval=prior_retrieval, prior_hypotheses=source)
     est, cov, why, frames, ms, source_ms = {}, {}, {}, [], [], []
     for k, (im, f) in enumerate(zip(queries, feats)):

@@ -47,11 +47,11 @@ class GateConfig:
     slack_deg: float = 5.0
     confirm_frames: int = 3           # consecutive mutually consistent poses that confirm a relocation
     disambiguate: bool = True         # an ambiguous query's one prior-consistent place may be published …
-    max_prior_age_s: float = 1.0      # … while the last pose accepted on its own evidence is this recent,
+    max_prior_age_s: float = 3.0      # … while the last pose accepted on its own evidence is this recent,
     predict_m: float = 0.25           # … and it lies this close to the constant-velocity prediction
     predict_deg: float = 10.0
-    predict_accel_mps2: float = 0.0   # … plus ½ a h² for the time h since the last published pose (an
-    predict_accel_dps2: float = 0.0   #     unmodelled acceleration; 0 = a fixed tolerance)
+    predict_accel_mps2: float = 2.0   # … plus ½ a h² for the time h since the last published pose (an
+    predict_accel_dps2: float = 60.0  #     unmodelled acceleration; 0 = a fixed tolerance)
 
     def __post_init__(self) -> None:
         if self.max_speed_mps <= 0 or self.max_angular_dps <= 0:

@@ -292,8 +292,10 @@ class Localizer:
             verdict = verify()
             if not verdict.accepted and prior_source is not None and verdict.reason.startswith("ambiguous"):
                 t_prior = time.perf_counter()
-                verdict = self._with_prior_source(verdict, verify, prior_source(features, camera))
-                timings["prior_source"] = (time.perf_counter() - t_prior) * 1e3
+                matches = prior_source(features, camera)     # None: no recent prior, or too few matches
+                if matches is not None:
+                    verdict = self._with_prior_source(verify, matches)
+                    timings["prior_source"] = (time.perf_counter() - t_prior) * 1e3
             if verdict.accepted and verdict.q is not None:   # another hypothesis won: its own solution
                 pose, q = verdict.pose, verdict.q
                 p2d, p3d = features.keypoints[q].astype(np.float64), self.bundle.points_xyz(verdict.pids)
@@ -329,11 +331,9 @@ class Localizer:
                                   verdict.disambiguated if vcfg.enabled else "")
 
     @staticmethod
-    def _with_prior_source(verdict, verify: Callable, matches: ImageMatches | None):
+    def _with_prior_source(verify: Callable, matches: ImageMatches):
         """The verdict once the prior-guided ``matches`` are weighed too (``verify(matches)``); an accepted pose
         is marked ``disambiguated``: the prior helped, so it is no anchor."""
-        if matches is None:
-            return verdict
         again = verify(matches)
         note = f"with the prior-guided hypothesis ({len(matches.q)} matches)"
         if again.accepted:

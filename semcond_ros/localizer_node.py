@@ -83,8 +83,10 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "max_angular_dps": (120.0, "gate: fastest plausible camera rotation, degrees per second"),
     "confirm_frames": (3, "gate: consecutive mutually consistent held poses that confirm a relocation"),
     "disambiguate": (True, "gate: publish the one place of an ambiguous frame that is consistent with the prior"),
-    "max_prior_age_s": (1.0, "gate: disambiguate only while the last pose accepted on its own evidence is this "
+    "max_prior_age_s": (3.0, "gate: disambiguate only while the last pose accepted on its own evidence is this "
                              "recent (image stamps, seconds)"),
+    "prior_hypotheses": (True, "for a frame refused as ambiguous while the prior is recent, weigh the place the prior "
+                               "predicts too (whole-map points matched around the constant-velocity prediction)"),
     "prior_retrieval": (False, "retrieve the map images near the last published pose instead of by appearance "
                                "(unsafe with repeated structure: the other places go unseen by the verification)"),
 }
@@ -143,6 +145,7 @@ class Stats:
     gate_held: int = 0
     gate_relocated: int = 0
     disambiguated_by_prior: int = 0
+    prior_hypothesis: int = 0          # of those, published once the prior-guided hypothesis was weighed
 
     def count_malformed(self, reason: str) -> None:
         with self.lock:
@@ -285,8 +288,11 @@ def _make_node_class():
             self.prior_lock = threading.Lock()
             from semcond_core.tracking import Tracker
 
+            from semcond_core.prior_hypothesis import PriorSourceConfig
+
             self.tracker = Tracker(self.localizer, self.gate, self.prior_lock,  # prior: the gate's
-                                   prior_retrieval=bool(p["prior_retrieval"]))
+                                   prior_retrieval=bool(p["prior_retrieval"]),
+                                   prior_hypotheses=PriorSourceConfig() if p["prior_hypotheses"] else None)
             self._warned_map_camera = False
             self._last_accept = 0.0
             self._last_diag = (time.monotonic(), 0, 0)
@@ -533,6 +539,7 @@ def _make_node_class():
                 s.gate_held += gate_state == "held"
                 s.gate_relocated += gate_state == "relocated"
                 s.disambiguated_by_prior += tracked.disambiguated
+                s.prior_hypothesis += tracked.disambiguated and "prior-guided hypothesis" in result.disambiguated
                 s.latencies_ms.append(latency)
                 s.inliers.append(int(result.num_inliers))
                 for k, v in timings.items():
@@ -589,7 +596,8 @@ def _make_node_class():
                 }
                 vals.update({f"malformed_{k}": v for k, v in sorted(s.malformed_by_reason.items())})
                 vals.update({"gate_held": s.gate_held, "gate_relocated": s.gate_relocated,
-                             "disambiguated_by_prior": s.disambiguated_by_prior})
+                             "disambiguated_by_prior": s.disambiguated_by_prior,
+                             "prior_hypothesis": s.prior_hypothesis})
                 vals.update({f"refused_{k}": v for k, v in sorted(s.refused_by_kind.items())})
                 vals.update({f"time_{k}_ms": f"{np.mean(v):.2f}" for k, v in sorted(s.stage_ms.items())})
                 if s.errors and not s.last_success:

@@ -167,3 +167,19 @@ def test_constant_velocity_prediction_by_hand():
     assert d[0] < 1e-12 and d[1] < 1e-6
     with pytest.raises(ValueError):
         predict(at(0.0), 1.0, at(0.1), 1.0, 2.0)
+
+
+def test_prediction_tolerance_grows_with_the_time_since_the_last_pose():
+    """σ = predict_m + ½ a h² (h: time since the last published pose); with a = 0 it stays predict_m."""
+    import dataclasses
+
+    cfg = dataclasses.replace(CFG, max_speed_mps=2.0, max_prior_age_s=5.0, predict_m=0.1, predict_deg=5.0,
+                              predict_accel_mps2=2.0, predict_accel_dps2=40.0)
+    g = _tracked(cfg)
+    p = g.prediction(0.6)                                   # h = 0.5 s: 0.1 + 0.25 m, 5 + 5 deg
+    assert p is not None and abs(p.sigma_m - 0.35) < 1e-9 and abs(p.sigma_deg - 10.0) < 1e-9
+    assert abs(float(p.pose.center[0]) - 0.3) < 1e-9        # constant velocity: x = 0.05 + 0.5 m/s · 0.5 s
+    assert g.choose(_places(0.55, 3.0), 0.6) is not None    # 0.25 m from the prediction, inside σ = 0.35 …
+    fixed = _tracked(dataclasses.replace(cfg, predict_accel_mps2=0.0, predict_accel_dps2=0.0))
+    assert fixed.prediction(0.6).sigma_m == 0.1
+    assert fixed.choose(_places(0.55, 3.0), 0.6) is None    # … outside a fixed 0.1 m
