@@ -12,9 +12,12 @@ queries localized in trajectory order (dataset order) with the last published po
 it narrows retrieval, picks the one prior-consistent place of an ambiguous query and gates — with stamps
 ``Δt`` apart, ``Δt`` the smallest at which the trajectory's fastest step (translation and rotation) stays
 within ``--sequence-speed-fraction`` of the gate's ``max_speed_mps`` / ``max_angular_dps``. Sequence
-variants: ``seq-default`` (as the node: choice by the prior and the prior-guided hypothesis source),
-``seq-choose-only`` (without the prior-guided hypotheses: the node before issue #11c), ``seq-no-disambiguation``
-(gate only), ``seq-before`` (prior retrieval and gate).
+variants: ``seq-default`` (as the node: choice by the prior, the prior-guided hypothesis source, a prediction
+tolerance growing with the time since the last pose, ``max_prior_age_s`` 3 s), ``seq-source`` (the source with
+the gate of before: fixed tolerance, 1 s), ``seq-choose-only`` (the node before issue #11c: no source, fixed
+tolerance, 1 s), ``seq-no-disambiguation`` (gate only), ``seq-before`` (prior retrieval and gate).
+``--merge-sequence`` writes only the sequence records into an existing ``--json`` file (the per-query variants
+of an earlier run stay).
 """
 from __future__ import annotations
 
@@ -28,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from semcond_core.gating import GateConfig
-from semcond_core.prior_hypothesis import PriorSourceConfig
+from semcond_core.prior_hypothesis import PriorSourceConfig, helped
 from semcond_core.verification import VerificationConfig
 
 from .common import load_average, peak_rss_mb
@@ -59,7 +62,9 @@ VARIANTS: dict[str, VerificationConfig] = {
 SEQUENCE_VARIANTS: dict[str, tuple[GateConfig, bool, PriorSourceConfig | None]] = {
     "seq-before": (GateConfig(disambiguate=False), True, None),
     "seq-no-disambiguation": (GateConfig(disambiguate=False), False, None),
-    "seq-choose-only": (GateConfig(), False, None),
+    "seq-choose-only": (GateConfig(max_prior_age_s=1.0, predict_accel_mps2=0.0, predict_accel_dps2=0.0), False, None),
+    "seq-source": (GateConfig(max_prior_age_s=1.0, predict_accel_mps2=0.0, predict_accel_dps2=0.0), False,
+                   PriorSourceConfig()),
     "seq-default": (GateConfig(), False, PriorSourceConfig()),
 }
 
@@ -102,7 +107,7 @@ def run_sequence(loc, queries, feats: list, gate: GateConfig, fraction: float, p
         err = pose_distance(r.pose, im.cam_from_world) if r.success else None
         frames.append({"name": im.name, "published": r.success, "gate": tr.gate_state,
                        "disambiguated": tr.disambiguated, "reason": r.reason[:300],
-                       "prior_hypothesis": bool(r.success and "prior-guided hypothesis" in r.disambiguated),
+                       "prior_hypothesis": bool(r.success and helped(r.disambiguated)),
                        "error_m": None if err is None else round(err[0], 4),
                        "error_deg": None if err is None else round(err[1], 2), "prior_source_ms": round(source_ms[-1], 2)})
         if r.success:
@@ -264,6 +269,9 @@ def main(argv=None) -> int:
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--json", required=True)
     p.add_argument("--sequence", action="store_true", help="also localize the queries in order as the node does")
+    p.add_argument("--sequence-variants", default=",".join(SEQUENCE_VARIANTS))
+    p.add_argument("--merge-sequence", action="store_true",
+                   help="update the sequence records of the scenes in an existing --json file, keep the rest")
     p.add_argument("--sequence-speed-fraction", type=float, default=0.75,
                    help="the trajectory's fastest step moves this fraction of the gate's max speeds (sets Δt)")
     args = p.parse_args(argv)
@@ -271,17 +279,33 @@ def main(argv=None) -> int:
     variants = {k: VARIANTS[k] for k in args.variants.split(",")}
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
+    sequence = {k: SEQUENCE_VARIANTS[k] for k in args.sequence_variants.split(",")} if args.sequence else None
+    out = Path(args.json) if not args.merge_sequence else Path(args.json).with_suffix(".partial.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
     result = {"load_average_start": load_average(), "scenes": {}}
     for sc in args.scene:
         name, spec = sc.split("=", 1)
         result["scenes"][name] = run_scene(name, spec, work, args.method, args.max_keypoints, variants,
-                                           SEQUENCE_VARIANTS if args.sequence else None, args.sequence_speed_fraction)
-        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+                                           sequence, args.sequence_speed_fraction)
+        out.write_text(json.dumps(result, indent=1) + "\n")
     result["load_average_end"] = load_average()
     result["peak_rss_mb"] = peak_rss_mb()
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+    out.write_text(json.dumps(result, indent=1) + "\n")
+    if args.merge_sequence:
+        merge_sequence(Path(args.json), result)
+        out.unlink()
     return 0
+
+
+def merge_sequence(path: Path, result: dict) -> None:
+    """Write ``result``'s sequence records into the scenes of the JSON file ``path`` (the rest stays), with the
+    run's load averages under ``sequence_run``."""
+    old = json.loads(path.read_text()) if path.is_file() else {"scenes": {}}
+    for name, scene in result["scenes"].items():
+        old["scenes"].setdefault(name, {k: v for k, v in scene.items() if k != "variants"})["sequence"] = \
+            scene.get("sequence", {})
+    old["sequence_run"] = {k: result.get(k) for k in ("load_average_start", "load_average_end", "peak_rss_mb")}
+    path.write_text(json.dumps(old, indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ from .correspondence import CorrespondenceMatcher
 from .errors import DatasetError, InputError
 from .guided import MapPoints, guided_score
 from .mapbundle import MapBundle, camera_to_pycolmap, pose_from_rigid3d
+from .prior_hypothesis import NOTE as PRIOR_NOTE
 from .retrieval import prior_candidates, retrieve, tiny_image_descriptor
 from .types import Camera, Features, LocalizationResult, Pose
 from .verification import Chooser, ImageMatches, VerificationConfig, Verifier, filter_distinctive, merge_best
@@ -335,7 +336,7 @@ class Localizer:
         """The verdict once the prior-guided ``matches`` are weighed too (``verify(matches)``); an accepted pose
         is marked ``disambiguated``: the prior helped, so it is no anchor."""
         again = verify(matches)
-        note = f"with the prior-guided hypothesis ({len(matches.q)} matches)"
+        note = f"with the {PRIOR_NOTE} ({len(matches.q)} matches)"
         if again.accepted:
             return replace(again, disambiguated=f"{again.disambiguated} [{note}]" if again.disambiguated else
                            f"prior_hypothesis: accepted {note}")

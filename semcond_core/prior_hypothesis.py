@@ -32,6 +32,13 @@ log = logging.getLogger(__name__)
 
 #: ``ImageMatches.image`` of the prior-guided matches (no map image: they come from the whole map)
 PRIOR_IMAGE = -1
+#: in ``LocalizationResult.disambiguated`` of a pose accepted once the prior-guided hypothesis was weighed
+NOTE = "prior-guided hypothesis"
+
+
+def helped(disambiguated: str) -> bool:
+    """Whether a result's ``disambiguated`` note says the prior-guided hypothesis was weighed."""
+    return NOTE in disambiguated
 
 
 @dataclass(frozen=True)

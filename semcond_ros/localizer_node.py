@@ -224,6 +224,7 @@ def _make_node_class():
     from semcond_core.camera_check import CameraCheckConfig, CameraSelector
     from semcond_core.errors import MapError, SemcondError
     from semcond_core.log_throttle import KeyedThrottle, message_kind
+    from semcond_core.prior_hypothesis import helped as prior_helped
 
     from . import conversions as conv
     from .handoff import Handoff
@@ -539,7 +540,7 @@ def _make_node_class():
                 s.gate_held += gate_state == "held"
                 s.gate_relocated += gate_state == "relocated"
                 s.disambiguated_by_prior += tracked.disambiguated
-                s.prior_hypothesis += tracked.disambiguated and "prior-guided hypothesis" in result.disambiguated
+                s.prior_hypothesis += tracked.disambiguated and prior_helped(result.disambiguated)
                 s.latencies_ms.append(latency)
                 s.inliers.append(int(result.num_inliers))
                 for k, v in timings.items():
@@ -559,6 +560,8 @@ def _make_node_class():
                 values.append(KeyValue(key="gate", value=gate_state))
             if ok and result.disambiguated:
                 values.append(KeyValue(key="disambiguated", value="prior"))
+                if prior_helped(result.disambiguated):
+                    values.append(KeyValue(key="prior_hypothesis", value="true"))
             kind = refusal_kind(reason) if not ok else ""
             if kind:
                 values.append(KeyValue(key="refusal", value=kind))

@@ -60,7 +60,7 @@ def test_frame_published_thanks_to_the_prior_hypothesis_refused_without_a_recent
         st = send(FRAME, ns)
         vals = _values(st)
         assert vals["localized"] == "true" and vals.get("disambiguated") == "prior", st.message
-        assert "prior-guided hypothesis" in st.message, st.message
+        assert vals.get("prior_hypothesis") == "true" and st.message.startswith("disambiguated_by_prior: "), st.message
         assert client.wait_for(lambda: ns in io.poses, 10)
         from semcond_ros import conversions as conv
 
@@ -72,7 +72,7 @@ def test_frame_published_thanks_to_the_prior_hypothesis_refused_without_a_recent
             assert _values(send(idx, t + k * DT_NS))["localized"] == "true"
         st = send(FRAME, t + 3 * DT_NS)
         assert _values(st).get("refusal") == "ambiguous" and "disambiguated" not in _values(st), st.message
-        assert "prior-guided hypothesis" not in st.message
+        assert "prior_hypothesis" not in _values(st)
         diag = io.wait_diag(lambda d: d.get("prior_hypothesis") == "1" and d.get("refused_ambiguous") == "2")
         assert diag is not None, io.last_diag()
     finally:
