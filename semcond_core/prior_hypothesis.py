@@ -79,6 +79,15 @@ def map_point_ids(bundle: Any, points: MapPoints) -> np.ndarray:
     return ids
 
 
+def _similarity_table(points: MapPoints, rows: np.ndarray, features: Features) -> np.ndarray:
+    """``C_f`` of map points ``rows`` × every query keypoint, as :meth:`MapPoints.similarity` computes per pair
+    (two matrix products: a wide window pairs each point with tens of keypoints, gathering them costs more)."""
+    sim = points.dt[rows] @ np.asarray(features.desc_texture, np.float32).T
+    if points.ds.shape[1] and features.desc_semantic.shape[1] == points.ds.shape[1]:
+        sim *= points.ds[rows] @ np.asarray(features.desc_semantic, np.float32).T
+    return sim
+
+
 class PriorHypothesisSource:
     """Prior-guided 2D–3D matches against a localizer's whole map (module doc). ``points``/``ids`` are built
     on first use from ``localizer.map_points()`` (the node's warm-up indexes them)."""
@@ -113,7 +122,7 @@ class PriorHypothesisSource:
         a, b = a[close], b[close]
         if not len(a):
             return None
-        sim = points.similarity(rows[a], features, b)
+        sim = _similarity_table(points, rows, features)[a, b]
         good = sim >= cfg.min_similarity
         a, b, sim = a[good], b[good], sim[good]
         order = np.argsort(-sim, kind="stable")       # one-to-one, the most similar pairs first
