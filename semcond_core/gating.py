@@ -12,8 +12,10 @@ stamps, so replaying a bag gates exactly as the live camera would.
 The prior also *disambiguates* (:meth:`PoseGate.choose`): when the verification finds a query ambiguous
 (a view that exists in several places of the map), the place the prior points at may be published: the
 only place consistent with the prior under the motion bound above, *and* within ``predict_m`` /
-``predict_deg`` of the pose predicted at constant velocity from the last two published poses
-(:mod:`semcond_core.motion`), every other place being more than twice that far from the prediction. The
+``predict_deg`` — plus ``½ · predict_accel · h²`` for the time ``h`` since the last published pose, the
+acceleration the model leaves out — of the pose predicted at constant velocity from the last two published poses
+(:mod:`semcond_core.motion`, :meth:`PoseGate.prediction`), every other place being more than twice that far from
+the prediction. The
 bound alone is not enough: when no retrieved map image shows the true place, every place weighed is a
 period of the structure off, and one of them may still be within ``max_speed · Δt`` of the prior
 (measured on the repeated-structure trajectories: one wrong pose each). So that a wrong prior cannot lock
