@@ -7,7 +7,8 @@ Data flow: the image callback only converts the message (zero-copy for bgr8/mono
 the latest frame (a bounded queue that drops the oldest frame, counted); a worker thread extracts
 features (recent frames' features stay in a small LRU cache), localizes against the map, verifies the
 pose (``semcond_core.verification``; a refusal is a failure with its reason), lets the last published pose
-— the tracking prior — pick the place of an ambiguous frame, and gates the pose against that prior and the
+— the tracking prior — pick the place of an ambiguous frame (weighing the place it predicts too,
+``semcond_core.prior_hypothesis``, parameter ``prior_hypotheses``), and gates the pose against that prior and the
 time elapsed (``semcond_core.gating``: an implausible jump is held back until ``confirm_frames`` consistent
 frames confirm it; ``semcond_core.tracking`` runs these steps), and publishes. The ``relocalize`` service (std_srvs/Trigger) forgets the prior. With
 ``overlap`` the worker only extracts and a second thread localizes and publishes, handing frames over
