@@ -12,7 +12,12 @@ queries localized in trajectory order (dataset order) with the last published po
 it narrows retrieval, picks the one prior-consistent place of an ambiguous query and gates — with stamps
 ``Δt`` apart, ``Δt`` the smallest at which the trajectory's fastest step (translation and rotation) stays
 within ``--sequence-speed-fraction`` of the gate's ``max_speed_mps`` / ``max_angular_dps``. Sequence
-variants: ``seq-default`` (as the node), ``seq-no-disambiguation`` (prior retrieval and gate only).
+variants: ``seq-default`` (as the node: choice by the prior, the prior-guided hypothesis source, a prediction
+tolerance growing with the time since the last pose, ``max_prior_age_s`` 3 s), ``seq-source`` (the source with
+the gate of before: fixed tolerance, 1 s), ``seq-choose-only`` (the node before issue #11c: no source, fixed
+tolerance, 1 s), ``seq-no-disambiguation`` (gate only), ``seq-before`` (prior retrieval and gate).
+``--merge-sequence`` writes only the sequence records into an existing ``--json`` file (the per-query variants
+of an earlier run stay).
 """
 from __future__ import annotations
 
@@ -26,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from semcond_core.gating import GateConfig
+from semcond_core.prior_hypothesis import PriorSourceConfig, helped
 from semcond_core.verification import VerificationConfig
 
 from .common import load_average, peak_rss_mb
@@ -51,12 +57,15 @@ VARIANTS: dict[str, VerificationConfig] = {
 }
 
 
-#: name → (gate, prior retrieval): ``seq-before`` is the node before the prior disambiguated (it retrieved
-#: the map images near the prior)
-SEQUENCE_VARIANTS: dict[str, tuple[GateConfig, bool]] = {
-    "seq-before": (GateConfig(disambiguate=False), True),
-    "seq-no-disambiguation": (GateConfig(disambiguate=False), False),
-    "seq-default": (GateConfig(), False),
+#: name → (gate, prior retrieval, prior-guided hypotheses): ``seq-before`` is the node before the prior
+#: disambiguated (it retrieved the map images near the prior)
+SEQUENCE_VARIANTS: dict[str, tuple[GateConfig, bool, PriorSourceConfig | None]] = {
+    "seq-before": (GateConfig(disambiguate=False), True, None),
+    "seq-no-disambiguation": (GateConfig(disambiguate=False), False, None),
+    "seq-choose-only": (GateConfig(max_prior_age_s=1.0, predict_accel_mps2=0.0, predict_accel_dps2=0.0), False, None),
+    "seq-source": (GateConfig(max_prior_age_s=1.0, predict_accel_mps2=0.0, predict_accel_dps2=0.0), False,
+                   PriorSourceConfig()),
+    "seq-default": (GateConfig(), False, PriorSourceConfig()),
 }
 
 
@@ -73,33 +82,46 @@ def sequence_dt(poses: list, gate: GateConfig, fraction: float) -> tuple[float, 
     return float(dt), float(steps[:, 0].max() / dt), float(steps[:, 1].max() / dt)
 
 
-def run_sequence(loc, queries, feats: list, gate: GateConfig, fraction: float, prior_retrieval: bool = False) -> dict:
-    """Localize ``queries`` in order as the node does (module doc); published poses scored like the rest."""
+def run_sequence(loc, queries, feats: list, gate: GateConfig, fraction: float, prior_retrieval: bool = False,
+                 source: PriorSourceConfig | None = None, dt: float | None = None) -> dict:
+    """Localize ``queries`` in order as the node does (module doc); published poses scored like the rest.
+    ``dt``: the frame interval (default: from the trajectory's fastest step, :func:`sequence_dt`)."""
     from semcond_core.evaluation import evaluate_localization
     from semcond_core.gating import PoseGate
     from semcond_core.tracking import Tracker
     from semcond_core.verification import pose_distance
 
-    dt, v, w = sequence_dt([im.cam_from_world for im in queries], gate, fraction)
-    tracker = Tracker(loc, PoseGate(gate), prior_retrieval=prior_retrieval)
-    est, cov, why, frames, ms = {}, {}, {}, [], []
+    dt0, v, w = sequence_dt([im.cam_from_world for im in queries], gate, fraction)
+    if dt is None:
+        dt = dt0
+    else:
+        v, w = v * dt0 / dt, w * dt0 / dt
+    tracker = Tracker(loc, PoseGate(gate), prior_retrieval=prior_retrieval, prior_hypotheses=source)
+    est, cov, why, frames, ms, source_ms = {}, {}, {}, [], [], []
     for k, (im, f) in enumerate(zip(queries, feats)):
         t = time.perf_counter()
         tr = tracker.step(f, im.camera, k * dt)
         ms.append((time.perf_counter() - t) * 1e3)
         r = tr.result
+        source_ms.append(float((r.timings_ms or {}).get("prior_source", 0.0)))
         err = pose_distance(r.pose, im.cam_from_world) if r.success else None
         frames.append({"name": im.name, "published": r.success, "gate": tr.gate_state,
                        "disambiguated": tr.disambiguated, "reason": r.reason[:300],
+                       "prior_hypothesis": bool(r.success and helped(r.disambiguated)),
                        "error_m": None if err is None else round(err[0], 4),
-                       "error_deg": None if err is None else round(err[1], 2)})
+                       "error_deg": None if err is None else round(err[1], 2), "prior_source_ms": round(source_ms[-1], 2)})
         if r.success:
             est[im.name], cov[im.name] = r.pose, r.covariance
         else:
             why[im.name] = r.reason
     j = evaluate_localization(est, {im.name: im.cam_from_world for im in queries}, cov, why).to_json()
     n = len(queries)
-    return {"gate": asdict(gate), "prior_retrieval": prior_retrieval, "dt_s": dt, "fastest_mps": v, "fastest_dps": w, "speed_fraction": fraction,
+    ran = [m for m in source_ms if m > 0]
+    return {"gate": asdict(gate), "prior_retrieval": prior_retrieval, "prior_hypotheses": asdict(source) if source else None,
+            "prior_source_runs": len(ran), "prior_source_ms_median_when_run": float(np.median(ran)) if ran else 0.0,
+            "prior_source_ms_mean_per_frame": float(np.mean(source_ms)) if source_ms else 0.0,
+            "prior_hypothesis_published": sum(f["prior_hypothesis"] for f in frames),
+            "dt_s": dt, "fastest_mps": v, "fastest_dps": w, "speed_fraction": fraction,
             "localized_fraction": j["localized_fraction"], "wrong_count": j["wrong_count"],
             "wrong_names": j["wrong_names"], "correct_fraction": j["localized_fraction"] - j["wrong_count"] / n,
             "held": sum(f["gate"] == "held" for f in frames),
@@ -156,7 +178,8 @@ def explain(loc, feats, camera, gt) -> list[dict]:
 
 
 def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
-              variants: dict[str, VerificationConfig], sequence: dict[str, tuple[GateConfig, bool]] | None = None,
+              variants: dict[str, VerificationConfig],
+              sequence: dict[str, tuple[GateConfig, bool, PriorSourceConfig | None]] | None = None,
               speed_fraction: float = 0.75) -> dict:
     from semcond_core.datasets import load_dataset
     from semcond_core.evaluation import evaluate_localization
@@ -228,9 +251,9 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
                  name, k, j["localized_fraction"], j["wrong_count"], j["within_3sigma_fraction"],
                  100 * (j["median_translation_m"] or np.inf), total, e0)
     seq_loc = Localizer(base.bundle, base.method, base.config)     # default verification, as the node
-    for k, (gate, by_prior) in (sequence or {}).items():
+    for k, (gate, by_prior, source) in (sequence or {}).items():
         r = out.setdefault("sequence", {})[k] = run_sequence(seq_loc, queries, query_feats, gate, speed_fraction,
-                                                             by_prior)
+                                                             by_prior, source)
         log.info("%s %-22s dt %.3f s (≤ %.2f m/s, %.0f deg/s): correct %.3f wrong %d held %d refused %d "
                  "disambiguated %d", name, k, r["dt_s"], r["fastest_mps"], r["fastest_dps"], r["correct_fraction"],
                  r["wrong_count"], r["held"], r["refused"], r["disambiguated"])
@@ -247,6 +270,9 @@ def main(argv=None) -> int:
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--json", required=True)
     p.add_argument("--sequence", action="store_true", help="also localize the queries in order as the node does")
+    p.add_argument("--sequence-variants", default=",".join(SEQUENCE_VARIANTS))
+    p.add_argument("--merge-sequence", action="store_true",
+                   help="update the sequence records of the scenes in an existing --json file, keep the rest")
     p.add_argument("--sequence-speed-fraction", type=float, default=0.75,
                    help="the trajectory's fastest step moves this fraction of the gate's max speeds (sets Δt)")
     args = p.parse_args(argv)
@@ -254,17 +280,33 @@ def main(argv=None) -> int:
     variants = {k: VARIANTS[k] for k in args.variants.split(",")}
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
+    sequence = {k: SEQUENCE_VARIANTS[k] for k in args.sequence_variants.split(",")} if args.sequence else None
+    out = Path(args.json) if not args.merge_sequence else Path(args.json).with_suffix(".partial.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
     result = {"load_average_start": load_average(), "scenes": {}}
     for sc in args.scene:
         name, spec = sc.split("=", 1)
         result["scenes"][name] = run_scene(name, spec, work, args.method, args.max_keypoints, variants,
-                                           SEQUENCE_VARIANTS if args.sequence else None, args.sequence_speed_fraction)
-        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+                                           sequence, args.sequence_speed_fraction)
+        out.write_text(json.dumps(result, indent=1) + "\n")
     result["load_average_end"] = load_average()
     result["peak_rss_mb"] = peak_rss_mb()
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+    out.write_text(json.dumps(result, indent=1) + "\n")
+    if args.merge_sequence:
+        merge_sequence(Path(args.json), result)
+        out.unlink()
     return 0
+
+
+def merge_sequence(path: Path, result: dict) -> None:
+    """Write ``result``'s sequence records into the scenes of the JSON file ``path`` (the rest stays), with the
+    run's load averages under ``sequence_run``."""
+    old = json.loads(path.read_text()) if path.is_file() else {"scenes": {}}
+    for name, scene in result["scenes"].items():
+        old["scenes"].setdefault(name, {k: v for k, v in scene.items() if k != "variants"})["sequence"] = \
+            scene.get("sequence", {})
+    old["sequence_run"] = {k: result.get(k) for k in ("load_average_start", "load_average_end", "peak_rss_mb")}
+    path.write_text(json.dumps(old, indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -350,17 +350,21 @@ class Verifier:
                solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
                merged_pose: Pose, shared: Callable[[int], dict[int, int]],
                guided: Callable[[Pose], GuidedScore] | None = None, choose: Chooser | None = None,
-               extra: Sequence[ImageMatches] = (), prepared: PreparedHypotheses | None = None) -> Verdict:
+               extra: Sequence[ImageMatches] = (), prepared: PreparedHypotheses | None = None,
+               prior: ImageMatches | None = None) -> Verdict:
         """Score the merged pose and one PnP hypothesis per covisibility group of the retrieved images
         on all candidate correspondences; accept the best only when it clearly beats every disagreeing
         one (see module doc); ``guided`` scores a pose against the whole map (:mod:`semcond_core.guided`).
         An ambiguous query's places go to ``choose`` (when given): a place it picks is accepted instead
         of the refusal, provided it is a near one the whole map does not clearly contradict (:meth:`_chosen`).
-        ``prepared``: the group PnPs of these ``groups`` / ``extra`` submitted ahead (:meth:`prepare`)."""
+        ``prepared``: the group PnPs of these ``groups`` / ``extra`` submitted ahead (:meth:`prepare`).
+        ``prior``: 2D–3D matches guided by the tracking prior (:mod:`semcond_core.prior_hypothesis`): candidates
+        like the others, and one more hypothesis (source ``prior``) weighed next to the retrieval-based ones."""
         cfg = self.config
-        cands = Candidates.of(list(groups) + list(extra), keypoints, points_xyz)
+        added = [prior] if prior is not None else []
+        cands = Candidates.of(list(groups) + list(extra) + added, keypoints, points_xyz)
         hyps = self.hypotheses(groups, cands, keypoints, camera, points_xyz, solve, merged_pose, shared, extra,
-                               prepared)
+                               prepared, prior)
         hyps.sort(key=lambda h: -h.support)
         win = hyps[0]
         rivals = [h for h in hyps[1:] if not self._agree(h, win)]
@@ -469,10 +473,11 @@ class Verifier:
                    camera: Camera, points_xyz: Callable[[np.ndarray], np.ndarray],
                    solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
                    merged_pose: Pose, shared: Callable[[int], dict[int, int]],
-                   extra: Sequence[ImageMatches] = (), prepared: PreparedHypotheses | None = None) -> list[Hypothesis]:
+                   extra: Sequence[ImageMatches] = (), prepared: PreparedHypotheses | None = None,
+                   prior: ImageMatches | None = None) -> list[Hypothesis]:
         """The merged pose and one PnP pose per covisibility group of ``groups``' map images (and, apart,
-        of ``extra``'s), each scored on all candidate correspondences ``cands`` (``prepared``: the group
-        PnPs already submitted by :meth:`prepare` for the same arguments)."""
+        of ``extra``'s, and of the ``prior``-guided matches), each scored on all candidate correspondences
+        ``cands`` (``prepared``: the group PnPs already submitted by :meth:`prepare` for the same arguments)."""
         cfg = self.config
         if prepared is None:
             prepared = self.prepare(groups, keypoints, points_xyz, solve, shared, extra)
@@ -481,6 +486,10 @@ class Verifier:
             ret = pending.result()
             if ret is not None:
                 hyps.append(cands.hypothesis(ret[0], source, camera, cfg.support_px))
+        if prior is not None and len(prior.q) >= cfg.min_group_matches:
+            ret = solve(keypoints[prior.q].astype(np.float64), points_xyz(prior.pids), False)
+            if ret is not None:
+                hyps.append(cands.hypothesis(ret[0], "prior", camera, cfg.support_px))
         return hyps
 
     def prepare(self, groups: Sequence[ImageMatches], keypoints: np.ndarray,

@@ -7,7 +7,8 @@ Data flow: the image callback only converts the message (zero-copy for bgr8/mono
 the latest frame (a bounded queue that drops the oldest frame, counted); a worker thread extracts
 features (recent frames' features stay in a small LRU cache), localizes against the map, verifies the
 pose (``semcond_core.verification``; a refusal is a failure with its reason), lets the last published pose
-— the tracking prior — pick the place of an ambiguous frame, and gates the pose against that prior and the
+— the tracking prior — pick the place of an ambiguous frame (weighing the place it predicts too,
+``semcond_core.prior_hypothesis``, parameter ``prior_hypotheses``), and gates the pose against that prior and the
 time elapsed (``semcond_core.gating``: an implausible jump is held back until ``confirm_frames`` consistent
 frames confirm it; ``semcond_core.tracking`` runs these steps), and publishes. The ``relocalize`` service (std_srvs/Trigger) forgets the prior. With
 ``overlap`` the worker only extracts and a second thread localizes and publishes, handing frames over
@@ -83,8 +84,10 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "max_angular_dps": (120.0, "gate: fastest plausible camera rotation, degrees per second"),
     "confirm_frames": (3, "gate: consecutive mutually consistent held poses that confirm a relocation"),
     "disambiguate": (True, "gate: publish the one place of an ambiguous frame that is consistent with the prior"),
-    "max_prior_age_s": (1.0, "gate: disambiguate only while the last pose accepted on its own evidence is this "
+    "max_prior_age_s": (3.0, "gate: disambiguate only while the last pose accepted on its own evidence is this "
                              "recent (image stamps, seconds)"),
+    "prior_hypotheses": (True, "for a frame refused as ambiguous while the prior is recent, weigh the place the prior "
+                               "predicts too (whole-map points matched around the constant-velocity prediction)"),
     "prior_retrieval": (False, "retrieve the map images near the last published pose instead of by appearance "
                                "(unsafe with repeated structure: the other places go unseen by the verification)"),
 }
@@ -143,6 +146,7 @@ class Stats:
     gate_held: int = 0
     gate_relocated: int = 0
     disambiguated_by_prior: int = 0
+    prior_hypothesis: int = 0          # of those, published once the prior-guided hypothesis was weighed
 
     def count_malformed(self, reason: str) -> None:
         with self.lock:
@@ -221,6 +225,7 @@ def _make_node_class():
     from semcond_core.camera_check import CameraCheckConfig, CameraSelector
     from semcond_core.errors import MapError, SemcondError
     from semcond_core.log_throttle import KeyedThrottle, message_kind
+    from semcond_core.prior_hypothesis import helped as prior_helped
 
     from . import conversions as conv
     from .handoff import Handoff
@@ -285,8 +290,11 @@ def _make_node_class():
             self.prior_lock = threading.Lock()
             from semcond_core.tracking import Tracker
 
+            from semcond_core.prior_hypothesis import PriorSourceConfig
+
             self.tracker = Tracker(self.localizer, self.gate, self.prior_lock,  # prior: the gate's
-                                   prior_retrieval=bool(p["prior_retrieval"]))
+                                   prior_retrieval=bool(p["prior_retrieval"]),
+                                   prior_hypotheses=PriorSourceConfig() if p["prior_hypotheses"] else None)
             self._warned_map_camera = False
             self._last_accept = 0.0
             self._last_diag = (time.monotonic(), 0, 0)
@@ -533,6 +541,7 @@ def _make_node_class():
                 s.gate_held += gate_state == "held"
                 s.gate_relocated += gate_state == "relocated"
                 s.disambiguated_by_prior += tracked.disambiguated
+                s.prior_hypothesis += tracked.disambiguated and prior_helped(result.disambiguated)
                 s.latencies_ms.append(latency)
                 s.inliers.append(int(result.num_inliers))
                 for k, v in timings.items():
@@ -552,6 +561,8 @@ def _make_node_class():
                 values.append(KeyValue(key="gate", value=gate_state))
             if ok and result.disambiguated:
                 values.append(KeyValue(key="disambiguated", value="prior"))
+                if prior_helped(result.disambiguated):
+                    values.append(KeyValue(key="prior_hypothesis", value="true"))
             kind = refusal_kind(reason) if not ok else ""
             if kind:
                 values.append(KeyValue(key="refusal", value=kind))
@@ -589,7 +600,8 @@ def _make_node_class():
                 }
                 vals.update({f"malformed_{k}": v for k, v in sorted(s.malformed_by_reason.items())})
                 vals.update({"gate_held": s.gate_held, "gate_relocated": s.gate_relocated,
-                             "disambiguated_by_prior": s.disambiguated_by_prior})
+                             "disambiguated_by_prior": s.disambiguated_by_prior,
+                             "prior_hypothesis": s.prior_hypothesis})
                 vals.update({f"refused_{k}": v for k, v in sorted(s.refused_by_kind.items())})
                 vals.update({f"time_{k}_ms": f"{np.mean(v):.2f}" for k, v in sorted(s.stage_ms.items())})
                 if s.errors and not s.last_success:
