@@ -3,10 +3,15 @@
 ``available()`` tells whether numba is importable; without it the matcher runs the same steps as torch
 ops (identical results). Kernels are compiled on first use and cached on disk by numba (``cache=True``).
 
-* ``product_blocks`` — a chunk of the bf16 first stage in one pass: the float32 product of the two bf16
+* ``product_blocks`` — a chunk of the bf16 first stage in one pass (row blocks on parallel threads,
+  ``prange``): the float32 product of the two bf16
   GEMM outputs (viewed as ``uint16``), −inf fills of padded rows/columns, and the maxima of row blocks and
   column blocks that the block scan reads — what torch does in two conversions, a product, two fills and
-  two reductions (~2× faster per chunk on this CPU, same values: every step is exact or one rounding).
+  two reductions (~2× faster per chunk on this CPU, same values: every step is exact or one rounding);
+  it also collects each row's candidate entries while the row is in cache (random reads of the chunk's
+  product afterwards cost more than the product itself).
+* ``candidates`` — the rest of the fast path's candidate search of a chunk (the columns'; the rows' when
+  their slots overflowed), the same entries as its torch ops (block masks, ``nonzero``, gathers).
 * ``screen`` — the screen of :func:`semcond_core.matching._screen_core` (float32 GEMM outputs; bf16 bits also
   compile): per
   row and segment the maximum and whether it is the only entry within the row's error window, per column
@@ -55,7 +60,20 @@ def kernels() -> dict:
             return builder.bitcast(args[0], ir.FloatType())
         return sig, codegen
 
+    @intrinsic
+    def _f32_to_bits(typingctx, x):
+        sig = types.uint32(types.float32)
+
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], ir.IntType(32))
+        return sig, codegen
+
     njit = numba.njit(cache=True, nogil=True, boundscheck=False)
+
+    @njit
+    def _f32_bits(x):
+        return np.int64(_f32_to_bits(x))
+    njit_par = numba.njit(cache=True, nogil=True, boundscheck=False, parallel=True)
 
     @njit
     def bf16(u):
@@ -71,19 +89,46 @@ def kernels() -> dict:
         return lambda x: x
 
     @njit
-    def product_blocks(rt, rs, nreal, pad, out, col_blocks, cb, row_blocks, rb):
+    def _put(X, n, f, x, a, b):
+        X[n, 0] = f
+        X[n, 1] = _f32_bits(x)
+        X[n, 2] = a
+        X[n, 3] = b
+
+    @njit
+    def _thresholds(blocks, seg_block, w, m):
+        """m[k] = (the maximum of ``blocks`` of segment k) − w, in float32."""
+        for k in range(m.shape[0]):
+            m[k] = -np.inf
+        for q in range(blocks.shape[0]):
+            k = seg_block[q]
+            x = blocks[q]
+            m[k] = x if x > m[k] else m[k]
+        for k in range(m.shape[0]):
+            m[k] = m[k] - w
+
+    @njit_par
+    def product_blocks(rt, rs, nreal, pad, out, col_blocks, cb, row_blocks, rb, seg_block, w_row, slots, counts):
         """The fast matcher's chunk statistics in one pass (what torch does in four: ``G.copy_(rt);
-        G.mul_(rs.float())``, −inf fills, two block-maximum reductions).
+        G.mul_(rs.float())``, −inf fills, two block-maximum reductions), row blocks in parallel threads.
 
         rt, rs: (ch, n1) bf16 bits; out = float32(rt)·float32(rs) (both conversions exact, one rounding),
         −inf in the columns ``pad`` and in rows >= ``nreal``; col_blocks (ch // cb, n1): column maxima of
         every ``cb`` rows (padded columns: any value); row_blocks (nreal, n1 // rb): row maxima of every
-        ``rb`` columns."""
+        ``rb`` columns. With ``slots`` (nreal, cap, 4) non-empty, also each row's candidates while the row
+        is in cache — the row part of ``candidates`` (segments: ``seg_block`` per row block, K =
+        ``seg_block.max() + 1``; ``w_row`` (nreal,)): ``slots[r, c]`` = (column, float32 bits, bf16 bits of
+        rt, of rs), ascending columns, ``counts[r]`` how many there were (only ``cap`` stored)."""
         ch, n1 = rt.shape
-        acc = np.empty(n1, np.float32)
-        row = np.empty(n1, np.float32)
         nb = n1 // rb
-        for b in range(ch // cb):
+        cap = slots.shape[1]
+        K = 0
+        for q in range(seg_block.shape[0]):
+            K = max(K, seg_block[q] + 1)
+        for b in numba.prange(ch // cb):                      # row blocks are independent: threads
+            acc = np.empty(n1, np.float32)
+            row = np.empty(n1, np.float32)
+            m = np.empty(K, np.float32)
             for j in range(n1):
                 acc[j] = -np.inf
             for r in range(b * cb, b * cb + cb):
@@ -98,12 +143,74 @@ def kernels() -> dict:
                     row[pad[q]] = -np.inf
                 out[r, :] = row
                 for q in range(nb):
-                    m = row[q * rb]
+                    mx = row[q * rb]
                     for lane in range(1, rb):
                         y = row[q * rb + lane]
-                        m = y if y > m else m
-                    row_blocks[r, q] = m
+                        mx = y if y > mx else mx
+                    row_blocks[r, q] = mx
+                if cap == 0:
+                    continue
+                _thresholds(row_blocks[r], seg_block, w_row[r], m)
+                n = 0
+                for q in range(nb):
+                    t = m[seg_block[q]]
+                    if row_blocks[r, q] >= t:
+                        for c in range(q * rb, q * rb + rb):
+                            x = row[c]
+                            if x >= t:
+                                if n < cap:
+                                    _put(slots[r], n, c, x, rt[r, c], rs[r, c])
+                                n += 1
+                counts[r] = n
             col_blocks[b, :] = acc
+
+    @njit
+    def candidates(G, rt, rs, Bm, Bc, nreal, rb, cb, seg_block, K, w_row, col_max, w_col, inf_pad, base,
+                   R, nr, C, nc, cap):
+        """The fast matcher's candidate entries of one chunk (what its torch ops find with block masks,
+        ``nonzero`` and gathers). Rows i < nreal: per segment k, ``t = max(Bm[i, blocks of k]) − w_row[i]``
+        (float32); every entry of a block with ``Bm >= t`` whose value is ``>= t``. Columns: ``col_max``
+        updated with the column maxima of ``Bc`` (in place), ``t_j = col_max_j − w_col_j + inf_pad_j``; every
+        entry of a ``cb``-row block with ``Bc >= t_j`` whose value is ``>= t_j``. Each candidate is appended
+        to R (rows) or C (columns): ``[0]`` flat index ``base + r·n1 + j``, ``[1]`` the float32 value,
+        ``[2]``/``[3]`` the two GEMM outputs' bf16 bits (int64 columns of one (cap, 4) array; values as
+        float32 bits). Returns (nr, nc, ok); ok is false when more than ``cap`` entries would be needed."""
+        ch, n1 = G.shape
+        nbc = n1 // rb
+        m = np.empty(K, np.float32)
+        for i in range(nreal):
+            _thresholds(Bm[i], seg_block, w_row[i], m)
+            for q in range(nbc):
+                t = m[seg_block[q]]
+                if Bm[i, q] >= t:
+                    for c in range(q * rb, q * rb + rb):
+                        x = G[i, c]
+                        if x >= t:
+                            if nr >= cap:
+                                return nr, nc, False
+                            _put(R, nr, base + i * n1 + c, x, rt[i, c], rs[i, c])
+                            nr += 1
+        nb = ch // cb
+        thr = np.empty(n1, np.float32)
+        for j in range(n1):
+            mx = col_max[j]
+            for b in range(nb):
+                y = Bc[b, j]
+                mx = y if y > mx else mx
+            col_max[j] = mx
+            thr[j] = (mx - w_col[j]) + inf_pad[j]
+        for b in range(nb):
+            for j in range(n1):
+                t = thr[j]
+                if Bc[b, j] >= t:
+                    for r in range(b * cb, b * cb + cb):
+                        x = G[r, j]
+                        if x >= t:
+                            if nc >= cap:
+                                return nr, nc, False
+                            _put(C, nc, base + r * n1 + j, x, rt[r, j], rs[r, j])
+                            nc += 1
+        return nr, nc, True
 
     @njit
     def lane_max(v, s, e):
@@ -172,4 +279,4 @@ def kernels() -> dict:
                 c, js = count_at_least(v, s, e, m - win[i])
                 row_arg[i, k] = js if c == 1 else -1
 
-    return {"product_blocks": product_blocks, "screen": screen}
+    return {"product_blocks": product_blocks, "candidates": candidates, "screen": screen}

@@ -563,6 +563,13 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
     F_buf = _workspace(3, (chunk, n1p), torch.float32, dev) if len(branches) > 1 else None
     use_kernel = approx == "bf16" and len(branches) == 2 and dev.type == "cpu" and match_kernels.available()
     pad_np = np.zeros(0, np.int64) if pad_idx is None else pad_idx.cpu().numpy()
+    if use_kernel:                                             # candidates from one compiled pass per chunk
+        R_np, C_np = np.empty((budget + 1, 4), np.int64), np.empty((budget + 1, 4), np.int64)
+        nr = nc = 0
+        col_max_np = col_max.numpy()
+        w_row_np, w_col_np, inf_pad_np = w_row.numpy(), w_col.numpy(), inf_pad.numpy()
+        seg_block_np = seg_col[::rb].copy()
+        cand_kernel = match_kernels.kernels()["candidates"]
     for r0 in range(0, n0p, chunk):
         r1 = min(n0p, r0 + chunk)
         ch = r1 - r0
@@ -570,8 +577,28 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
             raws = [b.raw(r0, r1, out=buf[:ch]) for b, buf in zip(branches, bufs)]
         G = G_buf[:ch]
         nreal = min(r1, n0) - r0
-        if use_kernel:                                         # one compiled pass (same values)
-            Bc, Bm = _bf16_blocks(raws, nreal, pad_np, G, cb, rb)
+        if use_kernel:                                         # compiled passes (same values, same sets)
+            w_chunk = w_row_np[r0:r0 + nreal]
+            slots = np.empty((nreal, 4 * K + 16, 4), np.int64)  # rows' candidates, found in the first pass
+            counts = np.empty(nreal, np.int64)
+            Bc, Bm = _bf16_blocks(raws, nreal, pad_np, G, cb, rb, seg_block_np, w_chunk, slots, counts)
+            u = [r.view(torch.int16).numpy().view(np.uint16) for r in raws]
+            fused = nreal == 0 or int(counts.max()) <= slots.shape[1]
+            if fused:                                          # rows done: append them
+                have = np.arange(slots.shape[1])[None, :] < counts[:, None]
+                rows = np.nonzero(have)[0]
+                got = slots[have]
+                got[:, 0] += r0 * n1p + rows * n1p
+                if nr + len(got) > budget:
+                    raise _Fallback()
+                R_np[nr:nr + len(got)] = got
+                nr += len(got)
+            nr, nc, ok = cand_kernel(G.numpy(), u[0], u[1], Bm.numpy(), Bc.numpy(), 0 if fused else nreal, rb, cb,
+                                     seg_block_np, K, w_chunk, col_max_np, w_col_np, inf_pad_np, r0 * n1p,
+                                     R_np, nr, C_np, nc, budget + 1)
+            if not ok or nr + nc > budget:
+                raise _Fallback()
+            continue
         else:
             G.copy_(raws[0])
             for r in raws[1:]:
@@ -627,13 +654,17 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
     # per-entry bounds refine the candidate sets: keep j if G_ij + δ_ij >= max_j' (G_ij' − δ_ij')
     np_br = [b.numpy_bounds() for b in branches]
 
+    if use_kernel:
+        R_f, R_v, R_b = _unpack_candidates(R_np[:nr])
+        C_f, C_v, C_b = _unpack_candidates(C_np[:nc])
+    else:
+        R_f, R_v, R_b = _cat_candidates(R_f, R_v, R_b)
+        C_f, C_v, C_b = _cat_candidates(C_f, C_v, C_b)
+
     def refine(F, V, Bv, by_row: bool):
-        F = torch.cat(F).cpu().numpy()
-        V = torch.cat(V).cpu().numpy().astype(np.float64)
         I, J = F // n1p, F % n1p
         gv, ev = [], []
-        for nb_, x in zip(np_br, Bv):
-            g = torch.cat(x).double().cpu().numpy()
+        for nb_, g in zip(np_br, Bv):
             if nb_["rs"] is not None:
                 g = g * nb_["rs"][I] * nb_["cs"][J]
             gv.append(g)
@@ -652,7 +683,25 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
     return _resolve(A_list, B_list, R_i, R_j, C_i, C_j, n0, n1p, K, seg_col, colmap, seg_bounds, norms)
 
 
-def _bf16_blocks(raws: list[torch.Tensor], nreal: int, pad: np.ndarray, G: torch.Tensor, cb: int, rb: int
+def _cat_candidates(F: list, V: list, Bv: list) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """The torch path's per-chunk candidate lists → (flat indices, float64 values, float64 raw values per
+    branch)."""
+    return (torch.cat(F).cpu().numpy(), torch.cat(V).cpu().numpy().astype(np.float64),
+            [torch.cat(x).double().cpu().numpy() for x in Bv])
+
+
+def _unpack_candidates(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """The compiled ``candidates`` rows (flat index, float32 bits, bf16 bits, bf16 bits) → as
+    :func:`_cat_candidates`."""
+    F = X[:, 0].copy()
+    V = X[:, 1].astype(np.uint32).view(np.float32).astype(np.float64)
+    Bv = [(X[:, c].astype(np.uint32) << np.uint32(16)).view(np.float32).astype(np.float64) for c in (2, 3)]
+    return F, V, Bv
+
+
+def _bf16_blocks(raws: list[torch.Tensor], nreal: int, pad: np.ndarray, G: torch.Tensor, cb: int, rb: int,
+                 seg_block: np.ndarray | None = None, w_row: np.ndarray | None = None,
+                 slots: np.ndarray | None = None, counts: np.ndarray | None = None
                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """G (the float32 product of the two bf16 GEMM outputs, −inf in padded columns and rows), its column
     maxima per ``cb`` rows and row maxima per ``rb`` columns, in one compiled pass
@@ -662,7 +711,11 @@ def _bf16_blocks(raws: list[torch.Tensor], nreal: int, pad: np.ndarray, G: torch
     Bc = torch.empty((ch // cb, n1), dtype=torch.float32)
     Bm = torch.empty((nreal, n1 // rb), dtype=torch.float32)
     u = [r.view(torch.int16).numpy().view(np.uint16) for r in raws]
-    match_kernels.kernels()["product_blocks"](u[0], u[1], nreal, pad, G.numpy(), Bc.numpy(), cb, Bm.numpy(), rb)
+    if slots is None:                                          # statistics only
+        seg_block, w_row = np.zeros(n1 // rb, np.int64), np.zeros(nreal, np.float32)
+        slots, counts = np.empty((nreal, 0, 4), np.int64), np.empty(nreal, np.int64)
+    match_kernels.kernels()["product_blocks"](u[0], u[1], nreal, pad, G.numpy(), Bc.numpy(), cb, Bm.numpy(), rb,
+                                              seg_block, w_row, slots, counts)
     return Bc, Bm
 
 

@@ -65,8 +65,20 @@ def test_product_blocks_equals_torch_ops():
     out = np.empty((ch, n1), np.float32)
     got_c, got_m = np.empty((ch // cb, n1), np.float32), np.empty((nreal, n1 // rb), np.float32)
     u = [x.contiguous().view(torch.int16).numpy().view(np.uint16) for x in (rt, rs)]
-    mk.kernels()["product_blocks"](u[0], u[1], nreal, pad, out, got_c, cb, got_m, rb)
+    seg_block = np.array([0, 0, 1], np.int64)                 # two segments: columns 0..63, 64..95
+    w_row = np.full(nreal, 0.5, np.float32)
+    slots, counts = np.full((nreal, 40, 4), -7, np.int64), np.empty(nreal, np.int64)
+    mk.kernels()["product_blocks"](u[0], u[1], nreal, pad, out, got_c, cb, got_m, rb, seg_block, w_row, slots, counts)
     np.testing.assert_array_equal(out, G.numpy())
+    Gn = G.numpy()
+    for r in range(nreal):                                    # rows' candidates: within w of the segment max
+        want = np.concatenate([s0 + np.flatnonzero(Gn[r, s0:s1] >= Gn[r, s0:s1].max() - np.float32(0.5))
+                               for s0, s1 in ((0, 64), (64, 96))])
+        assert counts[r] == len(want) <= 40
+        np.testing.assert_array_equal(slots[r, :counts[r], 0], want)
+        np.testing.assert_array_equal(slots[r, :counts[r], 1].astype(np.uint32).view(np.float32), Gn[r, want])
+        np.testing.assert_array_equal(slots[r, :counts[r], 2], u[0][r, want])
+        np.testing.assert_array_equal(slots[r, :counts[r], 3], u[1][r, want])
     np.testing.assert_array_equal(got_m, want_m.numpy())
     real = np.setdiff1d(np.arange(n1), pad)                   # padded columns' column maxima: unused
     np.testing.assert_array_equal(got_c[:, real], want_c.numpy()[:, real])
@@ -141,3 +153,40 @@ def test_screen_core_segments_equal_per_image_reference():
     for (a, b), (i, j, sc) in zip(zip(cuts[:-1], cuts[1:]), core):
         assert_same(Matches(i.astype(np.int64), j.astype(np.int64), sc),
                     mnn_reference(t0, t1[a:b], s0, s1[a:b]))
+
+
+@pytest.mark.parametrize("n0,sizes,noise", [(1030, [300, 517, 64, 211], 0.3), (700, [900], 0.0),
+                                            (257, [40, 33, 500], 1.0)])
+def test_compiled_candidates_equal_torch_candidates(monkeypatch, n0, sizes, noise):
+    """The fast path's candidate entries from the compiled passes (rows found in product_blocks, columns by
+    ``candidates``; chunks of 512 rows) are the torch ops' sets: same matches, and the same entries reach
+    the exact recheck (rows with many near-ties overflow their slots: the serial row pass takes over)."""
+    rng = np.random.default_rng(n0)
+    d = lambda n, k: rng.standard_normal((n, k)).astype(np.float32)
+    t0, s0 = d(n0, 16), d(n0, 12)
+    refs = [feats(d(n, 16), d(n, 12)) for n in sizes]
+    if noise:                                                 # near-duplicates: many candidates per row
+        rt, rs = refs[0].desc_texture, refs[0].desc_semantic  # (and > 4K + 16 in some rows: slots overflow)
+        rt[:40] = rt[:1] + noise * 1e-3 * d(40, 16)
+        rs[:40] = rs[:1]
+        t0[::3] = np.repeat(rt[:1], len(t0[::3]), 0) + noise * 1e-3 * d(len(t0[::3]), 16)
+        s0[::3] = rs[:1]
+    q = feats(t0, s0)
+    seen = {}
+    real = mm._resolve
+
+    def spy(*args):                                           # (R_i, R_j, C_i, C_j): sets of entries
+        R_i, R_j, C_i, C_j = args[2:6]
+        seen.setdefault("calls", []).append((np.sort(R_i * 10 ** 6 + R_j), np.sort(C_i * 10 ** 6 + C_j)))
+        return real(*args)
+    monkeypatch.setattr(mm, "_resolve", spy)
+    cfg = MatcherConfig(approx="bf16", chunk_size=512)
+    got = match_one_to_many(q, refs, cfg)
+    monkeypatch.setattr(mk, "available", lambda: False)
+    want = match_one_to_many(q, refs, cfg)
+    assert len(seen["calls"]) == 2
+    for a, b in zip(*seen["calls"]):
+        np.testing.assert_array_equal(a, b)
+    for g, w, r in zip(got, want, refs):
+        assert_same(g, w)
+        assert_same(g, mnn_reference(t0, r.desc_texture, s0, r.desc_semantic))
