@@ -133,7 +133,8 @@ def kernels() -> dict:
                 acc[j] = -np.inf
             for r in range(b * cb, b * cb + cb):
                 if r >= nreal:
-                    out[r, :] = -np.inf
+                    if out.shape[0]:
+                        out[r, :] = -np.inf
                     continue
                 for j in range(n1):
                     x = bf16(rt[r, j]) * bf16(rs[r, j])
@@ -141,7 +142,8 @@ def kernels() -> dict:
                     acc[j] = x if x > acc[j] else acc[j]
                 for q in range(pad.shape[0]):
                     row[pad[q]] = -np.inf
-                out[r, :] = row
+                if out.shape[0]:                              # (an empty ``out``: not written)
+                    out[r, :] = row
                 for q in range(nb):
                     mx = row[q * rb]
                     for lane in range(1, rb):
@@ -165,27 +167,29 @@ def kernels() -> dict:
             col_blocks[b, :] = acc
 
     @njit
-    def candidates(G, rt, rs, Bm, Bc, nreal, rb, cb, seg_block, K, w_row, col_max, w_col, inf_pad, base,
+    def candidates(rt, rs, Bm, Bc, nreal, rows, rb, cb, seg_block, K, w_row, col_max, w_col, inf_pad, base,
                    R, nr, C, nc, cap):
         """The fast matcher's candidate entries of one chunk (what its torch ops find with block masks,
-        ``nonzero`` and gathers). Rows i < nreal: per segment k, ``t = max(Bm[i, blocks of k]) − w_row[i]``
+        ``nonzero`` and gathers) from the two GEMM outputs rt, rs (bf16 bits; the product in float32, as in
+        ``product_blocks``, padded columns (``inf_pad`` +inf) and rows >= nreal excluded). With ``rows``,
+        rows i < nreal: per segment k, ``t = max(Bm[i, blocks of k]) − w_row[i]``
         (float32); every entry of a block with ``Bm >= t`` whose value is ``>= t``. Columns: ``col_max``
         updated with the column maxima of ``Bc`` (in place), ``t_j = col_max_j − w_col_j + inf_pad_j``; every
         entry of a ``cb``-row block with ``Bc >= t_j`` whose value is ``>= t_j``. Each candidate is appended
         to R (rows) or C (columns): ``[0]`` flat index ``base + r·n1 + j``, ``[1]`` the float32 value,
         ``[2]``/``[3]`` the two GEMM outputs' bf16 bits (int64 columns of one (cap, 4) array; values as
         float32 bits). Returns (nr, nc, ok); ok is false when more than ``cap`` entries would be needed."""
-        ch, n1 = G.shape
+        ch, n1 = rt.shape
         nbc = n1 // rb
         m = np.empty(K, np.float32)
-        for i in range(nreal):
+        for i in range(nreal if rows else 0):
             _thresholds(Bm[i], seg_block, w_row[i], m)
             for q in range(nbc):
                 t = m[seg_block[q]]
                 if Bm[i, q] >= t:
                     for c in range(q * rb, q * rb + rb):
-                        x = G[i, c]
-                        if x >= t:
+                        x = bf16(rt[i, c]) * bf16(rs[i, c])
+                        if x >= t and inf_pad[c] == 0:
                             if nr >= cap:
                                 return nr, nc, False
                             _put(R, nr, base + i * n1 + c, x, rt[i, c], rs[i, c])
@@ -203,8 +207,8 @@ def kernels() -> dict:
             for j in range(n1):
                 t = thr[j]
                 if Bc[b, j] >= t:
-                    for r in range(b * cb, b * cb + cb):
-                        x = G[r, j]
+                    for r in range(b * cb, min(b * cb + cb, nreal)):
+                        x = bf16(rt[r, j]) * bf16(rs[r, j])
                         if x >= t:
                             if nc >= cap:
                                 return nr, nc, False

@@ -570,6 +570,7 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
         w_row_np, w_col_np, inf_pad_np = w_row.numpy(), w_col.numpy(), inf_pad.numpy()
         seg_block_np = seg_col[::rb].copy()
         cand_kernel = match_kernels.kernels()["candidates"]
+        no_out = torch.empty((0, n1p), dtype=torch.float32)   # the product itself is never stored
     for r0 in range(0, n0p, chunk):
         r1 = min(n0p, r0 + chunk)
         ch = r1 - r0
@@ -581,7 +582,7 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
             w_chunk = w_row_np[r0:r0 + nreal]
             slots = np.empty((nreal, 4 * K + 16, 4), np.int64)  # rows' candidates, found in the first pass
             counts = np.empty(nreal, np.int64)
-            Bc, Bm = _bf16_blocks(raws, nreal, pad_np, G, cb, rb, seg_block_np, w_chunk, slots, counts)
+            Bc, Bm = _bf16_blocks(raws, nreal, pad_np, no_out, cb, rb, seg_block_np, w_chunk, slots, counts)
             u = [r.view(torch.int16).numpy().view(np.uint16) for r in raws]
             fused = nreal == 0 or int(counts.max()) <= slots.shape[1]
             if fused:                                          # rows done: append them
@@ -593,9 +594,9 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
                     raise _Fallback()
                 R_np[nr:nr + len(got)] = got
                 nr += len(got)
-            nr, nc, ok = cand_kernel(G.numpy(), u[0], u[1], Bm.numpy(), Bc.numpy(), 0 if fused else nreal, rb, cb,
-                                     seg_block_np, K, w_chunk, col_max_np, w_col_np, inf_pad_np, r0 * n1p,
-                                     R_np, nr, C_np, nc, budget + 1)
+            nr, nc, ok = cand_kernel(u[0], u[1], Bm.numpy(), Bc.numpy(), nreal, not fused, rb, cb, seg_block_np,
+                                     K, w_chunk, col_max_np, w_col_np, inf_pad_np, r0 * n1p, R_np, nr, C_np, nc,
+                                     budget + 1)
             if not ok or nr + nc > budget:
                 raise _Fallback()
             continue
@@ -707,7 +708,7 @@ def _bf16_blocks(raws: list[torch.Tensor], nreal: int, pad: np.ndarray, G: torch
     maxima per ``cb`` rows and row maxima per ``rb`` columns, in one compiled pass
     (:func:`semcond_core.match_kernels` ``product_blocks``; the same values as the torch ops it replaces,
     ~2× faster)."""
-    ch, n1 = G.shape
+    ch, n1 = raws[0].shape                                     # (G: (ch, n1), or (0, n1): not written)
     Bc = torch.empty((ch // cb, n1), dtype=torch.float32)
     Bm = torch.empty((nreal, n1 // rb), dtype=torch.float32)
     u = [r.view(torch.int16).numpy().view(np.uint16) for r in raws]
