@@ -92,12 +92,21 @@ class OpenVinoModule:
         ident = json.dumps(identity, sort_keys=True, default=str)
         self._key = hashlib.sha1(ident.encode()).hexdigest()[:16]
 
+    def ir_path(self, shape: tuple[int, ...]) -> Path:
+        """Where the converted model for input ``shape`` is cached (OpenVINO IR ``.xml`` + ``.bin``)."""
+        return cache_dir() / f"{self.name}-{self._key}-{'x'.join(map(str, shape))}.xml"
+
+    @property
+    def shapes(self) -> list[tuple[int, ...]]:
+        """Input shapes compiled so far in this process."""
+        return list(self._compiled)
+
     def _model(self, shape: tuple[int, ...]) -> Any:
         with self._lock:
             c = self._compiled.get(shape)
             if c is not None:
                 return c
-            path = cache_dir() / f"{self.name}-{self._key}-{'x'.join(map(str, shape))}.xml"
+            path = self.ir_path(shape)
             if path.is_file():
                 model = self.core.read_model(str(path))
             else:
