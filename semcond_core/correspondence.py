@@ -27,6 +27,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from .errors import InputError
+from .match_refs import freeze
 from .types import Features
 
 STRATEGIES = ("per_image", "segments", "union", "points")
@@ -143,7 +144,7 @@ class CorrespondenceMatcher:
         f = self.bundle.features(j)
         pids = np.asarray(self.bundle.point3D_ids(j), np.int64)
         rows = np.flatnonzero(pids >= 0)
-        out = (_subset(f, rows), pids[rows])
+        out = (freeze(_subset(f, rows)), pids[rows])          # read-only: the matcher prepares it once
         self._cache[j] = out
         if len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)

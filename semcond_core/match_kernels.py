@@ -167,12 +167,13 @@ def kernels() -> dict:
             col_blocks[b, :] = acc
 
     @njit
-    def candidates(rt, rs, Bm, Bc, nreal, rows, rb, cb, seg_block, K, w_row, col_max, w_col, inf_pad, base,
-                   R, nr, C, nc, cap):
+    def candidates(rt, rs, Bm, Bc, nreal, slots, counts, rb, cb, seg_block, K, w_row, col_max, w_col, inf_pad,
+                   base, R, nr, C, nc, cap):
         """The fast matcher's candidate entries of one chunk (what its torch ops find with block masks,
         ``nonzero`` and gathers) from the two GEMM outputs rt, rs (bf16 bits; the product in float32, as in
-        ``product_blocks``, padded columns (``inf_pad`` +inf) and rows >= nreal excluded). With ``rows``,
-        rows i < nreal: per segment k, ``t = max(Bm[i, blocks of k]) − w_row[i]``
+        ``product_blocks``, padded columns (``inf_pad`` +inf) and rows >= nreal excluded). Rows: the ones
+        ``product_blocks`` found (``slots``, ``counts``) when no row overflowed its slots, else, rows
+        i < nreal: per segment k, ``t = max(Bm[i, blocks of k]) − w_row[i]``
         (float32); every entry of a block with ``Bm >= t`` whose value is ``>= t``. Columns: ``col_max``
         updated with the column maxima of ``Bc`` (in place), ``t_j = col_max_j − w_col_j + inf_pad_j``; every
         entry of a ``cb``-row block with ``Bc >= t_j`` whose value is ``>= t_j``. Each candidate is appended
@@ -182,7 +183,18 @@ def kernels() -> dict:
         ch, n1 = rt.shape
         nbc = n1 // rb
         m = np.empty(K, np.float32)
-        for i in range(nreal if rows else 0):
+        fused = True
+        for i in range(nreal):
+            fused = fused and counts[i] <= slots.shape[1]
+        for i in range(nreal if fused else 0):
+            for c in range(counts[i]):
+                if nr >= cap:
+                    return nr, nc, False
+                R[nr, 0] = base + i * n1 + slots[i, c, 0]
+                for f in range(1, 4):
+                    R[nr, f] = slots[i, c, f]
+                nr += 1
+        for i in range(0 if fused else nreal):
             _thresholds(Bm[i], seg_block, w_row[i], m)
             for q in range(nbc):
                 t = m[seg_block[q]]

@@ -95,6 +95,7 @@ from __future__ import annotations
 import functools
 import logging
 import threading
+import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Sequence
@@ -102,7 +103,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from . import match_kernels
+from . import match_kernels, match_refs
 from .errors import InputError
 from .types import Features, Matches
 
@@ -155,7 +156,13 @@ def _as_tensor(x, name: str, device: torch.device | None) -> torch.Tensor:
         t = x.detach()
     else:
         try:
-            t = torch.from_numpy(np.ascontiguousarray(np.asarray(x)))
+            arr = np.ascontiguousarray(np.asarray(x))
+            if arr.flags.writeable:
+                t = torch.from_numpy(arr)
+            else:                       # read-only (a map image, semcond_core.match_refs): never written
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", UserWarning)
+                    t = torch.from_numpy(arr)
         except (TypeError, ValueError) as err:
             raise InputError(f"{name} must be a numpy array or torch tensor of floats: {err}") from err
     if t.dim() != 2:
@@ -361,14 +368,17 @@ class _Int8Branch(_Branch):
 class _Bf16Branch(_Branch):
     """bf16 inputs, float32 accumulation inside oneDNN, output rounded to bf16 (unit roundoff 2^-8)."""
 
-    def __init__(self, A: torch.Tensor, B: torch.Tensor) -> None:
+    def __init__(self, A: torch.Tensor, B: torch.Tensor | None, prepared: tuple | None = None) -> None:
+        """``prepared``: (B̃ᵀ in bf16, B's side norms) computed beforehand (``B`` unused)."""
         D = A.shape[1]
         self.a = A.to(torch.bfloat16)
-        b = B.to(torch.bfloat16)
-        self.bT = b.T.contiguous()
+        if prepared is None:
+            b = B.to(torch.bfloat16)
+            prepared = (b.T.contiguous(), _side_norms(B, b.float().sub_(B)))
+        self.bT = prepared[0]
         gamma = D * _U32 / (1 - D * _U32)
         extra = (2.0 ** -8 + gamma) * (1 + 2.0 ** -8)
-        self._set_bounds(_side_norms(A, self.a.float().sub_(A)), _side_norms(B, b.float().sub_(B)), extra)
+        self._set_bounds(_side_norms(A, self.a.float().sub_(A)), prepared[1], extra)
 
     def raw(self, r0: int, r1: int, out: torch.Tensor | None = None) -> torch.Tensor:
         return torch.mm(self.a[r0:r1], self.bT, out=out)       # bf16
@@ -503,8 +513,10 @@ def clear_workspace() -> None:
     _WS.pool = {}
 
 
-def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads: int = 1):
-    """Fast MNN of finite A rows vs B columns split into segments. Same return as ``_exact_core``."""
+def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads: int = 1, preps=None):
+    """Fast MNN of finite A rows vs B columns split into segments. Same return as ``_exact_core``.
+    ``preps`` (one per segment, or None): prepared references whose bf16 blocks the bf16 first stage
+    concatenates instead of padding and converting B."""
     dev = A_list[0].device
     n0 = A_list[0].shape[0]
     K = len(seg_bounds)
@@ -529,8 +541,13 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
     seg_of_block = torch.from_numpy(seg_col[::rb].copy()).to(dev)
 
     branches = []
-    for A, B in zip(A_list, B_list):
+    for bi, (A, B) in enumerate(zip(A_list, B_list)):
         Ap = torch.cat([A, A.new_zeros((n0p - n0, A.shape[1]))]) if n0p > n0 else A
+        if preps is not None and approx == "bf16":             # the same tensors, from the prepared blocks
+            blocks = [p.bf16_block(bi, _side_norms) for p in preps]
+            side1 = tuple(torch.cat([blk[1][c] for blk in blocks]) for c in range(3))
+            branches.append(_Bf16Branch(Ap, None, (torch.cat([blk[0] for blk in blocks], dim=1), side1)))
+            continue
         if n1p == B.shape[0]:
             Bp = B                                             # one segment, no padding
         else:
@@ -584,17 +601,7 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
             counts = np.empty(nreal, np.int64)
             Bc, Bm = _bf16_blocks(raws, nreal, pad_np, no_out, cb, rb, seg_block_np, w_chunk, slots, counts)
             u = [r.view(torch.int16).numpy().view(np.uint16) for r in raws]
-            fused = nreal == 0 or int(counts.max()) <= slots.shape[1]
-            if fused:                                          # rows done: append them
-                have = np.arange(slots.shape[1])[None, :] < counts[:, None]
-                rows = np.nonzero(have)[0]
-                got = slots[have]
-                got[:, 0] += r0 * n1p + rows * n1p
-                if nr + len(got) > budget:
-                    raise _Fallback()
-                R_np[nr:nr + len(got)] = got
-                nr += len(got)
-            nr, nc, ok = cand_kernel(u[0], u[1], Bm.numpy(), Bc.numpy(), nreal, not fused, rb, cb, seg_block_np,
+            nr, nc, ok = cand_kernel(u[0], u[1], Bm.numpy(), Bc.numpy(), nreal, slots, counts, rb, cb, seg_block_np,
                                      K, w_chunk, col_max_np, w_col_np, inf_pad_np, r0 * n1p, R_np, nr, C_np, nc,
                                      budget + 1)
             if not ok or nr + nc > budget:
@@ -901,18 +908,22 @@ def _resolve(A_list, B_list, R_i, R_j, C_i, C_j, n0, n1p, K, seg, colmap, seg_bo
 # ----------------------------------------------------------------------------------------------
 # public API
 # ----------------------------------------------------------------------------------------------
-def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: MatcherConfig) -> list[Matches]:
+def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: MatcherConfig,
+         preps: Sequence[match_refs.PreparedReference | None] | None = None) -> list[Matches]:
     """Image-0 branch tensors vs K images' branch tensors: drops non-finite rows, skips empty images,
-    runs one fast (or exact) pass over the concatenation, maps indices back."""
+    runs one fast (or exact) pass over the concatenation, maps indices back. ``preps``: per image its
+    prepared reference (:mod:`semcond_core.match_refs`) or None."""
     results: list[Matches] = [_empty() for _ in Bs]
     gemm_threads = torch.get_num_threads()
     # CPU: the input checks and copies run single-threaded like the fast path's bookkeeping (a parallel
     # region per small tensor costs a thread wake-up: measured 0.23 ms per check at load 2.5)
     with _threads(1 if A_list[0].device.type == "cpu" else gemm_threads):
-        prep = _prepare(A_list, Bs)
+        prep = _prepare(A_list, Bs, preps)
     if prep is None:
         return results
     A_sub, B_sub, idx0, live, idx1s, seg_bounds = prep
+    live_preps = [preps[k] for k in live] if preps is not None and all(preps[k] is not None for k in live) \
+        else None
     chunk = int(config.chunk_size)
     core = None
     path = auto_path(A_sub[0].shape[0], B_sub[0].shape[0], len(seg_bounds), A_sub[0].device) \
@@ -930,7 +941,7 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
             # single-threaded (faster on small tensors, and every parallel region costs a thread
             # wake-up that takes milliseconds on a loaded CPU with OpenMP's default active waiting)
             with _threads(1 if A_sub[0].device.type == "cpu" else gemm_threads):
-                core = _fast_core(A_sub, B_sub, seg_bounds, chunk, config.approx, gemm_threads)
+                core = _fast_core(A_sub, B_sub, seg_bounds, chunk, config.approx, gemm_threads, live_preps)
         except _Fallback:
             log.debug("fast matcher: candidate sets too large (degenerate descriptors); using the exact path")
     if core is None:
@@ -944,20 +955,23 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
     return results
 
 
-def _prepare(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]]):
-    """Finite rows of image 0 and of every image, the live images and their segments in the concatenation:
-    (A_sub, B_sub, idx0, live, idx1s, seg_bounds), or None when nothing can match."""
+def _prepare(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]],
+             preps: Sequence[match_refs.PreparedReference | None] | None = None):
+    """Finite rows of image 0 and of every image (an image's prepared reference has them), the live images
+    and their segments in the concatenation: (A_sub, B_sub, idx0, live, idx1s, seg_bounds), or None when
+    nothing can match."""
     idx0 = torch.nonzero(_finite_rows(A_list)).flatten()
     if idx0.numel() == 0:
         return None
     live, idx1s, seg_bounds, parts = [], [], [], [[] for _ in A_list]
     pos = 0
     for k, B_list in enumerate(Bs):
-        idx1 = torch.nonzero(_finite_rows(B_list)).flatten()
+        pr = preps[k] if preps is not None else None
+        idx1 = pr.idx1 if pr is not None else torch.nonzero(_finite_rows(B_list)).flatten()
         if idx1.numel() == 0:
             continue
-        for p, b in zip(parts, B_list):
-            p.append(b if idx1.numel() == b.shape[0] else b[idx1])
+        for p, b, bp in zip(parts, B_list, pr.B if pr is not None else B_list):
+            p.append(bp if pr is not None or idx1.numel() == b.shape[0] else b[idx1])
         live.append(k)
         idx1s.append(idx1.cpu().numpy())
         seg_bounds.append((pos, pos + idx1.numel()))
@@ -1022,7 +1036,11 @@ def match_one_to_many(q: Features, refs: Sequence[Features], config: MatcherConf
     live = [k for k, B in enumerate(Bs) if B is not None]
     out = [_empty() for _ in refs]
     if live:
-        for k, m in zip(live, _run(A_list, [Bs[k] for k in live], config)):
+        # read-only map images: their query-independent parts are prepared once (semcond_core.match_refs)
+        cpu = A_list[0].device.type == "cpu"
+        preps = [match_refs.prepared(refs[k], config.mode, lambda k=k: Bs[k], _finite_rows) if cpu else None
+                 for k in live]
+        for k, m in zip(live, _run(A_list, [Bs[k] for k in live], config, preps)):
             out[k] = m
     return out
 
