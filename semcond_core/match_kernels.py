@@ -228,6 +228,18 @@ def kernels() -> dict:
                             nc += 1
         return nr, nc, True
 
+    @njit_par
+    def pair_dots(a, b, i, j, out):
+        """out[k] = a[i[k]]·b[j[k]] (float32 rows), accumulated in out's dtype (float64: every product
+        exact, one rounding per addition; float32: within the usual γ_D bound), pairs on parallel threads."""
+        D = a.shape[1]
+        for k in numba.prange(i.shape[0]):
+            x, y = a[i[k]], b[j[k]]
+            acc = out.dtype.type(0)
+            for d in range(D):
+                acc += out.dtype.type(x[d]) * out.dtype.type(y[d])
+            out[k] = acc
+
     @njit
     def lane_max(v, s, e):
         """max of v[s:e] in 16 lanes of elementwise maxima (a local lane array: the compiler vectorises it;
@@ -295,4 +307,4 @@ def kernels() -> dict:
                 c, js = count_at_least(v, s, e, m - win[i])
                 row_arg[i, k] = js if c == 1 else -1
 
-    return {"product_blocks": product_blocks, "candidates": candidates, "screen": screen}
+    return {"product_blocks": product_blocks, "candidates": candidates, "screen": screen, "pair_dots": pair_dots}

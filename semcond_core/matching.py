@@ -820,8 +820,13 @@ def _windows(branches: list[_Branch]) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _pair_dots(a: np.ndarray, b: np.ndarray, i: np.ndarray, j: np.ndarray, dtype, step: int = 2048) -> np.ndarray:
-    """a[i]·b[j] per pair, accumulated in ``dtype`` (chunked gathers stay in cache)."""
+    """a[i]·b[j] per pair, accumulated in ``dtype``: compiled (``match_kernels`` ``pair_dots``, no gathered
+    copies) for float32 rows when numba is there, else chunked gathers (they stay in cache) and einsum."""
     out = np.empty(len(i), dtype)
+    if match_kernels.available() and a.dtype == b.dtype == np.float32 and a.flags.c_contiguous and \
+            b.flags.c_contiguous and len(i):
+        match_kernels.kernels()["pair_dots"](a, b, np.asarray(i, np.int64), np.asarray(j, np.int64), out)
+        return out
     for k in range(0, len(i), step):
         x, y = np.take(a, i[k:k + step], axis=0), np.take(b, j[k:k + step], axis=0)
         if dtype == np.float64:

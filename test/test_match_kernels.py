@@ -190,3 +190,23 @@ def test_compiled_candidates_equal_torch_candidates(monkeypatch, n0, sizes, nois
     for g, w, r in zip(got, want, refs):
         assert_same(g, w)
         assert_same(g, mnn_reference(t0, r.desc_texture, s0, r.desc_semantic))
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_pair_dots_within_the_bound_of_its_accumulation(dtype):
+    """pair_dots (used by the exact recheck): float32 rows, products exact in float64, sums within
+    γ_D·Σ|x·y| of the exact dot (math.fsum) — the bound the matcher's certificate assumes."""
+    import math
+
+    rng = np.random.default_rng(8)
+    a = rng.standard_normal((50, 152)).astype(np.float32)
+    b = rng.standard_normal((70, 152)).astype(np.float32)
+    i, j = rng.integers(0, 50, 400), rng.integers(0, 70, 400)
+    out = np.empty(400, dtype)
+    mk.kernels()["pair_dots"](a, b, i, j, out)
+    u = np.finfo(dtype).eps / 2
+    gamma = 152 * u / (1 - 152 * u)
+    for k in range(400):
+        x, y = a[i[k]].astype(np.float64), b[j[k]].astype(np.float64)
+        exact = math.fsum(x * y)
+        assert abs(float(out[k]) - exact) <= gamma * float(np.abs(x * y).sum()) + 1e-300
