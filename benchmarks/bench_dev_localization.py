@@ -9,7 +9,9 @@ nothing" when it localizes as many queries, its recall at 5 cm is not lower and 
 ``TOLERANCE`` of the reference (``per_image``).
 
 A variant ``<strategy>_torch`` runs that strategy with the matcher's torch ops only (numba absent): the
-before/after of the compiled matcher kernels (``poses_sha1`` equal = identical poses).
+before/after of the compiled matcher kernels (``poses_sha1`` equal = identical poses). A variant
+``<strategy>_noverify`` runs it with pose verification off — the only setting in which ``union`` and
+``points`` apply (with verification the localizer matches per image, i.e. ``segments``).
 
 ``--runtimes torch,auto --precisions fp32,bf16 --variants segments`` (issue #12): the queries are also
 extracted with every CNN runtime × precision (:mod:`semcond_core.runtime`; the map stays as built), each
@@ -24,7 +26,7 @@ import json
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -40,6 +42,7 @@ SCENES: dict[str, str] = {
     "Herz-Jesus-P25": "strecha:{data}/strecha/Herz-Jesus-P25",
     "bundler-kermit": "colmap:{data}/scenes/bundler-kermit",
     "llff-fern": "colmap:{data}/scenes/llff-fern",
+    "nerf-beer": "colmap:{data}/scenes/nerf-beer",
 }
 VARIANTS = ("per_image", "union", "points")
 RUNTIMES = ("auto",)
@@ -87,12 +90,16 @@ def localize_variants(map_dir: Path, dataset: str, variants: Sequence[str], max_
                                                       precision=precision))
     queries = list(load_dataset(dataset, "odd").images)
     feats = [(q, loc.extract(q.load_image())) for q in queries]
+    cfg = loc.config
     gt = {q.name: q.cam_from_world for q in queries}
     out: dict[str, Any] = {"queries": len(queries)}
     try:
         for v in variants:
-            torch_only = v.endswith("_torch")                 # the matcher without its compiled kernels
-            loc._matcher = CorrespondenceMatcher(loc.bundle, loc.method, v[:-len("_torch")] if torch_only else v)
+            noverify = v.endswith("_noverify")
+            base = v[:-len("_noverify")] if noverify else v
+            torch_only = base.endswith("_torch")              # the matcher without its compiled kernels
+            loc._matcher = CorrespondenceMatcher(loc.bundle, loc.method, base[:-len("_torch")] if torch_only else base)
+            loc.config = replace(cfg, verification=replace(cfg.verification, enabled=False)) if noverify else cfg
             est, ms, inl = {}, [], []
             for q, f in feats:
                 r = without_kernels(lambda: loc.localize_features(f, q.camera)) if torch_only else \
@@ -109,6 +116,7 @@ def localize_variants(map_dir: Path, dataset: str, variants: Sequence[str], max_
                       "median_inliers": float(np.median(inl)), "matching_ms_median": round(float(np.median(ms)), 2),
                       "poses_sha1": _pose_digest(est)}
     finally:
+        loc.config = cfg
         loc.bundle.close()
     return out
 

@@ -17,7 +17,9 @@ For every keypoint count, on the benchmark's own test frames and map, each pair 
 * ``matching``: 2D–3D correspondences per retrieved image with all keypoints (``per_image``, before) vs
   the default strategy, and every other strategy of :mod:`semcond_core.correspondence`;
   ``matching_kernels``: the default strategy with the matcher's torch ops only (numba absent) vs with its
-  compiled kernels (:mod:`semcond_core.match_kernels`);
+  compiled kernels (:mod:`semcond_core.match_kernels`); ``matching_prepared``: the default strategy with
+  every map image's query-independent parts recomputed per query vs prepared once
+  (:mod:`semcond_core.match_refs`);
 * ``pnp``: unchanged (reported by the node rows' ``stages_ms``).
 """
 from __future__ import annotations
@@ -57,6 +59,19 @@ def _pairs(timings: dict[str, Any], pairs: Sequence[tuple[str, str, str]]) -> di
         out[stage] = {"before": before, "after": after, "before_ms": round(b, 2), "after_ms": round(a, 2),
                       "speedup": _ratio(b, a)}
     return out
+
+
+def unprepared(fn: Callable[[], Any]) -> Any:
+    """Run ``fn`` with the matcher's prepared map images off (:mod:`semcond_core.match_refs`): the same-run
+    "before" of preparing them once."""
+    from semcond_core import match_refs
+
+    real = match_refs.cacheable
+    match_refs.cacheable = lambda f: False
+    try:
+        return fn()
+    finally:
+        match_refs.cacheable = real
 
 
 def extraction_fns(loc: Any, image: np.ndarray) -> dict[str, Callable[[], Any]]:
@@ -127,6 +142,7 @@ def matching_fns(loc: Any, feats: Any, candidates: Sequence[int]) -> dict[str, C
         out[f"matching_{s}"] = (lambda m=m: m(feats, candidates))
         if s == loc.config.matching:                          # before the compiled kernels: torch only
             out[f"matching_{s}_torch"] = (lambda m=m: without_kernels(lambda: m(feats, candidates)))
+            out[f"matching_{s}_unprepared"] = (lambda m=m: unprepared(lambda: m(feats, candidates)))
     return out
 
 
@@ -163,7 +179,8 @@ def run_ablation(maps: Sequence[tuple[int, str]], frames: Sequence[tuple[Any, np
                      ("texture_total", "texture_torch_maxpool", "texture"),
                      ("branches", "branches_sequential", "branches_concurrent"),
                      ("matching", "matching_per_image", f"matching_{default}"),
-                     ("matching_kernels", f"matching_{default}_torch", f"matching_{default}")]
+                     ("matching_kernels", f"matching_{default}_torch", f"matching_{default}"),
+                     ("matching_prepared", f"matching_{default}_unprepared", f"matching_{default}")]
             if "texture_openvino_f32" in t:
                 pairs.append(("texture_openvino_f32", "texture_torch", "texture_openvino_f32"))
             if "texture_openvino_bf16" in t:
@@ -173,7 +190,7 @@ def run_ablation(maps: Sequence[tuple[int, str]], frames: Sequence[tuple[Any, np
             res["runtime"] = loc.runtime
             res["matching_all_strategies_ms"] = {k[len("matching_"):]: round(v.median_ms, 2)
                                                  for k, v in t.items()
-                                                 if k.startswith("matching_") and not k.endswith("_torch")}
+                                                 if k.startswith("matching_") and not k.endswith(("_torch", "_unprepared"))}
             res["default_matching"] = default
             res["frames"] = min(n_frames, len(frames))
             res["repeats"] = repeats

@@ -195,7 +195,7 @@ def test_stage_ablation_tiny():
     frames = [(f, f.load_image()) for f in list(ros_utils.scene("test").images)[:1]]
     out = run_ablation([(256, str(ros_utils.map_dir()))], frames, repeats=1, n_frames=1)["256"]
     for stage in ("semantic", "semantic_resolution", "semantic_runtime", "branches", "texture", "matching",
-                  "texture_nms", "texture_total", "matching_kernels"):
+                  "texture_nms", "texture_total", "matching_kernels", "matching_prepared"):
         assert out[stage]["before_ms"] > 0 and out[stage]["after_ms"] > 0 and out[stage]["speedup"] > 0
     assert out["matching"]["before"] == "matching_per_image" and out["default_matching"] == "segments"
     assert set(out["matching_all_strategies_ms"]) == set(STRATEGIES)

@@ -122,3 +122,20 @@ def test_bf16_runtime_close_to_torch(image, ov_cache):
     assert enable(bacc, "bf16")
     a, b = bacc(image), bref(image)
     assert float(torch.nn.functional.cosine_similarity(a, b, dim=1).median()) > 0.99
+
+
+def test_knob_benchmark_compiles_every_setting_with_equal_outputs(ov_cache):
+    """bench_openvino_knobs on a real compiled network (XFeat's, small input): every knob compiles from the
+    cached IR, gives the default's outputs bit for bit here, and is timed against it."""
+    from benchmarks import bench_openvino_knobs as bk
+    from semcond_core.semantic.openvino_runtime import OpenVinoModule
+
+    xfeat = build_extractor("xfeat")
+    rt = OpenVinoModule(xfeat.net, "xfeat", xfeat.identity(), "fp32", threads=1)
+    rt(torch.rand(1, 3, 64, 96))
+    assert rt.shapes == [(1, 3, 64, 96)] and rt.ir_path((1, 3, 64, 96)).is_file()
+    row = bk.measure(rt, (1, 3, 64, 96), repeats=1)
+    assert set(row["median_ms"]) == set(bk.KNOBS) and all(v > 0 for v in row["median_ms"].values())
+    assert all(row["outputs_equal_default"].values())
+    assert row["effective_properties"]["one_thread"]["INFERENCE_NUM_THREADS"] == "1"
+    assert set(row["faster"]) <= set(bk.KNOBS) - {"default"}
