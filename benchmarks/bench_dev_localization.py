@@ -98,8 +98,10 @@ def localize_variants(map_dir: Path, dataset: str, variants: Sequence[str], max_
             noverify = v.endswith("_noverify")
             base = v[:-len("_noverify")] if noverify else v
             torch_only = base.endswith("_torch")              # the matcher without its compiled kernels
-            loc._matcher = CorrespondenceMatcher(loc.bundle, loc.method, base[:-len("_torch")] if torch_only else base)
-            loc.config = replace(cfg, verification=replace(cfg.verification, enabled=False)) if noverify else cfg
+            strategy = base[:-len("_torch")] if torch_only else base
+            loc._matcher = CorrespondenceMatcher(loc.bundle, loc.method, strategy)
+            loc.config = replace(cfg, matching=strategy, verification=replace(cfg.verification, enabled=False)) \
+                if noverify else replace(cfg, matching=strategy)
             est, ms, inl = {}, [], []
             for q, f in feats:
                 r = without_kernels(lambda: loc.localize_features(f, q.camera)) if torch_only else \
