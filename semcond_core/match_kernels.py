@@ -307,4 +307,100 @@ def kernels() -> dict:
                 c, js = count_at_least(v, s, e, m - win[i])
                 row_arg[i, k] = js if c == 1 else -1
 
-    return {"product_blocks": product_blocks, "candidates": candidates, "screen": screen, "pair_dots": pair_dots}
+    @njit
+    def _norm_bounds(X, f):
+        """Per row: a float64 upper bound of ‖x‖ (as ``matching._side_norms``: × f)."""
+        out = np.empty(X.shape[0], np.float64)
+        for r in range(X.shape[0]):
+            acc = 0.0
+            for d in range(X.shape[1]):
+                acc += np.float64(X[r, d]) * np.float64(X[r, d])
+            out[r] = np.sqrt(acc) * f
+        return out
+
+    @njit
+    def _exact(at, bt, as_, bs, two, i, j):
+        """The definition's C_f of pair (i, j): float64 dots, product, one float32 rounding."""
+        t = 0.0
+        for d in range(at.shape[1]):
+            t += np.float64(at[i, d]) * np.float64(bt[j, d])
+        if two:
+            s = 0.0
+            for d in range(as_.shape[1]):
+                s += np.float64(as_[i, d]) * np.float64(bs[j, d])
+            t *= s
+        return np.float32(t)
+
+    @njit
+    def small_mnn(at, bt, as_, bs, gt, gs, two):
+        """Exact MNN of one small pair from its float32 GEMM outputs gt (= at·btᵀ), gs (= as·bsᵀ; used when
+        ``two``), all finite rows, in one compiled call: the rigorous float32 windows of
+        ``matching._windows`` (γ_D‖a‖‖b‖ per branch, combined for the product), the ``screen`` pass,
+        float64 lines for the undecided rows and for the columns some row picked whose best two are
+        within their window, the mutual check and exact scores. Returns (i, j, score, overflow): overflow
+        true when float32 could overflow (the caller then runs the exact path)."""
+        n0, n1 = gt.shape
+        u = 2.0 ** -24
+        Dt, Ds = at.shape[1], as_.shape[1]
+        g_t, g_s = Dt * u / (1 - Dt * u), Ds * u / (1 - Ds * u)
+        na = _norm_bounds(at, 1 + 2 * Dt * u + 1e-6) * (1 + g_t)   # ‖ã‖ bounds (float32 GEMM: ã = a)
+        nb = _norm_bounds(bt, 1 + 2 * Dt * u + 1e-6) * (1 + g_t)
+        mx_a, mx_b = na.max(), nb.max()
+        w_row = np.empty(n0, np.float64)
+        w_col = np.empty(n1, np.float64)
+        if two:
+            sa = _norm_bounds(as_, 1 + 2 * Ds * u + 1e-6)
+            sb = _norm_bounds(bs, 1 + 2 * Ds * u + 1e-6)
+            mx_sa, mx_sb = sa.max(), sb.max()
+            for i in range(n0):
+                err = g_t * na[i] * mx_b * sa[i] * mx_sb + na[i] * mx_b * g_s * sa[i] * mx_sb
+                mag = na[i] * mx_b * sa[i] * (1 + g_s) * mx_sb * (1 + g_s)
+                w_row[i] = 2 * (err + 16 * u * mag + 1e-36) * (1 + 1e-5)
+            for j in range(n1):
+                err = g_t * mx_a * nb[j] * mx_sa * sb[j] + mx_a * nb[j] * g_s * mx_sa * sb[j]
+                mag = mx_a * nb[j] * mx_sa * (1 + g_s) * sb[j] * (1 + g_s)
+                w_col[j] = 2 * (err + 16 * u * mag + 1e-36) * (1 + 1e-5)
+            top = mx_a * mx_b * mx_sa * mx_sb * (1 + g_s) ** 2
+        else:
+            for i in range(n0):
+                w_row[i] = 2 * (g_t * na[i] * mx_b + 16 * u * na[i] * mx_b + 1e-36) * (1 + 1e-5)
+            for j in range(n1):
+                w_col[j] = 2 * (g_t * mx_a * nb[j] + 16 * u * mx_a * nb[j] + 1e-36) * (1 + 1e-5)
+            top = mx_a * mx_b
+        empty = np.zeros(0, np.int64)
+        if not top <= 1e30:                                   # (NaN-safe) float32 could overflow
+            return empty, empty, np.zeros(0, np.float32), True
+        seg = np.array([0, n1], np.int64)
+        row_arg = np.empty((n0, 1), np.int64)
+        c1, c2 = np.full(n1, -np.inf, np.float32), np.full(n1, -np.inf, np.float32)
+        ca = np.full(n1, -1, np.int32)
+        screen(gt, gs, two, 0, seg, w_row.astype(np.float32), row_arg, c1, c2, ca)
+        for i in range(n0):                                   # undecided rows: their exact line
+            if row_arg[i, 0] < 0:
+                best, arg = np.float32(-np.inf), 0
+                for j in range(n1):
+                    v = _exact(at, bt, as_, bs, two, i, j)
+                    if v > best:
+                        best, arg = v, j
+                row_arg[i, 0] = arg
+        col_arg = np.full(n1, -2, np.int64)                   # -2: not needed yet
+        oi, oj, osc = np.empty(n0, np.int64), np.empty(n0, np.int64), np.empty(n0, np.float32)
+        n = 0
+        for i in range(n0):
+            j = row_arg[i, 0]
+            if col_arg[j] == -2:
+                if np.float64(c1[j]) - c2[j] > w_col[j]:
+                    col_arg[j] = ca[j]
+                else:                                         # undecided column: its exact line
+                    best, arg = np.float32(-np.inf), 0
+                    for r in range(n0):
+                        v = _exact(at, bt, as_, bs, two, r, j)
+                        if v > best:
+                            best, arg = v, r
+                    col_arg[j] = arg
+            if col_arg[j] == i:
+                oi[n], oj[n], osc[n] = i, j, _exact(at, bt, as_, bs, two, i, j)
+                n += 1
+        return oi[:n], oj[:n], osc[:n], False
+
+    return {"product_blocks": product_blocks, "small_mnn": small_mnn, "candidates": candidates, "screen": screen, "pair_dots": pair_dots}

@@ -44,8 +44,10 @@ which on a loaded CPU with OpenMP's default active waiting takes milliseconds (m
 load 3 on 2 cores, 2048 keypoints — 1.27 s per pair with every op parallel, 0.12 s like this, 23 ms
 with ``OMP_WAIT_POLICY=PASSIVE``, which we recommend for processes sharing a CPU).
 
-**Path by size** (``approx="auto"``, the default; :func:`auto_path` names it): on CPU, problems of at most
-``TINY_EXACT_MAX_ENTRIES`` similarities run the exact float64 path; with numba, a single pair of at most
+**Path by size** (``approx="auto"``, the default; :func:`auto_path` names it): on CPU with numba, a single
+pair of at most ``SMALL_KERNEL_MAX_ENTRIES`` runs :func:`_small_core` (the naive matcher's float32 GEMMs, then
+windows, screen, exact lines of the undecided, mutual check and scores in one compiled call); otherwise
+problems of at most ``TINY_EXACT_MAX_ENTRIES`` similarities run the exact float64 path; with numba, a single pair of at most
 ``SCREEN_MAX_ENTRIES`` runs :func:`_screen_core` (the naive matcher's float32 GEMMs, one compiled pass for
 every row's maximum and window count and every column's best two, winners certified by the rigorous float32
 bound, exact float64 lines for the rare undecided ones, exact scores); otherwise problems of at most
@@ -425,6 +427,11 @@ SMALL_EXACT_MAX_ENTRIES = 640 * 640
 SCREEN_MAX_ENTRIES = 1536 * 1536
 #: ... and below this the exact float64 path is cheapest (0.70 vs 0.98 ms at 128, 1.32 vs 1.46 ms at 256)
 TINY_EXACT_MAX_ENTRIES = 256 * 256
+#: "auto" on CPU with numba, one reference, up to this many entries: :func:`_small_core` (the float32 GEMMs
+#: and one compiled call for the rest) — the fastest exact path at 128–1024 keypoints (issue #12 round 4,
+#: load 6.5: 0.43 vs 0.94 ms exact at 128, 2.4 vs 3.6 ms screen at 512, 9.7 vs 11.6 ms screen at 1024;
+#: at 1536 the screen and the fast path win)
+SMALL_KERNEL_MAX_ENTRIES = 1024 * 1024
 _SCREEN_CHUNK_ENTRIES = 1 << 21  # rows per chunk of a screen: ~this many similarities (8 MB per float32 GEMM)
 
 
@@ -442,9 +449,12 @@ def _cpu_flags() -> frozenset[str]:
 
 def auto_path(n0: int, n1: int, segments: int, device: torch.device | str = "cpu") -> str:
     """Which path ``approx="auto"`` takes for n0 × n1 similarities over ``segments`` references:
-    ``screen_f32`` (:func:`_screen_core`), ``exact`` (float64 chunked) or ``fast_<first stage>``."""
+    ``small_f32`` (:func:`_small_core`), ``screen_f32`` (:func:`_screen_core`), ``exact`` (float64 chunked)
+    or ``fast_<first stage>``."""
     dev = torch.device(device)
     if dev.type == "cpu":
+        if segments == 1 and match_kernels.available() and n0 * n1 <= SMALL_KERNEL_MAX_ENTRIES:
+            return "small_f32"
         if n0 * n1 <= TINY_EXACT_MAX_ENTRIES:
             return "exact"
         if segments == 1 and match_kernels.available() and n0 * n1 <= SCREEN_MAX_ENTRIES:
@@ -727,6 +737,22 @@ def _bf16_blocks(raws: list[torch.Tensor], nreal: int, pad: np.ndarray, G: torch
     return Bc, Bm
 
 
+def _small_core(A_list, B_list, gemm_threads: int = 1):
+    """Exact MNN of one small pair: the naive matcher's float32 GEMMs, then everything else — rigorous
+    windows, the screen, float64 lines for the undecided, mutual check, exact scores — in one compiled call
+    (``match_kernels`` ``small_mnn``), so the fixed cost of the exact answer is one kernel call. Same return
+    as ``_exact_core`` (one segment); raises :class:`_Fallback` when float32 could overflow."""
+    with _threads(gemm_threads):
+        G = [torch.mm(a, b.T).numpy() for a, b in zip(A_list, B_list)]
+    A_np = [a.numpy() for a in A_list]
+    B_np = [b.numpy() for b in B_list]
+    two = len(A_np) > 1
+    i, j, sc, overflow = match_kernels.kernels()["small_mnn"](A_np[0], B_np[0], A_np[-1], B_np[-1], G[0], G[-1], two)
+    if overflow:
+        raise _Fallback()
+    return [(i, j, sc)]
+
+
 def _screen_core(A_list, B_list, seg_bounds, gemm_threads: int = 1):
     """Exact MNN from the float32 GEMMs (the naive matcher's arithmetic) and a rigorous certificate, for
     segments ``[s, e)`` of B; same return as ``_exact_core``.
@@ -933,8 +959,14 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
     core = None
     path = auto_path(A_sub[0].shape[0], B_sub[0].shape[0], len(seg_bounds), A_sub[0].device) \
         if config.approx == "auto" else "fast"
-    small = path in ("screen_f32", "exact")
-    if config.fast and path == "screen_f32":
+    small = path in ("small_f32", "screen_f32", "exact")
+    if config.fast and path == "small_f32":
+        try:
+            with _threads(1):
+                core = _small_core(A_sub, B_sub, gemm_threads)
+        except _Fallback:
+            pass
+    elif config.fast and path == "screen_f32":
         try:
             with _threads(1):
                 core = _screen_core(A_sub, B_sub, seg_bounds, gemm_threads)

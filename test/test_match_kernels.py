@@ -121,18 +121,22 @@ def test_one_to_many_segments_with_kernel_equal_per_image_reference():
         assert_same(m, mnn_reference(t0, r.desc_texture, s0, r.desc_semantic))
 
 
-@pytest.mark.parametrize("n0,n1", [(300, 240), (700, 650), (1100, 1000)])
-def test_small_path_is_exact_and_chosen_by_size(monkeypatch, n0, n1):
-    """auto on a single pair up to 1536²: float32 GEMMs + the compiled screening pass + the certificate;
-    exact ties (duplicates) and one-ulp near-ties must come out as the definition says."""
+@pytest.mark.parametrize("n0,n1,path", [(5, 9, "small_f32"), (130, 120, "small_f32"), (300, 240, "small_f32"),
+                                         (700, 650, "small_f32"), (1000, 1040, "small_f32"), (1060, 1000, "screen_f32"),
+                                         (1100, 1300, "screen_f32")])
+def test_small_path_is_exact_and_chosen_by_size(monkeypatch, n0, n1, path):
+    """auto on a single pair up to 1536²: float32 GEMMs + compiled screening (``small_f32``: everything
+    after the GEMMs in one compiled call, up to 1024²; ``screen_f32`` beyond) + the certificate; exact ties
+    (duplicates) and one-ulp near-ties must come out as the definition says."""
     rng = np.random.default_rng(n0 + 3 * n1)
     t0, t1, s0, s1 = near_ties(rng, n0, n1)
     t0[: n0 // 3] = t0[n0 // 3: 2 * (n0 // 3)]                 # duplicate query rows: column ties
     s0[: n0 // 3] = s0[n0 // 3: 2 * (n0 // 3)]
     calls = []
-    real = mm._screen_core
-    monkeypatch.setattr(mm, "_screen_core", lambda *a: calls.append(1) or real(*a))
-    assert mm.auto_path(n0, n1, 1) == "screen_f32"
+    name = "_small_core" if path == "small_f32" else "_screen_core"
+    real = getattr(mm, name)
+    monkeypatch.setattr(mm, name, lambda *a: calls.append(1) or real(*a))
+    assert mm.auto_path(n0, n1, 1) == path
     assert_same(mnn_match(t0, t1, s0, s1), mnn_reference(t0, t1, s0, s1))
     assert calls == [1]
     assert_same(mnn_match(t0, t1, s0, s1, MatcherConfig(mode="texture")), mnn_reference(t0, t1, mode="texture"))
