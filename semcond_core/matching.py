@@ -424,7 +424,9 @@ SMALL_EXACT_MAX_ENTRIES = 640 * 640
 #: float32 screen (:func:`_screen_core`: float32 GEMMs, one compiled screening pass, rigorous certificate)
 #: beats both the exact and the fast path (``bench matching``'s size sweep; at load 3–5: 9.2 vs 11.2 ms at
 #: 1024, 16.6 vs 19.1 ms at 1536 keypoints; the fast path wins from 2048 on)
-SCREEN_MAX_ENTRIES = 1536 * 1536
+SCREEN_MAX_ENTRIES = 1024 * 1024   # issue #12 round 4: = SMALL_KERNEL_MAX_ENTRIES, i.e. auto no longer picks
+#                                     the screen (the small kernel wins up to 1024², the fast path from there:
+#                                     13.6 vs 17.3 ms at 1536, bench matching's size sweep); kept for explicit use
 #: ... and below this the exact float64 path is cheapest (0.70 vs 0.98 ms at 128, 1.32 vs 1.46 ms at 256)
 TINY_EXACT_MAX_ENTRIES = 256 * 256
 #: "auto" on CPU with numba, one reference, up to this many entries: :func:`_small_core` (the float32 GEMMs

@@ -122,8 +122,7 @@ def test_one_to_many_segments_with_kernel_equal_per_image_reference():
 
 
 @pytest.mark.parametrize("n0,n1,path", [(5, 9, "small_f32"), (130, 120, "small_f32"), (300, 240, "small_f32"),
-                                         (700, 650, "small_f32"), (1000, 1040, "small_f32"), (1060, 1000, "screen_f32"),
-                                         (1100, 1300, "screen_f32")])
+                                         (700, 650, "small_f32"), (1000, 1040, "small_f32")])
 def test_small_path_is_exact_and_chosen_by_size(monkeypatch, n0, n1, path):
     """auto on a single pair up to 1536²: float32 GEMMs + compiled screening (``small_f32``: everything
     after the GEMMs in one compiled call, up to 1024²; ``screen_f32`` beyond) + the certificate; exact ties
