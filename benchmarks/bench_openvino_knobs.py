@@ -33,8 +33,10 @@ KNOBS: dict[str, dict[str, Any]] = {
 
 #: what the compiled models report (the default already runs one stream, pinned, on torch's threads)
 PROPERTIES = ("PERFORMANCE_HINT", "NUM_STREAMS", "INFERENCE_NUM_THREADS", "ENABLE_CPU_PINNING")
-#: a knob counts as faster from this same-run speed-up on (below: noise on a shared 2-core machine)
-KEEP_SPEEDUP = 1.05
+#: a knob counts as faster from this same-run speed-up on: ``num_streams_1`` compiles to the default's very
+#: properties (see ``effective_properties``), and its "speed-up" — pure noise — reached 1.06× on this shared
+#: 2-core machine
+KEEP_SPEEDUP = 1.10
 
 
 def _runtimes(method: Any) -> dict[str, Any]:
@@ -65,7 +67,7 @@ def measure(runtime: Any, shape: tuple[int, ...], repeats: int) -> dict[str, Any
             "faster": [k for k, v in t.items() if k != "default" and d / v.median_ms >= KEEP_SPEEDUP and equal[k]]}
 
 
-def run_benchmark(keypoints: int = 1024, repeats: int = 15) -> dict[str, Any]:
+def run_benchmark(keypoints: int = 1024, repeats: int = 30) -> dict[str, Any]:
     from benchmarks.bench_latency import SCENE, ensure_map
     from semcond_core.datasets import load_dataset
     from semcond_core.localization import Localizer, LocalizerConfig
@@ -86,7 +88,7 @@ def run_benchmark(keypoints: int = 1024, repeats: int = 15) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", default="benchmarks/results/openvino_knobs.json")
-    ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--repeats", type=int, default=30)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     payload = run_benchmark(repeats=args.repeats)
