@@ -113,6 +113,17 @@ class CorrespondenceMatcher:
         matches = self.method.match_many(features, [f for _, f, _ in keep]) if keep else []
         return [(j, f, p, m) for (j, f, p), m in zip(keep, matches)]
 
+    def prepare(self, images: Sequence[int]) -> int:
+        """Build the per-image state of map images ``images`` now — their restriction to keypoints with a 3D
+        point and the matcher's prepared blocks (:func:`~semcond_core.matching.prepare_references`) — instead
+        of at their first query (the node's warm-up); returns how many the matcher prepared."""
+        cfg = getattr(self.method, "matcher_config", None)
+        if self.strategy == "per_image" or cfg is None:
+            return 0
+        from .matching import prepare_references
+
+        return prepare_references([self._with_points(int(j))[0] for j in images], cfg)
+
     # ------------------------------------------------------------------ strategies
     def _per_image(self, features: Features, cands: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         refs = [self.bundle.features(j) for j in cands]

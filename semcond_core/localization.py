@@ -316,6 +316,11 @@ class Localizer:
         return LocalizationResult(True, pose, n_inl, n, cov, dict(timings), names, "",
                                   verdict.disambiguated if vcfg.enabled else "")
 
+    def prepare_matching(self, max_images: int = 64) -> int:
+        """Prepare the matching state of the first ``max_images`` map images now (the node's warm-up), so
+        that no query pays for it; returns how many were prepared."""
+        return self._matcher.prepare(range(min(int(max_images), len(self.bundle.names))))
+
     def map_points(self) -> MapPoints:
         """The map's points indexed for whole-map scoring, with their twins (built on first use: reads every
         map image's features once; the node calls it in its warm-up)."""

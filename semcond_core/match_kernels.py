@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import functools
 import logging
+from contextlib import contextmanager
+from typing import Iterator
 
 import numpy as np
 
@@ -40,6 +42,26 @@ def _numba():
 
 def available() -> bool:
     return _numba() is not None
+
+
+@contextmanager
+def threads(n: int) -> Iterator[None]:
+    """Run the block with the parallel kernels on ``n`` threads (the caller's torch threads; numba's own
+    default is every core), restored afterwards; a no-op without numba."""
+    numba = _numba()
+    if numba is None:
+        yield
+        return
+    cur = numba.get_num_threads()
+    k = max(1, min(int(n), numba.config.NUMBA_NUM_THREADS))
+    if k == cur:
+        yield
+        return
+    numba.set_num_threads(k)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(cur)
 
 
 @functools.lru_cache(maxsize=1)

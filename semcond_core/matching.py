@@ -434,6 +434,10 @@ TINY_EXACT_MAX_ENTRIES = 256 * 256
 #: load 6.5: 0.43 vs 0.94 ms exact at 128, 2.4 vs 3.6 ms screen at 512, 9.7 vs 11.6 ms screen at 1024;
 #: at 1536 the screen and the fast path win)
 SMALL_KERNEL_MAX_ENTRIES = 1024 * 1024
+#: one-vs-many: the padded column count is a multiple of this (zero columns), so that the GEMM shapes of
+#: successive queries repeat — oneDNN builds a kernel per new shape, 7–15 ms per bf16 GEMM on this CPU, and
+#: caches it (the node's 10 retrieved images give a different column count every query)
+_ONE_TO_MANY_COLUMNS = 256
 _SCREEN_CHUNK_ENTRIES = 1 << 21  # rows per chunk of a screen: ~this many similarities (8 MB per float32 GEMM)
 
 
@@ -540,6 +544,8 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
     n0p = -(-n0 // cb) * cb
     rb = _ROW_BLOCK
     widths = [-(-(e - s) // rb) * rb for s, e in seg_bounds]
+    extra = (-sum(widths)) % _ONE_TO_MANY_COLUMNS if K > 1 else 0
+    widths[-1] += extra                                       # (zero columns: padding of the last segment)
     starts = np.concatenate([[0], np.cumsum(widths)[:-1]]).astype(np.int64)
     n1p = int(sum(widths))
     real_pos = np.concatenate([np.arange(p, p + (e - s)) for p, (s, e) in zip(starts, seg_bounds)])
@@ -557,6 +563,9 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
         Ap = torch.cat([A, A.new_zeros((n0p - n0, A.shape[1]))]) if n0p > n0 else A
         if preps is not None and approx == "bf16":             # the same tensors, from the prepared blocks
             blocks = [p.bf16_block(bi, _side_norms) for p in preps]
+            if extra:
+                z = torch.zeros(extra, dtype=torch.float64)
+                blocks.append((blocks[0][0].new_zeros((blocks[0][0].shape[0], extra)), (z, z, z)))
             side1 = tuple(torch.cat([blk[1][c] for blk in blocks]) for c in range(3))
             branches.append(_Bf16Branch(Ap, None, (torch.cat([blk[0] for blk in blocks], dim=1), side1)))
             continue
@@ -979,7 +988,7 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
             # CPU: only the GEMMs use the caller's intra-op threads; the bookkeeping between them runs
             # single-threaded (faster on small tensors, and every parallel region costs a thread
             # wake-up that takes milliseconds on a loaded CPU with OpenMP's default active waiting)
-            with _threads(1 if A_sub[0].device.type == "cpu" else gemm_threads):
+            with _threads(1 if A_sub[0].device.type == "cpu" else gemm_threads), match_kernels.threads(gemm_threads):
                 core = _fast_core(A_sub, B_sub, seg_bounds, chunk, config.approx, gemm_threads, live_preps)
         except _Fallback:
             log.debug("fast matcher: candidate sets too large (degenerate descriptors); using the exact path")
@@ -1082,6 +1091,29 @@ def match_one_to_many(q: Features, refs: Sequence[Features], config: MatcherConf
         for k, m in zip(live, _run(A_list, [Bs[k] for k in live], config, preps)):
             out[k] = m
     return out
+
+
+def prepare_references(refs: Sequence[Features], config: MatcherConfig = MatcherConfig()) -> int:
+    """Prepare read-only reference images now (:mod:`semcond_core.match_refs`: what
+    :func:`match_one_to_many` otherwise does at an image's first query, bf16 blocks included when the fast
+    path's first stage is bf16); returns how many are prepared (others: not read-only, empty, not CPU)."""
+    n = 0
+    for k, r in enumerate(refs):
+        r = _check_features(r, f"refs[{k}]")
+        if len(r) == 0 or not match_refs.cacheable(r):
+            continue
+        branches, _, _ = _branches(r.desc_texture, r.desc_texture, r.desc_semantic, r.desc_semantic, config.mode,
+                                   config.device)
+        B = [b for _, b in branches]
+        if B[0].device.type != "cpu":
+            continue
+        p = match_refs.prepared(r, config.mode, lambda B=B: B, _finite_rows)
+        if p is not None and config.approx in ("auto", "bf16") and _resolve_approx(config.approx, B[0].device) == "bf16" \
+                and p.idx1.numel():
+            for bi in range(len(B)):
+                p.bf16_block(bi, _side_norms)
+        n += p is not None
+    return n
 
 
 def second_best_scores(q: Features, ref: Features, matches: Matches, exclude_px: float = 0.0) -> np.ndarray:

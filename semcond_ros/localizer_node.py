@@ -346,6 +346,8 @@ def _make_node_class():
                 bundle = _bundle(self.localizer)
                 for i in range(min(len(getattr(bundle, "names", ()) or ()), WARMUP_PRELOAD_MAX)):
                     bundle.features(i)  # read the map's features now, not during the first frames
+                if hasattr(self.localizer, "prepare_matching"):
+                    self.localizer.prepare_matching(WARMUP_PRELOAD_MAX)  # the matcher's per-image state
                 if self.params["verify"] and hasattr(self.localizer, "map_points"):
                     self.localizer.map_points()  # the whole-map index of the verification, once
                 if cam is not None and hasattr(self.localizer, "localize_features"):

@@ -213,3 +213,14 @@ def test_pair_dots_within_the_bound_of_its_accumulation(dtype):
         x, y = a[i[k]].astype(np.float64), b[j[k]].astype(np.float64)
         exact = math.fsum(x * y)
         assert abs(float(out[k]) - exact) <= gamma * float(np.abs(x * y).sum()) + 1e-300
+
+
+def test_kernel_threads_follow_the_callers_and_are_restored():
+    numba = pytest.importorskip("numba")
+    before = numba.get_num_threads()
+    with mk.threads(1):
+        assert numba.get_num_threads() == 1
+    assert numba.get_num_threads() == before
+    with mk.threads(10 ** 6):                                 # capped at numba's pool
+        assert numba.get_num_threads() == numba.config.NUMBA_NUM_THREADS
+    assert numba.get_num_threads() == before

@@ -112,3 +112,22 @@ def test_cache_is_bounded_and_identity_checked(monkeypatch):
     g = mr.freeze(feats(unit(rng, 700, 16), unit(rng, 700, 8)))
     assert_same(match_one_to_many(q, [g])[0], mnn_reference(q.desc_texture, g.desc_texture, q.desc_semantic,
                                                             g.desc_semantic))
+
+
+def test_prepare_references_ahead_of_the_first_query(monkeypatch):
+    """prepare_references (the node's warm-up) builds what the first query would: the query then prepares
+    nothing, and its matches are the unprepared ones."""
+    from semcond_core.matching import prepare_references
+
+    rng = np.random.default_rng(7)
+    q = feats(unit(rng, 900, 32), unit(rng, 900, 16))
+    refs = [mr.freeze(feats(unit(rng, n, 32), unit(rng, n, 16))) for n in (400, 500, 300)]
+    writable = feats(unit(rng, 200, 32), unit(rng, 200, 16))
+    assert prepare_references(refs + [writable]) == 3
+    built = []
+    real = mr.PreparedReference.__init__
+    monkeypatch.setattr(mr.PreparedReference, "__init__", lambda self, *a: built.append(1) or real(self, *a))
+    got = match_one_to_many(q, refs)
+    assert built == []
+    for g, r in zip(got, refs):
+        assert_same(g, mnn_reference(q.desc_texture, r.desc_texture, q.desc_semantic, r.desc_semantic))
