@@ -250,6 +250,41 @@ def kernels() -> dict:
                             nc += 1
         return nr, nc, True
 
+    @njit
+    def _entry_bound(b, x, i, j):
+        """The per-entry GEMM error bound of ``matching._fast_core``'s refine for one branch (same
+        operations in the same order): na_i·eb_j + ea_i·gb_j + extra·ga_i·gb_j + rel_in·na_i·nb_j."""
+        na, ea, ga, nb, eb, gb = b
+        return na[i] * eb[j] + ea[i] * gb[j] + x[0] * ga[i] * gb[j] + x[1] * na[i] * nb[j]
+
+    @njit
+    def refine_keep(I, J, V, g0, g1, two, b0, x0, b1, x1, keys, size):
+        """``matching._fast_core``'s refine in one pass: per candidate the bound d of |C − C̃| (the
+        ``_combine_bounds_np`` formula, same operation order), the best lower bound V − d per key, and
+        whether V + d reaches it."""
+        n = I.shape[0]
+        u16 = 16 * 2.0 ** -24
+        best = np.full(size, -np.inf)
+        d = np.empty(n, np.float64)
+        for k in range(n):
+            i, j = I[k], J[k]
+            e0 = _entry_bound(b0, x0, i, j)
+            at = abs(g0[k])
+            if two:
+                e1 = _entry_bound(b1, x1, i, j)
+                as_ = abs(g1[k])
+                dd = e0 * (as_ + e1) + at * e1 + u16 * (at + e0) * (as_ + e1) + 1e-36
+            else:
+                dd = e0 + u16 * (at + e0) + 1e-36
+            d[k] = dd
+            v = V[k] - dd
+            if v > best[keys[k]]:
+                best[keys[k]] = v
+        keep = np.empty(n, np.bool_)
+        for k in range(n):
+            keep[k] = V[k] + d[k] >= best[keys[k]]
+        return keep
+
     @njit_par
     def pair_dots(a, b, i, j, out):
         """out[k] = a[i[k]]·b[j[k]] (float32 rows), accumulated in out's dtype (float64: every product
@@ -425,4 +460,4 @@ def kernels() -> dict:
                 n += 1
         return oi[:n], oj[:n], osc[:n], False
 
-    return {"product_blocks": product_blocks, "small_mnn": small_mnn, "candidates": candidates, "screen": screen, "pair_dots": pair_dots}
+    return {"product_blocks": product_blocks, "small_mnn": small_mnn, "refine_keep": refine_keep, "candidates": candidates, "screen": screen, "pair_dots": pair_dots}

@@ -692,6 +692,13 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
 
     def refine(F, V, Bv, by_row: bool):
         I, J = F // n1p, F % n1p
+        if use_kernel:                                         # one compiled pass, the same arithmetic
+            key = I * K + seg_col[J] if by_row else J
+            bd = [(tuple(nb_[k] for k in ("na", "ea", "ga", "nb", "eb", "gb")), (float(nb_["extra"]),
+                   float(nb_["rel_in"]))) for nb_ in np_br]
+            keep = match_kernels.kernels()["refine_keep"](I, J, V, Bv[0], Bv[-1], len(Bv) > 1, bd[0][0], bd[0][1],
+                                                          bd[-1][0], bd[-1][1], key, n0 * K if by_row else n1p)
+            return I[keep], J[keep]
         gv, ev = [], []
         for nb_, g in zip(np_br, Bv):
             if nb_["rs"] is not None:
