@@ -27,6 +27,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from .errors import InputError
+from .match_refs import freeze
 from .types import Features
 
 STRATEGIES = ("per_image", "segments", "union", "points")
@@ -112,6 +113,17 @@ class CorrespondenceMatcher:
         matches = self.method.match_many(features, [f for _, f, _ in keep]) if keep else []
         return [(j, f, p, m) for (j, f, p), m in zip(keep, matches)]
 
+    def prepare(self, images: Sequence[int]) -> int:
+        """Build the per-image state of map images ``images`` now — their restriction to keypoints with a 3D
+        point and the matcher's prepared blocks (:func:`~semcond_core.matching.prepare_references`) — instead
+        of at their first query (the node's warm-up); returns how many the matcher prepared."""
+        cfg = getattr(self.method, "matcher_config", None)
+        if self.strategy == "per_image" or cfg is None:
+            return 0
+        from .matching import prepare_references
+
+        return prepare_references([self._with_points(int(j))[0] for j in images], cfg)
+
     # ------------------------------------------------------------------ strategies
     def _per_image(self, features: Features, cands: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         refs = [self.bundle.features(j) for j in cands]
@@ -143,7 +155,7 @@ class CorrespondenceMatcher:
         f = self.bundle.features(j)
         pids = np.asarray(self.bundle.point3D_ids(j), np.int64)
         rows = np.flatnonzero(pids >= 0)
-        out = (_subset(f, rows), pids[rows])
+        out = (freeze(_subset(f, rows)), pids[rows])          # read-only: the matcher prepares it once
         self._cache[j] = out
         if len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)

@@ -3,10 +3,15 @@
 ``available()`` tells whether numba is importable; without it the matcher runs the same steps as torch
 ops (identical results). Kernels are compiled on first use and cached on disk by numba (``cache=True``).
 
-* ``product_blocks`` — a chunk of the bf16 first stage in one pass: the float32 product of the two bf16
+* ``product_blocks`` — a chunk of the bf16 first stage in one pass (row blocks on parallel threads,
+  ``prange``): the float32 product of the two bf16
   GEMM outputs (viewed as ``uint16``), −inf fills of padded rows/columns, and the maxima of row blocks and
   column blocks that the block scan reads — what torch does in two conversions, a product, two fills and
-  two reductions (~2× faster per chunk on this CPU, same values: every step is exact or one rounding).
+  two reductions (~2× faster per chunk on this CPU, same values: every step is exact or one rounding);
+  it also collects each row's candidate entries while the row is in cache (random reads of the chunk's
+  product afterwards cost more than the product itself).
+* ``candidates`` — the rest of the fast path's candidate search of a chunk (the columns'; the rows' when
+  their slots overflowed), the same entries as its torch ops (block masks, ``nonzero``, gathers).
 * ``screen`` — the screen of :func:`semcond_core.matching._screen_core` (float32 GEMM outputs; bf16 bits also
   compile): per
   row and segment the maximum and whether it is the only entry within the row's error window, per column
@@ -17,6 +22,8 @@ from __future__ import annotations
 
 import functools
 import logging
+from contextlib import contextmanager
+from typing import Iterator
 
 import numpy as np
 
@@ -37,6 +44,26 @@ def available() -> bool:
     return _numba() is not None
 
 
+@contextmanager
+def threads(n: int) -> Iterator[None]:
+    """Run the block with the parallel kernels on ``n`` threads (the caller's torch threads; numba's own
+    default is every core), restored afterwards; a no-op without numba."""
+    numba = _numba()
+    if numba is None:
+        yield
+        return
+    cur = numba.get_num_threads()
+    k = max(1, min(int(n), numba.config.NUMBA_NUM_THREADS))
+    if k == cur:
+        yield
+        return
+    numba.set_num_threads(k)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(cur)
+
+
 @functools.lru_cache(maxsize=1)
 def kernels() -> dict:
     """The compiled kernels (compiled on first call; ``available()`` must be true)."""
@@ -55,7 +82,20 @@ def kernels() -> dict:
             return builder.bitcast(args[0], ir.FloatType())
         return sig, codegen
 
+    @intrinsic
+    def _f32_to_bits(typingctx, x):
+        sig = types.uint32(types.float32)
+
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], ir.IntType(32))
+        return sig, codegen
+
     njit = numba.njit(cache=True, nogil=True, boundscheck=False)
+
+    @njit
+    def _f32_bits(x):
+        return np.int64(_f32_to_bits(x))
+    njit_par = numba.njit(cache=True, nogil=True, boundscheck=False, parallel=True)
 
     @njit
     def bf16(u):
@@ -71,24 +111,52 @@ def kernels() -> dict:
         return lambda x: x
 
     @njit
-    def product_blocks(rt, rs, nreal, pad, out, col_blocks, cb, row_blocks, rb):
+    def _put(X, n, f, x, a, b):
+        X[n, 0] = f
+        X[n, 1] = _f32_bits(x)
+        X[n, 2] = a
+        X[n, 3] = b
+
+    @njit
+    def _thresholds(blocks, seg_block, w, m):
+        """m[k] = (the maximum of ``blocks`` of segment k) − w, in float32."""
+        for k in range(m.shape[0]):
+            m[k] = -np.inf
+        for q in range(blocks.shape[0]):
+            k = seg_block[q]
+            x = blocks[q]
+            m[k] = x if x > m[k] else m[k]
+        for k in range(m.shape[0]):
+            m[k] = m[k] - w
+
+    @njit_par
+    def product_blocks(rt, rs, nreal, pad, out, col_blocks, cb, row_blocks, rb, seg_block, w_row, slots, counts):
         """The fast matcher's chunk statistics in one pass (what torch does in four: ``G.copy_(rt);
-        G.mul_(rs.float())``, −inf fills, two block-maximum reductions).
+        G.mul_(rs.float())``, −inf fills, two block-maximum reductions), row blocks in parallel threads.
 
         rt, rs: (ch, n1) bf16 bits; out = float32(rt)·float32(rs) (both conversions exact, one rounding),
         −inf in the columns ``pad`` and in rows >= ``nreal``; col_blocks (ch // cb, n1): column maxima of
         every ``cb`` rows (padded columns: any value); row_blocks (nreal, n1 // rb): row maxima of every
-        ``rb`` columns."""
+        ``rb`` columns. With ``slots`` (nreal, cap, 4) non-empty, also each row's candidates while the row
+        is in cache — the row part of ``candidates`` (segments: ``seg_block`` per row block, K =
+        ``seg_block.max() + 1``; ``w_row`` (nreal,)): ``slots[r, c]`` = (column, float32 bits, bf16 bits of
+        rt, of rs), ascending columns, ``counts[r]`` how many there were (only ``cap`` stored)."""
         ch, n1 = rt.shape
-        acc = np.empty(n1, np.float32)
-        row = np.empty(n1, np.float32)
         nb = n1 // rb
-        for b in range(ch // cb):
+        cap = slots.shape[1]
+        K = 0
+        for q in range(seg_block.shape[0]):
+            K = max(K, seg_block[q] + 1)
+        for b in numba.prange(ch // cb):                      # row blocks are independent: threads
+            acc = np.empty(n1, np.float32)
+            row = np.empty(n1, np.float32)
+            m = np.empty(K, np.float32)
             for j in range(n1):
                 acc[j] = -np.inf
             for r in range(b * cb, b * cb + cb):
                 if r >= nreal:
-                    out[r, :] = -np.inf
+                    if out.shape[0]:
+                        out[r, :] = -np.inf
                     continue
                 for j in range(n1):
                     x = bf16(rt[r, j]) * bf16(rs[r, j])
@@ -96,14 +164,138 @@ def kernels() -> dict:
                     acc[j] = x if x > acc[j] else acc[j]
                 for q in range(pad.shape[0]):
                     row[pad[q]] = -np.inf
-                out[r, :] = row
+                if out.shape[0]:                              # (an empty ``out``: not written)
+                    out[r, :] = row
                 for q in range(nb):
-                    m = row[q * rb]
+                    mx = row[q * rb]
                     for lane in range(1, rb):
                         y = row[q * rb + lane]
-                        m = y if y > m else m
-                    row_blocks[r, q] = m
+                        mx = y if y > mx else mx
+                    row_blocks[r, q] = mx
+                if cap == 0:
+                    continue
+                _thresholds(row_blocks[r], seg_block, w_row[r], m)
+                n = 0
+                for q in range(nb):
+                    t = m[seg_block[q]]
+                    if row_blocks[r, q] >= t:
+                        for c in range(q * rb, q * rb + rb):
+                            x = row[c]
+                            if x >= t:
+                                if n < cap:
+                                    _put(slots[r], n, c, x, rt[r, c], rs[r, c])
+                                n += 1
+                counts[r] = n
             col_blocks[b, :] = acc
+
+    @njit
+    def candidates(rt, rs, Bm, Bc, nreal, slots, counts, rb, cb, seg_block, K, w_row, col_max, w_col, inf_pad,
+                   base, R, nr, C, nc, cap):
+        """The fast matcher's candidate entries of one chunk (what its torch ops find with block masks,
+        ``nonzero`` and gathers) from the two GEMM outputs rt, rs (bf16 bits; the product in float32, as in
+        ``product_blocks``, padded columns (``inf_pad`` +inf) and rows >= nreal excluded). Rows: the ones
+        ``product_blocks`` found (``slots``, ``counts``) when no row overflowed its slots, else, rows
+        i < nreal: per segment k, ``t = max(Bm[i, blocks of k]) − w_row[i]``
+        (float32); every entry of a block with ``Bm >= t`` whose value is ``>= t``. Columns: ``col_max``
+        updated with the column maxima of ``Bc`` (in place), ``t_j = col_max_j − w_col_j + inf_pad_j``; every
+        entry of a ``cb``-row block with ``Bc >= t_j`` whose value is ``>= t_j``. Each candidate is appended
+        to R (rows) or C (columns): ``[0]`` flat index ``base + r·n1 + j``, ``[1]`` the float32 value,
+        ``[2]``/``[3]`` the two GEMM outputs' bf16 bits (int64 columns of one (cap, 4) array; values as
+        float32 bits). Returns (nr, nc, ok); ok is false when more than ``cap`` entries would be needed."""
+        ch, n1 = rt.shape
+        nbc = n1 // rb
+        m = np.empty(K, np.float32)
+        fused = True
+        for i in range(nreal):
+            fused = fused and counts[i] <= slots.shape[1]
+        for i in range(nreal if fused else 0):
+            for c in range(counts[i]):
+                if nr >= cap:
+                    return nr, nc, False
+                R[nr, 0] = base + i * n1 + slots[i, c, 0]
+                for f in range(1, 4):
+                    R[nr, f] = slots[i, c, f]
+                nr += 1
+        for i in range(0 if fused else nreal):
+            _thresholds(Bm[i], seg_block, w_row[i], m)
+            for q in range(nbc):
+                t = m[seg_block[q]]
+                if Bm[i, q] >= t:
+                    for c in range(q * rb, q * rb + rb):
+                        x = bf16(rt[i, c]) * bf16(rs[i, c])
+                        if x >= t and inf_pad[c] == 0:
+                            if nr >= cap:
+                                return nr, nc, False
+                            _put(R, nr, base + i * n1 + c, x, rt[i, c], rs[i, c])
+                            nr += 1
+        nb = ch // cb
+        thr = np.empty(n1, np.float32)
+        for j in range(n1):
+            mx = col_max[j]
+            for b in range(nb):
+                y = Bc[b, j]
+                mx = y if y > mx else mx
+            col_max[j] = mx
+            thr[j] = (mx - w_col[j]) + inf_pad[j]
+        for b in range(nb):
+            for j in range(n1):
+                t = thr[j]
+                if Bc[b, j] >= t:
+                    for r in range(b * cb, min(b * cb + cb, nreal)):
+                        x = bf16(rt[r, j]) * bf16(rs[r, j])
+                        if x >= t:
+                            if nc >= cap:
+                                return nr, nc, False
+                            _put(C, nc, base + r * n1 + j, x, rt[r, j], rs[r, j])
+                            nc += 1
+        return nr, nc, True
+
+    @njit
+    def _entry_bound(b, x, i, j):
+        """The per-entry GEMM error bound of ``matching._fast_core``'s refine for one branch (same
+        operations in the same order): na_i·eb_j + ea_i·gb_j + extra·ga_i·gb_j + rel_in·na_i·nb_j."""
+        na, ea, ga, nb, eb, gb = b
+        return na[i] * eb[j] + ea[i] * gb[j] + x[0] * ga[i] * gb[j] + x[1] * na[i] * nb[j]
+
+    @njit
+    def refine_keep(I, J, V, g0, g1, two, b0, x0, b1, x1, keys, size):
+        """``matching._fast_core``'s refine in one pass: per candidate the bound d of |C − C̃| (the
+        ``_combine_bounds_np`` formula, same operation order), the best lower bound V − d per key, and
+        whether V + d reaches it."""
+        n = I.shape[0]
+        u16 = 16 * 2.0 ** -24
+        best = np.full(size, -np.inf)
+        d = np.empty(n, np.float64)
+        for k in range(n):
+            i, j = I[k], J[k]
+            e0 = _entry_bound(b0, x0, i, j)
+            at = abs(g0[k])
+            if two:
+                e1 = _entry_bound(b1, x1, i, j)
+                as_ = abs(g1[k])
+                dd = e0 * (as_ + e1) + at * e1 + u16 * (at + e0) * (as_ + e1) + 1e-36
+            else:
+                dd = e0 + u16 * (at + e0) + 1e-36
+            d[k] = dd
+            v = V[k] - dd
+            if v > best[keys[k]]:
+                best[keys[k]] = v
+        keep = np.empty(n, np.bool_)
+        for k in range(n):
+            keep[k] = V[k] + d[k] >= best[keys[k]]
+        return keep
+
+    @njit_par
+    def pair_dots(a, b, i, j, out):
+        """out[k] = a[i[k]]·b[j[k]] (float32 rows), accumulated in out's dtype (float64: every product
+        exact, one rounding per addition; float32: within the usual γ_D bound), pairs on parallel threads."""
+        D = a.shape[1]
+        for k in numba.prange(i.shape[0]):
+            x, y = a[i[k]], b[j[k]]
+            acc = out.dtype.type(0)
+            for d in range(D):
+                acc += out.dtype.type(x[d]) * out.dtype.type(y[d])
+            out[k] = acc
 
     @njit
     def lane_max(v, s, e):
@@ -172,4 +364,100 @@ def kernels() -> dict:
                 c, js = count_at_least(v, s, e, m - win[i])
                 row_arg[i, k] = js if c == 1 else -1
 
-    return {"product_blocks": product_blocks, "screen": screen}
+    @njit
+    def _norm_bounds(X, f):
+        """Per row: a float64 upper bound of ‖x‖ (as ``matching._side_norms``: × f)."""
+        out = np.empty(X.shape[0], np.float64)
+        for r in range(X.shape[0]):
+            acc = 0.0
+            for d in range(X.shape[1]):
+                acc += np.float64(X[r, d]) * np.float64(X[r, d])
+            out[r] = np.sqrt(acc) * f
+        return out
+
+    @njit
+    def _exact(at, bt, as_, bs, two, i, j):
+        """The definition's C_f of pair (i, j): float64 dots, product, one float32 rounding."""
+        t = 0.0
+        for d in range(at.shape[1]):
+            t += np.float64(at[i, d]) * np.float64(bt[j, d])
+        if two:
+            s = 0.0
+            for d in range(as_.shape[1]):
+                s += np.float64(as_[i, d]) * np.float64(bs[j, d])
+            t *= s
+        return np.float32(t)
+
+    @njit
+    def small_mnn(at, bt, as_, bs, gt, gs, two):
+        """Exact MNN of one small pair from its float32 GEMM outputs gt (= at·btᵀ), gs (= as·bsᵀ; used when
+        ``two``), all finite rows, in one compiled call: the rigorous float32 windows of
+        ``matching._windows`` (γ_D‖a‖‖b‖ per branch, combined for the product), the ``screen`` pass,
+        float64 lines for the undecided rows and for the columns some row picked whose best two are
+        within their window, the mutual check and exact scores. Returns (i, j, score, overflow): overflow
+        true when float32 could overflow (the caller then runs the exact path)."""
+        n0, n1 = gt.shape
+        u = 2.0 ** -24
+        Dt, Ds = at.shape[1], as_.shape[1]
+        g_t, g_s = Dt * u / (1 - Dt * u), Ds * u / (1 - Ds * u)
+        na = _norm_bounds(at, 1 + 2 * Dt * u + 1e-6) * (1 + g_t)   # ‖ã‖ bounds (float32 GEMM: ã = a)
+        nb = _norm_bounds(bt, 1 + 2 * Dt * u + 1e-6) * (1 + g_t)
+        mx_a, mx_b = na.max(), nb.max()
+        w_row = np.empty(n0, np.float64)
+        w_col = np.empty(n1, np.float64)
+        if two:
+            sa = _norm_bounds(as_, 1 + 2 * Ds * u + 1e-6)
+            sb = _norm_bounds(bs, 1 + 2 * Ds * u + 1e-6)
+            mx_sa, mx_sb = sa.max(), sb.max()
+            for i in range(n0):
+                err = g_t * na[i] * mx_b * sa[i] * mx_sb + na[i] * mx_b * g_s * sa[i] * mx_sb
+                mag = na[i] * mx_b * sa[i] * (1 + g_s) * mx_sb * (1 + g_s)
+                w_row[i] = 2 * (err + 16 * u * mag + 1e-36) * (1 + 1e-5)
+            for j in range(n1):
+                err = g_t * mx_a * nb[j] * mx_sa * sb[j] + mx_a * nb[j] * g_s * mx_sa * sb[j]
+                mag = mx_a * nb[j] * mx_sa * (1 + g_s) * sb[j] * (1 + g_s)
+                w_col[j] = 2 * (err + 16 * u * mag + 1e-36) * (1 + 1e-5)
+            top = mx_a * mx_b * mx_sa * mx_sb * (1 + g_s) ** 2
+        else:
+            for i in range(n0):
+                w_row[i] = 2 * (g_t * na[i] * mx_b + 16 * u * na[i] * mx_b + 1e-36) * (1 + 1e-5)
+            for j in range(n1):
+                w_col[j] = 2 * (g_t * mx_a * nb[j] + 16 * u * mx_a * nb[j] + 1e-36) * (1 + 1e-5)
+            top = mx_a * mx_b
+        empty = np.zeros(0, np.int64)
+        if not top <= 1e30:                                   # (NaN-safe) float32 could overflow
+            return empty, empty, np.zeros(0, np.float32), True
+        seg = np.array([0, n1], np.int64)
+        row_arg = np.empty((n0, 1), np.int64)
+        c1, c2 = np.full(n1, -np.inf, np.float32), np.full(n1, -np.inf, np.float32)
+        ca = np.full(n1, -1, np.int32)
+        screen(gt, gs, two, 0, seg, w_row.astype(np.float32), row_arg, c1, c2, ca)
+        for i in range(n0):                                   # undecided rows: their exact line
+            if row_arg[i, 0] < 0:
+                best, arg = np.float32(-np.inf), 0
+                for j in range(n1):
+                    v = _exact(at, bt, as_, bs, two, i, j)
+                    if v > best:
+                        best, arg = v, j
+                row_arg[i, 0] = arg
+        col_arg = np.full(n1, -2, np.int64)                   # -2: not needed yet
+        oi, oj, osc = np.empty(n0, np.int64), np.empty(n0, np.int64), np.empty(n0, np.float32)
+        n = 0
+        for i in range(n0):
+            j = row_arg[i, 0]
+            if col_arg[j] == -2:
+                if np.float64(c1[j]) - c2[j] > w_col[j]:
+                    col_arg[j] = ca[j]
+                else:                                         # undecided column: its exact line
+                    best, arg = np.float32(-np.inf), 0
+                    for r in range(n0):
+                        v = _exact(at, bt, as_, bs, two, r, j)
+                        if v > best:
+                            best, arg = v, r
+                    col_arg[j] = arg
+            if col_arg[j] == i:
+                oi[n], oj[n], osc[n] = i, j, _exact(at, bt, as_, bs, two, i, j)
+                n += 1
+        return oi[:n], oj[:n], osc[:n], False
+
+    return {"product_blocks": product_blocks, "small_mnn": small_mnn, "refine_keep": refine_keep, "candidates": candidates, "screen": screen, "pair_dots": pair_dots}

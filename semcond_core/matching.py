@@ -44,8 +44,10 @@ which on a loaded CPU with OpenMP's default active waiting takes milliseconds (m
 load 3 on 2 cores, 2048 keypoints — 1.27 s per pair with every op parallel, 0.12 s like this, 23 ms
 with ``OMP_WAIT_POLICY=PASSIVE``, which we recommend for processes sharing a CPU).
 
-**Path by size** (``approx="auto"``, the default; :func:`auto_path` names it): on CPU, problems of at most
-``TINY_EXACT_MAX_ENTRIES`` similarities run the exact float64 path; with numba, a single pair of at most
+**Path by size** (``approx="auto"``, the default; :func:`auto_path` names it): on CPU with numba, a single
+pair of at most ``SMALL_KERNEL_MAX_ENTRIES`` runs :func:`_small_core` (the naive matcher's float32 GEMMs, then
+windows, screen, exact lines of the undecided, mutual check and scores in one compiled call); otherwise
+problems of at most ``TINY_EXACT_MAX_ENTRIES`` similarities run the exact float64 path; with numba, a single pair of at most
 ``SCREEN_MAX_ENTRIES`` runs :func:`_screen_core` (the naive matcher's float32 GEMMs, one compiled pass for
 every row's maximum and window count and every column's best two, winners certified by the rigorous float32
 bound, exact float64 lines for the rare undecided ones, exact scores); otherwise problems of at most
@@ -95,6 +97,7 @@ from __future__ import annotations
 import functools
 import logging
 import threading
+import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Sequence
@@ -102,7 +105,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from . import match_kernels
+from . import match_kernels, match_refs
 from .errors import InputError
 from .types import Features, Matches
 
@@ -155,7 +158,13 @@ def _as_tensor(x, name: str, device: torch.device | None) -> torch.Tensor:
         t = x.detach()
     else:
         try:
-            t = torch.from_numpy(np.ascontiguousarray(np.asarray(x)))
+            arr = np.ascontiguousarray(np.asarray(x))
+            if arr.flags.writeable:
+                t = torch.from_numpy(arr)
+            else:                       # read-only (a map image, semcond_core.match_refs): never written
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", UserWarning)
+                    t = torch.from_numpy(arr)
         except (TypeError, ValueError) as err:
             raise InputError(f"{name} must be a numpy array or torch tensor of floats: {err}") from err
     if t.dim() != 2:
@@ -361,14 +370,17 @@ class _Int8Branch(_Branch):
 class _Bf16Branch(_Branch):
     """bf16 inputs, float32 accumulation inside oneDNN, output rounded to bf16 (unit roundoff 2^-8)."""
 
-    def __init__(self, A: torch.Tensor, B: torch.Tensor) -> None:
+    def __init__(self, A: torch.Tensor, B: torch.Tensor | None, prepared: tuple | None = None) -> None:
+        """``prepared``: (B̃ᵀ in bf16, B's side norms) computed beforehand (``B`` unused)."""
         D = A.shape[1]
         self.a = A.to(torch.bfloat16)
-        b = B.to(torch.bfloat16)
-        self.bT = b.T.contiguous()
+        if prepared is None:
+            b = B.to(torch.bfloat16)
+            prepared = (b.T.contiguous(), _side_norms(B, b.float().sub_(B)))
+        self.bT = prepared[0]
         gamma = D * _U32 / (1 - D * _U32)
         extra = (2.0 ** -8 + gamma) * (1 + 2.0 ** -8)
-        self._set_bounds(_side_norms(A, self.a.float().sub_(A)), _side_norms(B, b.float().sub_(B)), extra)
+        self._set_bounds(_side_norms(A, self.a.float().sub_(A)), prepared[1], extra)
 
     def raw(self, r0: int, r1: int, out: torch.Tensor | None = None) -> torch.Tensor:
         return torch.mm(self.a[r0:r1], self.bT, out=out)       # bf16
@@ -412,9 +424,20 @@ SMALL_EXACT_MAX_ENTRIES = 640 * 640
 #: float32 screen (:func:`_screen_core`: float32 GEMMs, one compiled screening pass, rigorous certificate)
 #: beats both the exact and the fast path (``bench matching``'s size sweep; at load 3–5: 9.2 vs 11.2 ms at
 #: 1024, 16.6 vs 19.1 ms at 1536 keypoints; the fast path wins from 2048 on)
-SCREEN_MAX_ENTRIES = 1536 * 1536
+SCREEN_MAX_ENTRIES = 1024 * 1024   # issue #12 round 4: = SMALL_KERNEL_MAX_ENTRIES, i.e. auto no longer picks
+#                                     the screen (the small kernel wins up to 1024², the fast path from there:
+#                                     13.6 vs 17.3 ms at 1536, bench matching's size sweep); kept for explicit use
 #: ... and below this the exact float64 path is cheapest (0.70 vs 0.98 ms at 128, 1.32 vs 1.46 ms at 256)
 TINY_EXACT_MAX_ENTRIES = 256 * 256
+#: "auto" on CPU with numba, one reference, up to this many entries: :func:`_small_core` (the float32 GEMMs
+#: and one compiled call for the rest) — the fastest exact path at 128–1024 keypoints (issue #12 round 4,
+#: load 6.5: 0.43 vs 0.94 ms exact at 128, 2.4 vs 3.6 ms screen at 512, 9.7 vs 11.6 ms screen at 1024;
+#: at 1536 the screen and the fast path win)
+SMALL_KERNEL_MAX_ENTRIES = 1024 * 1024
+#: one-vs-many: the padded column count is a multiple of this (zero columns), so that the GEMM shapes of
+#: successive queries repeat — oneDNN builds a kernel per new shape, 7–15 ms per bf16 GEMM on this CPU, and
+#: caches it (the node's 10 retrieved images give a different column count every query)
+_ONE_TO_MANY_COLUMNS = 256
 _SCREEN_CHUNK_ENTRIES = 1 << 21  # rows per chunk of a screen: ~this many similarities (8 MB per float32 GEMM)
 
 
@@ -432,9 +455,12 @@ def _cpu_flags() -> frozenset[str]:
 
 def auto_path(n0: int, n1: int, segments: int, device: torch.device | str = "cpu") -> str:
     """Which path ``approx="auto"`` takes for n0 × n1 similarities over ``segments`` references:
-    ``screen_f32`` (:func:`_screen_core`), ``exact`` (float64 chunked) or ``fast_<first stage>``."""
+    ``small_f32`` (:func:`_small_core`), ``screen_f32`` (:func:`_screen_core`), ``exact`` (float64 chunked)
+    or ``fast_<first stage>``."""
     dev = torch.device(device)
     if dev.type == "cpu":
+        if segments == 1 and match_kernels.available() and n0 * n1 <= SMALL_KERNEL_MAX_ENTRIES:
+            return "small_f32"
         if n0 * n1 <= TINY_EXACT_MAX_ENTRIES:
             return "exact"
         if segments == 1 and match_kernels.available() and n0 * n1 <= SCREEN_MAX_ENTRIES:
@@ -503,8 +529,10 @@ def clear_workspace() -> None:
     _WS.pool = {}
 
 
-def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads: int = 1):
-    """Fast MNN of finite A rows vs B columns split into segments. Same return as ``_exact_core``."""
+def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads: int = 1, preps=None):
+    """Fast MNN of finite A rows vs B columns split into segments. Same return as ``_exact_core``.
+    ``preps`` (one per segment, or None): prepared references whose bf16 blocks the bf16 first stage
+    concatenates instead of padding and converting B."""
     dev = A_list[0].device
     n0 = A_list[0].shape[0]
     K = len(seg_bounds)
@@ -516,6 +544,8 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
     n0p = -(-n0 // cb) * cb
     rb = _ROW_BLOCK
     widths = [-(-(e - s) // rb) * rb for s, e in seg_bounds]
+    extra = (-sum(widths)) % _ONE_TO_MANY_COLUMNS if K > 1 else 0
+    widths[-1] += extra                                       # (zero columns: padding of the last segment)
     starts = np.concatenate([[0], np.cumsum(widths)[:-1]]).astype(np.int64)
     n1p = int(sum(widths))
     real_pos = np.concatenate([np.arange(p, p + (e - s)) for p, (s, e) in zip(starts, seg_bounds)])
@@ -529,8 +559,16 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
     seg_of_block = torch.from_numpy(seg_col[::rb].copy()).to(dev)
 
     branches = []
-    for A, B in zip(A_list, B_list):
+    for bi, (A, B) in enumerate(zip(A_list, B_list)):
         Ap = torch.cat([A, A.new_zeros((n0p - n0, A.shape[1]))]) if n0p > n0 else A
+        if preps is not None and approx == "bf16":             # the same tensors, from the prepared blocks
+            blocks = [p.bf16_block(bi, _side_norms) for p in preps]
+            if extra:
+                z = torch.zeros(extra, dtype=torch.float64)
+                blocks.append((blocks[0][0].new_zeros((blocks[0][0].shape[0], extra)), (z, z, z)))
+            side1 = tuple(torch.cat([blk[1][c] for blk in blocks]) for c in range(3))
+            branches.append(_Bf16Branch(Ap, None, (torch.cat([blk[0] for blk in blocks], dim=1), side1)))
+            continue
         if n1p == B.shape[0]:
             Bp = B                                             # one segment, no padding
         else:
@@ -563,6 +601,14 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
     F_buf = _workspace(3, (chunk, n1p), torch.float32, dev) if len(branches) > 1 else None
     use_kernel = approx == "bf16" and len(branches) == 2 and dev.type == "cpu" and match_kernels.available()
     pad_np = np.zeros(0, np.int64) if pad_idx is None else pad_idx.cpu().numpy()
+    if use_kernel:                                             # candidates from one compiled pass per chunk
+        R_np, C_np = np.empty((budget + 1, 4), np.int64), np.empty((budget + 1, 4), np.int64)
+        nr = nc = 0
+        col_max_np = col_max.numpy()
+        w_row_np, w_col_np, inf_pad_np = w_row.numpy(), w_col.numpy(), inf_pad.numpy()
+        seg_block_np = seg_col[::rb].copy()
+        cand_kernel = match_kernels.kernels()["candidates"]
+        no_out = torch.empty((0, n1p), dtype=torch.float32)   # the product itself is never stored
     for r0 in range(0, n0p, chunk):
         r1 = min(n0p, r0 + chunk)
         ch = r1 - r0
@@ -570,8 +616,18 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
             raws = [b.raw(r0, r1, out=buf[:ch]) for b, buf in zip(branches, bufs)]
         G = G_buf[:ch]
         nreal = min(r1, n0) - r0
-        if use_kernel:                                         # one compiled pass (same values)
-            Bc, Bm = _bf16_blocks(raws, nreal, pad_np, G, cb, rb)
+        if use_kernel:                                         # compiled passes (same values, same sets)
+            w_chunk = w_row_np[r0:r0 + nreal]
+            slots = np.empty((nreal, 4 * K + 16, 4), np.int64)  # rows' candidates, found in the first pass
+            counts = np.empty(nreal, np.int64)
+            Bc, Bm = _bf16_blocks(raws, nreal, pad_np, no_out, cb, rb, seg_block_np, w_chunk, slots, counts)
+            u = [r.view(torch.int16).numpy().view(np.uint16) for r in raws]
+            nr, nc, ok = cand_kernel(u[0], u[1], Bm.numpy(), Bc.numpy(), nreal, slots, counts, rb, cb, seg_block_np,
+                                     K, w_chunk, col_max_np, w_col_np, inf_pad_np, r0 * n1p, R_np, nr, C_np, nc,
+                                     budget + 1)
+            if not ok or nr + nc > budget:
+                raise _Fallback()
+            continue
         else:
             G.copy_(raws[0])
             for r in raws[1:]:
@@ -627,13 +683,24 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
     # per-entry bounds refine the candidate sets: keep j if G_ij + δ_ij >= max_j' (G_ij' − δ_ij')
     np_br = [b.numpy_bounds() for b in branches]
 
+    if use_kernel:
+        R_f, R_v, R_b = _unpack_candidates(R_np[:nr])
+        C_f, C_v, C_b = _unpack_candidates(C_np[:nc])
+    else:
+        R_f, R_v, R_b = _cat_candidates(R_f, R_v, R_b)
+        C_f, C_v, C_b = _cat_candidates(C_f, C_v, C_b)
+
     def refine(F, V, Bv, by_row: bool):
-        F = torch.cat(F).cpu().numpy()
-        V = torch.cat(V).cpu().numpy().astype(np.float64)
         I, J = F // n1p, F % n1p
+        if use_kernel:                                         # one compiled pass, the same arithmetic
+            key = I * K + seg_col[J] if by_row else J
+            bd = [(tuple(nb_[k] for k in ("na", "ea", "ga", "nb", "eb", "gb")), (float(nb_["extra"]),
+                   float(nb_["rel_in"]))) for nb_ in np_br]
+            keep = match_kernels.kernels()["refine_keep"](I, J, V, Bv[0], Bv[-1], len(Bv) > 1, bd[0][0], bd[0][1],
+                                                          bd[-1][0], bd[-1][1], key, n0 * K if by_row else n1p)
+            return I[keep], J[keep]
         gv, ev = [], []
-        for nb_, x in zip(np_br, Bv):
-            g = torch.cat(x).double().cpu().numpy()
+        for nb_, g in zip(np_br, Bv):
             if nb_["rs"] is not None:
                 g = g * nb_["rs"][I] * nb_["cs"][J]
             gv.append(g)
@@ -652,18 +719,56 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
     return _resolve(A_list, B_list, R_i, R_j, C_i, C_j, n0, n1p, K, seg_col, colmap, seg_bounds, norms)
 
 
-def _bf16_blocks(raws: list[torch.Tensor], nreal: int, pad: np.ndarray, G: torch.Tensor, cb: int, rb: int
+def _cat_candidates(F: list, V: list, Bv: list) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """The torch path's per-chunk candidate lists → (flat indices, float64 values, float64 raw values per
+    branch)."""
+    return (torch.cat(F).cpu().numpy(), torch.cat(V).cpu().numpy().astype(np.float64),
+            [torch.cat(x).double().cpu().numpy() for x in Bv])
+
+
+def _unpack_candidates(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """The compiled ``candidates`` rows (flat index, float32 bits, bf16 bits, bf16 bits) → as
+    :func:`_cat_candidates`."""
+    F = X[:, 0].copy()
+    V = X[:, 1].astype(np.uint32).view(np.float32).astype(np.float64)
+    Bv = [(X[:, c].astype(np.uint32) << np.uint32(16)).view(np.float32).astype(np.float64) for c in (2, 3)]
+    return F, V, Bv
+
+
+def _bf16_blocks(raws: list[torch.Tensor], nreal: int, pad: np.ndarray, G: torch.Tensor, cb: int, rb: int,
+                 seg_block: np.ndarray | None = None, w_row: np.ndarray | None = None,
+                 slots: np.ndarray | None = None, counts: np.ndarray | None = None
                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """G (the float32 product of the two bf16 GEMM outputs, −inf in padded columns and rows), its column
     maxima per ``cb`` rows and row maxima per ``rb`` columns, in one compiled pass
     (:func:`semcond_core.match_kernels` ``product_blocks``; the same values as the torch ops it replaces,
     ~2× faster)."""
-    ch, n1 = G.shape
+    ch, n1 = raws[0].shape                                     # (G: (ch, n1), or (0, n1): not written)
     Bc = torch.empty((ch // cb, n1), dtype=torch.float32)
     Bm = torch.empty((nreal, n1 // rb), dtype=torch.float32)
     u = [r.view(torch.int16).numpy().view(np.uint16) for r in raws]
-    match_kernels.kernels()["product_blocks"](u[0], u[1], nreal, pad, G.numpy(), Bc.numpy(), cb, Bm.numpy(), rb)
+    if slots is None:                                          # statistics only
+        seg_block, w_row = np.zeros(n1 // rb, np.int64), np.zeros(nreal, np.float32)
+        slots, counts = np.empty((nreal, 0, 4), np.int64), np.empty(nreal, np.int64)
+    match_kernels.kernels()["product_blocks"](u[0], u[1], nreal, pad, G.numpy(), Bc.numpy(), cb, Bm.numpy(), rb,
+                                              seg_block, w_row, slots, counts)
     return Bc, Bm
+
+
+def _small_core(A_list, B_list, gemm_threads: int = 1):
+    """Exact MNN of one small pair: the naive matcher's float32 GEMMs, then everything else — rigorous
+    windows, the screen, float64 lines for the undecided, mutual check, exact scores — in one compiled call
+    (``match_kernels`` ``small_mnn``), so the fixed cost of the exact answer is one kernel call. Same return
+    as ``_exact_core`` (one segment); raises :class:`_Fallback` when float32 could overflow."""
+    with _threads(gemm_threads):
+        G = [torch.mm(a, b.T).numpy() for a, b in zip(A_list, B_list)]
+    A_np = [a.numpy() for a in A_list]
+    B_np = [b.numpy() for b in B_list]
+    two = len(A_np) > 1
+    i, j, sc, overflow = match_kernels.kernels()["small_mnn"](A_np[0], B_np[0], A_np[-1], B_np[-1], G[0], G[-1], two)
+    if overflow:
+        raise _Fallback()
+    return [(i, j, sc)]
 
 
 def _screen_core(A_list, B_list, seg_bounds, gemm_threads: int = 1):
@@ -759,8 +864,13 @@ def _windows(branches: list[_Branch]) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _pair_dots(a: np.ndarray, b: np.ndarray, i: np.ndarray, j: np.ndarray, dtype, step: int = 2048) -> np.ndarray:
-    """a[i]·b[j] per pair, accumulated in ``dtype`` (chunked gathers stay in cache)."""
+    """a[i]·b[j] per pair, accumulated in ``dtype``: compiled (``match_kernels`` ``pair_dots``, no gathered
+    copies) for float32 rows when numba is there, else chunked gathers (they stay in cache) and einsum."""
     out = np.empty(len(i), dtype)
+    if match_kernels.available() and a.dtype == b.dtype == np.float32 and a.flags.c_contiguous and \
+            b.flags.c_contiguous and len(i):
+        match_kernels.kernels()["pair_dots"](a, b, np.asarray(i, np.int64), np.asarray(j, np.int64), out)
+        return out
     for k in range(0, len(i), step):
         x, y = np.take(a, i[k:k + step], axis=0), np.take(b, j[k:k + step], axis=0)
         if dtype == np.float64:
@@ -847,24 +957,34 @@ def _resolve(A_list, B_list, R_i, R_j, C_i, C_j, n0, n1p, K, seg, colmap, seg_bo
 # ----------------------------------------------------------------------------------------------
 # public API
 # ----------------------------------------------------------------------------------------------
-def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: MatcherConfig) -> list[Matches]:
+def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: MatcherConfig,
+         preps: Sequence[match_refs.PreparedReference | None] | None = None) -> list[Matches]:
     """Image-0 branch tensors vs K images' branch tensors: drops non-finite rows, skips empty images,
-    runs one fast (or exact) pass over the concatenation, maps indices back."""
+    runs one fast (or exact) pass over the concatenation, maps indices back. ``preps``: per image its
+    prepared reference (:mod:`semcond_core.match_refs`) or None."""
     results: list[Matches] = [_empty() for _ in Bs]
     gemm_threads = torch.get_num_threads()
     # CPU: the input checks and copies run single-threaded like the fast path's bookkeeping (a parallel
     # region per small tensor costs a thread wake-up: measured 0.23 ms per check at load 2.5)
     with _threads(1 if A_list[0].device.type == "cpu" else gemm_threads):
-        prep = _prepare(A_list, Bs)
+        prep = _prepare(A_list, Bs, preps)
     if prep is None:
         return results
     A_sub, B_sub, idx0, live, idx1s, seg_bounds = prep
+    live_preps = [preps[k] for k in live] if preps is not None and all(preps[k] is not None for k in live) \
+        else None
     chunk = int(config.chunk_size)
     core = None
     path = auto_path(A_sub[0].shape[0], B_sub[0].shape[0], len(seg_bounds), A_sub[0].device) \
         if config.approx == "auto" else "fast"
-    small = path in ("screen_f32", "exact")
-    if config.fast and path == "screen_f32":
+    small = path in ("small_f32", "screen_f32", "exact")
+    if config.fast and path == "small_f32":
+        try:
+            with _threads(1):
+                core = _small_core(A_sub, B_sub, gemm_threads)
+        except _Fallback:
+            pass
+    elif config.fast and path == "screen_f32":
         try:
             with _threads(1):
                 core = _screen_core(A_sub, B_sub, seg_bounds, gemm_threads)
@@ -875,8 +995,8 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
             # CPU: only the GEMMs use the caller's intra-op threads; the bookkeeping between them runs
             # single-threaded (faster on small tensors, and every parallel region costs a thread
             # wake-up that takes milliseconds on a loaded CPU with OpenMP's default active waiting)
-            with _threads(1 if A_sub[0].device.type == "cpu" else gemm_threads):
-                core = _fast_core(A_sub, B_sub, seg_bounds, chunk, config.approx, gemm_threads)
+            with _threads(1 if A_sub[0].device.type == "cpu" else gemm_threads), match_kernels.threads(gemm_threads):
+                core = _fast_core(A_sub, B_sub, seg_bounds, chunk, config.approx, gemm_threads, live_preps)
         except _Fallback:
             log.debug("fast matcher: candidate sets too large (degenerate descriptors); using the exact path")
     if core is None:
@@ -890,20 +1010,23 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
     return results
 
 
-def _prepare(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]]):
-    """Finite rows of image 0 and of every image, the live images and their segments in the concatenation:
-    (A_sub, B_sub, idx0, live, idx1s, seg_bounds), or None when nothing can match."""
+def _prepare(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]],
+             preps: Sequence[match_refs.PreparedReference | None] | None = None):
+    """Finite rows of image 0 and of every image (an image's prepared reference has them), the live images
+    and their segments in the concatenation: (A_sub, B_sub, idx0, live, idx1s, seg_bounds), or None when
+    nothing can match."""
     idx0 = torch.nonzero(_finite_rows(A_list)).flatten()
     if idx0.numel() == 0:
         return None
     live, idx1s, seg_bounds, parts = [], [], [], [[] for _ in A_list]
     pos = 0
     for k, B_list in enumerate(Bs):
-        idx1 = torch.nonzero(_finite_rows(B_list)).flatten()
+        pr = preps[k] if preps is not None else None
+        idx1 = pr.idx1 if pr is not None else torch.nonzero(_finite_rows(B_list)).flatten()
         if idx1.numel() == 0:
             continue
-        for p, b in zip(parts, B_list):
-            p.append(b if idx1.numel() == b.shape[0] else b[idx1])
+        for p, b, bp in zip(parts, B_list, pr.B if pr is not None else B_list):
+            p.append(bp if pr is not None or idx1.numel() == b.shape[0] else b[idx1])
         live.append(k)
         idx1s.append(idx1.cpu().numpy())
         seg_bounds.append((pos, pos + idx1.numel()))
@@ -968,9 +1091,36 @@ def match_one_to_many(q: Features, refs: Sequence[Features], config: MatcherConf
     live = [k for k, B in enumerate(Bs) if B is not None]
     out = [_empty() for _ in refs]
     if live:
-        for k, m in zip(live, _run(A_list, [Bs[k] for k in live], config)):
+        # read-only map images: their query-independent parts are prepared once (semcond_core.match_refs)
+        cpu = A_list[0].device.type == "cpu"
+        preps = [match_refs.prepared(refs[k], config.mode, lambda k=k: Bs[k], _finite_rows) if cpu else None
+                 for k in live]
+        for k, m in zip(live, _run(A_list, [Bs[k] for k in live], config, preps)):
             out[k] = m
     return out
+
+
+def prepare_references(refs: Sequence[Features], config: MatcherConfig = MatcherConfig()) -> int:
+    """Prepare read-only reference images now (:mod:`semcond_core.match_refs`: what
+    :func:`match_one_to_many` otherwise does at an image's first query, bf16 blocks included when the fast
+    path's first stage is bf16); returns how many are prepared (others: not read-only, empty, not CPU)."""
+    n = 0
+    for k, r in enumerate(refs):
+        r = _check_features(r, f"refs[{k}]")
+        if len(r) == 0 or not match_refs.cacheable(r):
+            continue
+        branches, _, _ = _branches(r.desc_texture, r.desc_texture, r.desc_semantic, r.desc_semantic, config.mode,
+                                   config.device)
+        B = [b for _, b in branches]
+        if B[0].device.type != "cpu":
+            continue
+        p = match_refs.prepared(r, config.mode, lambda B=B: B, _finite_rows)
+        if p is not None and config.approx in ("auto", "bf16") and _resolve_approx(config.approx, B[0].device) == "bf16" \
+                and p.idx1.numel():
+            for bi in range(len(B)):
+                p.bf16_block(bi, _side_norms)
+        n += p is not None
+    return n
 
 
 def second_best_scores(q: Features, ref: Features, matches: Matches, exclude_px: float = 0.0) -> np.ndarray:
