@@ -32,7 +32,7 @@ import numpy as np
 
 from benchmarks.bench_sfm import shared_data
 from benchmarks.bench_sfm_accuracy import SCENES, Scene, sfm_accuracy
-from benchmarks.common import load_average, machine_info, passive_omp_wait, set_threads, write_json
+from benchmarks.common import load_average, machine_info, script_setup, write_json
 
 log = logging.getLogger(__name__)
 
@@ -193,9 +193,7 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated variants (default: all)")
     ap.add_argument("--repeats", type=int, default=1, help="runs of each variant (COLMAP's RANSAC is random)")
     args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    passive_omp_wait()
-    set_threads(2)
+    script_setup()
     root = shared_data()
     wanted = set(args.scenes.split(",")) if args.scenes else None
     scenes = [s for s in SCENES if (wanted is None or s.name in wanted) and (args.work / s.name / "database.db").is_file()]

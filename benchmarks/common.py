@@ -230,6 +230,14 @@ def passive_omp_wait() -> dict[str, Any]:
             "effective_in_this_process": not loaded or user is not None}
 
 
+def script_setup(threads: int = 2) -> None:
+    """What a benchmark run as a script (``python -m benchmarks.X``) does first: INFO logging with times,
+    :func:`passive_omp_wait` and :func:`set_threads`."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    passive_omp_wait()
+    set_threads(threads)
+
+
 def load_average() -> list[float] | None:
     """1/5/15-min load averages, rounded (None where the OS has none)."""
     try:

@@ -206,11 +206,14 @@ def describe_frame(meta: Mapping[str, Any]) -> str:
     return line
 
 
-def align_map(map_dir: str | Path, dataset, source: str | None = None, refine: bool = False) -> AlignmentFit:
+def align_map(map_dir: str | Path, dataset, source: str | None = None, refine: bool = False,
+              retriangulate: bool = False, refinement_config=None) -> AlignmentFit:
     """Rewrite the map bundle in ``map_dir`` in the frame of ``dataset``'s poses (same image names).
 
     ``refine``: then hold the known poses fixed and re-fit the estimated cameras and the points to them
-    (:mod:`semcond_core.pose_refinement`; for exact poses only)."""
+    (:mod:`semcond_core.pose_refinement`, ``refinement_config``; for exact poses only), and
+    (``retriangulate``) make the points again from the matches verified under the known poses and the refined
+    cameras (:mod:`semcond_core.known_pose_triangulation`; measured no better, so not the default)."""
     from .mapbundle import MAP_YAML, SFM_DIR, _read_reconstruction, file_records, read_map_yaml, write_map_yaml
 
     path = Path(map_dir).expanduser()
@@ -219,12 +222,17 @@ def align_map(map_dir: str | Path, dataset, source: str | None = None, refine: b
     meta = read_map_yaml(path)
     rec = _read_reconstruction(path / SFM_DIR)
     fit = align_reconstruction(rec, dataset)
-    refinement = _refine_to_dataset(rec, dataset, meta) if refine else None
+    refinement = _refine_to_dataset(rec, dataset, meta, refinement_config) if refine else None
+    retriangulation = None
+    if refine and retriangulate:
+        rec, retriangulation = _retriangulate(rec, path, dataset, meta)
     rec.write(str(path / SFM_DIR))
     previous = meta.get("frame")
     meta["frame"] = frame_record(FRAME_ALIGNED, fit, source or f"{dataset.kind}:{dataset.root}")
     if refinement is not None:
         meta["frame"]["refined_to_known_poses"] = refinement.to_dict()
+    if retriangulation is not None:
+        meta["frame"]["retriangulated"] = retriangulation.to_dict()
     if isinstance(previous, Mapping) and previous.get("kind") == FRAME_ALIGNED:
         meta["frame"]["previous"] = dict(previous)
     meta["files"] = file_records(path)  # sizes + SHA-256 of the rewritten files
@@ -234,20 +242,38 @@ def align_map(map_dir: str | Path, dataset, source: str | None = None, refine: b
     return fit
 
 
-def _refine_to_dataset(rec, dataset, meta: dict):
-    """:func:`~semcond_core.pose_refinement.refine_to_known_poses` with ``dataset``'s poses; the refined
+def _refine_to_dataset(rec, dataset, meta: dict, config=None):
+    """:func:`~semcond_core.pose_refinement.refine_to_known_poses` with ``dataset``'s poses (``config``: a
+    ``PoseRefinementConfig``, default: the map's model, principal point and distortion refined); the refined
     cameras are written into ``meta['cameras']`` (the map's record of them)."""
-    from .pose_refinement import refine_to_known_poses
+    from .pose_refinement import PoseRefinementConfig, refine_to_known_poses
 
     names, _, dst = matching_poses(rec, dataset)
     cams = meta.get("cameras") or []
     estimated = [int(c["id"]) for c in cams if c.get("intrinsics") == "estimated"]
-    res = refine_to_known_poses(rec, dict(zip(names, dst)), estimated)
+    res = refine_to_known_poses(rec, dict(zip(names, dst)), estimated, config or PoseRefinementConfig())
     for c in cams:
         new = res.cameras_after.get(int(c["id"]))
         if new is not None:
-            c["params"] = list(new.params)
+            c["model"], c["params"] = new.model, list(new.params)
     return res
+
+
+def _retriangulate(rec, path: Path, dataset, meta: dict):
+    """:func:`~semcond_core.known_pose_triangulation.retriangulate_known_poses` of the map in ``path``; its
+    point ids go into ``features.h5`` and its counts into ``meta``."""
+    from .known_pose_triangulation import retriangulate_known_poses, write_point3D_ids
+    from .mapbundle import DATABASE, FEATURES, FeatureStore
+    from .mapping import _image_root
+
+    new, res = retriangulate_known_poses(rec, path / DATABASE, path / "retriangulation_work",
+                                         str(_image_root(dataset)) if _image_root(dataset) else None)
+    with FeatureStore(path / FEATURES, "a") as store:
+        write_point3D_ids(store, new)
+    counts = meta.setdefault("counts", {})
+    counts.update(points=res.points_after, mean_track_length=round(res.track_length_after, 4),
+                  mean_reprojection_error=round(res.reprojection_error, 4))
+    return new, res
 
 
 def cli_map_align(args) -> int:

@@ -29,6 +29,7 @@ from .mapbundle import (DATABASE, FEATURES, FORMAT, MAP_YAML, SFM_DIR, VERSION, 
                         MethodSettings, camera_to_pycolmap, file_records, identity_diff, identity_sha, pose_to_rigid3d,
                         quiet_colmap, write_map_yaml)
 from .pair_chance import ChanceTestConfig, beats_chance
+from .known_pose_triangulation import write_point3D_ids
 from .pair_consistency import ConsistencyConfig, describe_consistency
 from .retrieval import retrieve, tiny_image_descriptor, topk_neighbours
 from .sfm_cameras import (camera_ids_for, camera_summary, colmap_prior_cameras, describe_camera, focal_search_cameras,
@@ -553,15 +554,8 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
             raise MapError("no 3D point could be triangulated from the verified matches: the images do not "
                            "overlap (or their baselines are too small)")
 
-        # ---- point3D ids back into features.h5
-        invalid = pycolmap.INVALID_POINT3D_ID
-        for idx, im in enumerate(images):  # unregistered images (SfM) keep no stale ids
-            store.set_point3D_ids(im.name, np.full(len(kps[idx]), -1, np.int64))
-        for iid, cim in rec.images.items():
-            ids = np.array([p.point3D_id for p in cim.points2D], dtype=np.uint64)
-            ids = np.where(ids == np.uint64(invalid), -1, ids.astype(np.int64)).astype(np.int64)
-            store.set_point3D_ids(cim.name, ids)
-        store.flush()
+        # ---- point3D ids back into features.h5 (unregistered images keep no stale ids)
+        write_point3D_ids(store, rec)
     finally:
         store.close()
 

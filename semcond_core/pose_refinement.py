@@ -28,6 +28,7 @@ class PoseRefinementConfig:
     refine_focal_length: bool = True
     refine_principal_point: bool = True
     refine_extra_params: bool = True
+    camera_model: str | None = None     # refit the estimated cameras as this model (None: keep theirs)
 
 
 @dataclass(frozen=True)
@@ -47,21 +48,44 @@ class PoseRefinement:
                                        "after": list(cam.params)} for cid, cam in self.cameras_after.items()}}
 
 
+def convert_camera(camera: Camera, model: str) -> Camera:
+    """``camera`` (a pinhole or radial model: f, cx, cy[, k…]) as ``model`` with the same focal length and
+    principal point; a radial coefficient is kept where ``model`` has one, the others start at 0."""
+    from .types import CAMERA_MODELS
+
+    f, cx, cy = camera.K[0, 0], camera.K[0, 2], camera.K[1, 2]
+    ks = list(camera.params[3:]) if camera.model in ("SIMPLE_RADIAL", "RADIAL") else []
+    names = CAMERA_MODELS[model]
+    base = [f, f, cx, cy] if names[0] == "fx" else [f, cx, cy]
+    extra = [0.0] * (len(names) - len(base))
+    n = min(len(ks), len(extra))
+    extra[:n] = ks[:n]          # k (SIMPLE_RADIAL) / k1, k2 (RADIAL, OPENCV) come first in each model
+    return Camera(model, camera.width, camera.height, tuple(base + extra))
+
+
 def refine_to_known_poses(rec, known: dict[str, Pose], estimated_cameras: Iterable[int],
-                          config: PoseRefinementConfig = PoseRefinementConfig()) -> PoseRefinement:
+                          config: PoseRefinementConfig = PoseRefinementConfig(),
+                          exclude: Iterable[int] = ()) -> PoseRefinement:
     """Set the pose of every registered image of ``rec`` named in ``known`` (``cam_from_world``, already in
     the map's frame) and hold it fixed; bundle-adjust the points, the other images and the cameras in
-    ``estimated_cameras`` (the rest constant). ``rec`` is changed in place."""
+    ``estimated_cameras`` (the rest constant; ``config.camera_model``: refitted as that model). ``exclude``:
+    image ids left out of the adjustment (their observations do not count). ``rec`` is changed in place."""
     import pycolmap
 
-    from .colmap_glue import camera_from_pycolmap, pose_to_rigid3d, quiet_colmap
+    from .colmap_glue import camera_from_pycolmap, camera_to_pycolmap, pose_to_rigid3d, quiet_colmap
 
     estimated = {int(c) for c in estimated_cameras}
+    before_all = {cid: camera_from_pycolmap(rec.cameras[cid]) for cid in estimated if cid in rec.cameras}
+    if config.camera_model is not None:
+        for cid, cam in before_all.items():
+            if cam.model != config.camera_model:
+                rec.cameras[cid] = camera_to_pycolmap(convert_camera(cam, config.camera_model), cid)
+    skip = {int(i) for i in exclude}
     ba = pycolmap.BundleAdjustmentConfig()
     fixed = free = 0
     used_cams = set()
     for iid, im in rec.images.items():
-        if not im.has_pose:
+        if not im.has_pose or int(iid) in skip:
             continue
         ba.add_image(iid)
         used_cams.add(int(im.camera_id))
@@ -73,7 +97,7 @@ def refine_to_known_poses(rec, known: dict[str, Pose], estimated_cameras: Iterab
             free += 1
     for cid in used_cams - estimated:
         ba.set_constant_cam_intrinsics(cid)
-    before = {cid: camera_from_pycolmap(rec.cameras[cid]) for cid in sorted(used_cams & estimated)}
+    before = {cid: before_all[cid] for cid in sorted(used_cams & estimated)}
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_focal_length = config.refine_focal_length
     opts.refine_principal_point = config.refine_principal_point

@@ -1,0 +1,153 @@
+"""Localizing against an aligned SfM map vs a map built with the ground-truth poses, on several scenes.
+
+``python -m benchmarks.bench_sfm_localization --json OUT [--scenes a,b] [--work DIR]``. Per scene the map is
+built from the *even* images and the *odd* ones are the queries (localized with their own true camera):
+
+* ``gt_map``: triangulated with the ground-truth poses and cameras (the baseline);
+* ``aligned``: SfM from the even images alone (intrinsics and poses withheld), then ``map align`` (similarity);
+* ``refined``: the same map after ``map align --refine`` as in session 5 (known poses held, the map's camera
+  model with focal length, principal point and distortion and the points bundle-adjusted;
+  :mod:`semcond_core.pose_refinement`);
+* ``refined_retriangulated``: that, then the points made again from the matches verified under the known
+  poses and the refined camera (:mod:`semcond_core.known_pose_triangulation`);
+* ``pinhole_pp_fixed``: ``map align --refine`` with the camera refitted as SIMPLE_PINHOLE (no distortion) and
+  its principal point kept at the image centre (``PoseRefinementConfig``): what a user who knows the images
+  are undistorted could ask for;
+* ``refined`` again, with the queries localized with the *map's* refined camera instead of their own
+  (``refined_queries_with_map_camera``): is the map wrong, or only its camera different from the queries'?
+
+The ratio of each median centre / rotation error to the GT map's is the issue-#16 measure (target ≤ 1.5×).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.bench_sfm import shared_data
+from benchmarks.bench_sfm_accuracy import MAX_KEYPOINTS, _localize_errors
+from semcond_core.pose_refinement import PoseRefinementConfig
+
+from benchmarks.common import load_average, machine_info, measure_peak_rss, script_setup, write_json
+
+log = logging.getLogger(__name__)
+
+TARGET_RATIO = 1.5
+PINHOLE_PP_FIXED = PoseRefinementConfig(refine_principal_point=False, camera_model="SIMPLE_PINHOLE")
+
+
+@dataclass(frozen=True)
+class LocScene:
+    name: str
+    spec: str          # KIND:relative path under the shared data
+    pairs: str = "auto"
+
+
+SCENES: tuple[LocScene, ...] = (
+    LocScene("fountain-P11", "strecha:strecha/fountain-P11"),
+    LocScene("Herz-Jesus-P25", "strecha:strecha/Herz-Jesus-P25"),
+    LocScene("llff-fern", "colmap:scenes/llff-fern"),
+)
+VARIANTS = ("aligned", "refined", "refined_retriangulated", "pinhole_pp_fixed")
+
+
+def _ratio(a: float, b: float) -> float:
+    return float(a / max(b, 1e-300))
+
+
+def run_scene(scene: LocScene, root: Path, work: Path, reuse: bool = False) -> dict:
+    from semcond_core.alignment import align_map
+    from semcond_core.camera_priors import withhold_calibration
+    from semcond_core.datasets import load_dataset
+    from semcond_core.mapbundle import FEATURES, MethodSettings, read_map_yaml
+    from semcond_core.mapping import MapBuildConfig, build_map
+
+    kind, _, rel = scene.spec.partition(":")
+    mapping = load_dataset(f"{kind}:{root / rel}", "even")
+    queries = load_dataset(f"{kind}:{root / rel}", "odd")
+    settings = MethodSettings(name="conditioned", max_keypoints=MAX_KEYPOINTS, reasoning=False)
+    method = settings.build(device="cpu")
+    cfg = MapBuildConfig(settings=settings, pairs=scene.pairs, progress=False)
+    w = work / scene.name
+    w.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    mem: dict = {"reused_maps": True}
+    if not reuse or not (w / "sfm_map" / "map.yaml").is_file():
+        build_map(mapping, w / "gt_map", method, cfg)
+        (w / "sfm_map").mkdir(exist_ok=True)
+        shutil.copyfile(w / "gt_map" / FEATURES, w / "sfm_map" / FEATURES)   # same images, same features
+        mem = measure_peak_rss(lambda: build_map(withhold_calibration(mapping), w / "sfm_map", method, cfg))
+    build_s = time.perf_counter() - t0
+    source = f"{scene.spec} even (ground truth)"
+    out = {"scene": scene.name, "dataset": scene.spec, "pairs": scene.pairs, "map_images": len(mapping),
+           "queries": len(queries), "build_s": round(build_s, 1), **mem,
+           "gt_camera": list(mapping.images[0].camera.params),
+           "sfm_camera": read_map_yaml(w / "sfm_map")["cameras"][0]["params"]}
+    t = time.perf_counter()
+    out["gt_map"] = {**_localize_errors(w / "gt_map", queries), "points": read_map_yaml(w / "gt_map")["counts"]["points"]}
+    out["gt_map"]["localize_s_per_query"] = (time.perf_counter() - t) / max(len(queries), 1)
+    for v in VARIANTS:
+        d = w / v
+        shutil.copytree(w / "sfm_map", d, dirs_exist_ok=True)
+        t = time.perf_counter()
+        align_map(d, mapping, source=source, refine=v != "aligned", retriangulate=v == "refined_retriangulated",
+                  refinement_config=PINHOLE_PP_FIXED if v == "pinhole_pp_fixed" else None)
+        align_s = time.perf_counter() - t
+        meta = read_map_yaml(d)
+        res = _localize_errors(d, queries)
+        res.update(points=meta["counts"]["points"], camera=meta["cameras"][0]["params"], align_s=round(align_s, 1),
+                   camera_model=meta["cameras"][0]["model"],
+                   centre_error_ratio=_ratio(res["centre_error_median"], out["gt_map"]["centre_error_median"]),
+                   rotation_error_ratio=_ratio(res["rotation_error_median_deg"],
+                                               out["gt_map"]["rotation_error_median_deg"]))
+        res["target_ratio_le_1_5"] = bool(res["centre_error_ratio"] <= TARGET_RATIO
+                                          and res["rotation_error_ratio"] <= TARGET_RATIO)
+        for key in ("retriangulated", "refined_to_known_poses"):
+            if key in meta["frame"]:
+                res[key] = meta["frame"][key]
+        out[v] = res
+        if v == "refined":
+            m = _localize_errors(d, queries, map_camera=True)
+            m.update(centre_error_ratio=_ratio(m["centre_error_median"], out["gt_map"]["centre_error_median"]),
+                     rotation_error_ratio=_ratio(m["rotation_error_median_deg"],
+                                                 out["gt_map"]["rotation_error_median_deg"]))
+            out["refined_queries_with_map_camera"] = m
+            log.info("%s refined, queries with the map's camera: %.2f cm / %.3f deg (x%.2f / x%.2f)", scene.name,
+                     100 * m["centre_error_median"], m["rotation_error_median_deg"], m["centre_error_ratio"],
+                     m["rotation_error_ratio"])
+        log.info("%s %-24s %d/%d localized, %.2f cm / %.3f deg (x%.2f / x%.2f of the GT-pose map's %.2f cm / %.3f deg)",
+                 scene.name, v, res["localized"], res["queries"], 100 * res["centre_error_median"],
+                 res["rotation_error_median_deg"], res["centre_error_ratio"], res["rotation_error_ratio"],
+                 100 * out["gt_map"]["centre_error_median"], out["gt_map"]["rotation_error_median_deg"])
+    out["load_avg"] = load_average()
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", required=True)
+    ap.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
+    ap.add_argument("--work", type=Path, default=None, help="folder for the maps (kept; maps found there are reused)")
+    args = ap.parse_args(argv)
+    script_setup()
+    root = shared_data()
+    wanted = set(args.scenes.split(",")) if args.scenes else None
+    results = []
+    with tempfile.TemporaryDirectory(prefix="sfm_localization_") as tmp:
+        work = args.work or Path(tmp)
+        for scene in (s for s in SCENES if wanted is None or s.name in wanted):
+            results.append(run_scene(scene, root, work, reuse=args.work is not None))
+            write_json(args.json, {"benchmark": "sfm-localization", "method": "conditioned, no reasoning",
+                                   "max_keypoints": MAX_KEYPOINTS, "map_frames": "even", "query_frames": "odd",
+                                   "target_ratio": TARGET_RATIO, "results": results, "machine": machine_info()})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
