@@ -13,8 +13,14 @@ built from the *even* images and the *odd* ones are the queries (localized with 
 * ``pinhole_pp_fixed``: ``map align --refine`` with the camera refitted as SIMPLE_PINHOLE (no distortion) and
   its principal point kept at the image centre (``PoseRefinementConfig``): what a user who knows the images
   are undistorted could ask for;
-* ``refined`` again, with the queries localized with the *map's* refined camera instead of their own
-  (``refined_queries_with_map_camera``): is the map wrong, or only its camera different from the queries'?
+* ``pinhole_fx_fy``: refitted as PINHOLE (fx, fy and the principal point free, no distortion): do the known
+  poses determine non-square pixels?
+* ``aligned`` and ``refined`` again, with the queries localized with the *map's* camera instead of their own
+  (``..._queries_with_map_camera``; what the node does when no CameraInfo arrives): is the map wrong, or only
+  its camera different from the queries' calibration?
+* oracles: the refined map given the ground-truth camera (``oracle_gt_camera``; held fixed, points
+  re-triangulated with the known poses: should give the GT-pose map back) and the same with square pixels
+  (``oracle_gt_camera_square_pixels``: fx = fy = their mean), the best any square-pixel model could do.
 
 The ratio of each median centre / rotation error to the GT map's is the issue-#16 measure (target ≤ 1.5×).
 """
@@ -33,6 +39,7 @@ import numpy as np
 from benchmarks.bench_sfm import shared_data
 from benchmarks.bench_sfm_accuracy import MAX_KEYPOINTS, _localize_errors
 from semcond_core.pose_refinement import PoseRefinementConfig
+from semcond_core.types import Camera
 
 from benchmarks.common import load_average, machine_info, measure_peak_rss, script_setup, write_json
 
@@ -40,6 +47,8 @@ log = logging.getLogger(__name__)
 
 TARGET_RATIO = 1.5
 PINHOLE_PP_FIXED = PoseRefinementConfig(refine_principal_point=False, camera_model="SIMPLE_PINHOLE")
+PINHOLE_FX_FY = PoseRefinementConfig(camera_model="PINHOLE")
+REFINEMENTS = {"pinhole_pp_fixed": PINHOLE_PP_FIXED, "pinhole_fx_fy": PINHOLE_FX_FY}
 
 
 @dataclass(frozen=True)
@@ -54,11 +63,42 @@ SCENES: tuple[LocScene, ...] = (
     LocScene("Herz-Jesus-P25", "strecha:strecha/Herz-Jesus-P25"),
     LocScene("llff-fern", "colmap:scenes/llff-fern"),
 )
-VARIANTS = ("aligned", "refined", "refined_retriangulated", "pinhole_pp_fixed")
+VARIANTS = ("aligned", "refined", "refined_retriangulated", "pinhole_pp_fixed", "pinhole_fx_fy")
 
 
 def _ratio(a: float, b: float) -> float:
     return float(a / max(b, 1e-300))
+
+
+def square_pixels(camera: Camera) -> Camera:
+    """``camera`` (PINHOLE) with fx = fy = their mean: the best a square-pixel model can be."""
+    fx, fy = camera.K[0, 0], camera.K[1, 1]
+    return Camera("SIMPLE_PINHOLE", camera.width, camera.height, (0.5 * (fx + fy), camera.K[0, 2], camera.K[1, 2]))
+
+
+def with_camera(map_dir: Path, camera: Camera, mapping) -> dict:
+    """Oracle: the aligned + refined map in ``map_dir`` given ``camera`` (held fixed) and re-triangulated with
+    its known poses (a points-only adjustment): how far the map's *camera* alone is from the GT-pose map."""
+    import pycolmap
+
+    from semcond_core.colmap_glue import camera_to_pycolmap
+    from semcond_core.known_pose_triangulation import retriangulate_known_poses, write_point3D_ids
+    from semcond_core.mapbundle import DATABASE, FEATURES, MAP_YAML, FeatureStore, file_records, read_map_yaml, \
+        write_map_yaml
+
+    rec = pycolmap.Reconstruction(str(map_dir / "sfm"))
+    (cid,) = list(rec.cameras.keys())
+    rec.cameras[cid] = camera_to_pycolmap(camera, cid)
+    new, res = retriangulate_known_poses(rec, map_dir / DATABASE, map_dir / "oracle_work")
+    new.write(str(map_dir / "sfm"))
+    with FeatureStore(map_dir / FEATURES, "a") as store:
+        write_point3D_ids(store, new)
+    meta = read_map_yaml(map_dir)
+    meta["cameras"][0].update(model=camera.model, params=list(camera.params))
+    meta["counts"]["points"] = res.points_after
+    meta["files"] = file_records(map_dir)
+    write_map_yaml(map_dir / MAP_YAML, meta)
+    return res.to_dict()
 
 
 def run_scene(scene: LocScene, root: Path, work: Path, reuse: bool = False) -> dict:
@@ -97,7 +137,7 @@ def run_scene(scene: LocScene, root: Path, work: Path, reuse: bool = False) -> d
         shutil.copytree(w / "sfm_map", d, dirs_exist_ok=True)
         t = time.perf_counter()
         align_map(d, mapping, source=source, refine=v != "aligned", retriangulate=v == "refined_retriangulated",
-                  refinement_config=PINHOLE_PP_FIXED if v == "pinhole_pp_fixed" else None)
+                  refinement_config=REFINEMENTS.get(v))
         align_s = time.perf_counter() - t
         meta = read_map_yaml(d)
         res = _localize_errors(d, queries)
@@ -112,19 +152,32 @@ def run_scene(scene: LocScene, root: Path, work: Path, reuse: bool = False) -> d
             if key in meta["frame"]:
                 res[key] = meta["frame"][key]
         out[v] = res
-        if v == "refined":
+        if v in ("aligned", "refined"):
             m = _localize_errors(d, queries, map_camera=True)
             m.update(centre_error_ratio=_ratio(m["centre_error_median"], out["gt_map"]["centre_error_median"]),
                      rotation_error_ratio=_ratio(m["rotation_error_median_deg"],
                                                  out["gt_map"]["rotation_error_median_deg"]))
-            out["refined_queries_with_map_camera"] = m
-            log.info("%s refined, queries with the map's camera: %.2f cm / %.3f deg (x%.2f / x%.2f)", scene.name,
+            out[f"{v}_queries_with_map_camera"] = m
+            log.info("%s %s, queries with the map's camera: %.2f cm / %.3f deg (x%.2f / x%.2f)", scene.name, v,
                      100 * m["centre_error_median"], m["rotation_error_median_deg"], m["centre_error_ratio"],
                      m["rotation_error_ratio"])
         log.info("%s %-24s %d/%d localized, %.2f cm / %.3f deg (x%.2f / x%.2f of the GT-pose map's %.2f cm / %.3f deg)",
                  scene.name, v, res["localized"], res["queries"], 100 * res["centre_error_median"],
                  res["rotation_error_median_deg"], res["centre_error_ratio"], res["rotation_error_ratio"],
                  100 * out["gt_map"]["centre_error_median"], out["gt_map"]["rotation_error_median_deg"])
+    gt_cam = mapping.images[0].camera
+    for name, cam in (("oracle_gt_camera", gt_cam), ("oracle_gt_camera_square_pixels", square_pixels(gt_cam))):
+        d = w / name
+        shutil.copytree(w / "refined", d, dirs_exist_ok=True)
+        rt = with_camera(d, cam, mapping)
+        res = _localize_errors(d, queries)
+        res.update(retriangulated=rt, camera=list(cam.params),
+                   centre_error_ratio=_ratio(res["centre_error_median"], out["gt_map"]["centre_error_median"]),
+                   rotation_error_ratio=_ratio(res["rotation_error_median_deg"],
+                                               out["gt_map"]["rotation_error_median_deg"]))
+        out[name] = res
+        log.info("%s %-24s %.2f cm / %.3f deg (x%.2f / x%.2f)", scene.name, name, 100 * res["centre_error_median"],
+                 res["rotation_error_median_deg"], res["centre_error_ratio"], res["rotation_error_ratio"])
     out["load_avg"] = load_average()
     return out
 

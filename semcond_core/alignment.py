@@ -277,20 +277,25 @@ def _retriangulate(rec, path: Path, dataset, meta: dict):
 
 
 def cli_map_align(args) -> int:
-    """``semcond map align MAP --to DATASET [--frames SEL]``."""
+    """``semcond map align MAP --to DATASET [--frames SEL] [--refine [--refine-model MODEL]]``."""
     import sys
 
     from .datasets import load_dataset
 
     from .mapbundle import read_map_yaml
+    from .pose_refinement import PoseRefinementConfig
 
+    model = getattr(args, "refine_model", None)
+    if model and not getattr(args, "refine", False):
+        raise InputError("--refine-model needs --refine (it says which camera model --refine fits)")
     if not Path(args.map).expanduser().is_dir():
         raise MapError(f"map directory {args.map} does not exist (build one with `semcond map build`)")
     read_map_yaml(Path(args.map).expanduser())   # a broken map fails before the dataset is loaded
     dataset = load_dataset(args.to, args.frames)
     if not any(im.cam_from_world is not None for im in dataset.images):
         raise InputError(f"dataset {args.to} has no poses to align the map to")
-    fit = align_map(args.map, dataset, source=args.to, refine=bool(getattr(args, "refine", False)))
+    fit = align_map(args.map, dataset, source=args.to, refine=bool(getattr(args, "refine", False)),
+                    refinement_config=PoseRefinementConfig(camera_model=model) if model else None)
     s = fit.similarity
     sys.stdout.write(f"map {args.map} aligned to {args.to}: {fit.num_images} images, scale {s.scale:.6g}, "
                      f"centre residual RMS {fit.rms:.4g} / max {fit.max_error:.4g} (units of {args.to})\n")

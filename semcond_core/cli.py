@@ -86,6 +86,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine", action="store_true",
                    help="then hold the known poses fixed and re-fit the estimated intrinsics (principal point "
                         "included) and the points to them: for exact poses (ground truth, motion capture)")
+    p.add_argument("--refine-model", default=None, choices=("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL",
+                                                            "OPENCV"),
+                   help="with --refine: refit the estimated cameras as this model (default: the map's own); "
+                        "PINHOLE frees fx and fy, which only many exact poses determine (README, Accuracy)")
     p.set_defaults(func=_handler("semcond_core.alignment:cli_map_align"))
 
     p = sub.add_parser("localize", help="localize dataset frames against a map; writes hloc results")

@@ -130,3 +130,41 @@ def test_retriangulation_refuses_poses_that_do_not_fit(known_pose_map, tmp_path)
     with pytest.raises(MapError, match="verifies under the known poses"):
         retriangulate_known_poses(rec, out / "database.db", tmp_path / "w")
     assert camera_from_pycolmap(rec.cameras[1]).model == "PINHOLE"
+
+
+def test_map_align_refits_an_estimated_camera_as_pinhole(known_pose_map, tmp_path):
+    """``map align --refine --refine-model PINHOLE`` on a map whose camera is an estimate (SIMPLE_RADIAL, 2 %
+    off): the map stores the PINHOLE camera refitted to the known poses (fx, fy within 0.3 % of 525 px), and
+    loads with it."""
+    import pycolmap
+
+    from semcond_core.mapbundle import MAP_YAML, file_records, write_map_yaml
+
+    out, ds = known_pose_map
+    m = tmp_path / "map"
+    shutil.copytree(out, m)
+    rec = pycolmap.Reconstruction(str(m / "sfm"))
+    (cid,) = list(rec.cameras.keys())
+    _perturbed(rec, cid, ds[0].camera)
+    rec.write(str(m / "sfm"))
+    meta = read_map_yaml(m)
+    est = camera_from_pycolmap(rec.cameras[cid])
+    meta["cameras"][0].update(model=est.model, params=list(est.params), intrinsics="estimated")
+    meta["files"] = file_records(m)
+    write_map_yaml(m / MAP_YAML, meta)
+    align_map(m, ds, source="ground truth", refine=True,
+              refinement_config=PoseRefinementConfig(camera_model="PINHOLE"))
+    cam = read_map_yaml(m)["cameras"][0]
+    assert cam["model"] == "PINHOLE"
+    assert cam["params"][0] == pytest.approx(525.0, rel=3e-3) and cam["params"][1] == pytest.approx(525.0, rel=3e-3)
+    with MapBundle.load(m) as b:
+        assert b.cameras[0].model == "PINHOLE" and b.cameras[0].params == pytest.approx(cam["params"])
+
+
+def test_cli_refine_model_needs_refine(known_pose_map, capsys):
+    from semcond_core.cli import main as cli_main
+
+    out, _ = known_pose_map
+    assert cli_main(["map", "align", str(out), "--to", "synthetic:small", "--refine-model", "PINHOLE"]) == 2
+    err = capsys.readouterr().err
+    assert "--refine-model needs --refine" in err and len(err.strip().splitlines()) == 1
