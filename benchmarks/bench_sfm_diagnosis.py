@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.bench_sfm import shared_data
-from benchmarks.bench_sfm_accuracy import SCENES, Scene, sfm_accuracy
+from benchmarks.bench_sfm_accuracy import SCENES, Scene, sfm_accuracy, trajectory_radius
 from benchmarks.common import load_average, machine_info, script_setup, write_json
 
 log = logging.getLogger(__name__)
@@ -162,6 +162,26 @@ def two_view_check(db_path: Path) -> dict | None:
     return None if est is None else est.to_dict()
 
 
+def per_image_errors(rec, gt) -> list[dict]:
+    """Per registered image of ``rec`` (aligned to ``gt`` by a similarity): centre error as a fraction of the
+    trajectory radius beside the image's ground-truth focal length and the map's relative to it — does a
+    ground truth with one focal length per image explain where a shared-camera map is off?"""
+    from semcond_core.alignment import fit_to_poses, matching_poses
+    from semcond_core.colmap_glue import camera_from_pycolmap
+
+    names, src, dst = matching_poses(rec, gt)
+    fit = fit_to_poses(src, dst)
+    radius = trajectory_radius(np.array([im.cam_from_world.center for im in gt.images]))
+    by_name = {im.name: im for _, im in rec.images.items()}
+    out = []
+    for name, s, d in zip(names, src, dst):
+        f = float(camera_from_pycolmap(rec.cameras[by_name[name].camera_id]).K[0, 0])
+        f_gt = float(np.mean(np.diag(gt.by_name(name).camera.K)[:2]))
+        out.append({"image": name, "centre_error_frac": float(np.linalg.norm(
+            fit.similarity.transform_pose(s).center - d.center) / radius), "gt_focal": f_gt, "focal_vs_gt": f / f_gt - 1})
+    return out
+
+
 def diagnose_scene(scene: Scene, root: Path, maps: Path, work: Path, variants=VARIANTS) -> dict:
     from semcond_core.datasets import load_dataset
 
@@ -171,6 +191,10 @@ def diagnose_scene(scene: Scene, root: Path, maps: Path, work: Path, variants=VA
     gt_focal = float(np.mean([np.mean(np.diag(im.camera.K)[:2]) for im in gt.images]))
     out = {"scene": scene.name, "frames": scene.frames, "pairs": scene.pairs, "gt_focal_mean": gt_focal,
            "two_view": two_view_check(db), "variants": []}
+    if (maps / scene.name / "sfm").is_dir():
+        import pycolmap
+
+        out["built_map_per_image"] = per_image_errors(pycolmap.Reconstruction(str(maps / scene.name / "sfm")), gt)
     if out["two_view"]:
         out["two_view"]["error_vs_gt"] = out["two_view"]["focal"] / gt_focal - 1.0
     for v in variants:
