@@ -12,7 +12,8 @@ aligned to the ground-truth camera centres by a similarity (Umeyama). Reported p
 * ``rotation_error_median|max_deg`` after alignment;
 * ``focal_error_median|max``: |f_estimated / f_gt − 1| over the registered images (f_gt = mean of fx, fy).
 
-Scenes (``../shared/data``): the six dev scenes in ``scenes/`` and Strecha fountain-P11 / Herz-Jesus-P25.
+Scenes (``../shared/data``): the six dev scenes in ``scenes/`` and Strecha fountain-P11 / Herz-Jesus-P25, and the
+generated ``synthetic:sfm`` loop of ``test_sfm_intrinsics.py`` (``synthetic-sfm``).
 Large scenes are subsampled with ``every=K`` (the JSON and README say which) to fit a shared 2-core CPU.
 The conditioned method without reasoning at 1024 keypoints builds every map. Targets (issue #16):
 median centre error ≤ 1 % of the radius, focal within 3 %, ≥ 95 % registered.
@@ -63,6 +64,7 @@ SCENES: tuple[Scene, ...] = (
     Scene("nerf-beer", "colmap:scenes/nerf-beer", "every=4", "sequential=5", BEER_GT_NOTE),
     Scene("nerf-bird", "colmap:scenes/nerf-bird", "every=8", "sequential=5"),
     Scene("statue-of-liberty", "colmap:scenes/statue-of-liberty", "every=6"),
+    Scene("synthetic-sfm", "synthetic:sfm", "all", "sequential=4"),   # generated: the loop of test_sfm_intrinsics
 )
 
 
@@ -173,7 +175,7 @@ def run_scene(scene: Scene, root: Path, work: Path, reuse: bool = False) -> dict
     from semcond_core.mapping import MapBuildConfig, build_map
 
     kind, _, rel = scene.spec.partition(":")
-    gt = load_dataset(f"{kind}:{root / rel}", scene.frames)
+    gt = load_dataset(scene.spec if kind == "synthetic" else f"{kind}:{root / rel}", scene.frames)
     ds = withhold_calibration(gt)
     settings = MethodSettings(name="conditioned", max_keypoints=MAX_KEYPOINTS, reasoning=False)
     method = settings.build(device="cpu")
@@ -199,6 +201,9 @@ def run_scene(scene: Scene, root: Path, work: Path, reuse: bool = False) -> dict
     acc = sfm_accuracy(rec, gt)
     gt_f = [float(np.mean(np.diag(im.camera.K)[:2])) for im in gt.images]
     build["view_graph_vs_gt"] = view_graph_filter_score(pair_labels(out, gt), build.get("consistency"))
+    from benchmarks.bench_sfm_diagnosis import per_image_errors
+
+    build["per_image"] = per_image_errors(rec, gt)
     res = {"scene": scene.name, "dataset": scene.spec, "frames": scene.frames, "pairs": scene.pairs,
            **({"gt_note": scene.gt_note} if scene.gt_note else {}),
            "accuracy": acc.to_dict(), "build_s": round(wall, 1), **build,

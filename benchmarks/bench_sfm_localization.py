@@ -41,7 +41,7 @@ from benchmarks.bench_sfm_accuracy import MAX_KEYPOINTS, _localize_errors
 from semcond_core.pose_refinement import PoseRefinementConfig
 from semcond_core.types import Camera
 
-from benchmarks.common import load_average, machine_info, measure_peak_rss, script_setup, write_json
+from benchmarks.common import load_average, machine_info, measure_peak_rss, peak_rss_mb, script_setup, write_json
 
 log = logging.getLogger(__name__)
 
@@ -179,6 +179,7 @@ def run_scene(scene: LocScene, root: Path, work: Path, reuse: bool = False) -> d
         log.info("%s %-24s %.2f cm / %.3f deg (x%.2f / x%.2f)", scene.name, name, 100 * res["centre_error_median"],
                  res["rotation_error_median_deg"], res["centre_error_ratio"], res["rotation_error_ratio"])
     out["load_avg"] = load_average()
+    out["process_peak_rss_mb"] = peak_rss_mb()
     return out
 
 
