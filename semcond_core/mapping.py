@@ -25,11 +25,11 @@ from .alignment import FRAME_ALIGNED, FRAME_DATASET, FRAME_UP_TO_SCALE, frame_re
 from .errors import DatasetError, InputError, MapError
 from .feature_writer import FeatureWriter
 from .focal_estimation import FocalSearchConfig, focal_check, two_view_focal_estimates
+from .known_pose_triangulation import write_point3D_ids
 from .mapbundle import (DATABASE, FEATURES, FORMAT, MAP_YAML, SFM_DIR, VERSION, FeatureStore, MapBundle,
                         MethodSettings, camera_to_pycolmap, file_records, identity_diff, identity_sha, pose_to_rigid3d,
                         quiet_colmap, write_map_yaml)
 from .pair_chance import ChanceTestConfig, beats_chance
-from .known_pose_triangulation import write_point3D_ids
 from .pair_consistency import ConsistencyConfig, describe_consistency
 from .retrieval import retrieve, tiny_image_descriptor, topk_neighbours
 from .sfm_cameras import (camera_ids_for, camera_summary, colmap_prior_cameras, describe_camera, focal_search_cameras,

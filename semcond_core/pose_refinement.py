@@ -8,7 +8,9 @@ known the principal point is well determined: holding every known pose fixed and
 estimated cameras (focal length, principal point, distortion) and the points recovers the principal point
 within 0.5 px and the focal length within 0.1 %, and the queries fall to ≈ 1.6 cm (README, Accuracy). Images
 without a known pose stay free. This trusts the poses as exact: use it with ground truth or motion capture,
-not with odometry. Calibrated (``fixed``) cameras are not changed.
+not with odometry. Calibrated (``fixed``) cameras are not changed. ``PoseRefinementConfig.camera_model`` refits
+the estimated cameras as another model (``map align --refine-model``): PINHOLE (fx ≠ fy) is determined by 13
+Strecha images but not by 6 (README, Accuracy, "Localizing against an aligned SfM map").
 """
 from __future__ import annotations
 
@@ -64,12 +66,11 @@ def convert_camera(camera: Camera, model: str) -> Camera:
 
 
 def refine_to_known_poses(rec, known: dict[str, Pose], estimated_cameras: Iterable[int],
-                          config: PoseRefinementConfig = PoseRefinementConfig(),
-                          exclude: Iterable[int] = ()) -> PoseRefinement:
+                          config: PoseRefinementConfig = PoseRefinementConfig()) -> PoseRefinement:
     """Set the pose of every registered image of ``rec`` named in ``known`` (``cam_from_world``, already in
     the map's frame) and hold it fixed; bundle-adjust the points, the other images and the cameras in
-    ``estimated_cameras`` (the rest constant; ``config.camera_model``: refitted as that model). ``exclude``:
-    image ids left out of the adjustment (their observations do not count). ``rec`` is changed in place."""
+    ``estimated_cameras`` (the rest constant; ``config.camera_model``: refitted as that model). ``rec`` is
+    changed in place."""
     import pycolmap
 
     from .colmap_glue import camera_from_pycolmap, camera_to_pycolmap, pose_to_rigid3d, quiet_colmap
@@ -80,12 +81,11 @@ def refine_to_known_poses(rec, known: dict[str, Pose], estimated_cameras: Iterab
         for cid, cam in before_all.items():
             if cam.model != config.camera_model:
                 rec.cameras[cid] = camera_to_pycolmap(convert_camera(cam, config.camera_model), cid)
-    skip = {int(i) for i in exclude}
     ba = pycolmap.BundleAdjustmentConfig()
     fixed = free = 0
     used_cams = set()
     for iid, im in rec.images.items():
-        if not im.has_pose or int(iid) in skip:
+        if not im.has_pose:
             continue
         ba.add_image(iid)
         used_cams.add(int(im.camera_id))

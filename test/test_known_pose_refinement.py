@@ -1,5 +1,5 @@
-"""Fitting a map to known poses (issue #16, ``map align --refine``): a camera refitted as another model,
-images left out of the adjustment, and the points re-triangulated from the matches verified under the known
+"""Fitting a map to known poses (issue #16, ``map align --refine``): a camera refitted as another model
+(``--refine-model``) and the points re-triangulated from the matches verified under the known
 poses (``known_pose_triangulation.py``). Real SIFT features, real pycolmap, the generated ``synthetic:small``
 scene (true camera: PINHOLE f = 525 px, principal point at the centre, no distortion)."""
 from __future__ import annotations
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from semcond_core.alignment import align_map, matching_poses
-from semcond_core.colmap_glue import camera_from_pycolmap, camera_to_pycolmap, pose_from_rigid3d
+from semcond_core.colmap_glue import camera_from_pycolmap, camera_to_pycolmap
 from semcond_core.known_pose_triangulation import retriangulate_known_poses
 from semcond_core.mapbundle import MapBundle, MethodSettings, read_map_yaml
 from semcond_core.mapping import MapBuildConfig, build_map
@@ -55,14 +55,12 @@ def test_refit_as_pinhole_with_the_principal_point_kept(known_pose_map):
 
     out, ds = known_pose_map
     true = ds[0].camera
-    names_poses = None
     for model, tol in (("SIMPLE_PINHOLE", 2e-3), (None, 5e-3)):
         rec = pycolmap.Reconstruction(str(out / "sfm"))
         names, _, dst = matching_poses(rec, ds)
-        names_poses = dict(zip(names, dst))
         (cid,) = list(rec.cameras.keys())
         _perturbed(rec, cid, true)
-        res = refine_to_known_poses(rec, names_poses, [cid], PoseRefinementConfig(
+        res = refine_to_known_poses(rec, dict(zip(names, dst)), [cid], PoseRefinementConfig(
             refine_principal_point=False, camera_model=model))
         after = res.cameras_after[cid]
         assert after.model == (model or "SIMPLE_RADIAL") and res.cameras_before[cid].model == "SIMPLE_RADIAL"
@@ -71,21 +69,6 @@ def test_refit_as_pinhole_with_the_principal_point_kept(known_pose_map):
         if model is None:
             assert abs(after.params[3]) < 0.5 * 0.01, after.params      # the spurious k shrinks
         assert res.num_fixed == len(ds) and res.num_free == 0
-
-
-def test_an_excluded_image_is_left_out(known_pose_map):
-    import pycolmap
-
-    out, ds = known_pose_map
-    rec = pycolmap.Reconstruction(str(out / "sfm"))
-    names, _, dst = matching_poses(rec, ds)
-    iid, im = next(iter(rec.images.items()))
-    moved = pycolmap.Rigid3d(pycolmap.Rotation3d(np.eye(3)), np.array([1.0, 2.0, 3.0]))
-    rec.frames[im.frame_id].rig_from_world = moved        # a pose the adjustment would reset if it used it
-    res = refine_to_known_poses(rec, dict(zip(names, dst)), [], exclude=(iid,))
-    assert res.num_fixed == len(ds) - 1
-    cfw = rec.images[iid].cam_from_world() if callable(rec.images[iid].cam_from_world) else rec.images[iid].cam_from_world
-    assert np.allclose(pose_from_rigid3d(cfw).t, [1.0, 2.0, 3.0])
 
 
 def test_retriangulation_with_known_poses_remakes_the_points(known_pose_map, tmp_path):
