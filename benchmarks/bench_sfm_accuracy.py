@@ -166,16 +166,22 @@ def view_graph_filter_score(labels: dict[tuple[str, str], bool], consistency: di
             "recall": hit / len(false) if false else None}
 
 
+def scene_dataset(scene: Scene, root: Path):
+    """The ground-truth dataset of ``scene`` (shared data under ``root``; a ``synthetic:`` scene is generated)."""
+    from semcond_core.datasets import load_dataset
+
+    kind, _, rel = scene.spec.partition(":")
+    return load_dataset(scene.spec if kind == "synthetic" else f"{kind}:{root / rel}", scene.frames)
+
+
 def run_scene(scene: Scene, root: Path, work: Path, reuse: bool = False) -> dict:
     import pycolmap
 
     from semcond_core.camera_priors import withhold_calibration
-    from semcond_core.datasets import load_dataset
     from semcond_core.mapbundle import MethodSettings
     from semcond_core.mapping import MapBuildConfig, build_map
 
-    kind, _, rel = scene.spec.partition(":")
-    gt = load_dataset(scene.spec if kind == "synthetic" else f"{kind}:{root / rel}", scene.frames)
+    gt = scene_dataset(scene, root)
     ds = withhold_calibration(gt)
     settings = MethodSettings(name="conditioned", max_keypoints=MAX_KEYPOINTS, reasoning=False)
     method = settings.build(device="cpu")

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.bench_sfm import shared_data
-from benchmarks.bench_sfm_accuracy import SCENES, Scene, sfm_accuracy, trajectory_radius
+from benchmarks.bench_sfm_accuracy import SCENES, Scene, scene_dataset, sfm_accuracy, trajectory_radius
 from benchmarks.common import load_average, machine_info, script_setup, write_json
 
 log = logging.getLogger(__name__)
@@ -183,10 +183,7 @@ def per_image_errors(rec, gt) -> list[dict]:
 
 
 def diagnose_scene(scene: Scene, root: Path, maps: Path, work: Path, variants=VARIANTS) -> dict:
-    from semcond_core.datasets import load_dataset
-
-    kind, _, rel = scene.spec.partition(":")
-    gt = load_dataset(f"{kind}:{root / rel}", scene.frames)
+    gt = scene_dataset(scene, root)
     db = maps / scene.name / "database.db"
     gt_focal = float(np.mean([np.mean(np.diag(im.camera.K)[:2]) for im in gt.images]))
     out = {"scene": scene.name, "frames": scene.frames, "pairs": scene.pairs, "gt_focal_mean": gt_focal,
