@@ -25,6 +25,7 @@ from .alignment import FRAME_ALIGNED, FRAME_DATASET, FRAME_UP_TO_SCALE, frame_re
 from .errors import DatasetError, InputError, MapError
 from .feature_writer import FeatureWriter
 from .focal_estimation import FocalSearchConfig, focal_check, two_view_focal_estimates
+from .known_pose_triangulation import write_point3D_ids
 from .mapbundle import (DATABASE, FEATURES, FORMAT, MAP_YAML, SFM_DIR, VERSION, FeatureStore, MapBundle,
                         MethodSettings, camera_to_pycolmap, file_records, identity_diff, identity_sha, pose_to_rigid3d,
                         quiet_colmap, write_map_yaml)
@@ -553,15 +554,8 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
             raise MapError("no 3D point could be triangulated from the verified matches: the images do not "
                            "overlap (or their baselines are too small)")
 
-        # ---- point3D ids back into features.h5
-        invalid = pycolmap.INVALID_POINT3D_ID
-        for idx, im in enumerate(images):  # unregistered images (SfM) keep no stale ids
-            store.set_point3D_ids(im.name, np.full(len(kps[idx]), -1, np.int64))
-        for iid, cim in rec.images.items():
-            ids = np.array([p.point3D_id for p in cim.points2D], dtype=np.uint64)
-            ids = np.where(ids == np.uint64(invalid), -1, ids.astype(np.int64)).astype(np.int64)
-            store.set_point3D_ids(cim.name, ids)
-        store.flush()
+        # ---- point3D ids back into features.h5 (unregistered images keep no stale ids)
+        write_point3D_ids(store, rec)
     finally:
         store.close()
 
