@@ -32,5 +32,6 @@
     max_angular_dps: 120.0     # gate: fastest plausible rotation
     confirm_frames: 3          # gate: consistent held poses that confirm a relocation
     disambiguate: true         # gate: publish the one place of an ambiguous frame consistent with the prior
-    max_prior_age_s: 1.0       # … only while the last pose accepted on its own evidence is this recent (s)
+    max_prior_age_s: 3.0       # … only while the last pose accepted on its own evidence is this recent (s)
+    prior_hypotheses: true     # ambiguous frame + recent prior: also weigh the place the prior predicts
     prior_retrieval: false     # retrieve near the last pose instead of by appearance (unsafe with repeated structure)
