@@ -76,8 +76,10 @@ class MapPoints:
     Build with :meth:`from_bundle` (reads every map image's features once)."""
 
     def __init__(self, xyz: np.ndarray, dt: np.ndarray, ds: np.ndarray, obs_point: np.ndarray,
-                 obs_dir: np.ndarray, obs_dist: np.ndarray) -> None:
+                 obs_dir: np.ndarray, obs_dist: np.ndarray, ids: np.ndarray | None = None) -> None:
         self.xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
+        # the map's Point3D id per row (-1 where unknown: built without a bundle)
+        self.ids = np.full(len(self.xyz), -1, np.int64) if ids is None else np.asarray(ids, np.int64)
         self.dt = _unit_rows(dt)
         self.ds = _unit_rows(ds) if ds.shape[1] else np.zeros((len(self.xyz), 0), np.float32)
         order = np.argsort(obs_point, kind="stable")
@@ -105,7 +107,8 @@ class MapPoints:
             imgs.append(np.full(len(rows), i, np.int64))
         if not pids_all:
             z = np.zeros((0, 3))
-            return cls(z, np.zeros((0, 1)), np.zeros((0, 0)), np.zeros(0, np.int64), z, np.zeros(0))
+            return cls(z, np.zeros((0, 1)), np.zeros((0, 0)), np.zeros(0, np.int64), z, np.zeros(0),
+                       np.zeros(0, np.int64))
         pids = np.concatenate(pids_all)
         dt, ds, img = np.concatenate(dts), np.concatenate(dss), np.concatenate(imgs)
         uniq, row = np.unique(pids, return_inverse=True)
@@ -124,7 +127,7 @@ class MapPoints:
         centres = bundle.centers[img]
         ray = centres - xyz[row]
         dist = np.linalg.norm(ray, axis=1)
-        return cls(xyz, mdt, mds, row, ray / np.maximum(dist, 1e-12)[:, None], dist)
+        return cls(xyz, mdt, mds, row, ray / np.maximum(dist, 1e-12)[:, None], dist, uniq[ok])
 
     def predicted_visible(self, pose: Pose, camera: Camera, config: GuidedConfig) -> tuple[np.ndarray, np.ndarray]:
         """(point rows, projected pixels) of the points predicted visible at ``pose`` (module doc)."""
@@ -194,7 +197,7 @@ class MapPoints:
         return s
 
 
-def _pairs_within(uv: np.ndarray, keypoints: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+def pairs_within(uv: np.ndarray, keypoints: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """(index into uv, index into keypoints) of all pairs closer than ``radius`` px: keypoints bucketed in a
     dense grid of ``radius``-sized cells (start offsets per cell), each uv looks in its 3×3 cells."""
     if not len(uv) or not len(keypoints):
@@ -240,7 +243,7 @@ def guided_score(pose: Pose, camera: Camera, features: Features, points: MapPoin
     also counts the matched points that have no twin (:meth:`MapPoints.twins`)."""
     rows, uv = points.predicted_visible(pose, camera, config)
     kps = np.asarray(features.keypoints, np.float64)
-    a, b = _pairs_within(uv, kps, config.radius_px)
+    a, b = pairs_within(uv, kps, config.radius_px)
     if not len(a):
         return GuidedScore(int(len(rows)), 0, 0, 0, 0 if distinct else -1)
     sim = points.similarity(rows[a], features, b)

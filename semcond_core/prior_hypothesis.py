@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from .guided import MapPoints, _pairs_within
+from .guided import MapPoints, pairs_within
 from .types import Camera, Features, Pose
 from .verification import ImageMatches
 
@@ -66,19 +66,6 @@ class Prediction:
     sigma_deg: float
 
 
-def map_point_ids(bundle: Any, points: MapPoints) -> np.ndarray:
-    """Point3D id per row of ``points`` (built by :meth:`MapPoints.from_bundle`: the sorted ids observed in
-    the map images with a finite position); checked against the rows' positions."""
-    seen = [np.asarray(bundle.point3D_ids(i), np.int64) for i in range(len(bundle))]
-    ids = np.unique(np.concatenate(seen)) if seen else np.zeros(0, np.int64)
-    ids = ids[ids >= 0]
-    xyz = bundle.points_xyz(ids)
-    ids = ids[np.all(np.isfinite(xyz), axis=1)]
-    if len(ids) != len(points) or not np.allclose(bundle.points_xyz(ids), points.xyz):
-        raise ValueError("map_point_ids: the map points' rows do not follow the bundle's sorted point ids")
-    return ids
-
-
 def _similarity_table(points: MapPoints, rows: np.ndarray, features: Features) -> np.ndarray:
     """``C_f`` of map points ``rows`` × every query keypoint, as :meth:`MapPoints.similarity` computes per pair
     (two matrix products: a wide window pairs each point with tens of keypoints, gathering them costs more)."""
@@ -89,18 +76,12 @@ def _similarity_table(points: MapPoints, rows: np.ndarray, features: Features) -
 
 
 class PriorHypothesisSource:
-    """Prior-guided 2D–3D matches against a localizer's whole map (module doc). ``points``/``ids`` are built
-    on first use from ``localizer.map_points()`` (the node's warm-up indexes them)."""
+    """Prior-guided 2D–3D matches against a localizer's whole map (module doc): its points come from
+    ``localizer.map_points()`` (built on first use; the node's warm-up indexes them)."""
 
     def __init__(self, localizer: Any, config: PriorSourceConfig = PriorSourceConfig()) -> None:
         self.localizer = localizer
         self.config = config
-        self._ids: np.ndarray | None = None
-
-    def ids(self) -> np.ndarray:
-        if self._ids is None:
-            self._ids = map_point_ids(self.localizer.bundle, self.localizer.map_points())
-        return self._ids
 
     def matches(self, prediction: Prediction, features: Features, camera: Camera) -> ImageMatches | None:
         """The query's matches to the map points predicted visible at ``prediction``, or None when fewer than
@@ -117,7 +98,7 @@ class PriorHypothesisSource:
         win = np.minimum(cfg.base_px + f * prediction.sigma_m / np.maximum(depth, 1e-6) +
                          f * math.radians(prediction.sigma_deg), cfg.max_window_px)
         kps = np.asarray(features.keypoints, np.float64)
-        a, b = _pairs_within(uv, kps, float(win.max()))
+        a, b = pairs_within(uv, kps, float(win.max()))
         close = np.sum((uv[a] - kps[b]) ** 2, axis=1) <= win[a] ** 2
         a, b = a[close], b[close]
         if not len(a):
@@ -138,4 +119,4 @@ class PriorHypothesisSource:
         if len(a) < cfg.min_matches:
             log.debug("prior source: %d matches (< %d)", len(a), cfg.min_matches)
             return None
-        return ImageMatches(PRIOR_IMAGE, b.astype(np.int64), self.ids()[rows[a]], sim.astype(np.float32))
+        return ImageMatches(PRIOR_IMAGE, b.astype(np.int64), points.ids[rows[a]], sim.astype(np.float32))

@@ -87,6 +87,20 @@ def cached_map(scene_name: str, scene_config: dict, frames_of) -> Path:
     return out
 
 
+def status_values(status) -> dict[str, str]:
+    """A frame status' (or diagnostic status') key/value pairs as a dict."""
+    return {kv.key: kv.value for kv in status.values}
+
+
+def synthetic_test_frames_and_map(scene_name: str):
+    """The test frames of the synthetic preset ``scene_name`` and a cached map of its mapping frames."""
+    from semcond_core.datasets.synthetic import load_synthetic
+
+    cache = CACHE / "synthetic"
+    frames_of = lambda sel: load_synthetic(scene_name, sel, cache=cache)  # noqa: E731
+    return frames_of("test").images, cached_map(scene_name, {"preset": scene_name}, frames_of)
+
+
 class NodeIO:
     """Publishers/subscribers around one :class:`~semcond_ros.harness.LocalizerProcess`, with everything
     received kept by stamp: ``poses``, ``poses_cov``, ``status`` (frame status), ``diagnostics``."""
@@ -120,8 +134,7 @@ class NodeIO:
     def _on_diag(self, msg) -> None:
         for st in msg.status:
             if st.name.startswith(self.proc.node_name + ":"):
-                self.diagnostics.append({"level": st.level, "message": st.message,
-                                         **{kv.key: kv.value for kv in st.values}})
+                self.diagnostics.append({"level": st.level, "message": st.message, **status_values(st)})
 
     def wait_ready(self, timeout: float = 300.0) -> None:
         from semcond_ros.harness import wait_until_ready
@@ -137,6 +150,18 @@ class NodeIO:
 
     def wait_answer(self, stamp_ns: int, timeout: float = 120.0) -> bool:
         return self.client.wait_for(lambda: stamp_ns in self.status, timeout, abort=lambda: not self.proc.alive)
+
+    def send_frame(self, frame, stamp_ns: int):
+        """Publish a dataset frame (image + its camera) at ``stamp_ns`` and return its frame status."""
+        self.send(frame.load_image(), frame.camera, stamp_ns)
+        assert self.wait_answer(stamp_ns), f"no answer for the frame at {stamp_ns}:\n{self.proc.log_tail()}"
+        return self.status[stamp_ns]
+
+    def localize_in_sequence(self, frames, start_ns: int, dt_ns: int) -> None:
+        """Send ``frames`` ``dt_ns`` apart from ``start_ns`` and require each to be localized (a tracking prior)."""
+        for k, frame in enumerate(frames):
+            st = self.send_frame(frame, start_ns + k * dt_ns)
+            assert status_values(st)["localized"] == "true", st.message
 
     def last_diag(self) -> dict | None:
         return self.diagnostics[-1] if self.diagnostics else None

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from semcond_core.guided import GuidedConfig, GuidedScore, MapPoints, _pairs_within, guided_score
+from semcond_core.guided import GuidedConfig, GuidedScore, MapPoints, pairs_within, guided_score
 from semcond_core.types import Camera, Features, Pose
 from semcond_core.verification import Hypothesis, VerificationConfig, Verifier
 
@@ -37,10 +37,10 @@ def _query(desc_rows, pixels):
                     np.ones((n, 3), np.float32) / np.sqrt(3), (640, 480))
 
 
-def test_pairs_within_is_brute_force():
+def testpairs_within_is_brute_force():
     rng = np.random.default_rng(0)
     uv, kp = rng.uniform(0, 60, (50, 2)), rng.uniform(0, 60, (70, 2))
-    a, b = _pairs_within(uv, kp, 4.0)
+    a, b = pairs_within(uv, kp, 4.0)
     d = np.linalg.norm(uv[:, None] - kp[None], axis=2)
     assert sorted(zip(a.tolist(), b.tolist())) == sorted(zip(*np.nonzero(d <= 4.0)))
 

@@ -10,8 +10,7 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-import ros_utils  # noqa: E402
-from ros_utils import DOMAIN_ID, NodeIO  # noqa: E402
+from ros_utils import DOMAIN_ID, NodeIO, status_values, synthetic_test_frames_and_map  # noqa: E402
 
 from semcond_core.evaluation import pose_error  # noqa: E402
 from semcond_ros.harness import LocalizerProcess, RosClient  # noqa: E402
@@ -26,15 +25,7 @@ MAX_PRIOR_AGE_S = 1.5 * DT_NS * 1e-9
 
 @pytest.fixture(scope="module")
 def track():
-    from semcond_core.datasets.synthetic import load_synthetic
-
-    cache = ros_utils.CACHE / "synthetic"
-    frames_of = lambda sel: load_synthetic(TRACK, sel, cache=cache)  # noqa: E731
-    return frames_of("test").images, ros_utils.cached_map(TRACK, {"preset": TRACK}, frames_of)
-
-
-def _values(status) -> dict[str, str]:
-    return {kv.key: kv.value for kv in status.values}
+    return synthetic_test_frames_and_map(TRACK)
 
 
 def test_ambiguous_frame_published_with_a_recent_prior_refused_without(track):
@@ -48,21 +39,15 @@ def test_ambiguous_frame_published_with_a_recent_prior_refused_without(track):
         io = NodeIO(client, proc)
         io.wait_ready()
 
-        def send(idx: int, ns: int):
-            io.send(frames[idx].load_image(), frames[idx].camera, ns)
-            assert io.wait_answer(ns), f"no answer for frame {idx}:\n{proc.log_tail()}"
-            return io.status[ns]
-
         # 1. no prior: the frame alone is refused as ambiguous
-        st = send(AMBIGUOUS, T0)
-        assert _values(st)["localized"] == "false" and _values(st).get("refusal") == "ambiguous", st.message
+        st = io.send_frame(frames[AMBIGUOUS], T0)
+        assert status_values(st)["localized"] == "false" and status_values(st).get("refusal") == "ambiguous", st.message
         # 2. after two localized frames of the track, the prior picks its place: published, correct, named
         t = T0 + 10 * DT_NS
-        for k, idx in enumerate((AMBIGUOUS - 2, AMBIGUOUS - 1)):
-            assert _values(send(idx, t + k * DT_NS))["localized"] == "true"
+        io.localize_in_sequence([frames[AMBIGUOUS - 2], frames[AMBIGUOUS - 1]], t, DT_NS)
         ns = t + 2 * DT_NS
-        st = send(AMBIGUOUS, ns)
-        vals = _values(st)
+        st = io.send_frame(frames[AMBIGUOUS], ns)
+        vals = status_values(st)
         assert vals["localized"] == "true" and vals.get("disambiguated") == "prior", st.message
         assert st.message.startswith("disambiguated_by_prior: place ") and "constant-velocity prediction" in st.message
         assert client.wait_for(lambda: ns in io.poses and ns in io.poses_cov, 10)
@@ -75,15 +60,14 @@ def test_ambiguous_frame_published_with_a_recent_prior_refused_without(track):
         assert cli.wait_for_service(timeout_sec=30)
         fut = cli.call_async(Trigger.Request())
         assert client.wait_for(fut.done, 30) and fut.result().message == "tracking prior cleared"
-        st = send(AMBIGUOUS, ns + 10 * DT_NS)
-        assert _values(st).get("refusal") == "ambiguous", st.message
+        st = io.send_frame(frames[AMBIGUOUS], ns + 10 * DT_NS)
+        assert status_values(st).get("refusal") == "ambiguous", st.message
         # 4. a stale prior: the two frames before it, then the frame two intervals later (> max_prior_age_s,
         # while the motion bound and the constant-velocity prediction would still single out its place)
         t = ns + 20 * DT_NS
-        for k, idx in enumerate((AMBIGUOUS - 2, AMBIGUOUS - 1)):
-            assert _values(send(idx, t + k * DT_NS))["localized"] == "true"
-        st = send(AMBIGUOUS, t + 3 * DT_NS)
-        assert _values(st).get("refusal") == "ambiguous" and "disambiguated" not in _values(st), st.message
+        io.localize_in_sequence([frames[AMBIGUOUS - 2], frames[AMBIGUOUS - 1]], t, DT_NS)
+        st = io.send_frame(frames[AMBIGUOUS], t + 3 * DT_NS)
+        assert status_values(st).get("refusal") == "ambiguous" and "disambiguated" not in status_values(st), st.message
         diag = io.wait_diag(lambda d: d.get("disambiguated_by_prior") == "1" and d.get("refused_ambiguous") == "3")
         assert diag is not None, io.last_diag()
     finally:

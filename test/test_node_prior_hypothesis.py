@@ -9,8 +9,7 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-import ros_utils  # noqa: E402
-from ros_utils import DOMAIN_ID, NodeIO  # noqa: E402
+from ros_utils import DOMAIN_ID, NodeIO, status_values, synthetic_test_frames_and_map  # noqa: E402
 
 from semcond_core.evaluation import pose_error  # noqa: E402
 from semcond_ros.harness import LocalizerProcess, RosClient  # noqa: E402
@@ -24,15 +23,7 @@ MAX_PRIOR_AGE_S = 1.5 * DT_NS * 1e-9   # more than one frame interval, less than
 
 @pytest.fixture(scope="module")
 def loop():
-    from semcond_core.datasets.synthetic import load_synthetic
-
-    cache = ros_utils.CACHE / "synthetic"
-    frames_of = lambda sel: load_synthetic(SCENE, sel, cache=cache)  # noqa: E731
-    return frames_of("test").images, ros_utils.cached_map(SCENE, {"preset": SCENE}, frames_of)
-
-
-def _values(status) -> dict[str, str]:
-    return {kv.key: kv.value for kv in status.values}
+    return synthetic_test_frames_and_map(SCENE)
 
 
 def test_frame_published_thanks_to_the_prior_hypothesis_refused_without_a_recent_prior(loop):
@@ -44,21 +35,15 @@ def test_frame_published_thanks_to_the_prior_hypothesis_refused_without_a_recent
         io = NodeIO(client, proc)
         io.wait_ready()
 
-        def send(idx: int, ns: int):
-            io.send(frames[idx].load_image(), frames[idx].camera, ns)
-            assert io.wait_answer(ns), f"no answer for frame {idx}:\n{proc.log_tail()}"
-            return io.status[ns]
-
         # 1. no prior: refused as ambiguous
-        st = send(FRAME, T0)
-        assert _values(st)["localized"] == "false" and _values(st).get("refusal") == "ambiguous", st.message
+        st = io.send_frame(frames[FRAME], T0)
+        assert status_values(st)["localized"] == "false" and status_values(st).get("refusal") == "ambiguous", st.message
         # 2. after the two frames before it: published with the prior-guided hypothesis, correct
         t = T0 + 10 * DT_NS
-        for k, idx in enumerate((FRAME - 2, FRAME - 1)):
-            assert _values(send(idx, t + k * DT_NS))["localized"] == "true"
+        io.localize_in_sequence([frames[FRAME - 2], frames[FRAME - 1]], t, DT_NS)
         ns = t + 2 * DT_NS
-        st = send(FRAME, ns)
-        vals = _values(st)
+        st = io.send_frame(frames[FRAME], ns)
+        vals = status_values(st)
         assert vals["localized"] == "true" and vals.get("disambiguated") == "prior", st.message
         assert vals.get("prior_hypothesis") == "true" and st.message.startswith("disambiguated_by_prior: "), st.message
         assert client.wait_for(lambda: ns in io.poses, 10)
@@ -68,11 +53,10 @@ def test_frame_published_thanks_to_the_prior_hypothesis_refused_without_a_recent
         assert err_m < 0.05 and err_deg < 2.0
         # 3. a stale prior: the two frames before it, then the frame two intervals later (> max_prior_age_s)
         t = ns + 20 * DT_NS
-        for k, idx in enumerate((FRAME - 2, FRAME - 1)):
-            assert _values(send(idx, t + k * DT_NS))["localized"] == "true"
-        st = send(FRAME, t + 3 * DT_NS)
-        assert _values(st).get("refusal") == "ambiguous" and "disambiguated" not in _values(st), st.message
-        assert "prior_hypothesis" not in _values(st)
+        io.localize_in_sequence([frames[FRAME - 2], frames[FRAME - 1]], t, DT_NS)
+        st = io.send_frame(frames[FRAME], t + 3 * DT_NS)
+        assert status_values(st).get("refusal") == "ambiguous" and "disambiguated" not in status_values(st), st.message
+        assert "prior_hypothesis" not in status_values(st)
         diag = io.wait_diag(lambda d: d.get("prior_hypothesis") == "1" and d.get("refused_ambiguous") == "2")
         assert diag is not None, io.last_diag()
     finally:

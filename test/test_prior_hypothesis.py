@@ -52,6 +52,13 @@ def _perturbed(pose: Pose, dx: float) -> Pose:
     return Pose(pose.R, -pose.R @ c)
 
 
+def test_map_points_carry_the_bundle_point_ids(scene):
+    loc, _ = scene
+    pts = loc.map_points()
+    assert len(pts.ids) == len(pts) and len(np.unique(pts.ids)) == len(pts) and (pts.ids >= 0).all()
+    np.testing.assert_allclose(loc.bundle.points_xyz(pts.ids), pts.xyz)
+
+
 def test_matches_at_the_predicted_place_solve_to_the_true_pose(scene):
     loc, test = scene
     src = PriorHypothesisSource(loc)
