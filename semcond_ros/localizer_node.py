@@ -674,6 +674,11 @@ def _wants_help(argv: Sequence[str]) -> bool:
     return any(a in ("-h", "--help") for a in user)
 
 
+class StartupInterrupted(BaseException):
+    """SIGINT/SIGTERM while the node starts: unwinds the start-up (a BaseException, so that the start-up's
+    ``except Exception`` handlers do not take it for an error)."""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``localizer`` executable. Returns the exit code (also via sys.exit)."""
     argv = list(sys.argv if argv is None else argv)
@@ -687,7 +692,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     def on_signal(signum, _frame) -> None:
         stop.set()
         if starting[0]:  # still loading the map: abort start-up
-            raise KeyboardInterrupt
+            # not KeyboardInterrupt: raised inside code that an extension runs with PyRun_* during an import,
+            # that sets CPython's "unhandled KeyboardInterrupt" flag, and the process then kills itself with
+            # SIGINT at exit (exit code -2, no message) although the exception was caught here
+            raise StartupInterrupted(signum)
 
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -698,8 +706,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
 
     # pycolmap's glog installs a SIGTERM "failure" handler (it kills the process) when it is imported: import it
-    # before ours is installed the first time, so that ours is never replaced once in place (a SIGTERM that came
-    # between the two imports, with ours already set, used to kill the node with -15).
+    # before ours is installed the first time, so that ours is never replaced once in place. SIGINT/SIGTERM stay
+    # blocked through the heavy imports (pycolmap, rclpy, torch, numba, OpenVINO): a signal that comes meanwhile
+    # waits and reaches our handler after them. Before, it killed the node with glog's handler (-15), or our
+    # exception, raised inside an extension's import, aborted it (-6) or left CPython's unhandled-interrupt flag
+    # set (-2).
+    deferred = {signal.SIGINT, signal.SIGTERM}
+    signal.pthread_sigmask(signal.SIG_BLOCK, deferred)
     try:
         import pycolmap  # noqa: F401
     except ImportError:  # pragma: no cover - a core dependency
@@ -718,6 +731,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         import semcond_core.localization  # noqa: F401  (heavy imports first, then re-install handlers)
 
         install()
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, deferred)   # a deferred signal is handled from here on
         try:
             node = _make_node_class()()
         except StartupError as err:
@@ -742,7 +756,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 node.get_logger().error("the localization worker stopped unexpectedly; exiting")
                 code = 1
                 break
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, StartupInterrupted):
         pass
     except Exception as err:  # last resort (e.g. a broken install failing an import): one line, exit 2
         code = _startup_error(_unexpected(err, argv, "in the localizer"))
@@ -759,6 +773,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             pass
         for s, h in old.items():
             signal.signal(s, h)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, deferred)   # also after an early return
     return code
 
 
