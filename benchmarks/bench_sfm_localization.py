@@ -18,6 +18,14 @@ built from the *even* images and the *odd* ones are the queries (localized with 
 * ``aligned`` and ``refined`` again, with the queries localized with the *map's* camera instead of their own
   (``..._queries_with_map_camera``; what the node does when no CameraInfo arrives): is the map wrong, or only
   its camera different from the queries' calibration?
+* the two workflows of a user whose camera is calibrated (issue #16, the queries localized with that
+  calibration; the map then has the same camera, so there is no separate map's-camera column):
+  ``intrinsics_refined``: SfM from the even images with the calibration given at build time and kept fixed
+  (``map build --intrinsics FILE``; poses withheld), then ``map align --refine`` (the camera stays fixed);
+  ``camera_refined``: the uncalibrated SfM map of ``aligned`` with ``map align --refine --camera FILE``
+  (the calibration set after the fact, the points re-triangulated under the known poses,
+  :mod:`semcond_core.map_calibration`). ``FILE`` is an ``intrinsics.txt`` written from the ground truth and
+  read back by the CLI's parser (:mod:`semcond_core.calibration_file`);
 * oracles: the refined map given the ground-truth camera (``oracle_gt_camera``; held fixed, points
   re-triangulated with the known poses: should give the GT-pose map back) and the same with square pixels
   (``oracle_gt_camera_square_pixels``: fx = fy = their mean), the best any square-pixel model could do.
@@ -64,6 +72,7 @@ SCENES: tuple[LocScene, ...] = (
     LocScene("llff-fern", "colmap:scenes/llff-fern"),
 )
 VARIANTS = ("aligned", "refined", "refined_retriangulated", "pinhole_pp_fixed", "pinhole_fx_fy")
+CALIBRATED = ("intrinsics_refined", "camera_refined")
 
 
 def _ratio(a: float, b: float) -> float:
@@ -99,6 +108,48 @@ def with_camera(map_dir: Path, camera: Camera, mapping) -> dict:
     meta["files"] = file_records(map_dir)
     write_map_yaml(map_dir / MAP_YAML, meta)
     return res.to_dict()
+
+
+def calibrated_workflows(w: Path, mapping, queries, method, cfg, source: str, reuse: bool) -> dict[str, dict]:
+    """The cells of :data:`CALIBRATED` (module doc): both maps made through the CLI's own steps, in ``w``."""
+    from dataclasses import replace
+
+    from semcond_core.alignment import align_map
+    from semcond_core.calibration_file import read_calibration_file, with_calibration
+    from semcond_core.datasets.base import write_intrinsics_file
+    from semcond_core.mapbundle import FEATURES, read_map_yaml
+    from semcond_core.mapping import build_map
+
+    intr = w / "intrinsics.txt"
+    write_intrinsics_file(intr, mapping.images[0].camera)
+    cal = read_calibration_file(intr)
+    built = w / "sfm_intrinsics_map"
+    mem: dict = {"reused_map": True}
+    if not reuse or not (built / "map.yaml").is_file():
+        built.mkdir(exist_ok=True)
+        shutil.copyfile(w / "gt_map" / FEATURES, built / FEATURES)   # same images, same features
+        unposed = replace(mapping, images=tuple(replace(im, cam_from_world=None) for im in mapping.images))
+        bcfg = replace(cfg, calibration=cal.record("map build --intrinsics"))
+        mem = measure_peak_rss(lambda: build_map(with_calibration(unposed, cal), built, method, bcfg))
+    out = {}
+    for v, base, calibration in (("intrinsics_refined", built, None), ("camera_refined", w / "sfm_map", cal)):
+        d = w / v
+        shutil.copytree(base, d, dirs_exist_ok=True)
+        t = time.perf_counter()
+        align_map(d, mapping, source=source, refine=True, calibration=calibration)
+        align_s = time.perf_counter() - t
+        meta = read_map_yaml(d)
+        res = _localize_errors(d, queries)
+        res.update(points=meta["counts"]["points"], camera=meta["cameras"][0]["params"], align_s=round(align_s, 1),
+                   camera_model=meta["cameras"][0]["model"], camera_record=meta["cameras"][0].get("calibration"),
+                   registered=meta["counts"]["images"])
+        if v == "intrinsics_refined":
+            res["build"] = mem
+        for key in ("retriangulated", "refined_to_known_poses"):
+            if key in meta["frame"]:
+                res[key] = meta["frame"][key]
+        out[v] = res
+    return out
 
 
 def run_scene(scene: LocScene, root: Path, work: Path, reuse: bool = False) -> dict:
@@ -165,6 +216,16 @@ def run_scene(scene: LocScene, root: Path, work: Path, reuse: bool = False) -> d
                  scene.name, v, res["localized"], res["queries"], 100 * res["centre_error_median"],
                  res["rotation_error_median_deg"], res["centre_error_ratio"], res["rotation_error_ratio"],
                  100 * out["gt_map"]["centre_error_median"], out["gt_map"]["rotation_error_median_deg"])
+    for v, res in calibrated_workflows(w, mapping, queries, method, cfg, source, reuse).items():
+        res.update(centre_error_ratio=_ratio(res["centre_error_median"], out["gt_map"]["centre_error_median"]),
+                   rotation_error_ratio=_ratio(res["rotation_error_median_deg"],
+                                               out["gt_map"]["rotation_error_median_deg"]))
+        res["target_ratio_le_1_5"] = bool(res["centre_error_ratio"] <= TARGET_RATIO
+                                          and res["rotation_error_ratio"] <= TARGET_RATIO)
+        out[v] = res
+        log.info("%s %-24s %d/%d localized, %.2f cm / %.3f deg (x%.2f / x%.2f)", scene.name, v, res["localized"],
+                 res["queries"], 100 * res["centre_error_median"], res["rotation_error_median_deg"],
+                 res["centre_error_ratio"], res["rotation_error_ratio"])
     gt_cam = mapping.images[0].camera
     for name, cam in (("oracle_gt_camera", gt_cam), ("oracle_gt_camera_square_pixels", square_pixels(gt_cam))):
         d = w / name

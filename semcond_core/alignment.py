@@ -207,13 +207,18 @@ def describe_frame(meta: Mapping[str, Any]) -> str:
 
 
 def align_map(map_dir: str | Path, dataset, source: str | None = None, refine: bool = False,
-              retriangulate: bool = False, refinement_config=None) -> AlignmentFit:
+              retriangulate: bool = False, refinement_config=None, calibration=None) -> AlignmentFit:
     """Rewrite the map bundle in ``map_dir`` in the frame of ``dataset``'s poses (same image names).
 
     ``refine``: then hold the known poses fixed and re-fit the estimated cameras and the points to them
     (:mod:`semcond_core.pose_refinement`, ``refinement_config``; for exact poses only), and
     (``retriangulate``) make the points again from the matches verified under the known poses and the refined
-    cameras (:mod:`semcond_core.known_pose_triangulation`; measured no better, so not the default)."""
+    cameras (:mod:`semcond_core.known_pose_triangulation`; measured no better, so not the default).
+    ``calibration`` (a :class:`~semcond_core.calibration_file.Calibration`, needs ``refine``): the map's
+    cameras of its image size are set to it and held fixed, and the points are re-triangulated under the known
+    poses (``map align --refine --camera FILE``; :mod:`semcond_core.map_calibration`). A calibration of
+    another size is refused before anything is written."""
+    from .map_calibration import set_calibration, target_cameras
     from .mapbundle import MAP_YAML, SFM_DIR, _read_reconstruction, file_records, read_map_yaml, write_map_yaml
 
     path = Path(map_dir).expanduser()
@@ -221,7 +226,16 @@ def align_map(map_dir: str | Path, dataset, source: str | None = None, refine: b
         raise MapError(f"map directory {path} does not exist (build one with `semcond map build`)")
     meta = read_map_yaml(path)
     rec = _read_reconstruction(path / SFM_DIR)
+    targets = None
+    if calibration is not None:
+        if not refine:
+            raise InputError("--camera needs --refine: the calibrated camera is fitted under the known poses, "
+                             "which --refine trusts as exact")
+        targets = target_cameras(meta, calibration)   # refuses a calibration of another size, nothing written
+        retriangulate = True
     fit = align_reconstruction(rec, dataset)
+    if targets is not None:
+        set_calibration(rec, meta, targets, calibration)
     refinement = _refine_to_dataset(rec, dataset, meta, refinement_config) if refine else None
     retriangulation = None
     if refine and retriangulate:
@@ -233,6 +247,8 @@ def align_map(map_dir: str | Path, dataset, source: str | None = None, refine: b
         meta["frame"]["refined_to_known_poses"] = refinement.to_dict()
     if retriangulation is not None:
         meta["frame"]["retriangulated"] = retriangulation.to_dict()
+    if targets is not None:
+        meta["frame"]["calibrated_cameras"] = list(targets)
     if isinstance(previous, Mapping) and previous.get("kind") == FRAME_ALIGNED:
         meta["frame"]["previous"] = dict(previous)
     meta["files"] = file_records(path)  # sizes + SHA-256 of the rewritten files
@@ -277,7 +293,7 @@ def _retriangulate(rec, path: Path, dataset, meta: dict):
 
 
 def cli_map_align(args) -> int:
-    """``semcond map align MAP --to DATASET [--frames SEL] [--refine [--refine-model MODEL]]``."""
+    """``semcond map align MAP --to DATASET [--frames SEL] [--refine [--refine-model MODEL | --camera FILE]]``."""
     import sys
 
     from .datasets import load_dataset
@@ -286,16 +302,30 @@ def cli_map_align(args) -> int:
     from .pose_refinement import PoseRefinementConfig
 
     model = getattr(args, "refine_model", None)
+    camera_file = getattr(args, "camera", None)
     if model and not getattr(args, "refine", False):
         raise InputError("--refine-model needs --refine (it says which camera model --refine fits)")
+    if camera_file and not getattr(args, "refine", False):
+        raise InputError("--camera needs --refine: the calibrated camera is fitted under the known poses, which "
+                         "--refine trusts as exact")
+    if camera_file and model:
+        raise InputError("--camera and --refine-model exclude each other: a calibrated camera is kept as given")
     if not Path(args.map).expanduser().is_dir():
         raise MapError(f"map directory {args.map} does not exist (build one with `semcond map build`)")
-    read_map_yaml(Path(args.map).expanduser())   # a broken map fails before the dataset is loaded
+    meta = read_map_yaml(Path(args.map).expanduser())   # a broken map fails before the dataset is loaded
+    calibration = None
+    if camera_file:
+        from .calibration_file import read_calibration_file
+        from .map_calibration import target_cameras
+
+        calibration = read_calibration_file(camera_file)
+        target_cameras(meta, calibration)                # a calibration of another size fails before loading
     dataset = load_dataset(args.to, args.frames)
     if not any(im.cam_from_world is not None for im in dataset.images):
         raise InputError(f"dataset {args.to} has no poses to align the map to")
     fit = align_map(args.map, dataset, source=args.to, refine=bool(getattr(args, "refine", False)),
-                    refinement_config=PoseRefinementConfig(camera_model=model) if model else None)
+                    refinement_config=PoseRefinementConfig(camera_model=model) if model else None,
+                    calibration=calibration)
     s = fit.similarity
     sys.stdout.write(f"map {args.map} aligned to {args.to}: {fit.num_images} images, scale {s.scale:.6g}, "
                      f"centre residual RMS {fit.rms:.4g} / max {fit.max_error:.4g} (units of {args.to})\n")
@@ -303,5 +333,7 @@ def cli_map_align(args) -> int:
         from .sfm_cameras import describe_camera
 
         for cam in read_map_yaml(Path(args.map).expanduser())["cameras"]:
-            sys.stdout.write(f"camera {describe_camera(cam)} (refined to the known poses)\n")
+            how = "re-triangulated under the known poses" if calibration is not None and "calibration" in cam \
+                else "refined to the known poses"
+            sys.stdout.write(f"camera {describe_camera(cam)} ({how})\n")
     return 0

@@ -76,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="model of intrinsics estimated by SfM (images without intrinsics.txt/calibration)")
     p.add_argument("--camera-per-image", action="store_true",
                    help="estimate one camera per image (default: one per image size)")
+    p.add_argument("--intrinsics", default=None, metavar="FILE",
+                   help="the camera's calibration for every image, kept fixed (intrinsics.txt 'fx fy cx cy W H', a "
+                        "COLMAP cameras.txt line or a ROS CameraInfo YAML); default: the dataset's, else estimated")
     _add_extraction_args(p)
     add_executor_args(p)
     p.set_defaults(func=_handler("semcond_core.mapping:cli_map_build"))
@@ -90,6 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
                                                             "OPENCV"),
                    help="with --refine: refit the estimated cameras as this model (default: the map's own); "
                         "PINHOLE frees fx and fy, which only many exact poses determine (README, Accuracy)")
+    p.add_argument("--camera", default=None, metavar="FILE",
+                   help="with --refine: the camera's own calibration (intrinsics.txt 'fx fy cx cy W H', a COLMAP "
+                        "cameras.txt line or a ROS CameraInfo YAML) replaces the map's estimated camera; the points "
+                        "are re-triangulated under the known poses")
     p.set_defaults(func=_handler("semcond_core.alignment:cli_map_align"))
 
     p = sub.add_parser("localize", help="localize dataset frames against a map; writes hloc results")

@@ -76,6 +76,8 @@ class MapBuildConfig:
     camera_model: str = "SIMPLE_RADIAL"  # model of cameras estimated from a prior (SIMPLE_RADIAL | RADIAL)
     per_image_cameras: bool = False      # prior cameras: one per image instead of one per image size
     refine_intrinsics: bool = True       # prior cameras: refine focal + distortion in bundle adjustment
+    calibration: dict | None = None      # calibrated cameras: where their intrinsics came from (map.yaml record;
+                                         # default: the dataset), e.g. calibration_file.Calibration.record(...)
     focal_search: FocalSearchConfig = field(default_factory=FocalSearchConfig)  # two-view check of guessed focals
     consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)  # SfM vs its pairs (pair_consistency.py)
     feature_cache_size: int = 256        # images whose descriptors are kept in RAM while matching
@@ -573,7 +575,9 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
             log.warning("camera %d: the SfM focal length %.1f px is %+.0f %% from the two-view self-calibration "
                         "(%.1f px from %d pairs): the reconstruction may be wrong", cid, map_cams[cid].K[0, 0],
                         100 * chk["sfm_vs_two_view"], chk["focal"], chk["pairs"])
-    summaries = tuple(camera_summary(cid, c, cams[cid - 1], checks.get(cid)) for cid, c in map_cams.items())
+    calibrated = config.calibration or {"source": f"dataset {dataset.kind}:{dataset.root}"}
+    summaries = tuple(camera_summary(cid, c, cams[cid - 1], checks.get(cid), calibrated)
+                      for cid, c in map_cams.items())
     consistency = None if view_graph is None else view_graph.to_dict([im.name for im in images])
     if view_graph is not None and view_graph.suspicious:
         log.warning("the SfM reconstruction contradicted %d of %d verified pairs (%.0f %%; after %d re-run(s) "
@@ -647,12 +651,22 @@ def cli_map_build(args) -> int:
 
     parse_pairs_spec(args.pairs)  # fail before loading anything
     exec_config = executor_config_from_args(args)
+    calibration = None
+    if getattr(args, "intrinsics", None):
+        from .calibration_file import read_calibration_file
+
+        calibration = read_calibration_file(args.intrinsics)
     dataset = load_dataset(args.dataset, args.frames)
+    if calibration is not None:
+        from .calibration_file import with_calibration
+
+        dataset = with_calibration(dataset, calibration)
     settings = settings_from_args(args)
     method = settings.build(device=args.device, precision=args.precision)
     config = MapBuildConfig(settings=settings, pairs=args.pairs,
                             camera_model=getattr(args, "camera_model", "SIMPLE_RADIAL"),
-                            per_image_cameras=bool(getattr(args, "camera_per_image", False)))
+                            per_image_cameras=bool(getattr(args, "camera_per_image", False)),
+                            calibration=calibration.record("map build --intrinsics") if calibration else None)
     executor = build_executor(exec_config)
     try:
         report = build_map(dataset, args.out, method, config, executor)

@@ -77,12 +77,16 @@ def refined_cameras(rec, cams: Sequence[BuildCamera]) -> dict[int, Camera]:
             for cid, bc in enumerate(cams, start=1)}
 
 
-def camera_summary(cid: int, camera: Camera, build: BuildCamera, two_view: dict | None = None) -> dict:
-    """The ``map.yaml`` camera entry: id, model, size, params (+ how it was obtained and, for an estimated
-    camera, the two-view focal-length check of :func:`~semcond_core.focal_estimation.focal_check`)."""
+def camera_summary(cid: int, camera: Camera, build: BuildCamera, two_view: dict | None = None,
+                   calibration: dict | None = None) -> dict:
+    """The ``map.yaml`` camera entry: id, model, size, params (+ how it was obtained: for an estimated camera
+    its prior and the two-view focal-length check of :func:`~semcond_core.focal_estimation.focal_check`, for a
+    calibrated one where the ``calibration`` came from)."""
     d = {"id": int(cid), **camera.to_dict(), "intrinsics": ESTIMATED if build.estimated else FIXED}
     if build.prior is not None:
         d["prior"] = {"source": build.prior.source, "params": list(build.camera.params)}
+    elif calibration is not None:
+        d["calibration"] = dict(calibration)
     if two_view is not None:
         d["two_view_focal"] = two_view
     return d
@@ -116,5 +120,6 @@ def describe_camera(summary: dict) -> str:
             line += (f"; two-view self-calibration f={float(check['focal']):.2f} from {check['pairs']} pairs, "
                      f"SfM {float(check['sfm_vs_two_view']):+.1%} ({verdict})")
     else:
-        line += " (fixed)"
+        source = (summary.get("calibration") or {}).get("source")
+        line += f" (fixed: calibrated, {source})" if source else " (fixed)"
     return line

@@ -296,6 +296,7 @@ def _make_node_class():
                                    prior_retrieval=bool(p["prior_retrieval"]),
                                    prior_hypotheses=PriorSourceConfig() if p["prior_hypotheses"] else None)
             self._warned_map_camera = False
+            self._agreement_checked = None   # the last CameraInfo camera compared with the map's estimate
             self._last_accept = 0.0
             self._last_diag = (time.monotonic(), 0, 0)
 
@@ -436,8 +437,24 @@ def _make_node_class():
             if choice.source == "map" and self.cameras.current is None and not self._warned_map_camera:
                 self._warned_map_camera = True
                 self.get_logger().info("no camera_info received yet: using the map's camera intrinsics")
+            if choice.source == "camera_info" and choice.camera != self._agreement_checked:
+                self._check_estimated_map_camera(choice.camera)
             camera = frame_policy.PreparedFrame(frame.image, (int(w), int(h))).camera(choice.camera)
             return camera, choice.note
+
+        def _check_estimated_map_camera(self, camera) -> None:
+            """Once per new CameraInfo camera: warn (throttled) when it differs from a map camera estimated by
+            SfM (:mod:`semcond_core.camera_agreement`)."""
+            from semcond_core.camera_agreement import estimated_camera_mismatch
+
+            self._agreement_checked = camera
+            meta = getattr(_bundle(self.localizer), "meta", None)
+            line = estimated_camera_mismatch(meta, self.map_camera, camera) \
+                if isinstance(meta, dict) and self.map_camera is not None else None
+            if line is not None:
+                suppressed = self.throttle.allow(("camera_info", "estimated_map_camera", ""))
+                if suppressed is not None:
+                    self.get_logger().warning(f"{line}{KeyedThrottle.suffix(suppressed)}")
 
         def _work(self) -> None:
             while not self.stop_event.is_set():

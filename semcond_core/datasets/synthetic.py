@@ -53,6 +53,9 @@ PRESETS: dict[str, dict] = {
     "repeated-track": {"seed": zlib.crc32(b"repeated-small") & 0x7FFFFFFF, "n_map": 24, "n_test": 12,
                        "test_density": 8, "repeated": True, "n_boxes": 3, "n_cylinders": 0},
     "sfm": {"n_map": 36, "n_test": 0},   # dense loop for SfM without intrinsics
+    # the same loop seen by a camera that no square-pixel, centred model describes (fy = 1.02 fx, principal
+    # point 14 px right and 10 px up): for maps whose calibration is given after the fact (map align --camera)
+    "sfm-calibrated": {"n_map": 36, "n_test": 8, "fy_scale": 1.02, "principal_offset": (14.0, -10.0)},
 }
 
 
@@ -75,17 +78,25 @@ class SyntheticConfig:
     #: test frames per ``n_test`` step along the same test loop (the room, objects included, is the one of
     #: ``test_density=1``): a denser camera track through the same scene
     test_density: int = 1
+    #: the camera: fy = fy_scale · fx, principal point offset (px) from the image centre (1.0, (0, 0): square
+    #: pixels, centred)
+    fy_scale: float = 1.0
+    principal_offset: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         if self.n_map < 1 or self.n_test < 0 or self.width < 16 or self.height < 16 or self.test_density < 1:
             raise ValueError(f"invalid synthetic config {self}")
         object.__setattr__(self, "room", tuple(float(v) for v in self.room))
+        object.__setattr__(self, "principal_offset", tuple(float(v) for v in self.principal_offset))
 
     @property
     def camera(self) -> Camera:
-        """fx = fy = 525 at 640 px width (scaled with the width), principal point at the image centre."""
+        """fx = fy = 525 at 640 px width (scaled with the width), principal point at the image centre (then
+        ``fy_scale`` and ``principal_offset`` applied)."""
         f = 525.0 * self.width / 640.0
-        return Camera("PINHOLE", self.width, self.height, (f, f, (self.width - 1) / 2, (self.height - 1) / 2))
+        dx, dy = self.principal_offset
+        return Camera("PINHOLE", self.width, self.height, (f, f * self.fy_scale, (self.width - 1) / 2 + dx,
+                                                           (self.height - 1) / 2 + dy))
 
     def to_json(self) -> str:
         cfg = asdict(self)
@@ -94,6 +105,9 @@ class SyntheticConfig:
             cfg.pop("repeat_period")
         if self.test_density == 1:   # likewise
             cfg.pop("test_density")
+        if self.fy_scale == 1.0 and self.principal_offset == (0.0, 0.0):   # likewise
+            cfg.pop("fy_scale")
+            cfg.pop("principal_offset")
         return json.dumps({"generator_version": GENERATOR_VERSION, "config": cfg}, sort_keys=True)
 
 
