@@ -154,8 +154,8 @@ def with_calibration(dataset, calibration: Calibration):
     w, h = calibration.size
     for im in dataset.images:
         if (im.camera.width, im.camera.height) != (w, h):
-            raise DatasetError(f"calibration {calibration.path} is for {w}x{h} images but "
-                               f"{im.image_path or im.name} is {im.camera.width}x{im.camera.height}")
+            raise DatasetError(f"calibration {calibration.path} is for {w}x{h} images but image {im.name!r} of "
+                               f"{dataset.kind}:{dataset.root} is {im.camera.width}x{im.camera.height}")
     images = tuple(replace(im, camera=calibration.camera, camera_prior=None) for im in dataset.images)
     log.info("intrinsics from %s (%s) for all %d images, kept fixed", calibration.path, calibration.format,
              len(images))
