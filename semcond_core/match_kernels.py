@@ -364,42 +364,85 @@ def kernels() -> dict:
                 c, js = count_at_least(v, s, e, m - win[i])
                 row_arg[i, k] = js if c == 1 else -1
 
-    @njit
+    # float64 sums of exact products (float32 × float32) in any order: "reassoc" lets the compiler vectorise
+    # the reductions (5× on this CPU); "contract" (FMA) changes nothing when every product is exact. No
+    # flag that assumes finite values: the norms must still show a NaN or inf entry.
+    njit_sum = numba.njit(cache=True, nogil=True, boundscheck=False, fastmath={"reassoc", "contract"})
+
+    @njit_sum
     def _norm_bounds(X, f):
         """Per row: a float64 upper bound of ‖x‖ (as ``matching._side_norms``: × f)."""
         out = np.empty(X.shape[0], np.float64)
         for r in range(X.shape[0]):
+            x = X[r]
             acc = 0.0
             for d in range(X.shape[1]):
-                acc += np.float64(X[r, d]) * np.float64(X[r, d])
+                acc += np.float64(x[d]) * np.float64(x[d])
             out[r] = np.sqrt(acc) * f
         return out
+
+    @njit_sum
+    def _dot64(x, y):
+        """x·y of two float32 vectors in float64: every product exact, one rounding per addition, in the
+        order the compiler vectorises (the definition's float64 GEMM uses yet another order: see
+        ``matching``'s docstring)."""
+        acc = 0.0
+        for d in range(x.shape[0]):
+            acc += np.float64(x[d]) * np.float64(y[d])
+        return acc
 
     @njit
     def _exact(at, bt, as_, bs, two, i, j):
         """The definition's C_f of pair (i, j): float64 dots, product, one float32 rounding."""
-        t = 0.0
-        for d in range(at.shape[1]):
-            t += np.float64(at[i, d]) * np.float64(bt[j, d])
+        t = _dot64(at[i], bt[j])
         if two:
-            s = 0.0
-            for d in range(as_.shape[1]):
-                s += np.float64(as_[i, d]) * np.float64(bs[j, d])
-            t *= s
+            t *= _dot64(as_[i], bs[j])
         return np.float32(t)
 
     @njit
-    def small_mnn(at, bt, as_, bs, gt, gs, two):
+    def _approx(gt, gs, two, i, j):
+        """C̃ at (i, j) in float32, as ``screen`` computes it."""
+        return gt[i, j] * gs[i, j] if two else gt[i, j]
+
+    @njit
+    def _finite(x):
+        """Whether every entry of ``x`` is finite (a norm of float32 values: their squares cannot overflow
+        float64, so a NaN or inf entry is the only way to a non-finite norm)."""
+        for k in range(x.shape[0]):
+            if not np.isfinite(x[k]):
+                return False
+        return True
+
+    @njit
+    def _window_arg(at, bt, as_, bs, gt, gs, two, line, by_row, low):
+        """The exact winner of one undecided row (``by_row``) or column ``line``: among the entries of its
+        line whose C̃ is >= ``low`` (float64; the window holds the exact maximum and all its ties), the one
+        of largest exact C_f, lowest index on ties; −1 when the window is empty (cannot happen for a finite
+        line: its C̃ maximum is inside)."""
+        n = gt.shape[1] if by_row else gt.shape[0]
+        best, arg = np.float32(-np.inf), -1
+        for k in range(n):
+            i, j = (line, k) if by_row else (k, line)
+            if np.float64(_approx(gt, gs, two, i, j)) >= low:
+                v = _exact(at, bt, as_, bs, two, i, j)
+                if arg < 0 or v > best:
+                    best, arg = v, k
+        return arg
+
+    @njit
+    def small_mnn(at, bt, as_, bs, gt, gs, two, g_t, g_s):
         """Exact MNN of one small pair from its float32 GEMM outputs gt (= at·btᵀ), gs (= as·bsᵀ; used when
-        ``two``), all finite rows, in one compiled call: the rigorous float32 windows of
-        ``matching._windows`` (γ_D‖a‖‖b‖ per branch, combined for the product), the ``screen`` pass,
-        float64 lines for the undecided rows and for the columns some row picked whose best two are
-        within their window, the mutual check and exact scores. Returns (i, j, score, overflow): overflow
-        true when float32 could overflow (the caller then runs the exact path)."""
+        ``two``), in one compiled call: per-row norm bounds (which also find non-finite rows), the rigorous
+        float32 windows of ``matching._windows`` (``g_t``/``g_s``: each GEMM's relative error bound γ_D, plus
+        the input rounding when torch may use TF32/bf16 inside float32 GEMMs; combined for the product), the
+        ``screen`` pass, the exact float64 values of only the entries inside the window of each undecided row
+        and of each undecided column some row picked (rare: near-ties and ties), the mutual check and exact
+        scores. Returns (i, j, score, status): status 0 done, 1 float32 could overflow, 2 a row holds a NaN or
+        inf (for 1 and 2 the caller runs its general path)."""
         n0, n1 = gt.shape
         u = 2.0 ** -24
         Dt, Ds = at.shape[1], as_.shape[1]
-        g_t, g_s = Dt * u / (1 - Dt * u), Ds * u / (1 - Ds * u)
+        empty = np.zeros(0, np.int64)
         na = _norm_bounds(at, 1 + 2 * Dt * u + 1e-6) * (1 + g_t)   # ‖ã‖ bounds (float32 GEMM: ã = a)
         nb = _norm_bounds(bt, 1 + 2 * Dt * u + 1e-6) * (1 + g_t)
         mx_a, mx_b = na.max(), nb.max()
@@ -409,6 +452,8 @@ def kernels() -> dict:
             sa = _norm_bounds(as_, 1 + 2 * Ds * u + 1e-6)
             sb = _norm_bounds(bs, 1 + 2 * Ds * u + 1e-6)
             mx_sa, mx_sb = sa.max(), sb.max()
+            if not (_finite(na) and _finite(nb) and _finite(sa) and _finite(sb)):   # a NaN/inf entry
+                return empty, empty, np.zeros(0, np.float32), 2
             for i in range(n0):
                 err = g_t * na[i] * mx_b * sa[i] * mx_sb + na[i] * mx_b * g_s * sa[i] * mx_sb
                 mag = na[i] * mx_b * sa[i] * (1 + g_s) * mx_sb * (1 + g_s)
@@ -419,45 +464,39 @@ def kernels() -> dict:
                 w_col[j] = 2 * (err + 16 * u * mag + 1e-36) * (1 + 1e-5)
             top = mx_a * mx_b * mx_sa * mx_sb * (1 + g_s) ** 2
         else:
+            if not (_finite(na) and _finite(nb)):
+                return empty, empty, np.zeros(0, np.float32), 2
             for i in range(n0):
                 w_row[i] = 2 * (g_t * na[i] * mx_b + 16 * u * na[i] * mx_b + 1e-36) * (1 + 1e-5)
             for j in range(n1):
                 w_col[j] = 2 * (g_t * mx_a * nb[j] + 16 * u * mx_a * nb[j] + 1e-36) * (1 + 1e-5)
             top = mx_a * mx_b
-        empty = np.zeros(0, np.int64)
         if not top <= 1e30:                                   # (NaN-safe) float32 could overflow
-            return empty, empty, np.zeros(0, np.float32), True
+            return empty, empty, np.zeros(0, np.float32), 1
         seg = np.array([0, n1], np.int64)
         row_arg = np.empty((n0, 1), np.int64)
         c1, c2 = np.full(n1, -np.inf, np.float32), np.full(n1, -np.inf, np.float32)
         ca = np.full(n1, -1, np.int32)
         screen(gt, gs, two, 0, seg, w_row.astype(np.float32), row_arg, c1, c2, ca)
-        for i in range(n0):                                   # undecided rows: their exact line
-            if row_arg[i, 0] < 0:
-                best, arg = np.float32(-np.inf), 0
-                for j in range(n1):
-                    v = _exact(at, bt, as_, bs, two, i, j)
-                    if v > best:
-                        best, arg = v, j
-                row_arg[i, 0] = arg
         col_arg = np.full(n1, -2, np.int64)                   # -2: not needed yet
         oi, oj, osc = np.empty(n0, np.int64), np.empty(n0, np.int64), np.empty(n0, np.float32)
         n = 0
         for i in range(n0):
             j = row_arg[i, 0]
+            if j < 0:                                         # undecided row: exact values inside its window
+                m = np.float32(-np.inf)
+                for k in range(n1):
+                    x = _approx(gt, gs, two, i, k)
+                    m = x if x > m else m
+                j = _window_arg(at, bt, as_, bs, gt, gs, two, i, True, np.float64(m) - w_row[i])
             if col_arg[j] == -2:
                 if np.float64(c1[j]) - c2[j] > w_col[j]:
                     col_arg[j] = ca[j]
-                else:                                         # undecided column: its exact line
-                    best, arg = np.float32(-np.inf), 0
-                    for r in range(n0):
-                        v = _exact(at, bt, as_, bs, two, r, j)
-                        if v > best:
-                            best, arg = v, r
-                    col_arg[j] = arg
+                else:                                         # undecided column: likewise
+                    col_arg[j] = _window_arg(at, bt, as_, bs, gt, gs, two, j, False, np.float64(c1[j]) - w_col[j])
             if col_arg[j] == i:
                 oi[n], oj[n], osc[n] = i, j, _exact(at, bt, as_, bs, two, i, j)
                 n += 1
-        return oi[:n], oj[:n], osc[:n], False
+        return oi[:n].copy(), oj[:n].copy(), osc[:n].copy(), 0
 
     return {"product_blocks": product_blocks, "small_mnn": small_mnn, "refine_keep": refine_keep, "candidates": candidates, "screen": screen, "pair_dots": pair_dots}

@@ -397,12 +397,7 @@ class _Fp32Branch(_Branch):
         D = A.shape[1]
         self.a, self.bT = A, B.T.contiguous()
         gamma = D * _U32 / (1 - D * _U32)
-        rel_in = 0.0
-        if torch.get_float32_matmul_precision() != "highest" or (
-                A.device.type == "cuda" and torch.backends.cuda.matmul.allow_tf32):
-            # the GEMM may round its inputs to TF32 or bf16 (8-bit significand), truncating or not
-            rel_in = 2 * 2.0 ** -7 + 2.0 ** -14
-        self._set_bounds(_side_norms(A, None), _side_norms(B, None), gamma, rel_in)
+        self._set_bounds(_side_norms(A, None), _side_norms(B, None), gamma, _fp32_gemm_rel_in(A.device))
 
     def raw(self, r0: int, r1: int, out: torch.Tensor | None = None) -> torch.Tensor:
         return torch.mm(self.a[r0:r1], self.bT, out=out)
@@ -410,11 +405,31 @@ class _Fp32Branch(_Branch):
     out_dtype = torch.float32
 
 
+def _fp32_gemm_rel_in(dev: torch.device) -> float:
+    """Relative input rounding inside a float32 GEMM: 0, or TF32/bf16's (8-bit significand, truncating or
+    not) when torch may use them (``torch.set_float32_matmul_precision`` other than "highest", CUDA
+    ``allow_tf32``)."""
+    if torch.get_float32_matmul_precision() != "highest" or (
+            dev.type == "cuda" and torch.backends.cuda.matmul.allow_tf32):
+        return 2 * 2.0 ** -7 + 2.0 ** -14
+    return 0.0
+
+
+def _fp32_gemm_gamma(D: int, dev: torch.device) -> float:
+    """|a·b − fl32(a·b)| <= this × ‖a‖‖b‖ for a float32 GEMM of depth D (any summation order): γ_D plus the
+    input rounding of :func:`_fp32_gemm_rel_in`."""
+    return D * _U32 / (1 - D * _U32) + _fp32_gemm_rel_in(dev)
+
+
 _BRANCHES = {"int8": _Int8Branch, "bf16": _Bf16Branch, "fp32": _Fp32Branch}
 
 
 class _Fallback(Exception):
     """Candidates exploded (degenerate inputs): use the exact path."""
+
+
+class _NonFinite(Exception):
+    """A row holds a NaN or inf: the general path drops it (it takes part in nothing)."""
 
 
 #: "auto" on CPU: problems of at most this many similarity entries (n0 × n1) run the exact float64 path —
@@ -755,20 +770,46 @@ def _bf16_blocks(raws: list[torch.Tensor], nreal: int, pad: np.ndarray, G: torch
     return Bc, Bm
 
 
-def _small_core(A_list, B_list, gemm_threads: int = 1):
-    """Exact MNN of one small pair: the naive matcher's float32 GEMMs, then everything else — rigorous
-    windows, the screen, float64 lines for the undecided, mutual check, exact scores — in one compiled call
-    (``match_kernels`` ``small_mnn``), so the fixed cost of the exact answer is one kernel call. Same return
-    as ``_exact_core`` (one segment); raises :class:`_Fallback` when float32 could overflow."""
-    with _threads(gemm_threads):
-        G = [torch.mm(a, b.T).numpy() for a, b in zip(A_list, B_list)]
+def _small_core(A_list, B_list, gemm_threads: int | None = None):
+    """Exact MNN of one small pair: the naive matcher's float32 GEMMs (the caller's torch threads, into this
+    thread's workspace: no allocation, no page faults, no thread-count switch — a switch makes the next
+    parallel region re-plan and wake its team, ~0.2 ms measured at 128 keypoints), then everything else —
+    norm bounds (which also find NaN/inf rows), rigorous windows, the screen, exact float64 values of the
+    entries inside the windows of the few undecided rows and columns, mutual check, exact scores — in one
+    compiled call (``match_kernels`` ``small_mnn``). Same return as ``_exact_core`` (one segment); raises
+    :class:`_Fallback` when float32 could overflow and :class:`_NonFinite` when a row holds a NaN or inf.
+    ``gemm_threads``: run the GEMMs with this many torch threads (None: as the caller)."""
+    n0, n1 = A_list[0].shape[0], B_list[0].shape[0]
+    dev = A_list[0].device
+    with _threads(gemm_threads or torch.get_num_threads()):
+        G = [torch.mm(a, b.T, out=_workspace(k, (n0, n1), torch.float32, dev)).numpy()
+             for k, (a, b) in enumerate(zip(A_list, B_list))]
     A_np = [a.numpy() for a in A_list]
     B_np = [b.numpy() for b in B_list]
-    two = len(A_np) > 1
-    i, j, sc, overflow = match_kernels.kernels()["small_mnn"](A_np[0], B_np[0], A_np[-1], B_np[-1], G[0], G[-1], two)
-    if overflow:
+    g = [_fp32_gemm_gamma(a.shape[1], dev) for a in A_list]
+    i, j, sc, status = match_kernels.kernels()["small_mnn"](A_np[0], B_np[0], A_np[-1], B_np[-1], G[0], G[-1],
+                                                             len(A_np) > 1, g[0], g[-1])
+    if status == 2:
+        raise _NonFinite()
+    if status:
         raise _Fallback()
     return [(i, j, sc)]
+
+
+def _small_match(A_list: list[torch.Tensor], B_list: list[torch.Tensor], min_score: float | None) -> Matches | None:
+    """``mnn_match``'s direct route for the ``small_f32`` size class (the default up to
+    ``SMALL_KERNEL_MAX_ENTRIES`` similarities): the validated tensors straight into :func:`_small_core`, with
+    none of the general path's per-call bookkeeping (finite-row filtering, index maps, thread switches —
+    0.1–0.2 ms, what made the exact matcher slower than the naive GEMM below 1024 keypoints). None when the
+    inputs need the general path (a NaN/inf row, or float32 could overflow)."""
+    try:
+        (i, j, sc), = _small_core(A_list, B_list)
+    except (_Fallback, _NonFinite):
+        return None
+    if min_score is not None:
+        keep = sc >= np.float32(min_score)
+        i, j, sc = i[keep], j[keep], sc[keep]
+    return Matches(i, j, sc)
 
 
 def _screen_core(A_list, B_list, seg_bounds, gemm_threads: int = 1):
@@ -980,9 +1021,8 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
     small = path in ("small_f32", "screen_f32", "exact")
     if config.fast and path == "small_f32":
         try:
-            with _threads(1):
-                core = _small_core(A_sub, B_sub, gemm_threads)
-        except _Fallback:
+            core = _small_core(A_sub, B_sub, gemm_threads)
+        except (_Fallback, _NonFinite):                        # (rows were filtered: _NonFinite cannot happen)
             pass
     elif config.fast and path == "screen_f32":
         try:
@@ -1057,7 +1097,12 @@ def mnn_match(dt0, dt1, ds0=None, ds1=None, config: MatcherConfig = MatcherConfi
     branches, n0, n1 = _branches(dt0, dt1, ds0, ds1, config.mode, config.device)
     if n0 == 0 or n1 == 0:
         return _empty()
-    return _run([a for a, _ in branches], [[b for _, b in branches]], config)[0]
+    A, B = [a for a, _ in branches], [b for _, b in branches]
+    if config.fast and config.approx == "auto" and auto_path(n0, n1, 1, A[0].device) == "small_f32":
+        m = _small_match(A, B, config.min_score)               # the direct route (None: NaN/inf rows, overflow)
+        if m is not None:
+            return m
+    return _run(A, [B], config)[0]
 
 
 def _check_features(f, name: str) -> Features:
