@@ -155,7 +155,7 @@ def _as_tensor(x, name: str, device: torch.device | None) -> torch.Tensor:
     if x is None:
         raise InputError(f"{name} is required for this matching mode (got None)")
     if isinstance(x, torch.Tensor):
-        t = x.detach()
+        t = x.detach() if x.requires_grad else x
     else:
         try:
             arr = np.ascontiguousarray(np.asarray(x))
@@ -171,9 +171,11 @@ def _as_tensor(x, name: str, device: torch.device | None) -> torch.Tensor:
         raise InputError(f"{name} must be 2-D (N, D); got shape {tuple(t.shape)}")
     if not (t.is_floating_point() or t.dtype in (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)):
         raise InputError(f"{name} must hold real numbers; got dtype {t.dtype}")
-    if device is not None:
+    if device is not None and t.device != device:
         t = t.to(device)
-    return t.to(torch.float32).contiguous()
+    if t.dtype != torch.float32:
+        t = t.to(torch.float32)
+    return t if t.is_contiguous() else t.contiguous()
 
 
 def _device_of(*xs) -> torch.device:
@@ -510,19 +512,21 @@ _WS_MAX_BYTES = 128 << 20       # per thread; larger requests are allocated per 
 
 
 def _workspace(slot: int, shape: tuple[int, int], dtype: torch.dtype, dev: torch.device) -> torch.Tensor:
-    """A (shape, dtype) buffer from this thread's workspace (grown on demand, kept between calls)."""
+    """A (shape, dtype) buffer from this thread's workspace (grown on demand, kept between calls; the view
+    of the last shape asked for is kept too: repeated calls of one size cost a dict look-up)."""
     n = shape[0] * shape[1]
-    nbytes = n * torch.empty((), dtype=dtype).element_size()
-    if nbytes > _WS_MAX_BYTES // 4:
+    if n * dtype.itemsize > _WS_MAX_BYTES // 4:
         return torch.empty(shape, dtype=dtype, device=dev)
     pool = getattr(_WS, "pool", None)
     if pool is None:
         pool = _WS.pool = {}
-    key = (slot, dtype, str(dev))
-    buf = pool.get(key)
-    if buf is None or buf.numel() < n:
-        buf = pool[key] = torch.empty(n, dtype=dtype, device=dev)
-    return buf[:n].view(shape)
+    key = (slot, dtype, dev)
+    ent = pool.get(key)
+    if ent is None or ent[0].numel() < n:
+        ent = pool[key] = [torch.empty(n, dtype=dtype, device=dev), None, None]
+    if ent[1] != shape:
+        ent[1], ent[2] = shape, ent[0][:n].view(shape)
+    return ent[2]
 
 
 @contextmanager
