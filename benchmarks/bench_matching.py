@@ -235,36 +235,66 @@ def bench_matching(feats: list[dict], repeats: int, dims_label: str, lift: tuple
     return rows
 
 
-SWEEP_KEYPOINTS = (128, 256, 512, 640, 768, 1024, 1536, 2048)
+#: square sizes of the sweep, and unequal shapes (query × reference keypoints)
+SWEEP_KEYPOINTS = (64, 128, 256, 384, 512, 640, 768, 1024, 1536, 2048, 3072, 4096)
+SWEEP_UNEQUAL = ((512, 2048), (2048, 512), (256, 4096), (4096, 256), (1024, 4096), (4096, 1024))
+#: the other variants (exact, each first stage, no numba) are timed on these square sizes of 64+152 only
+SWEEP_VARIANTS_MAX = 2048
 
 
-def size_sweep(feats: list[dict], repeats: int, device: str = "cpu") -> list[dict]:
-    """The default (exact) matcher vs the naive fp32 GEMM at every size, round-robin: which path
-    ``approx="auto"`` takes (:func:`semcond_core.matching.auto_path`: the small-problem path, exact float64,
-    or the fast path) and whether it is ever slower than the naive GEMM; ``auto_torch`` is the default
-    without the compiled kernels (numba absent)."""
+def _sweep_repeats(entries: int, repeats: int) -> int:
+    """More rounds where a round is cheap: a few-% difference of 0.1-ms calls needs them on a shared CPU."""
+    if entries <= 256 * 256:
+        return 8 * repeats
+    if entries <= 512 * 512:
+        return 3 * repeats
+    return repeats if entries <= 1024 * 1024 else max(3, repeats // 3)
+
+
+def size_sweep(feats: list[dict], repeats: int, device: str = "cpu",
+               lift: tuple[np.ndarray, np.ndarray] | None = None) -> list[dict]:
+    """The default (exact) matcher vs the naive fp32 GEMM at every size and shape, round-robin in one
+    process: which path ``approx="auto"`` takes (:func:`semcond_core.matching.auto_path`) and
+    ``auto_over_naive`` (> 1: slower than the naive GEMM). ``lift``: the 256+256 isometries (else the raw
+    64+152 descriptors, where square sizes up to ``SWEEP_VARIANTS_MAX`` also time the exact float64 path,
+    each first stage of the fast path and ``auto_torch``, the default without the compiled kernels)."""
     import torch
 
     from semcond_core.matching import MatcherConfig, auto_path, mnn_match
 
     f0, f1 = feats
+    dims = "256+256" if lift is not None else f"{f0['texture'].shape[1]}+{f0['semantic'].shape[1]}"
     rows = []
-    for n in SWEEP_KEYPOINTS:
-        n = min(n, len(f0["texture"]), len(f1["texture"]))
-        at, bt, as_, bs = (torch.from_numpy(np.ascontiguousarray(x[:n], dtype=np.float32)).to(device)
-                           for x in (f0["texture"], f1["texture"], f0["semantic"], f1["semantic"]))
-        fns = {"auto": lambda: mnn_match(at, bt, as_, bs), "naive": lambda: naive_fp32(at, bt, as_, bs),
-               "exact": lambda: mnn_match(at, bt, as_, bs, MatcherConfig(fast=False))}
-        for a in ("int8", "bf16", "fp32"):
-            fns[f"fast_{a}"] = lambda a=a: mnn_match(at, bt, as_, bs, MatcherConfig(approx=a))
-        fns["auto_torch"] = lambda: without_kernels(lambda: mnn_match(at, bt, as_, bs))
-        t = time_interleaved(fns, repeats=repeats if n <= 1024 else max(3, repeats // 2), warmup=1)
-        path = auto_path(n, n, 1, at.device)
-        row = {"keypoints": n, "auto_path": path, **{f"{k}_ms": round(v.median_ms, 3) for k, v in t.items()}}
+    for n0, n1 in [(n, n) for n in SWEEP_KEYPOINTS] + list(SWEEP_UNEQUAL):
+        n0, n1 = min(n0, len(f0["texture"])), min(n1, len(f1["texture"]))
+        arrs = [f0["texture"][:n0], f1["texture"][:n1], f0["semantic"][:n0], f1["semantic"][:n1]]
+        if lift is not None:
+            arrs = [arrs[0] @ lift[0], arrs[1] @ lift[0], arrs[2] @ lift[1], arrs[3] @ lift[1]]
+        at, bt, as_, bs = (torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)).to(device) for x in arrs)
+        reps = _sweep_repeats(n0 * n1, repeats)
+        # the two compared, round-robin on their own (a variant in between would hand its after-effects —
+        # a torch thread-count switch, caches — to whichever call follows it)
+        t = time_interleaved({"auto": lambda: mnn_match(at, bt, as_, bs),
+                              "naive": lambda: naive_fp32(at, bt, as_, bs)}, repeats=reps, warmup=2)
+        if lift is None and n0 == n1 <= SWEEP_VARIANTS_MAX:
+            fns = {"exact": lambda: mnn_match(at, bt, as_, bs, MatcherConfig(fast=False))}
+            for a in ("int8", "bf16", "fp32"):
+                fns[f"fast_{a}"] = lambda a=a: mnn_match(at, bt, as_, bs, MatcherConfig(approx=a))
+            fns["auto_torch"] = lambda: without_kernels(lambda: mnn_match(at, bt, as_, bs))
+            t.update(time_interleaved(fns, repeats=max(3, reps // 2), warmup=1))
+        row = {"keypoints": n0 if n0 == n1 else None, "shape": [n0, n1], "dims": dims,
+               "auto_path": auto_path(n0, n1, 1, at.device), **{f"{k}_ms": round(v.median_ms, 3) for k, v in t.items()}}
         row["auto_over_naive"] = round(t["auto"].median_ms / t["naive"].median_ms, 3)
         rows.append(row)
-        log.info("size sweep @ %d: %s", n, row)
+        log.info("size sweep %s @ %dx%d: %s", dims, n0, n1, row)
     return rows
+
+
+def sweep_summary(rows: list[dict]) -> dict:
+    """The worst ``auto_over_naive`` of the sweep (and where), and whether the default is never slower."""
+    worst = max(rows, key=lambda r: r["auto_over_naive"])
+    return {"worst_auto_over_naive": worst["auto_over_naive"], "worst_at": f"{worst['dims']} {worst['shape'][0]}x"
+            f"{worst['shape'][1]}", "never_slower_than_naive": worst["auto_over_naive"] <= 1.0, "rows": len(rows)}
 
 
 def bench_extraction(imgs, repeats: int, progress) -> tuple[list[dict], dict]:
@@ -315,13 +345,29 @@ def bench_extraction(imgs, repeats: int, progress) -> tuple[list[dict], dict]:
     return rows, info
 
 
-def plot(results: list[dict], results_256: list[dict], path: str) -> None:
+def plot(results: list[dict], results_256: list[dict], path: str, sweep: list[dict] | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    if sweep:
+        fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11.5, 4.4))
+        for dims, style in (("64+152", "o-"), ("256+256", "s--")):
+            sq = [r for r in sweep if r["dims"] == dims and r["keypoints"]]
+            ax2.plot([r["keypoints"] for r in sq], [r["auto_over_naive"] for r in sq], style, label=f"square, {dims}")
+            un = [r for r in sweep if r["dims"] == dims and not r["keypoints"]]
+            ax2.plot([(r["shape"][0] * r["shape"][1]) ** 0.5 for r in un], [r["auto_over_naive"] for r in un],
+                     "x" if dims == "64+152" else "+", ms=9, label=f"unequal n0×n1 at √(n0·n1), {dims}")
+        ax2.axhline(1.0, color="k", lw=0.8)
+        ax2.set_xscale("log", base=2)
+        ax2.set_xlabel("keypoints per image")
+        ax2.set_ylabel("default (exact) / naive fp32 GEMM, median")
+        ax2.set_title("size sweep: below 1 = the exact default is faster", fontsize=9)
+        ax2.grid(True, which="both", alpha=0.3)
+        ax2.legend(fontsize=7)
+    else:
+        fig, ax = plt.subplots(figsize=(6.4, 4.4))
     ks = [r["keypoints"] for r in results]
     ax.plot(ks, [r["lighterglue_ms"] for r in results], "o-", color="tab:red", label="XFeat + LighterGlue")
     for rows, style, tag in ((results, "-", results[0]["dims"]), (results_256, "--", results_256[0]["dims"])):
@@ -374,7 +420,7 @@ def run(args: argparse.Namespace) -> int:
                 r["lighterglue_matches"] = lg_ms[r["keypoints"]][1]
                 r["speedup"] = round(r["lighterglue_ms"] / r["mnn_ms"], 2)
                 r["speedup_of_min"] = round(r["lighterglue_min_ms"] / r["mnn_min_ms"], 2)
-        sweep = size_sweep(feats, 3 if quick else 9, device)
+        sweep = size_sweep(feats, 3 if quick else 15, device) + size_sweep(feats, 3 if quick else 15, device, lift)
         extraction, info = bench_extraction(imgs, 2 if quick else 5, progress)
     payload = {
         "benchmark": "matching",
@@ -387,8 +433,10 @@ def run(args: argparse.Namespace) -> int:
         "results": results,
         "results_256": results_256,
         "size_sweep": sweep,
-        "size_sweep_note": "64+152 dims; auto = the default matcher (exact); auto_over_naive > 1 means slower than "
-                           "the naive fp32 GEMM (which is not exact)",
+        "size_sweep_summary": sweep_summary(sweep),
+        "size_sweep_note": "64+152 and 256+256 dims, square and unequal shapes (query x reference); auto = the "
+                           "default matcher (exact), naive = naive_fp32 (two fp32 GEMMs, product, max(1), max(0): "
+                           "not exact), round-robin in one process; auto_over_naive > 1 means slower than naive",
         "extraction": extraction,
         "descriptors": {
             "images": source,
@@ -403,5 +451,5 @@ def run(args: argparse.Namespace) -> int:
     }
     write_json(args.json, payload)
     if getattr(args, "plot", None):
-        plot(results, results_256, args.plot)
+        plot(results, results_256, args.plot, sweep)
     return 0

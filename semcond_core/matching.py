@@ -94,6 +94,7 @@ nothing.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import threading
@@ -380,8 +381,7 @@ class _Bf16Branch(_Branch):
             b = B.to(torch.bfloat16)
             prepared = (b.T.contiguous(), _side_norms(B, b.float().sub_(B)))
         self.bT = prepared[0]
-        gamma = D * _U32 / (1 - D * _U32)
-        extra = (2.0 ** -8 + gamma) * (1 + 2.0 ** -8)
+        extra = (2.0 ** -8 + _gamma(D)) * (1 + 2.0 ** -8)
         self._set_bounds(_side_norms(A, self.a.float().sub_(A)), prepared[1], extra)
 
     def raw(self, r0: int, r1: int, out: torch.Tensor | None = None) -> torch.Tensor:
@@ -398,8 +398,7 @@ class _Fp32Branch(_Branch):
     def __init__(self, A: torch.Tensor, B: torch.Tensor) -> None:
         D = A.shape[1]
         self.a, self.bT = A, B.T.contiguous()
-        gamma = D * _U32 / (1 - D * _U32)
-        self._set_bounds(_side_norms(A, None), _side_norms(B, None), gamma, _fp32_gemm_rel_in(A.device))
+        self._set_bounds(_side_norms(A, None), _side_norms(B, None), _gamma(D), _fp32_gemm_rel_in(A.device))
 
     def raw(self, r0: int, r1: int, out: torch.Tensor | None = None) -> torch.Tensor:
         return torch.mm(self.a[r0:r1], self.bT, out=out)
@@ -417,10 +416,10 @@ def _fp32_gemm_rel_in(dev: torch.device) -> float:
     return 0.0
 
 
-def _fp32_gemm_gamma(D: int, dev: torch.device) -> float:
-    """|a·b − fl32(a·b)| <= this × ‖a‖‖b‖ for a float32 GEMM of depth D (any summation order): γ_D plus the
-    input rounding of :func:`_fp32_gemm_rel_in`."""
-    return D * _U32 / (1 - D * _U32) + _fp32_gemm_rel_in(dev)
+def _gamma(D: int) -> float:
+    """γ_D = D·u / (1 − D·u), u = 2^-24: |a·b − fl32(a·b)| <= γ_D ‖a‖‖b‖ for a float32 dot of depth D in any
+    summation order (plus :func:`_fp32_gemm_rel_in` × ‖a‖‖b‖ when the GEMM may round its inputs)."""
+    return D * _U32 / (1 - D * _U32)
 
 
 _BRANCHES = {"int8": _Int8Branch, "bf16": _Bf16Branch, "fp32": _Fp32Branch}
@@ -785,12 +784,13 @@ def _small_core(A_list, B_list, gemm_threads: int | None = None):
     ``gemm_threads``: run the GEMMs with this many torch threads (None: as the caller)."""
     n0, n1 = A_list[0].shape[0], B_list[0].shape[0]
     dev = A_list[0].device
-    with _threads(gemm_threads or torch.get_num_threads()):
+    with _threads(gemm_threads) if gemm_threads else contextlib.nullcontext():
         G = [torch.mm(a, b.T, out=_workspace(k, (n0, n1), torch.float32, dev)).numpy()
              for k, (a, b) in enumerate(zip(A_list, B_list))]
     A_np = [a.numpy() for a in A_list]
     B_np = [b.numpy() for b in B_list]
-    g = [_fp32_gemm_gamma(a.shape[1], dev) for a in A_list]
+    rel_in = _fp32_gemm_rel_in(dev)
+    g = [_gamma(a.shape[1]) + rel_in for a in A_list]
     i, j, sc, status = match_kernels.kernels()["small_mnn"](A_np[0], B_np[0], A_np[-1], B_np[-1], G[0], G[-1],
                                                              len(A_np) > 1, g[0], g[-1])
     if status == 2:
@@ -961,9 +961,8 @@ def _resolve(A_list, B_list, R_i, R_j, C_i, C_j, n0, n1p, K, seg, colmap, seg_bo
         vals, errs = [], []
         for a, b, d, na, nb in zip(A_np, B_np, D, nA, nB):
             v = _pair_dots(a, b, i, colmap[j], np.float32).astype(np.float64)
-            gamma = d * _U32 / (1 - d * _U32)
             vals.append(v)
-            errs.append(gamma * na[i] * nb[j] * (1 + 1e-6))
+            errs.append(_gamma(d) * na[i] * nb[j] * (1 + 1e-6))
         g = vals[0] if len(vals) == 1 else vals[0] * vals[1]
         e = _combine_bounds_np(vals, errs)
         best = np.full(size, -np.inf)
