@@ -17,6 +17,11 @@ ops (identical results). Kernels are compiled on first use and cached on disk by
   row and segment the maximum and whether it is the only entry within the row's error window, per column
   the best and second best — one pass of vectorised reductions and branch-free selects, where torch's
   column arg-max alone costs more than the GEMMs.
+* ``small_mnn`` — everything of :func:`semcond_core.matching._small_core` after its two float32 GEMMs in one
+  call (norm bounds, windows, ``screen``, exact values inside the windows of undecided rows/columns, mutual
+  check, scores). Its float64 norm and dot reductions are compiled with ``fastmath={"reassoc", "contract"}``
+  (vectorised, 5× on this CPU): the products are exact and a float64 sum in any order stays within the
+  bounds' slack; no flag that assumes finite values, so a NaN/inf entry still shows in the norms.
 """
 from __future__ import annotations
 

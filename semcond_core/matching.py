@@ -45,16 +45,18 @@ load 3 on 2 cores, 2048 keypoints — 1.27 s per pair with every op parallel, 0.
 with ``OMP_WAIT_POLICY=PASSIVE``, which we recommend for processes sharing a CPU).
 
 **Path by size** (``approx="auto"``, the default; :func:`auto_path` names it): on CPU with numba, a single
-pair of at most ``SMALL_KERNEL_MAX_ENTRIES`` runs :func:`_small_core` (the naive matcher's float32 GEMMs, then
-windows, screen, exact lines of the undecided, mutual check and scores in one compiled call); otherwise
-problems of at most ``TINY_EXACT_MAX_ENTRIES`` similarities run the exact float64 path; with numba, a single pair of at most
-``SCREEN_MAX_ENTRIES`` runs :func:`_screen_core` (the naive matcher's float32 GEMMs, one compiled pass for
-every row's maximum and window count and every column's best two, winners certified by the rigorous float32
-bound, exact float64 lines for the rare undecided ones, exact scores); otherwise problems of at most
-``SMALL_EXACT_MAX_ENTRIES`` run the exact float64 path (below that the fast path's fixed bookkeeping costs
-more than it saves); larger ones the fast path with a bf16 first stage on CPUs with AMX (bf16 GEMMs beat
-int8 VNNI there) and int8 elsewhere; CUDA uses fp32. ``bench matching``'s
-``size_sweep`` measures every path against the naive fp32 GEMM at 128–2048 keypoints.
+pair of at most ``SMALL_KERNEL_MAX_ENTRIES`` similarities (any shape: 1024 × 1024, 256 × 4096, ...) takes
+``small_f32`` — :func:`mnn_match` goes straight to :func:`_small_core`: the naive matcher's two float32
+GEMMs (the caller's threads, into a reused buffer), then one compiled call (norm bounds that also find
+NaN/inf rows, windows, screen, exact values inside the windows of the few undecided rows and columns, mutual
+check, exact scores); NaN/inf rows or a float32 overflow risk send the call to the general path. Otherwise
+problems of at most ``TINY_EXACT_MAX_ENTRIES`` similarities run the exact float64 path; ``screen_f32``
+(:func:`_screen_core`) is kept for explicit use; problems of at most ``SMALL_EXACT_MAX_ENTRIES`` run the
+exact float64 path (below that the fast path's fixed bookkeeping costs more than it saves); larger ones the
+fast path with a bf16 first stage on CPUs with AMX (bf16 GEMMs beat int8 VNNI there) and int8 elsewhere;
+CUDA uses fp32. The crossover ``small_f32`` → fast path at 1024² entries is measured (the constant's
+comment); ``bench matching``'s ``size_sweep`` times the default against the naive fp32 GEMM at 64–4096
+keypoints, square and unequal, on both descriptor sizes.
 
 **Compiled kernels** (:mod:`semcond_core.match_kernels`, numba, optional): with a bf16 first stage, each
 chunk's float32 product of the two GEMM outputs, the −inf fills of padded rows/columns and both block-maxima
@@ -445,10 +447,12 @@ SCREEN_MAX_ENTRIES = 1024 * 1024   # issue #12 round 4: = SMALL_KERNEL_MAX_ENTRI
 #                                     13.6 vs 17.3 ms at 1536, bench matching's size sweep); kept for explicit use
 #: ... and below this the exact float64 path is cheapest (0.70 vs 0.98 ms at 128, 1.32 vs 1.46 ms at 256)
 TINY_EXACT_MAX_ENTRIES = 256 * 256
-#: "auto" on CPU with numba, one reference, up to this many entries: :func:`_small_core` (the float32 GEMMs
-#: and one compiled call for the rest) — the fastest exact path at 128–1024 keypoints (issue #12 round 4,
-#: load 6.5: 0.43 vs 0.94 ms exact at 128, 2.4 vs 3.6 ms screen at 512, 9.7 vs 11.6 ms screen at 1024;
-#: at 1536 the screen and the fast path win)
+#: "auto" on CPU with numba, one reference, up to this many entries (any shape): :func:`_small_core` (the
+#: float32 GEMMs and one compiled call for the rest) — the fastest exact path at 64–1024 keypoints and never
+#: slower than the naive fp32 GEMM there (issue #12 round 5). Crossover with the bf16 fast path, measured
+#: round-robin (load ~3.7): 1024² 4.9 vs 8.9 ms (64+152 dims), 11.1 vs 14.3 ms (256+256); 1536² 10.4 vs
+#: 12.9 ms (64+152) but 26.2 vs 20.8 ms (256+256); 1024 × 2048 14.3 vs 21.2 (64+152), 25.9 vs 21.5 (256+256):
+#: above 1024² the fast path wins at 256+256 (the reasoning module's size), so the limit stays here
 SMALL_KERNEL_MAX_ENTRIES = 1024 * 1024
 #: one-vs-many: the padded column count is a multiple of this (zero columns), so that the GEMM shapes of
 #: successive queries repeat — oneDNN builds a kernel per new shape, 7–15 ms per bf16 GEMM on this CPU, and
@@ -775,8 +779,9 @@ def _bf16_blocks(raws: list[torch.Tensor], nreal: int, pad: np.ndarray, G: torch
 
 def _small_core(A_list, B_list, gemm_threads: int | None = None):
     """Exact MNN of one small pair: the naive matcher's float32 GEMMs (the caller's torch threads, into this
-    thread's workspace: no allocation, no page faults, no thread-count switch — a switch makes the next
-    parallel region re-plan and wake its team, ~0.2 ms measured at 128 keypoints), then everything else —
+    thread's workspace: no allocation, no page faults, no thread-count switch — measured at 128 keypoints,
+    load ~3: a 2-thread GEMM right after a 1 → 2 switch 0.24 ms vs 0.07 ms without; single-threaded GEMMs
+    saved 7–10 µs and cost the caller's next parallel op 10–15 µs), then everything else —
     norm bounds (which also find NaN/inf rows), rigorous windows, the screen, exact float64 values of the
     entries inside the windows of the few undecided rows and columns, mutual check, exact scores — in one
     compiled call (``match_kernels`` ``small_mnn``). Same return as ``_exact_core`` (one segment); raises
