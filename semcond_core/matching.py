@@ -779,12 +779,11 @@ def _bf16_blocks(raws: list[torch.Tensor], nreal: int, pad: np.ndarray, G: torch
 
 def _small_core(A_list, B_list, gemm_threads: int | None = None):
     """Exact MNN of one small pair: the naive matcher's float32 GEMMs (the caller's torch threads, into this
-    thread's workspace: no allocation, no page faults, no thread-count switch — measured at 128 keypoints,
-    load ~3: a 2-thread GEMM right after a 1 → 2 switch 0.24 ms vs 0.07 ms without; single-threaded GEMMs
-    saved 7–10 µs and cost the caller's next parallel op 10–15 µs), then everything else —
-    norm bounds (which also find NaN/inf rows), rigorous windows, the screen, exact float64 values of the
-    entries inside the windows of the few undecided rows and columns, mutual check, exact scores — in one
-    compiled call (``match_kernels`` ``small_mnn``). Same return as ``_exact_core`` (one segment); raises
+    thread's workspace: no allocation, no page faults, no thread-count switch — measured at 64–256 keypoints,
+    load ~4: single-threaded GEMMs saved 7–10 µs and cost the caller's next parallel op 10–15 µs), then
+    everything else — norm bounds (which also find NaN/inf rows), rigorous windows, the screen, exact float64
+    values of the entries inside the windows of the few undecided rows and columns, mutual check, exact
+    scores — in one compiled call (``match_kernels`` ``small_mnn``). Same return as ``_exact_core`` (one segment); raises
     :class:`_Fallback` when float32 could overflow and :class:`_NonFinite` when a row holds a NaN or inf.
     ``gemm_threads``: run the GEMMs with this many torch threads (None: as the caller)."""
     n0, n1 = A_list[0].shape[0], B_list[0].shape[0]

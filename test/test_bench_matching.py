@@ -1,0 +1,28 @@
+"""The matching benchmark's bookkeeping: the size sweep's summary (the worst default / naive ratio decides
+"never slower than naive") and its rounds per size (no timing)."""
+from __future__ import annotations
+
+from benchmarks.bench_matching import _sweep_repeats, sweep_summary
+
+
+def _row(dims: str, n0: int, n1: int, ratio: float) -> dict:
+    return {"dims": dims, "shape": [n0, n1], "keypoints": n0 if n0 == n1 else None, "auto_over_naive": ratio}
+
+
+def test_sweep_summary_reports_the_worst_ratio():
+    rows = [_row("64+152", 64, 64, 0.91), _row("256+256", 512, 2048, 0.97), _row("64+152", 4096, 4096, 0.2)]
+    s = sweep_summary(rows)
+    assert s == {"worst_auto_over_naive": 0.97, "worst_at": "256+256 512x2048", "never_slower_than_naive": True,
+                 "rows": 3}
+    rows.append(_row("256+256", 128, 128, 1.02))
+    s = sweep_summary(rows)
+    assert s["worst_auto_over_naive"] == 1.02 and s["worst_at"] == "256+256 128x128"
+    assert s["never_slower_than_naive"] is False
+
+
+def test_sweep_repeats_more_rounds_where_cheap():
+    assert _sweep_repeats(64 * 64, 15) == 120
+    assert _sweep_repeats(512 * 512, 15) == 45
+    assert _sweep_repeats(1024 * 1024, 15) == 15
+    assert _sweep_repeats(4096 * 4096, 15) == 5
+    assert _sweep_repeats(4096 * 4096, 3) == 3
