@@ -260,7 +260,7 @@ def size_sweep(feats: list[dict], repeats: int, device: str = "cpu",
     each first stage of the fast path and ``auto_torch``, the default without the compiled kernels)."""
     import torch
 
-    from semcond_core.matching import MatcherConfig, auto_path, mnn_match
+    from semcond_core.matching import MatcherConfig, auto_path, mnn_match, mnn_reference
 
     f0, f1 = feats
     dims = "256+256" if lift is not None else f"{f0['texture'].shape[1]}+{f0['semantic'].shape[1]}"
@@ -285,16 +285,22 @@ def size_sweep(feats: list[dict], repeats: int, device: str = "cpu",
         row = {"keypoints": n0 if n0 == n1 else None, "shape": [n0, n1], "dims": dims,
                "auto_path": auto_path(n0, n1, 1, at.device), **{f"{k}_ms": round(v.median_ms, 3) for k, v in t.items()}}
         row["auto_over_naive"] = round(t["auto"].median_ms / t["naive"].median_ms, 3)
+        ref = mnn_reference(*(x.cpu().numpy() for x in (at, bt, as_, bs)))
+        row["identical_to_reference"] = identical_fraction(_as_tuple(mnn_match(at, bt, as_, bs)), _as_tuple(ref))
         rows.append(row)
         log.info("size sweep %s @ %dx%d: %s", dims, n0, n1, row)
     return rows
 
 
 def sweep_summary(rows: list[dict]) -> dict:
-    """The worst ``auto_over_naive`` of the sweep (and where), and whether the default is never slower."""
+    """The worst ``auto_over_naive`` of the sweep (and where), whether the default is never slower, and
+    whether every row's matches equal the float64 reference's."""
     worst = max(rows, key=lambda r: r["auto_over_naive"])
-    return {"worst_auto_over_naive": worst["auto_over_naive"], "worst_at": f"{worst['dims']} {worst['shape'][0]}x"
-            f"{worst['shape'][1]}", "never_slower_than_naive": worst["auto_over_naive"] <= 1.0, "rows": len(rows)}
+    out = {"worst_auto_over_naive": worst["auto_over_naive"], "worst_at": f"{worst['dims']} {worst['shape'][0]}x"
+           f"{worst['shape'][1]}", "never_slower_than_naive": worst["auto_over_naive"] <= 1.0, "rows": len(rows)}
+    if all("identical_to_reference" in r for r in rows):
+        out["all_identical_to_reference"] = all(r["identical_to_reference"] == 1.0 for r in rows)
+    return out
 
 
 def bench_extraction(imgs, repeats: int, progress) -> tuple[list[dict], dict]:

@@ -4,7 +4,8 @@
 ``semcond_core.matching`` (and the modules it imports) is read with ``git show`` into a temporary package
 ``semcond_core_before``, so both versions run side by side on the same descriptors (``bench matching``'s:
 the fountain pair's XFeat + EfficientNet-Lite0 features, and their 256+256 isometries), interleaved call by
-call, with the naive fp32 GEMM as a third. Cases: single pairs (square and unequal) and the node's
+call (no naive GEMM here: a call right after the earlier matcher pays that matcher's torch thread-count
+switches — the size sweep of ``bench matching`` compares the default with the naive GEMM on their own). Cases: single pairs (square and unequal) and the node's
 one-to-many call (``match_one_to_many``, one query against ``REFS`` read-only reference images, strategy
 ``segments``). Every "after" result is checked identical to the "before" one. Writes JSON: per case the
 medians and ``after_over_before``.
@@ -54,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     import semcond_core.matching as after
-    from benchmarks.bench_matching import extract_descriptors, isometry, load_pair, naive_fp32
+    from benchmarks.bench_matching import extract_descriptors, isometry, load_pair
 
     repo = Path(__file__).resolve().parents[1]
     load_start = load_average()
@@ -70,8 +71,7 @@ def run(args: argparse.Namespace) -> int:
             for n0, n1 in PAIRS:
                 x = [torch.from_numpy(np.ascontiguousarray(a)) for a in
                      (d[0]["texture"][:n0], d[1]["texture"][:n1], d[0]["semantic"][:n0], d[1]["semantic"][:n1])]
-                fns = {"before": lambda: before.mnn_match(*x), "after": lambda: after.mnn_match(*x),
-                       "naive": lambda: naive_fp32(*x)}
+                fns = {"before": lambda: before.mnn_match(*x), "after": lambda: after.mnn_match(*x)}
                 same = _same(fns["before"](), fns["after"]())
                 t = time_interleaved(fns, repeats=args.repeats if n0 * n1 <= 1024 ** 2 else max(3, args.repeats // 3))
                 rows.append(_row(dims, f"pair {n0}x{n1}", t, same))
@@ -108,11 +108,8 @@ def _one_to_many(dims: str, d: list[dict], before: ModuleType, after: ModuleType
 
 
 def _row(dims: str, case: str, t: dict, same: bool) -> dict:
-    row = {"dims": dims, "case": case, **{f"{k}_ms": round(v.median_ms, 3) for k, v in t.items()},
-           "after_over_before": round(t["after"].median_ms / t["before"].median_ms, 3), "identical": same}
-    if "naive" in t:
-        row["after_over_naive"] = round(t["after"].median_ms / t["naive"].median_ms, 3)
-    return row
+    return {"dims": dims, "case": case, **{f"{k}_ms": round(v.median_ms, 3) for k, v in t.items()},
+            "after_over_before": round(t["after"].median_ms / t["before"].median_ms, 3), "identical": same}
 
 
 def main() -> int:

@@ -20,6 +20,14 @@ def test_sweep_summary_reports_the_worst_ratio():
     assert s["never_slower_than_naive"] is False
 
 
+def test_sweep_summary_reports_identity_when_every_row_has_it():
+    rows = [dict(_row("64+152", 64, 64, 0.9), identical_to_reference=1.0),
+            dict(_row("64+152", 128, 128, 0.9), identical_to_reference=1.0)]
+    assert sweep_summary(rows)["all_identical_to_reference"] is True
+    rows[1]["identical_to_reference"] = 0.999
+    assert sweep_summary(rows)["all_identical_to_reference"] is False
+
+
 def test_sweep_repeats_more_rounds_where_cheap():
     assert _sweep_repeats(64 * 64, 15) == 120
     assert _sweep_repeats(512 * 512, 15) == 45
