@@ -525,10 +525,13 @@ def _workspace(slot: int, shape: tuple[int, int], dtype: torch.dtype, dev: torch
         pool = _WS.pool = {}
     key = (slot, dtype, dev)
     ent = pool.get(key)
-    if ent is None or ent[0].numel() < n:
-        ent = pool[key] = [torch.empty(n, dtype=dtype, device=dev), None, None]
-    if ent[1] != shape:
-        ent[1], ent[2] = shape, ent[0][:n].view(shape)
+    if ent is None or ent[0].numel() < n or ent[1] != shape:
+        # kept buffers and views are made outside inference mode: one made inside could not be written
+        # (``out=``) by a later call outside it
+        with torch.inference_mode(False):
+            if ent is None or ent[0].numel() < n:
+                ent = pool[key] = [torch.empty(n, dtype=dtype, device=dev), None, None]
+            ent[1], ent[2] = shape, ent[0][:n].view(shape)
     return ent[2]
 
 

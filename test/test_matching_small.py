@@ -153,3 +153,18 @@ def test_path_chosen_by_size(monkeypatch):
     assert auto_path(64, 64, 1, "cuda") == "fast_fp32"
     monkeypatch.setattr(mk, "available", lambda: False)
     assert auto_path(64, 64, 1) == "exact"
+
+
+@pytest.mark.parametrize("n0,n1", [(100, 90), (1100, 1000)])       # small_f32, then the fast path
+def test_workspace_made_in_inference_mode_serves_calls_outside_it(n0, n1):
+    """A first call inside ``torch.inference_mode()`` (as an extractor's caller may make it) must not leave
+    buffers that a later call outside it cannot write (``out=`` into an inference tensor raises)."""
+    rng = np.random.default_rng(n0)
+    x = near_ties(rng, n0, n1)
+    ref = mnn_reference(*x)
+    mm.clear_workspace()
+    with torch.inference_mode():
+        assert_same(mnn_match(*x), ref)
+    assert_same(mnn_match(*x), ref)
+    with torch.inference_mode():
+        assert_same(mnn_match(*x), ref)
