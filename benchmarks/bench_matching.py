@@ -11,6 +11,9 @@ Measured in one run, on one machine, with ``torch.set_num_threads(2)``, at 1024 
   kernels (``default_torch``: numba absent, the same run's "before") and the exact float64 path;
 * ``identical_fraction``: |fast ∩ reference| / |fast ∪ reference| over (idx0, idx1, score) triples,
   reference = :func:`semcond_core.matching.mnn_reference`;
+* ``size_sweep``: the default matcher vs the naive fp32 GEMM at 64–4096 keypoints, square and unequal
+  shapes, both descriptor sizes, with the path ``auto_path`` takes and identity to the reference per row;
+  ``size_sweep_summary``: the worst ratio and whether the default is never slower;
 * ``peak_rss_mb``: the benchmark process' peak RSS while the fast matcher runs once (models loaded,
   so mostly not the matcher's); ``matcher_rss_mb``: that peak minus the RSS just before (Linux: the
   peak is reset first through ``/proc/self/clear_refs``) — the matcher's own working memory.
