@@ -45,16 +45,18 @@ load 3 on 2 cores, 2048 keypoints — 1.27 s per pair with every op parallel, 0.
 with ``OMP_WAIT_POLICY=PASSIVE``, which we recommend for processes sharing a CPU).
 
 **Path by size** (``approx="auto"``, the default; :func:`auto_path` names it): on CPU with numba, a single
-pair of at most ``SMALL_KERNEL_MAX_ENTRIES`` runs :func:`_small_core` (the naive matcher's float32 GEMMs, then
-windows, screen, exact lines of the undecided, mutual check and scores in one compiled call); otherwise
-problems of at most ``TINY_EXACT_MAX_ENTRIES`` similarities run the exact float64 path; with numba, a single pair of at most
-``SCREEN_MAX_ENTRIES`` runs :func:`_screen_core` (the naive matcher's float32 GEMMs, one compiled pass for
-every row's maximum and window count and every column's best two, winners certified by the rigorous float32
-bound, exact float64 lines for the rare undecided ones, exact scores); otherwise problems of at most
-``SMALL_EXACT_MAX_ENTRIES`` run the exact float64 path (below that the fast path's fixed bookkeeping costs
-more than it saves); larger ones the fast path with a bf16 first stage on CPUs with AMX (bf16 GEMMs beat
-int8 VNNI there) and int8 elsewhere; CUDA uses fp32. ``bench matching``'s
-``size_sweep`` measures every path against the naive fp32 GEMM at 128–2048 keypoints.
+pair of at most ``SMALL_KERNEL_MAX_ENTRIES`` similarities (any shape: 1024 × 1024, 256 × 4096, ...) takes
+``small_f32`` — :func:`mnn_match` goes straight to :func:`_small_core`: the naive matcher's two float32
+GEMMs (the caller's threads, into a reused buffer), then one compiled call (norm bounds that also find
+NaN/inf rows, windows, screen, exact values inside the windows of the few undecided rows and columns, mutual
+check, exact scores); NaN/inf rows or a float32 overflow risk send the call to the general path. Otherwise
+problems of at most ``TINY_EXACT_MAX_ENTRIES`` similarities run the exact float64 path; ``screen_f32``
+(:func:`_screen_core`) is kept for explicit use; problems of at most ``SMALL_EXACT_MAX_ENTRIES`` run the
+exact float64 path (below that the fast path's fixed bookkeeping costs more than it saves); larger ones the
+fast path with a bf16 first stage on CPUs with AMX (bf16 GEMMs beat int8 VNNI there) and int8 elsewhere;
+CUDA uses fp32. The crossover ``small_f32`` → fast path at 1024² entries is measured (the constant's
+comment); ``bench matching``'s ``size_sweep`` times the default against the naive fp32 GEMM at 64–4096
+keypoints, square and unequal, on both descriptor sizes.
 
 **Compiled kernels** (:mod:`semcond_core.match_kernels`, numba, optional): with a bf16 first stage, each
 chunk's float32 product of the two GEMM outputs, the −inf fills of padded rows/columns and both block-maxima
@@ -94,6 +96,7 @@ nothing.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import threading
@@ -155,7 +158,7 @@ def _as_tensor(x, name: str, device: torch.device | None) -> torch.Tensor:
     if x is None:
         raise InputError(f"{name} is required for this matching mode (got None)")
     if isinstance(x, torch.Tensor):
-        t = x.detach()
+        t = x.detach() if x.requires_grad else x
     else:
         try:
             arr = np.ascontiguousarray(np.asarray(x))
@@ -171,9 +174,11 @@ def _as_tensor(x, name: str, device: torch.device | None) -> torch.Tensor:
         raise InputError(f"{name} must be 2-D (N, D); got shape {tuple(t.shape)}")
     if not (t.is_floating_point() or t.dtype in (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)):
         raise InputError(f"{name} must hold real numbers; got dtype {t.dtype}")
-    if device is not None:
+    if device is not None and t.device != device:
         t = t.to(device)
-    return t.to(torch.float32).contiguous()
+    if t.dtype != torch.float32:
+        t = t.to(torch.float32)
+    return t if t.is_contiguous() else t.contiguous()
 
 
 def _device_of(*xs) -> torch.device:
@@ -378,8 +383,7 @@ class _Bf16Branch(_Branch):
             b = B.to(torch.bfloat16)
             prepared = (b.T.contiguous(), _side_norms(B, b.float().sub_(B)))
         self.bT = prepared[0]
-        gamma = D * _U32 / (1 - D * _U32)
-        extra = (2.0 ** -8 + gamma) * (1 + 2.0 ** -8)
+        extra = (2.0 ** -8 + _gamma(D)) * (1 + 2.0 ** -8)
         self._set_bounds(_side_norms(A, self.a.float().sub_(A)), prepared[1], extra)
 
     def raw(self, r0: int, r1: int, out: torch.Tensor | None = None) -> torch.Tensor:
@@ -396,13 +400,7 @@ class _Fp32Branch(_Branch):
     def __init__(self, A: torch.Tensor, B: torch.Tensor) -> None:
         D = A.shape[1]
         self.a, self.bT = A, B.T.contiguous()
-        gamma = D * _U32 / (1 - D * _U32)
-        rel_in = 0.0
-        if torch.get_float32_matmul_precision() != "highest" or (
-                A.device.type == "cuda" and torch.backends.cuda.matmul.allow_tf32):
-            # the GEMM may round its inputs to TF32 or bf16 (8-bit significand), truncating or not
-            rel_in = 2 * 2.0 ** -7 + 2.0 ** -14
-        self._set_bounds(_side_norms(A, None), _side_norms(B, None), gamma, rel_in)
+        self._set_bounds(_side_norms(A, None), _side_norms(B, None), _gamma(D), _fp32_gemm_rel_in(A.device))
 
     def raw(self, r0: int, r1: int, out: torch.Tensor | None = None) -> torch.Tensor:
         return torch.mm(self.a[r0:r1], self.bT, out=out)
@@ -410,11 +408,31 @@ class _Fp32Branch(_Branch):
     out_dtype = torch.float32
 
 
+def _fp32_gemm_rel_in(dev: torch.device) -> float:
+    """Relative input rounding inside a float32 GEMM: 0, or TF32/bf16's (8-bit significand, truncating or
+    not) when torch may use them (``torch.set_float32_matmul_precision`` other than "highest", CUDA
+    ``allow_tf32``)."""
+    if torch.get_float32_matmul_precision() != "highest" or (
+            dev.type == "cuda" and torch.backends.cuda.matmul.allow_tf32):
+        return 2 * 2.0 ** -7 + 2.0 ** -14
+    return 0.0
+
+
+def _gamma(D: int) -> float:
+    """γ_D = D·u / (1 − D·u), u = 2^-24: |a·b − fl32(a·b)| <= γ_D ‖a‖‖b‖ for a float32 dot of depth D in any
+    summation order (plus :func:`_fp32_gemm_rel_in` × ‖a‖‖b‖ when the GEMM may round its inputs)."""
+    return D * _U32 / (1 - D * _U32)
+
+
 _BRANCHES = {"int8": _Int8Branch, "bf16": _Bf16Branch, "fp32": _Fp32Branch}
 
 
 class _Fallback(Exception):
     """Candidates exploded (degenerate inputs): use the exact path."""
+
+
+class _NonFinite(Exception):
+    """A row holds a NaN or inf: the general path drops it (it takes part in nothing)."""
 
 
 #: "auto" on CPU: problems of at most this many similarity entries (n0 × n1) run the exact float64 path —
@@ -429,10 +447,12 @@ SCREEN_MAX_ENTRIES = 1024 * 1024   # issue #12 round 4: = SMALL_KERNEL_MAX_ENTRI
 #                                     13.6 vs 17.3 ms at 1536, bench matching's size sweep); kept for explicit use
 #: ... and below this the exact float64 path is cheapest (0.70 vs 0.98 ms at 128, 1.32 vs 1.46 ms at 256)
 TINY_EXACT_MAX_ENTRIES = 256 * 256
-#: "auto" on CPU with numba, one reference, up to this many entries: :func:`_small_core` (the float32 GEMMs
-#: and one compiled call for the rest) — the fastest exact path at 128–1024 keypoints (issue #12 round 4,
-#: load 6.5: 0.43 vs 0.94 ms exact at 128, 2.4 vs 3.6 ms screen at 512, 9.7 vs 11.6 ms screen at 1024;
-#: at 1536 the screen and the fast path win)
+#: "auto" on CPU with numba, one reference, up to this many entries (any shape): :func:`_small_core` (the
+#: float32 GEMMs and one compiled call for the rest) — the fastest exact path at 64–1024 keypoints and never
+#: slower than the naive fp32 GEMM there (issue #12 round 5). Crossover with the bf16 fast path, measured
+#: round-robin (load ~3.7): 1024² 4.9 vs 8.9 ms (64+152 dims), 11.1 vs 14.3 ms (256+256); 1536² 10.4 vs
+#: 12.9 ms (64+152) but 26.2 vs 20.8 ms (256+256); 1024 × 2048 14.3 vs 21.2 (64+152), 25.9 vs 21.5 (256+256):
+#: above 1024² the fast path wins at 256+256 (the reasoning module's size), so the limit stays here
 SMALL_KERNEL_MAX_ENTRIES = 1024 * 1024
 #: one-vs-many: the padded column count is a multiple of this (zero columns), so that the GEMM shapes of
 #: successive queries repeat — oneDNN builds a kernel per new shape, 7–15 ms per bf16 GEMM on this CPU, and
@@ -495,19 +515,24 @@ _WS_MAX_BYTES = 128 << 20       # per thread; larger requests are allocated per 
 
 
 def _workspace(slot: int, shape: tuple[int, int], dtype: torch.dtype, dev: torch.device) -> torch.Tensor:
-    """A (shape, dtype) buffer from this thread's workspace (grown on demand, kept between calls)."""
+    """A (shape, dtype) buffer from this thread's workspace (grown on demand, kept between calls; the view
+    of the last shape asked for is kept too: repeated calls of one size cost a dict look-up)."""
     n = shape[0] * shape[1]
-    nbytes = n * torch.empty((), dtype=dtype).element_size()
-    if nbytes > _WS_MAX_BYTES // 4:
+    if n * dtype.itemsize > _WS_MAX_BYTES // 4:
         return torch.empty(shape, dtype=dtype, device=dev)
     pool = getattr(_WS, "pool", None)
     if pool is None:
         pool = _WS.pool = {}
-    key = (slot, dtype, str(dev))
-    buf = pool.get(key)
-    if buf is None or buf.numel() < n:
-        buf = pool[key] = torch.empty(n, dtype=dtype, device=dev)
-    return buf[:n].view(shape)
+    key = (slot, dtype, dev)
+    ent = pool.get(key)
+    if ent is None or ent[0].numel() < n or ent[1] != shape:
+        # kept buffers and views are made outside inference mode: one made inside could not be written
+        # (``out=``) by a later call outside it
+        with torch.inference_mode(False):
+            if ent is None or ent[0].numel() < n:
+                ent = pool[key] = [torch.empty(n, dtype=dtype, device=dev), None, None]
+            ent[1], ent[2] = shape, ent[0][:n].view(shape)
+    return ent[2]
 
 
 @contextmanager
@@ -755,20 +780,47 @@ def _bf16_blocks(raws: list[torch.Tensor], nreal: int, pad: np.ndarray, G: torch
     return Bc, Bm
 
 
-def _small_core(A_list, B_list, gemm_threads: int = 1):
-    """Exact MNN of one small pair: the naive matcher's float32 GEMMs, then everything else — rigorous
-    windows, the screen, float64 lines for the undecided, mutual check, exact scores — in one compiled call
-    (``match_kernels`` ``small_mnn``), so the fixed cost of the exact answer is one kernel call. Same return
-    as ``_exact_core`` (one segment); raises :class:`_Fallback` when float32 could overflow."""
-    with _threads(gemm_threads):
-        G = [torch.mm(a, b.T).numpy() for a, b in zip(A_list, B_list)]
+def _small_core(A_list, B_list, gemm_threads: int | None = None):
+    """Exact MNN of one small pair: the naive matcher's float32 GEMMs (the caller's torch threads, into this
+    thread's workspace: no allocation, no page faults, no thread-count switch — measured at 64–256 keypoints,
+    load ~4: single-threaded GEMMs saved 7–10 µs and cost the caller's next parallel op 10–15 µs), then
+    everything else — norm bounds (which also find NaN/inf rows), rigorous windows, the screen, exact float64
+    values of the entries inside the windows of the few undecided rows and columns, mutual check, exact
+    scores — in one compiled call (``match_kernels`` ``small_mnn``). Same return as ``_exact_core`` (one segment); raises
+    :class:`_Fallback` when float32 could overflow and :class:`_NonFinite` when a row holds a NaN or inf.
+    ``gemm_threads``: run the GEMMs with this many torch threads (None: as the caller)."""
+    n0, n1 = A_list[0].shape[0], B_list[0].shape[0]
+    dev = A_list[0].device
+    with _threads(gemm_threads) if gemm_threads else contextlib.nullcontext():
+        G = [torch.mm(a, b.T, out=_workspace(k, (n0, n1), torch.float32, dev)).numpy()
+             for k, (a, b) in enumerate(zip(A_list, B_list))]
     A_np = [a.numpy() for a in A_list]
     B_np = [b.numpy() for b in B_list]
-    two = len(A_np) > 1
-    i, j, sc, overflow = match_kernels.kernels()["small_mnn"](A_np[0], B_np[0], A_np[-1], B_np[-1], G[0], G[-1], two)
-    if overflow:
+    rel_in = _fp32_gemm_rel_in(dev)
+    g = [_gamma(a.shape[1]) + rel_in for a in A_list]
+    i, j, sc, status = match_kernels.kernels()["small_mnn"](A_np[0], B_np[0], A_np[-1], B_np[-1], G[0], G[-1],
+                                                             len(A_np) > 1, g[0], g[-1])
+    if status == 2:
+        raise _NonFinite()
+    if status:
         raise _Fallback()
     return [(i, j, sc)]
+
+
+def _small_match(A_list: list[torch.Tensor], B_list: list[torch.Tensor], min_score: float | None) -> Matches | None:
+    """``mnn_match``'s direct route for the ``small_f32`` size class (the default up to
+    ``SMALL_KERNEL_MAX_ENTRIES`` similarities): the validated tensors straight into :func:`_small_core`, with
+    none of the general path's per-call bookkeeping (finite-row filtering, index maps, thread switches —
+    0.1–0.2 ms, what made the exact matcher slower than the naive GEMM below 1024 keypoints). None when the
+    inputs need the general path (a NaN/inf row, or float32 could overflow)."""
+    try:
+        (i, j, sc), = _small_core(A_list, B_list)
+    except (_Fallback, _NonFinite):
+        return None
+    if min_score is not None:
+        keep = sc >= np.float32(min_score)
+        i, j, sc = i[keep], j[keep], sc[keep]
+    return Matches(i, j, sc)
 
 
 def _screen_core(A_list, B_list, seg_bounds, gemm_threads: int = 1):
@@ -916,9 +968,8 @@ def _resolve(A_list, B_list, R_i, R_j, C_i, C_j, n0, n1p, K, seg, colmap, seg_bo
         vals, errs = [], []
         for a, b, d, na, nb in zip(A_np, B_np, D, nA, nB):
             v = _pair_dots(a, b, i, colmap[j], np.float32).astype(np.float64)
-            gamma = d * _U32 / (1 - d * _U32)
             vals.append(v)
-            errs.append(gamma * na[i] * nb[j] * (1 + 1e-6))
+            errs.append(_gamma(d) * na[i] * nb[j] * (1 + 1e-6))
         g = vals[0] if len(vals) == 1 else vals[0] * vals[1]
         e = _combine_bounds_np(vals, errs)
         best = np.full(size, -np.inf)
@@ -980,9 +1031,8 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
     small = path in ("small_f32", "screen_f32", "exact")
     if config.fast and path == "small_f32":
         try:
-            with _threads(1):
-                core = _small_core(A_sub, B_sub, gemm_threads)
-        except _Fallback:
+            core = _small_core(A_sub, B_sub, gemm_threads)
+        except (_Fallback, _NonFinite):                        # (rows were filtered: _NonFinite cannot happen)
             pass
     elif config.fast and path == "screen_f32":
         try:
@@ -1057,7 +1107,12 @@ def mnn_match(dt0, dt1, ds0=None, ds1=None, config: MatcherConfig = MatcherConfi
     branches, n0, n1 = _branches(dt0, dt1, ds0, ds1, config.mode, config.device)
     if n0 == 0 or n1 == 0:
         return _empty()
-    return _run([a for a, _ in branches], [[b for _, b in branches]], config)[0]
+    A, B = [a for a, _ in branches], [b for _, b in branches]
+    if config.fast and config.approx == "auto" and auto_path(n0, n1, 1, A[0].device) == "small_f32":
+        m = _small_match(A, B, config.min_score)               # the direct route (None: NaN/inf rows, overflow)
+        if m is not None:
+            return m
+    return _run(A, [B], config)[0]
 
 
 def _check_features(f, name: str) -> Features:
