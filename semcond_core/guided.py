@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from .keypoint_grid import KeypointGrid
 from .types import Camera, Features, Pose
 
 log = logging.getLogger(__name__)
@@ -199,48 +200,48 @@ class MapPoints:
 
 def pairs_within(uv: np.ndarray, keypoints: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """(index into uv, index into keypoints) of all pairs closer than ``radius`` px: keypoints bucketed in a
-    dense grid of ``radius``-sized cells (start offsets per cell), each uv looks in its 3×3 cells."""
-    if not len(uv) or not len(keypoints):
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    cell = float(radius)
-    kc = np.floor(keypoints / cell).astype(np.int64)
-    lo = kc.min(axis=0) - 1
-    kc -= lo
-    w, h = kc[:, 0].max() + 2, kc[:, 1].max() + 2
-    key = kc[:, 0] * h + kc[:, 1]
-    order = np.argsort(key, kind="stable")
-    start = np.zeros(w * h + 1, np.int64)
-    np.cumsum(np.bincount(key, minlength=w * h), out=start[1:])
-    pc = np.floor(uv / cell).astype(np.int64) - lo
-    ok = (pc[:, 0] >= 0) & (pc[:, 1] >= 0) & (pc[:, 0] < w) & (pc[:, 1] < h)   # else no keypoint within a cell
-    idx = np.flatnonzero(ok)
-    pc = pc[idx]
-    out_a, out_b = [], []
-    for dx in (-1, 0, 1):
-        for dy in (-1, 0, 1):
-            x, y = pc[:, 0] + dx, pc[:, 1] + dy
-            inb = (x >= 0) & (y >= 0) & (x < w) & (y < h)
-            c = np.where(inb, x * h + y, 0)
-            s = start[c]
-            cnt = np.where(inb, start[c + 1] - s, 0)
-            tot = int(cnt.sum())
-            if not tot:
-                continue
-            a = np.repeat(idx, cnt)
-            off = np.arange(tot) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-            out_a.append(a)
-            out_b.append(order[np.repeat(s, cnt) + off])
-    if not out_a:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    a, b = np.concatenate(out_a), np.concatenate(out_b)
-    close = np.sum((uv[a] - keypoints[b]) ** 2, axis=1) <= radius ** 2
-    return a[close], b[close]
+    dense grid of ``radius``-sized cells (start offsets per cell), each uv looks in its 3×3 cells, in the fixed
+    order of :meth:`semcond_core.keypoint_grid.KeypointGrid.pairs`."""
+    return KeypointGrid(keypoints, radius).pairs(uv)
 
 
 def guided_score(pose: Pose, camera: Camera, features: Features, points: MapPoints,
-                 config: GuidedConfig = GuidedConfig(), distinct: bool = True) -> GuidedScore:
+                 config: GuidedConfig = GuidedConfig(), distinct: bool = True,
+                 grid: KeypointGrid | None = None) -> GuidedScore:
     """Score ``pose`` by guided matching of the query against the whole map (module doc); ``distinct``
-    also counts the matched points that have no twin (:meth:`MapPoints.twins`)."""
+    also counts the matched points that have no twin (:meth:`MapPoints.twins`). ``grid``: the query keypoints
+    bucketed at ``config.radius_px`` once for all poses of the query (built here when None). Every count is
+    order-free, so the pairs come from the compiled search (:meth:`KeypointGrid.pairs_unordered`) and the
+    per-point maxima are boolean masks: the numbers of :func:`guided_score_reference`, bit for bit."""
+    rows, uv = points.predicted_visible(pose, camera, config)
+    if grid is None or grid.radius != float(config.radius_px):
+        grid = KeypointGrid(np.asarray(features.keypoints, np.float64), config.radius_px)
+    a, b = grid.pairs_unordered(uv)
+    if not len(a):
+        return GuidedScore(int(len(rows)), 0, 0, 0, 0 if distinct else -1)
+    sim = points.similarity(rows[a], features, b)
+    ok = sim >= config.min_similarity
+    near = np.zeros(len(rows), bool)
+    near[a] = True
+    # best < max_contradiction_similarity for a point ⇔ none of its pairs reaches it (and none is NaN, which
+    # the maximum would propagate)
+    reached = np.zeros(len(rows), bool)
+    reached[a[~(sim < config.max_contradiction_similarity)]] = True
+    bad = int(np.count_nonzero(near & ~reached))
+    hit = np.zeros(len(rows), bool)
+    hit[a[ok]] = True
+    matched = np.flatnonzero(hit)
+    kp_hit = np.zeros(len(grid), bool)
+    kp_hit[b[ok]] = True
+    n_distinct = int(np.sum(~points.twins(config.min_similarity, config.twin_separation, rows[matched]))) \
+        if distinct else -1
+    return GuidedScore(int(len(rows)), int(len(matched)), int(np.count_nonzero(kp_hit)), bad, n_distinct)
+
+
+def guided_score_reference(pose: Pose, camera: Camera, features: Features, points: MapPoints,
+                           config: GuidedConfig = GuidedConfig(), distinct: bool = True) -> GuidedScore:
+    """:func:`guided_score` as it was computed before the shared keypoint grid (ordered pairs, ``maximum.at``,
+    ``unique``): the reference the tests and ``bench_verify_cost`` hold it to."""
     rows, uv = points.predicted_visible(pose, camera, config)
     kps = np.asarray(features.keypoints, np.float64)
     a, b = pairs_within(uv, kps, config.radius_px)

@@ -28,6 +28,7 @@ import numpy as np
 from .correspondence import CorrespondenceMatcher
 from .errors import DatasetError, InputError
 from .guided import MapPoints, guided_score
+from .keypoint_grid import KeypointGrid
 from .mapbundle import MapBundle, camera_to_pycolmap, pose_from_rigid3d
 from .prior_hypothesis import NOTE as PRIOR_NOTE
 from .retrieval import prior_candidates, retrieve, tiny_image_descriptor
@@ -368,7 +369,8 @@ class Localizer:
     def _guided_scorer(self, features: Features, camera: Camera):
         """pose → whole-map guided score of ``features`` (:mod:`semcond_core.guided`)."""
         points, cfg = self.map_points(), self.config.verification.guided
-        return lambda pose: guided_score(pose, camera, features, points, cfg)
+        grid = KeypointGrid(np.asarray(features.keypoints, np.float64), cfg.radius_px)   # once for all poses
+        return lambda pose: guided_score(pose, camera, features, points, cfg, grid=grid)
 
     def _shared_points(self, i: int) -> dict[int, int]:
         return dict(self.bundle.covisibility(int(i)))

@@ -20,6 +20,10 @@ class Pending:
         self._future, self._call = future, call
         self._done, self._value = False, None
 
+    def done(self) -> bool:
+        """Whether :meth:`result` would return without waiting (a lazy call: once it has been made)."""
+        return self._future.done() if self._future is not None else self._done
+
     def result(self) -> Any:
         if self._future is not None:
             return self._future.result()

@@ -319,10 +319,12 @@ class Candidates:
 
 
 def _cached(guided: Callable[[Pose], GuidedScore], pool: SolvePool | None = None,
-            ahead: Sequence[Pose] = ()) -> Callable[[Pose], GuidedScore]:
+            ahead: Sequence[Pose] = (), known: dict[int, tuple[Pose, Pending]] | None = None
+            ) -> Callable[[Pose], GuidedScore]:
     """``guided`` computed once per pose object (the refusal rule and the places share the scores); the
-    scores of ``ahead`` are submitted to ``pool`` at once (they run on its threads while others are used)."""
-    scores: dict[int, tuple[Pose, Pending]] = {}
+    scores of ``ahead`` are submitted to ``pool`` at once (they run on its threads while others are used);
+    ``known``: scores already computed or submitted (``id(pose)`` → (pose, pending)), e.g. while waiting."""
+    scores: dict[int, tuple[Pose, Pending]] = dict(known or {})
     for pose in ahead:
         if pool is not None and id(pose) not in scores:
             scores[id(pose)] = (pose, pool.submit(guided, pose))
@@ -332,6 +334,39 @@ def _cached(guided: Callable[[Pose], GuidedScore], pool: SolvePool | None = None
             scores[id(pose)] = (pose, Pending(call=lambda: guided(pose)))
         return scores[id(pose)][1].result()
     return score
+
+
+def _group_solve(matches: Sequence[ImageMatches], keypoints: np.ndarray,
+                 points_xyz: Callable[[np.ndarray], np.ndarray],
+                 solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
+                 min_matches: int) -> tuple[Pose, np.ndarray] | None:
+    """A covisibility group's hypothesis PnP on its merged matches (None with fewer than ``min_matches``): a
+    pool job, so that the merge runs off the caller's thread, which solves the merged PnP meanwhile."""
+    q, p = merge_best(matches)[:2]
+    if len(q) < min_matches:
+        return None
+    return solve(keypoints[q].astype(np.float64), points_xyz(p), False)
+
+
+class _Early:
+    """What the verifier's caller thread started for the leading hypothesis while it waited for the group
+    PnPs (:meth:`Verifier.hypotheses`' ``waiting``): its whole-map score and, for a group, its re-solve —
+    pure functions of the hypothesis, read by the decision only when that hypothesis wins or is weighed."""
+
+    def __init__(self) -> None:
+        self.start: Callable[[Hypothesis], None] | None = None
+        self.scores: dict[int, tuple[Pose, Pending]] = {}
+        self.resolved: dict[int, Pending] = {}
+
+    def begin(self, verifier: "Verifier", leader: Hypothesis, cands: "Candidates", camera: Camera,
+              keypoints: np.ndarray, points_xyz: Callable[[np.ndarray], np.ndarray],
+              solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
+              guided: Callable[[Pose], GuidedScore] | None) -> None:
+        if leader.source != "merged":     # to a pool thread, the first that frees up
+            self.resolved[id(leader)] = verifier._resolve(leader, cands, camera, keypoints, points_xyz, solve)
+        if guided is not None:            # on this thread, now
+            score = guided(leader.pose)
+            self.scores[id(leader.pose)] = (leader.pose, Pending(call=lambda: score))
 
 
 class Verifier:
@@ -363,8 +398,13 @@ class Verifier:
         cfg = self.config
         added = [prior] if prior is not None else []
         cands = Candidates.of(list(groups) + list(extra) + added, keypoints, points_xyz)
+        early = _Early()
+        if self.pool.threads > 1:   # while group PnPs are still running, the caller's idle thread starts the
+            # leader's work (its whole-map score, a group leader's re-solve): used only if it still wins
+            early.start = lambda leader: early.begin(self, leader, cands, camera, keypoints, points_xyz, solve,
+                                                     guided)
         hyps = self.hypotheses(groups, cands, keypoints, camera, points_xyz, solve, merged_pose, shared, extra,
-                               prepared, prior)
+                               prepared, prior, early.start)
         hyps.sort(key=lambda h: -h.support)
         win = hyps[0]
         rivals = [h for h in hyps[1:] if not self._agree(h, win)]
@@ -375,9 +415,9 @@ class Verifier:
         # while the caller's thread scores the winner on the whole map: the near rivals' whole-map scores and
         # the re-solve of a winning group
         near = [r for r in rivals if win.support < cfg.ignore_margin * r.support]
-        scored = None if guided is None else _cached(guided, self.pool, [h.pose for h in near])
-        resolved = {id(win): self._resolve(win, cands, camera, keypoints, points_xyz, solve)} \
-            if win.source != "merged" else {}
+        scored = None if guided is None else _cached(guided, self.pool, [h.pose for h in near], early.scores)
+        resolved = {id(win): early.resolved.get(id(win)) or self._resolve(win, cands, camera, keypoints, points_xyz,
+                                                                          solve)} if win.source != "merged" else {}
         reason = self._refusal(win, rivals, scored)
         repeated = "" if reason else self._repeated_only(win, scored)
         note = ""
@@ -397,7 +437,8 @@ class Verifier:
         # the winner's own correspondences: per keypoint its best-fitting candidate
         pose = win.pose
         if win.source != "merged":
-            pending = resolved.get(id(win)) or self._resolve(win, cands, camera, keypoints, points_xyz, solve)
+            pending = resolved.get(id(win)) or early.resolved.get(id(win)) or \
+                self._resolve(win, cands, camera, keypoints, points_xyz, solve)
             qq, pp, ret = pending.result()
             if ret is None:
                 return Verdict(False, "ambiguous: the winning hypothesis does not re-solve", hypotheses=weighed,
@@ -474,18 +515,31 @@ class Verifier:
                    solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
                    merged_pose: Pose, shared: Callable[[int], dict[int, int]],
                    extra: Sequence[ImageMatches] = (), prepared: PreparedHypotheses | None = None,
-                   prior: ImageMatches | None = None) -> list[Hypothesis]:
+                   prior: ImageMatches | None = None,
+                   waiting: Callable[[Hypothesis], None] | None = None) -> list[Hypothesis]:
         """The merged pose and one PnP pose per covisibility group of ``groups``' map images (and, apart,
         of ``extra``'s, and of the ``prior``-guided matches), each scored on all candidate correspondences
-        ``cands`` (``prepared``: the group PnPs already submitted by :meth:`prepare` for the same arguments)."""
+        ``cands`` (``prepared``: the group PnPs already submitted by :meth:`prepare` for the same arguments).
+        The group results are scored as they finish (the list keeps the group order); ``waiting(leader)`` is
+        called once, with the best hypothesis so far, when the first wait for a running PnP begins."""
         cfg = self.config
         if prepared is None:
             prepared = self.prepare(groups, keypoints, points_xyz, solve, shared, extra)
-        hyps = [cands.hypothesis(merged_pose, "merged", camera, cfg.support_px)]
-        for source, pending in zip(prepared.sources, prepared.solves):
-            ret = pending.result()
-            if ret is not None:
-                hyps.append(cands.hypothesis(ret[0], source, camera, cfg.support_px))
+        merged = cands.hypothesis(merged_pose, "merged", camera, cfg.support_px)
+        slots: list[Hypothesis | None] = [None] * len(prepared.solves)
+        todo = list(range(len(prepared.solves)))
+        while todo:
+            ready = [i for i in todo if prepared.solves[i].done()] or todo[:1]
+            if waiting is not None and not prepared.solves[ready[0]].done():
+                known = [merged] + [h for h in slots if h is not None]
+                waiting(min(known, key=lambda h: -h.support))    # the first best, as the stable sort picks it
+                waiting = None
+            for i in ready:
+                ret = prepared.solves[i].result()
+                if ret is not None:
+                    slots[i] = cands.hypothesis(ret[0], prepared.sources[i], camera, cfg.support_px)
+            todo = [i for i in todo if i not in ready]
+        hyps = [merged] + [h for h in slots if h is not None]
         if prior is not None and len(prior.q) >= cfg.min_group_matches:
             ret = solve(keypoints[prior.q].astype(np.float64), points_xyz(prior.pids), False)
             if ret is not None:
@@ -510,11 +564,11 @@ class Verifier:
                 comps += [(c, by_image) for c in cs]
         sources, solves = [], []
         for comp, by_image in comps:
-            q, p = merge_best([by_image[i] for i in comp])[:2]
-            if len(q) < cfg.min_group_matches:
-                continue
+            if sum(len(by_image[i].q) for i in comp) < cfg.min_group_matches:
+                continue          # fewer rows than matches needed (merge_best keeps at most one per row)
             sources.append("group:" + ",".join(map(str, sorted(comp))))
-            solves.append(self.pool.submit(solve, keypoints[q].astype(np.float64), points_xyz(p), False))
+            solves.append(self.pool.submit(_group_solve, [by_image[i] for i in comp], keypoints, points_xyz, solve,
+                                           cfg.min_group_matches))
         return PreparedHypotheses(tuple(sources), tuple(solves))
 
     def _refusal(self, win: Hypothesis, rivals: Sequence[Hypothesis],

@@ -207,6 +207,19 @@ def test_repeated_track_frames_once_published_wrong_are_not(repeated_scene, tmp_
     assert now.wrong_count == 0 and all(r.startswith("ambiguous: ") for r in now.reasons.values())
 
 
+def _assert_same_results(seq, par, test, feats) -> list[bool]:
+    """Every query localized by both localizers: same outcome, reason, inliers, bit-equal pose and covariance."""
+    outcomes = []
+    for im in test:
+        a, b = seq.localize_features(feats[im.name], im.camera), par.localize_features(feats[im.name], im.camera)
+        assert (a.success, a.reason, a.num_inliers) == (b.success, b.reason, b.num_inliers), im.name
+        if a.success:
+            assert np.array_equal(a.pose.R, b.pose.R) and np.array_equal(a.pose.t, b.pose.t), im.name
+            assert np.array_equal(a.covariance, b.covariance), im.name
+        outcomes.append(a.success)
+    return outcomes
+
+
 def test_threaded_verification_gives_the_sequential_verdicts(repeated_scene):
     """The group PnPs (submitted before the merged PnP), whole-map scores and re-solve on the verifier's
     threads (``threads=2``, the default) give bit-identical results to one thread, on queries where groups
@@ -227,13 +240,72 @@ def test_threaded_verification_gives_the_sequential_verdicts(repeated_scene):
         return solve_pose(*args, **kwargs)
 
     par._solve_pose = recording
-    outcomes = []
-    for im in test:
-        a, b = seq.localize_features(feats[im.name], im.camera), par.localize_features(feats[im.name], im.camera)
-        assert (a.success, a.reason, a.num_inliers) == (b.success, b.reason, b.num_inliers), im.name
-        if a.success:
-            assert np.array_equal(a.pose.R, b.pose.R) and np.array_equal(a.pose.t, b.pose.t), im.name
-            assert np.array_equal(a.covariance, b.covariance), im.name
-        outcomes.append(a.success)
+    outcomes = _assert_same_results(seq, par, test, feats)
     assert any(outcomes) and not all(outcomes)            # accepted and refused queries both compared
     assert any(n.startswith("semcond-verify") for n in where)
+
+
+def test_early_leader_work_gives_the_sequential_verdicts(repeated_scene):
+    """While group PnPs still run, the caller's thread scores the leading hypothesis on the whole map and submits
+    a group leader's re-solve (``_Early``); the verdicts, poses and covariances stay bit-identical to one thread.
+    The group PnPs are slowed here so that the waiting path is taken on every query that has groups."""
+    import time
+
+    import semcond_core.verification as verification
+    from semcond_core.localization import Localizer
+
+    loc, test, feats, _ = repeated_scene
+    seq = Localizer(loc.bundle, loc.method, replace(loc.config, verification=VerificationConfig(threads=1)))
+    par = Localizer(loc.bundle, loc.method, replace(loc.config, verification=VerificationConfig(threads=2)))
+    seq._map_points = par._map_points = loc.map_points()
+    solve_pose = par._solve_pose
+
+    def slow_groups(p2d, p3d, camera, final=True):
+        if not final:
+            time.sleep(0.02)
+        return solve_pose(p2d, p3d, camera, final)
+
+    par._solve_pose = slow_groups
+    begun: list[str] = []
+    begin = verification._Early.begin
+
+    def recording(self, verifier, leader, *args):
+        begun.append(leader.source)
+        return begin(self, verifier, leader, *args)
+
+    verification._Early.begin = recording
+    try:
+        _assert_same_results(seq, par, test, feats)
+    finally:
+        verification._Early.begin = begin
+    assert begun and "merged" in begun
+
+
+def test_whole_map_score_equals_the_reference_on_the_weighed_poses(repeated_scene):
+    """guided_score (shared keypoint grid, compiled pair search, mask counts) == guided_score_reference on every
+    hypothesis the verifier weighs and on the true pose, real scene."""
+    from semcond_core.guided import guided_score, guided_score_reference
+    from semcond_core.keypoint_grid import KeypointGrid
+    from semcond_core.retrieval import retrieve
+    from semcond_core.verification import Candidates, merge_best
+
+    loc, test, feats, _ = repeated_scene
+    points, cfg = loc.map_points(), loc.config.verification.guided
+    n = 0
+    for im in test[:8]:
+        f = feats[im.name]
+        cand = retrieve(f.global_descriptor, loc.bundle.global_descriptors, loc.config.retrieval_k)
+        groups = loc.image_matches(f, cand)
+        q, p, _ = merge_best(groups)
+        solve = lambda a, b, final: loc._solve_pose(a, b, im.camera, final)  # noqa: E731
+        merged = solve(f.keypoints[q].astype(np.float64), loc.bundle.points_xyz(p), True)
+        cands = Candidates.of(groups, f.keypoints, loc.bundle.points_xyz)
+        hyps = loc.verifier.hypotheses(groups, cands, f.keypoints, im.camera, loc.bundle.points_xyz, solve,
+                                       merged[0], loc._shared_points)
+        grid = KeypointGrid(np.asarray(f.keypoints, np.float64), cfg.radius_px)
+        for pose in [h.pose for h in hyps] + [im.cam_from_world]:
+            ref = guided_score_reference(pose, im.camera, f, points, cfg)
+            assert guided_score(pose, im.camera, f, points, cfg, grid=grid) == ref, im.name
+            assert guided_score(pose, im.camera, f, points, cfg) == ref, im.name
+            n += ref.matched > 0
+    assert n >= 8
