@@ -3,7 +3,8 @@
 ``python -m benchmarks.verification_compare OLD.json NEW.json [--json OUT]``: per scene and variant, the
 queries whose outcome differs (published vs refused, refusal reason), the summary metrics that differ
 (localized fraction, wrong poses, median error, recall, NEES) and, per sequence variant, the frames whose
-published flag, gate state, reason or error differ. ``identical`` is true when nothing differs.
+published flag, gate state, reason or error differ (timings, the ``*_ms`` keys, are not compared).
+``identical`` is true when nothing differs.
 """
 from __future__ import annotations
 
@@ -49,8 +50,8 @@ def compare(old: dict, new: dict) -> dict:
             if q not in ref.get("sequence", {}):
                 continue
             oq = ref["sequence"][q]
-            frames = {b["name"]: {k: [a.get(k), b[k]] for k in b if a.get(k) != b[k]}
-                      for a, b in zip(oq["frames"], nq["frames"]) if a != b}
+            frames = {b["name"]: d for a, b in zip(oq["frames"], nq["frames"])
+                      if (d := {k: [a.get(k), b[k]] for k in b if a.get(k) != b[k] and not k.endswith("_ms")})}
             summary = {k: [oq.get(k), nq.get(k)] for k in SEQUENCE_KEYS if oq.get(k) != nq.get(k)}
             sc["sequence"][q] = {"frames_differing": frames, "summary_differing": summary,
                                  "localize_ms_median": [oq.get("localize_ms_median"), nq.get("localize_ms_median")]}

@@ -20,7 +20,10 @@ def _run() -> dict:
 def test_identical_runs_compare_identical_whatever_their_timings():
     new = _run()
     new["scenes"]["s"]["variants"]["default"]["verify_ms_median"] = 8.0
-    assert compare(_run(), new)["identical"]
+    new["scenes"]["s"]["sequence"]["seq-default"]["frames"][0]["prior_source_ms"] = 48.8   # a frame's timing
+    old = _run()
+    old["scenes"]["s"]["sequence"]["seq-default"]["frames"][0]["prior_source_ms"] = 113.5
+    assert compare(old, new)["identical"]
 
 
 def test_a_changed_refusal_a_changed_pose_and_a_changed_frame_are_each_found():
