@@ -10,7 +10,8 @@ group PnPs of ``default`` run during the merged PnP, so ``pnp+verify`` is the fi
 ``localize_features`` time, and the decision of every query compared with ``reference``'s: published /
 refused, refusal reason, pose and covariance (``identical`` means bit-equal).
 
-``--before-ref GITREF`` adds ``before``: the verifier of ``semcond_core/verification.py`` at that commit (loaded
+``--before-ref GITREF`` adds ``before`` (and ``before-1``, its one-thread path: the CPU work, to compare with
+``reference``): the verifier of ``semcond_core/verification.py`` at that commit (loaded
 from git next to today's, same map, same features) with the whole-map score as it was
 (:func:`semcond_core.guided.guided_score_reference`): today's code against the code it replaces, in the same run;
 decisions are then compared with ``before``'s. ``off`` (verification disabled) gives the stage's cost in
@@ -98,12 +99,13 @@ def run_scene(name: str, spec: str, work: Path, max_keypoints: int, variants: di
     map_dir = work / f"{slug}-conditioned-{max_keypoints}"
     _build_map(dataset, map_frames, map_dir, "conditioned", max_keypoints)
     base = Localizer.from_map(map_dir, LocalizerConfig())
-    locs = {}
-    if before is not None:       # first: the decisions are compared with its
-        locs["before"] = _before_localizer(base, VerificationConfig(), before)
+    locs, configs = {}, {}
+    if before is not None:       # first: the decisions are compared with its; "before-1": one thread (its CPU work)
+        configs = {"before": VerificationConfig(), "before-1": VerificationConfig(threads=1)}
+        locs = {k: _before_localizer(base, c, before) for k, c in configs.items()}
     locs.update({k: Localizer(base.bundle, base.method, replace(base.config, verification=v))
                  for k, v in variants.items()})
-    configs = {"before": VerificationConfig(), **variants}
+    configs.update(variants)
     compared = [k for k in locs if configs[k].enabled]
     for loc in locs.values():
         loc._map_points = base.map_points()        # one index (and its twins) for all: built once, not timed

@@ -27,7 +27,7 @@ import numpy as np
 
 from .correspondence import CorrespondenceMatcher
 from .errors import DatasetError, InputError
-from .guided import MapPoints, guided_score
+from .guided import GuidedScore, MapPoints, guided_score
 from .keypoint_grid import KeypointGrid
 from .mapbundle import MapBundle, camera_to_pycolmap, pose_from_rigid3d
 from .prior_hypothesis import NOTE as PRIOR_NOTE
@@ -367,10 +367,18 @@ class Localizer:
         return self._map_points
 
     def _guided_scorer(self, features: Features, camera: Camera):
-        """pose → whole-map guided score of ``features`` (:mod:`semcond_core.guided`)."""
+        """pose → whole-map guided score of ``features`` (:mod:`semcond_core.guided`), once per pose object: the
+        verification's second pass (the prior-guided hypothesis) weighs the first pass's poses again."""
         points, cfg = self.map_points(), self.config.verification.guided
         grid = KeypointGrid(np.asarray(features.keypoints, np.float64), cfg.radius_px)   # once for all poses
-        return lambda pose: guided_score(pose, camera, features, points, cfg, grid=grid)
+        seen: dict[int, tuple[Pose, GuidedScore]] = {}
+
+        def score(pose: Pose) -> GuidedScore:
+            hit = seen.get(id(pose))
+            if hit is None:        # pool threads may race to the same pose: the same result, computed twice
+                hit = seen[id(pose)] = (pose, guided_score(pose, camera, features, points, cfg, grid=grid))
+            return hit[1]
+        return score
 
     def _shared_points(self, i: int) -> dict[int, int]:
         return dict(self.bundle.covisibility(int(i)))
