@@ -73,8 +73,12 @@ def _before_localizer(base, config: VerificationConfig, verifier_cls: type):
             points, cfg = self.map_points(), self.config.verification.guided
             return lambda pose: guided_score_reference(pose, camera, features, points, cfg)
 
+    class BeforeVerifier(verifier_cls):
+        def verify(self, *args, idle=None, **kwargs):      # the replaced verifier had no idle-time hook
+            return super().verify(*args, **kwargs)
+
     loc = Before(base.bundle, base.method, replace(base.config, verification=config))
-    loc.verifier = verifier_cls(config)
+    loc.verifier = BeforeVerifier(config)
     return loc
 
 

@@ -290,13 +290,22 @@ class Localizer:
         n_inl = int(inl.sum())
         timings["pnp"] += (time.perf_counter() - t) * 1e3
         factor = 1.0
+        merged_cov: list[np.ndarray] = []     # the merged pose's covariance, computed while the verifier waits
         if vcfg.enabled:
             t = time.perf_counter()
             extra_groups = self.image_matches(features, extra) if len(extra) else []
             scorer = self._guided_scorer(features, camera) if vcfg.whole_map else None
+
+            idle_ms = [0.0]
+
+            def idle() -> None:   # counted in the "pnp" stage, where the covariance is otherwise computed
+                if cfg.covariance == "jacobian" and not merged_cov:
+                    t_cov = time.perf_counter()
+                    merged_cov.append(self._covariance(pose, p2d[inl], p3d[inl], camera))
+                    idle_ms[0] += (time.perf_counter() - t_cov) * 1e3
             verify = lambda prior_matches=None: self.verifier.verify(  # noqa: E731
                 groups, features.keypoints, camera, self.bundle.points_xyz, solve, pose, self._shared_points, scorer,
-                choose, extra_groups, prepared=prepared, prior=prior_matches)
+                choose, extra_groups, prepared=prepared, prior=prior_matches, idle=idle)
             verdict = verify()
             if not verdict.accepted and prior_source is not None and verdict.reason.startswith("ambiguous"):
                 t_prior = time.perf_counter()
@@ -305,6 +314,7 @@ class Localizer:
                     verdict = self._with_prior_source(verify, matches)
                     timings["prior_source"] = (time.perf_counter() - t_prior) * 1e3
             if verdict.accepted and verdict.q is not None:   # another hypothesis won: its own solution
+                merged_cov.clear()
                 pose, q = verdict.pose, verdict.q
                 p2d, p3d = features.keypoints[q].astype(np.float64), self.bundle.points_xyz(verdict.pids)
                 inl = np.ones(len(q), bool)
@@ -315,7 +325,8 @@ class Localizer:
                 verdict_reason = reason
             else:
                 verdict_reason = verdict.reason
-            timings["verify"] = (time.perf_counter() - t) * 1e3 + pre_ms
+            timings["verify"] = (time.perf_counter() - t) * 1e3 + pre_ms - idle_ms[0]
+            timings["pnp"] += idle_ms[0]
             if verdict_reason:
                 return self._fail(verdict_reason, n, n_inl, timings, t0, names)
             factor = verdict.covariance_factor
@@ -329,14 +340,20 @@ class Localizer:
             if want_cov and ret.get("covariance") is not None:
                 sigma2 = residual_variance(pose, p2d[inl], p3d[inl], camera)
                 cov = colmap_covariance_to_ros(np.asarray(ret["covariance"]), pose) * sigma2
+            elif merged_cov:
+                cov = merged_cov[0]
             else:
-                cov = pose_covariance(pose, p2d[inl], p3d[inl], camera,
-                                      loss_scale=self._refine_options.loss_function_scale if cfg.refine else None)
+                cov = self._covariance(pose, p2d[inl], p3d[inl], camera)
             cov = cov * factor
         timings["pnp"] += (time.perf_counter() - t) * 1e3
         timings["total"] = (time.perf_counter() - t0) * 1e3
         return LocalizationResult(True, pose, n_inl, n, cov, dict(timings), names, "",
                                   verdict.disambiguated if vcfg.enabled else "")
+
+    def _covariance(self, pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Camera) -> np.ndarray:
+        """The Jacobian covariance of ``pose`` on its inliers (before the verdict's factor)."""
+        return pose_covariance(pose, p2d, p3d, camera,
+                               loss_scale=self._refine_options.loss_function_scale if self.config.refine else None)
 
     @staticmethod
     def _with_prior_source(verify: Callable, matches: ImageMatches):

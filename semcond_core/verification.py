@@ -386,7 +386,7 @@ class Verifier:
                merged_pose: Pose, shared: Callable[[int], dict[int, int]],
                guided: Callable[[Pose], GuidedScore] | None = None, choose: Chooser | None = None,
                extra: Sequence[ImageMatches] = (), prepared: PreparedHypotheses | None = None,
-               prior: ImageMatches | None = None) -> Verdict:
+               prior: ImageMatches | None = None, idle: Callable[[], None] | None = None) -> Verdict:
         """Score the merged pose and one PnP hypothesis per covisibility group of the retrieved images
         on all candidate correspondences; accept the best only when it clearly beats every disagreeing
         one (see module doc); ``guided`` scores a pose against the whole map (:mod:`semcond_core.guided`).
@@ -394,15 +394,20 @@ class Verifier:
         of the refusal, provided it is a near one the whole map does not clearly contradict (:meth:`_chosen`).
         ``prepared``: the group PnPs of these ``groups`` / ``extra`` submitted ahead (:meth:`prepare`).
         ``prior``: 2D–3D matches guided by the tracking prior (:mod:`semcond_core.prior_hypothesis`): candidates
-        like the others, and one more hypothesis (source ``prior``) weighed next to the retrieval-based ones."""
+        like the others, and one more hypothesis (source ``prior``) weighed next to the retrieval-based ones.
+        ``idle``: the caller's own work that does not depend on the verdict, run while this thread would wait for
+        running group PnPs (after the leader's work; not at all when nothing has to be waited for)."""
         cfg = self.config
         added = [prior] if prior is not None else []
         cands = Candidates.of(list(groups) + list(extra) + added, keypoints, points_xyz)
         early = _Early()
         if self.pool.threads > 1:   # while group PnPs are still running, the caller's idle thread starts the
             # leader's work (its whole-map score, a group leader's re-solve): used only if it still wins
-            early.start = lambda leader: early.begin(self, leader, cands, camera, keypoints, points_xyz, solve,
-                                                     guided)
+            def start(leader: Hypothesis) -> None:
+                early.begin(self, leader, cands, camera, keypoints, points_xyz, solve, guided)
+                if idle is not None:
+                    idle()
+            early.start = start
         hyps = self.hypotheses(groups, cands, keypoints, camera, points_xyz, solve, merged_pose, shared, extra,
                                prepared, prior, early.start)
         hyps.sort(key=lambda h: -h.support)
