@@ -298,7 +298,8 @@ class Localizer:
 
             idle_ms = [0.0]
 
-            def idle() -> None:   # counted in the "pnp" stage, where the covariance is otherwise computed
+            def idle() -> None:   # the merged pose leads; counted in the "pnp" stage, where the covariance is
+                # otherwise computed
                 if cfg.covariance == "jacobian" and not merged_cov:
                     t_cov = time.perf_counter()
                     merged_cov.append(self._covariance(pose, p2d[inl], p3d[inl], camera))

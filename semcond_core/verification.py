@@ -395,8 +395,9 @@ class Verifier:
         ``prepared``: the group PnPs of these ``groups`` / ``extra`` submitted ahead (:meth:`prepare`).
         ``prior``: 2D–3D matches guided by the tracking prior (:mod:`semcond_core.prior_hypothesis`): candidates
         like the others, and one more hypothesis (source ``prior``) weighed next to the retrieval-based ones.
-        ``idle``: the caller's own work that does not depend on the verdict, run while this thread would wait for
-        running group PnPs (after the leader's work; not at all when nothing has to be waited for)."""
+        ``idle``: the caller's own work for the merged pose (its covariance), run while this thread would wait for
+        running group PnPs when the merged pose leads (after the leader's work; not at all when nothing has to be
+        waited for or a group leads, which would likely waste it)."""
         cfg = self.config
         added = [prior] if prior is not None else []
         cands = Candidates.of(list(groups) + list(extra) + added, keypoints, points_xyz)
@@ -405,7 +406,7 @@ class Verifier:
             # leader's work (its whole-map score, a group leader's re-solve): used only if it still wins
             def start(leader: Hypothesis) -> None:
                 early.begin(self, leader, cands, camera, keypoints, points_xyz, solve, guided)
-                if idle is not None:
+                if idle is not None and leader.source == "merged":
                     idle()
             early.start = start
         hyps = self.hypotheses(groups, cands, keypoints, camera, points_xyz, solve, merged_pose, shared, extra,
