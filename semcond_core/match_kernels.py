@@ -49,6 +49,12 @@ def available() -> bool:
     return _numba() is not None
 
 
+def max_threads() -> int:
+    """The size of numba's thread pool (1 without numba)."""
+    numba = _numba()
+    return 1 if numba is None else int(numba.config.NUMBA_NUM_THREADS)
+
+
 @contextmanager
 def threads(n: int) -> Iterator[None]:
     """Run the block with the parallel kernels on ``n`` threads (the caller's torch threads; numba's own
@@ -369,6 +375,41 @@ def kernels() -> dict:
                 c, js = count_at_least(v, s, e, m - win[i])
                 row_arg[i, k] = js if c == 1 else -1
 
+    @njit
+    def merge_columns(c1, c2, ca, p1, p2, pa):
+        """Fold one chunk's column statistics (``p1``/``p2``/``pa``: best, second best, first row of the best,
+        over rows that all come *after* the rows already in ``c1``/``c2``/``ca``) into the running ones:
+        exactly what ``screen`` would have left after seeing both row sets in order. Best: the larger; on a
+        tie the earlier rows' (lower) row, as ``screen``'s strict update keeps; second best: the largest
+        of the two seconds and the smaller best (equal bests: the tie shows as equal values)."""
+        for j in range(c1.shape[0]):
+            a, x = c1[j], p1[j]
+            lo = a if a < x else x
+            s = c2[j] if c2[j] > p2[j] else p2[j]
+            c2[j] = s if s > lo else lo
+            up = x > a
+            c1[j] = x if up else a
+            ca[j] = pa[j] if up else ca[j]
+
+    @njit_par
+    def screen_par(gt, gs, two, seg, win, row_arg, c1, c2, ca, P):
+        """``screen`` over all rows of gt/gs in ``P`` row chunks on parallel threads (``prange``), each chunk
+        with its own column statistics (a (P, n1) workspace), folded serially in row order afterwards
+        (``merge_columns``, O(P·n1)): row results and column statistics identical to one serial ``screen``
+        call, ties included (see ``merge_columns``)."""
+        n0, n1 = gt.shape
+        C1 = np.empty((P, n1), np.float32)
+        C2 = np.empty((P, n1), np.float32)
+        CA = np.empty((P, n1), np.int32)
+        for p in numba.prange(P):
+            a, b = n0 * p // P, n0 * (p + 1) // P
+            C1[p, :] = -np.inf
+            C2[p, :] = -np.inf
+            CA[p, :] = -1
+            screen(gt[a:b], gs[a:b], two, a, seg, win, row_arg, C1[p], C2[p], CA[p])
+        for p in range(P):
+            merge_columns(c1, c2, ca, C1[p], C2[p], CA[p])
+
     # float64 sums of exact products (float32 × float32) in any order: "reassoc" lets the compiler vectorise
     # the reductions (5× on this CPU); "contract" (FMA) changes nothing when every product is exact. No
     # flag that assumes finite values: the norms must still show a NaN or inf entry.
@@ -395,6 +436,20 @@ def kernels() -> dict:
         for d in range(x.shape[0]):
             acc += np.float64(x[d]) * np.float64(y[d])
         return acc
+
+    @numba.njit(cache=True, nogil=True, boundscheck=False, parallel=True, fastmath={"reassoc", "contract"})
+    def _norm_bounds_par(X, f):
+        """``_norm_bounds`` with rows on parallel threads."""
+        out = np.empty(X.shape[0], np.float64)
+        for r in numba.prange(X.shape[0]):
+            out[r] = np.sqrt(_dot64(X[r], X[r])) * f
+        return out
+
+    @njit
+    def _norms(X, f, P):
+        """``_norm_bounds``, on parallel threads when ``P`` > 1 (the small route's thin shapes: 4096 rows of
+        256 dims cost ~0.15 ms per side)."""
+        return _norm_bounds_par(X, f) if P > 1 else _norm_bounds(X, f)
 
     @njit
     def _exact(at, bt, as_, bs, two, i, j):
@@ -435,7 +490,7 @@ def kernels() -> dict:
         return arg
 
     @njit
-    def small_mnn(at, bt, as_, bs, gt, gs, two, g_t, g_s):
+    def small_mnn(at, bt, as_, bs, gt, gs, two, g_t, g_s, P):
         """Exact MNN of one small pair from its float32 GEMM outputs gt (= at·btᵀ), gs (= as·bsᵀ; used when
         ``two``), in one compiled call: per-row norm bounds (which also find non-finite rows), the rigorous
         float32 windows of ``matching._windows`` (``g_t``/``g_s``: each GEMM's relative error bound γ_D, plus
@@ -448,14 +503,14 @@ def kernels() -> dict:
         u = 2.0 ** -24
         Dt, Ds = at.shape[1], as_.shape[1]
         empty = np.zeros(0, np.int64)
-        na = _norm_bounds(at, 1 + 2 * Dt * u + 1e-6) * (1 + g_t)   # ‖ã‖ bounds (float32 GEMM: ã = a)
-        nb = _norm_bounds(bt, 1 + 2 * Dt * u + 1e-6) * (1 + g_t)
+        na = _norms(at, 1 + 2 * Dt * u + 1e-6, P) * (1 + g_t)   # ‖ã‖ bounds (float32 GEMM: ã = a)
+        nb = _norms(bt, 1 + 2 * Dt * u + 1e-6, P) * (1 + g_t)
         mx_a, mx_b = na.max(), nb.max()
         w_row = np.empty(n0, np.float64)
         w_col = np.empty(n1, np.float64)
         if two:
-            sa = _norm_bounds(as_, 1 + 2 * Ds * u + 1e-6)
-            sb = _norm_bounds(bs, 1 + 2 * Ds * u + 1e-6)
+            sa = _norms(as_, 1 + 2 * Ds * u + 1e-6, P)
+            sb = _norms(bs, 1 + 2 * Ds * u + 1e-6, P)
             mx_sa, mx_sb = sa.max(), sb.max()
             if not (_finite(na) and _finite(nb) and _finite(sa) and _finite(sb)):   # a NaN/inf entry
                 return empty, empty, np.zeros(0, np.float32), 2
@@ -482,7 +537,10 @@ def kernels() -> dict:
         row_arg = np.empty((n0, 1), np.int64)
         c1, c2 = np.full(n1, -np.inf, np.float32), np.full(n1, -np.inf, np.float32)
         ca = np.full(n1, -1, np.int32)
-        screen(gt, gs, two, 0, seg, w_row.astype(np.float32), row_arg, c1, c2, ca)
+        if P > 1:                                             # row chunks on P threads (screen_par)
+            screen_par(gt, gs, two, seg, w_row.astype(np.float32), row_arg, c1, c2, ca, P)
+        else:
+            screen(gt, gs, two, 0, seg, w_row.astype(np.float32), row_arg, c1, c2, ca)
         col_arg = np.full(n1, -2, np.int64)                   # -2: not needed yet
         oi, oj, osc = np.empty(n0, np.int64), np.empty(n0, np.int64), np.empty(n0, np.float32)
         n = 0
@@ -504,4 +562,5 @@ def kernels() -> dict:
                 n += 1
         return oi[:n].copy(), oj[:n].copy(), osc[:n].copy(), 0
 
-    return {"product_blocks": product_blocks, "small_mnn": small_mnn, "refine_keep": refine_keep, "candidates": candidates, "screen": screen, "pair_dots": pair_dots}
+    return {"product_blocks": product_blocks, "small_mnn": small_mnn, "refine_keep": refine_keep, "candidates": candidates, "screen": screen, "screen_par": screen_par, "merge_columns": merge_columns, "norm_bounds": _norm_bounds,
+            "pair_dots": pair_dots}

@@ -454,6 +454,10 @@ TINY_EXACT_MAX_ENTRIES = 256 * 256
 #: 12.9 ms (64+152) but 26.2 vs 20.8 ms (256+256); 1024 × 2048 14.3 vs 21.2 (64+152), 25.9 vs 21.5 (256+256):
 #: above 1024² the fast path wins at 256+256 (the reasoning module's size), so the limit stays here
 SMALL_KERNEL_MAX_ENTRIES = 1024 * 1024
+#: ... and from this many entries its screen (product, row top-2, column top-2: the pass that costs as much
+#: as the naive matcher's product and reductions, which torch runs on its threads) runs in row chunks on the
+#: caller's torch threads (``match_kernels`` ``screen_par``; identical results)
+SMALL_PARALLEL_MIN_ENTRIES = 512 * 512
 #: one-vs-many: the padded column count is a multiple of this (zero columns), so that the GEMM shapes of
 #: successive queries repeat — oneDNN builds a kernel per new shape, 7–15 ms per bf16 GEMM on this CPU, and
 #: caches it (the node's 10 retrieved images give a different column count every query)
@@ -780,6 +784,16 @@ def _bf16_blocks(raws: list[torch.Tensor], nreal: int, pad: np.ndarray, G: torch
     return Bc, Bm
 
 
+def _screen_chunks(n0: int, n1: int, threads: int | None = None) -> int:
+    """How many row chunks (threads) the small route's screen runs in: 1 below ``SMALL_PARALLEL_MIN_ENTRIES``
+    similarities or when the caller runs one torch thread, else the caller's torch threads (``threads``, None:
+    ``torch.get_num_threads()``), at most numba's pool and ``n0``."""
+    if n0 * n1 < SMALL_PARALLEL_MIN_ENTRIES:
+        return 1
+    t = torch.get_num_threads() if threads is None else threads
+    return max(1, min(t, match_kernels.max_threads(), n0))
+
+
 def _small_core(A_list, B_list, gemm_threads: int | None = None):
     """Exact MNN of one small pair: the naive matcher's float32 GEMMs (the caller's torch threads, into this
     thread's workspace: no allocation, no page faults, no thread-count switch — measured at 64–256 keypoints,
@@ -799,7 +813,8 @@ def _small_core(A_list, B_list, gemm_threads: int | None = None):
     rel_in = _fp32_gemm_rel_in(dev)
     g = [_gamma(a.shape[1]) + rel_in for a in A_list]
     i, j, sc, status = match_kernels.kernels()["small_mnn"](A_np[0], B_np[0], A_np[-1], B_np[-1], G[0], G[-1],
-                                                             len(A_np) > 1, g[0], g[-1])
+                                                             len(A_np) > 1, g[0], g[-1],
+                                                             _screen_chunks(n0, n1, gemm_threads))
     if status == 2:
         raise _NonFinite()
     if status:
