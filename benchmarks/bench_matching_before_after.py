@@ -4,8 +4,9 @@
 ``semcond_core.matching`` (and the modules it imports) is read with ``git show`` into a temporary package
 ``semcond_core_before``, so both versions run side by side on the same descriptors (``bench matching``'s:
 the fountain pair's XFeat + EfficientNet-Lite0 features, and their 256+256 isometries), interleaved call by
-call (no naive GEMM here: a call right after the earlier matcher pays that matcher's torch thread-count
-switches — the size sweep of ``bench matching`` compares the default with the naive GEMM on their own). Cases: single pairs (square and unequal) and the node's
+call (no naive GEMM in that round-robin: a call right after the earlier matcher pays that matcher's torch
+thread-count switches — ``--naive`` times "after" against the naive GEMM in a second round-robin of their
+own, as the size sweep of ``bench matching`` does). ``--pairs`` picks the single-pair shapes. Cases: single pairs (square and unequal) and the node's
 one-to-many call (``match_one_to_many``, one query against ``REFS`` read-only reference images, strategy
 ``segments``). Every "after" result is checked identical to the "before" one. Writes JSON: per case the
 medians and ``after_over_before``.
@@ -23,6 +24,7 @@ from types import ModuleType
 
 import numpy as np
 
+from benchmarks.bench_matching_screen_threads import parse_shape
 from benchmarks.common import load_average, machine_info, passive_omp_wait, set_threads, time_interleaved, write_json
 
 log = logging.getLogger(__name__)
@@ -55,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     import semcond_core.matching as after
-    from benchmarks.bench_matching import extract_descriptors, isometry, load_pair
+    from benchmarks.bench_matching import extract_descriptors, isometry, load_pair, naive_fp32
 
     repo = Path(__file__).resolve().parents[1]
     load_start = load_average()
@@ -68,16 +70,20 @@ def run(args: argparse.Namespace) -> int:
         for dims, lf in (("64+152", None), ("256+256", lift)):
             d = [{k: (f[k] if lf is None else f[k] @ lf[0 if k == "texture" else 1]).astype(np.float32)
                   for k in ("texture", "semantic")} for f in feats]
-            for n0, n1 in PAIRS:
+            for n0, n1 in args.pairs:
                 x = [torch.from_numpy(np.ascontiguousarray(a)) for a in
                      (d[0]["texture"][:n0], d[1]["texture"][:n1], d[0]["semantic"][:n0], d[1]["semantic"][:n1])]
                 fns = {"before": lambda: before.mnn_match(*x), "after": lambda: after.mnn_match(*x)}
                 same = _same(fns["before"](), fns["after"]())
                 t = time_interleaved(fns, repeats=args.repeats if n0 * n1 <= 1024 ** 2 else max(3, args.repeats // 3))
+                if args.naive:                                # its own round-robin (see the docstring)
+                    t.update(time_interleaved({"naive": lambda: naive_fp32(*x), "after_vs_naive": fns["after"]},
+                                              repeats=args.repeats if n0 * n1 <= 1024 ** 2 else max(3, args.repeats // 3)))
                 rows.append(_row(dims, f"pair {n0}x{n1}", t, same))
                 log.info("%s", rows[-1])
-            rows.append(_one_to_many(dims, d, before, after, args.repeats))
-            log.info("%s", rows[-1])
+            if args.one_to_many:
+                rows.append(_one_to_many(dims, d, before, after, args.repeats))
+                log.info("%s", rows[-1])
     write_json(args.json, {"benchmark": "matching_before_after", "before": args.before,
                            "after": subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True,
                                                    text=True).stdout.strip() + " (+ working tree)",
@@ -108,8 +114,11 @@ def _one_to_many(dims: str, d: list[dict], before: ModuleType, after: ModuleType
 
 
 def _row(dims: str, case: str, t: dict, same: bool) -> dict:
-    return {"dims": dims, "case": case, **{f"{k}_ms": round(v.median_ms, 3) for k, v in t.items()},
-            "after_over_before": round(t["after"].median_ms / t["before"].median_ms, 3), "identical": same}
+    row = {"dims": dims, "case": case, **{f"{k}_ms": round(v.median_ms, 3) for k, v in t.items()},
+           "after_over_before": round(t["after"].median_ms / t["before"].median_ms, 3), "identical": same}
+    if "naive" in t:
+        row["after_over_naive"] = round(t["after_vs_naive"].median_ms / t["naive"].median_ms, 3)
+    return row
 
 
 def main() -> int:
@@ -117,6 +126,10 @@ def main() -> int:
     p.add_argument("--before", required=True, help="git revision of the 'before' matcher")
     p.add_argument("--json", required=True)
     p.add_argument("--repeats", type=int, default=15)
+    p.add_argument("--pairs", type=parse_shape, nargs="+", default=list(PAIRS), help="single pairs, e.g. 256x4096")
+    p.add_argument("--naive", action="store_true",
+                   help="also time 'after' against the naive fp32 GEMM (a separate round-robin per pair)")
+    p.add_argument("--no-one-to-many", dest="one_to_many", action="store_false")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     return run(p.parse_args())
 

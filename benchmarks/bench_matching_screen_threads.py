@@ -33,7 +33,8 @@ SHAPES = ((256, 256), (384, 384), (512, 512), (640, 640), (768, 768), (1024, 102
           (128, 4096), (4096, 256), (512, 2048), (2048, 512))
 
 
-def _shape(s: str) -> tuple[int, int]:
+def parse_shape(s: str) -> tuple[int, int]:
+    """``"256x4096"`` → (256, 4096)."""
     a, b = s.lower().split("x")
     return int(a), int(b)
 
@@ -99,7 +100,7 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--json", required=True)
     p.add_argument("--repeats", type=int, default=60)
-    p.add_argument("--shapes", type=_shape, nargs="+", default=list(SHAPES), help="e.g. 256x4096 384x384")
+    p.add_argument("--shapes", type=parse_shape, nargs="+", default=list(SHAPES), help="e.g. 256x4096 384x384")
     p.add_argument("--omp-active", action="store_true", help="leave OMP_WAIT_POLICY unset (spin, then sleep)")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     return run(p.parse_args())

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
 from contextlib import contextmanager
 from typing import Iterator
 
@@ -53,6 +54,16 @@ def max_threads() -> int:
     """The size of numba's thread pool (1 without numba)."""
     numba = _numba()
     return 1 if numba is None else int(numba.config.NUMBA_NUM_THREADS)
+
+
+@functools.lru_cache(maxsize=1)
+def passive_wait() -> bool:
+    """Whether OpenMP threads sleep at once when idle (``OMP_WAIT_POLICY=PASSIVE``, read once: libgomp reads
+    it when loaded). torch's and numba's OpenMP pools are two libgomp copies here; with the default policy
+    each spins after its parallel regions, and a numba region right after torch's GEMMs fights torch's
+    spinning threads (measured at load ~3 on 2 cores: the small route's 2-thread screen 10-50x slower than
+    1 thread), so the small route parallelises only under the passive policy."""
+    return os.environ.get("OMP_WAIT_POLICY", "").strip().upper() == "PASSIVE"
 
 
 @contextmanager

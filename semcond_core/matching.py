@@ -457,7 +457,7 @@ SMALL_KERNEL_MAX_ENTRIES = 1024 * 1024
 #: ... and from this many entries its screen (product, row top-2, column top-2: the pass that costs as much
 #: as the naive matcher's product and reductions, which torch runs on its threads) runs in row chunks on the
 #: caller's torch threads (``match_kernels`` ``screen_par``; identical results)
-SMALL_PARALLEL_MIN_ENTRIES = 512 * 512
+SMALL_PARALLEL_MIN_ENTRIES = 512 * 1024
 #: one-vs-many: the padded column count is a multiple of this (zero columns), so that the GEMM shapes of
 #: successive queries repeat — oneDNN builds a kernel per new shape, 7–15 ms per bf16 GEMM on this CPU, and
 #: caches it (the node's 10 retrieved images give a different column count every query)
@@ -786,9 +786,10 @@ def _bf16_blocks(raws: list[torch.Tensor], nreal: int, pad: np.ndarray, G: torch
 
 def _screen_chunks(n0: int, n1: int, threads: int | None = None) -> int:
     """How many row chunks (threads) the small route's screen runs in: 1 below ``SMALL_PARALLEL_MIN_ENTRIES``
-    similarities or when the caller runs one torch thread, else the caller's torch threads (``threads``, None:
-    ``torch.get_num_threads()``), at most numba's pool and ``n0``."""
-    if n0 * n1 < SMALL_PARALLEL_MIN_ENTRIES:
+    similarities, when the caller runs one torch thread or when OpenMP threads spin-wait (not
+    ``OMP_WAIT_POLICY=PASSIVE``: ``match_kernels.passive_wait``), else the caller's torch threads (``threads``,
+    None: ``torch.get_num_threads()``), at most numba's pool and ``n0``."""
+    if n0 * n1 < SMALL_PARALLEL_MIN_ENTRIES or not match_kernels.passive_wait():
         return 1
     t = torch.get_num_threads() if threads is None else threads
     return max(1, min(t, match_kernels.max_threads(), n0))

@@ -126,7 +126,7 @@ def test_small_kernel_any_chunk_count_equals_reference(n0, n1):
         np.testing.assert_array_equal(sc, ref.scores)
 
 
-@pytest.mark.parametrize("n0,n1", [(256, 4096), (4096, 256), (700, 700)])
+@pytest.mark.parametrize("n0,n1", [(256, 4096), (4096, 256), (1024, 1024)])
 def test_small_route_one_and_two_threads_identical_to_reference(monkeypatch, n0, n1):
     rng = np.random.default_rng(n0 * 3 + n1)
     t0, t1, s0, s1 = ties(rng, n0, n1)
@@ -147,11 +147,14 @@ def test_small_route_one_and_two_threads_identical_to_reference(monkeypatch, n0,
     finally:
         torch.set_num_threads(cur)
     assert chunks[:2] == [1, 1]                                # one torch thread: the serial screen
-    assert chunks[2:] == [min(2, mk.max_threads())] * 2
+    assert chunks[2:] == [min(2, mk.max_threads()) if mk.passive_wait() else 1] * 2
 
 
-def test_screen_chunks_by_size_and_threads():
+def test_screen_chunks_by_size_threads_and_wait_policy(monkeypatch):
     big = mm.SMALL_PARALLEL_MIN_ENTRIES
+    monkeypatch.setattr(mk, "passive_wait", lambda: False)   # spinning OpenMP threads: always serial
+    assert mm._screen_chunks(64, 4 * big, 2) == 1
+    monkeypatch.setattr(mk, "passive_wait", lambda: True)
     assert mm._screen_chunks(64, big // 64 - 1, 2) == 1       # below the crossover: serial
     assert mm._screen_chunks(64, big // 64, 1) == 1           # the caller asked for one thread
     assert mm._screen_chunks(64, big // 64, 2) == min(2, mk.max_threads())
