@@ -17,6 +17,12 @@ ops (identical results). Kernels are compiled on first use and cached on disk by
   row and segment the maximum and whether it is the only entry within the row's error window, per column
   the best and second best — one pass of vectorised reductions and branch-free selects, where torch's
   column arg-max alone costs more than the GEMMs.
+* ``screen_par`` — ``screen`` in row chunks on parallel threads, each chunk with its own column best /
+  second best / first row of the best, folded serially in row order (``merge_columns``: ties keep the
+  earlier, lower row; a tie of bests counts as the second best), so row and column results are identical
+  to one serial pass; the small route runs it (and its norm bounds on threads) from
+  ``matching.SMALL_PARALLEL_MIN_ENTRIES`` similarities when the caller runs several torch threads under
+  ``OMP_WAIT_POLICY=PASSIVE`` (:func:`passive_wait`).
 * ``small_mnn`` — everything of :func:`semcond_core.matching._small_core` after its two float32 GEMMs in one
   call (norm bounds, windows, ``screen``, exact values inside the windows of undecided rows/columns, mutual
   check, scores). Its float64 norm and dot reductions are compiled with ``fastmath={"reassoc", "contract"}``

@@ -49,7 +49,9 @@ pair of at most ``SMALL_KERNEL_MAX_ENTRIES`` similarities (any shape: 1024 × 10
 ``small_f32`` — :func:`mnn_match` goes straight to :func:`_small_core`: the naive matcher's two float32
 GEMMs (the caller's threads, into a reused buffer), then one compiled call (norm bounds that also find
 NaN/inf rows, windows, screen, exact values inside the windows of the few undecided rows and columns, mutual
-check, exact scores); NaN/inf rows or a float32 overflow risk send the call to the general path. Otherwise
+check, exact scores); from ``SMALL_PARALLEL_MIN_ENTRIES`` similarities its screen and norm bounds run in row
+chunks on the caller's torch threads (identical results; serial at one thread, and under OpenMP's default
+spin-waiting, see :func:`match_kernels.passive_wait`); NaN/inf rows or a float32 overflow risk send the call to the general path. Otherwise
 problems of at most ``TINY_EXACT_MAX_ENTRIES`` similarities run the exact float64 path; ``screen_f32``
 (:func:`_screen_core`) is kept for explicit use; problems of at most ``SMALL_EXACT_MAX_ENTRIES`` run the
 exact float64 path (below that the fast path's fixed bookkeeping costs more than it saves); larger ones the
@@ -458,6 +460,11 @@ SMALL_KERNEL_MAX_ENTRIES = 1024 * 1024
 #: as the naive matcher's product and reductions, which torch runs on its threads) runs in row chunks on the
 #: caller's torch threads (``match_kernels`` ``screen_par``; identical results)
 SMALL_PARALLEL_MIN_ENTRIES = 512 * 1024
+#: ... and wide single pairs (n1 >= 2·n0) of at least this many rows are solved transposed (n1 × n0; same
+#: results): the float32 GEMM with the long side as its output rows measured faster (round-robin in random
+#: order, load ~7: 256 × 4096 tall / wide 0.67 at 256 dims, 0.84 at 64; 512 × 2048 0.67; whole matcher
+#: 0.80–0.86 at 256 × 4096, 0.74–0.84 at 256 × 2048, 0.87–0.94 at 512 × 2048), not at 64–128 rows (1.00–1.09)
+SMALL_TRANSPOSE_MIN_ROWS = 192
 #: one-vs-many: the padded column count is a multiple of this (zero columns), so that the GEMM shapes of
 #: successive queries repeat — oneDNN builds a kernel per new shape, 7–15 ms per bf16 GEMM on this CPU, and
 #: caches it (the node's 10 retrieved images give a different column count every query)
@@ -803,7 +810,26 @@ def _small_core(A_list, B_list, gemm_threads: int | None = None):
     values of the entries inside the windows of the few undecided rows and columns, mutual check, exact
     scores — in one compiled call (``match_kernels`` ``small_mnn``). Same return as ``_exact_core`` (one segment); raises
     :class:`_Fallback` when float32 could overflow and :class:`_NonFinite` when a row holds a NaN or inf.
-    ``gemm_threads``: run the GEMMs with this many torch threads (None: as the caller)."""
+    ``gemm_threads``: run the GEMMs with this many torch threads (None: as the caller). Wide shapes
+    (:func:`_small_transposed`) are solved as B vs A and swapped back: mutual pairs, the lowest-index rule
+    on both sides and the exact scores are symmetric, so the result is the same."""
+    n0, n1 = A_list[0].shape[0], B_list[0].shape[0]
+    if _small_transposed(n0, n1):
+        (j, i, sc), = _small_oriented(B_list, A_list, gemm_threads)
+        o = np.argsort(i)
+        return [(i[o], j[o], sc[o])]
+    return _small_oriented(A_list, B_list, gemm_threads)
+
+
+def _small_transposed(n0: int, n1: int) -> bool:
+    """Whether the small route solves n0 × n1 as n1 × n0: wide shapes of at least ``SMALL_TRANSPOSE_MIN_ROWS``
+    rows, ``n1 >= 2·n0`` and ``SMALL_PARALLEL_MIN_ENTRIES`` entries — the float32 GEMMs with the long side as
+    their output rows were faster there (see the constant)."""
+    return n0 >= SMALL_TRANSPOSE_MIN_ROWS and n1 >= 2 * n0 and n0 * n1 >= SMALL_PARALLEL_MIN_ENTRIES
+
+
+def _small_oriented(A_list, B_list, gemm_threads: int | None = None):
+    """:func:`_small_core` without the orientation choice."""
     n0, n1 = A_list[0].shape[0], B_list[0].shape[0]
     dev = A_list[0].device
     with _threads(gemm_threads) if gemm_threads else contextlib.nullcontext():

@@ -159,3 +159,36 @@ def test_screen_chunks_by_size_threads_and_wait_policy(monkeypatch):
     assert mm._screen_chunks(64, big // 64, 1) == 1           # the caller asked for one thread
     assert mm._screen_chunks(64, big // 64, 2) == min(2, mk.max_threads())
     assert mm._screen_chunks(1, 4 * big, 8) == 1              # never more chunks than rows
+
+
+@pytest.mark.parametrize("n0,n1", [(256, 2048), (200, 2700)])
+def test_wide_pairs_solved_transposed_equal_reference(monkeypatch, n0, n1):
+    """Wide pairs run as B vs A and are swapped back: ties on both sides (duplicate rows of either image),
+    one-ulp near-ties, one branch and ``min_score`` all come out as the definition says."""
+    rng = np.random.default_rng(n0 + n1)
+    t0, t1, s0, s1 = ties(rng, n0, n1)
+    seen = []
+    real = mm._small_oriented
+    monkeypatch.setattr(mm, "_small_oriented",
+                        lambda A, B, *a: seen.append((A[0].shape[0], B[0].shape[0])) or real(A, B, *a))
+    assert mm._small_transposed(n0, n1)
+    ref = mnn_reference(t0, t1, s0, s1)
+    cut = float(np.median(ref.scores))
+    cases = [(mnn_match(t0, t1, s0, s1), ref),
+             (mnn_match(t0, t1, s0, s1, MatcherConfig(min_score=cut)), mnn_reference(t0, t1, s0, s1, min_score=cut)),
+             (mnn_match(t0, t1, config=MatcherConfig(mode="texture")),
+              mnn_reference(t0, t1, mode="texture"))]
+    for got, want in cases:
+        assert len(want) > 3
+        np.testing.assert_array_equal(got.idx0, want.idx0)
+        np.testing.assert_array_equal(got.idx1, want.idx1)
+        np.testing.assert_array_equal(got.scores, want.scores)
+    assert seen == [(n1, n0)] * len(cases)
+
+
+def test_orientation_by_shape():
+    assert mm._small_transposed(256, 4096) and mm._small_transposed(512, 2048)
+    assert not mm._small_transposed(4096, 256)                # tall already
+    assert not mm._small_transposed(128, 4096)                # too few rows (measured no faster)
+    assert not mm._small_transposed(1024, 1024) and not mm._small_transposed(600, 1100)
+    assert not mm._small_transposed(192, 400)                 # below the parallel crossover
