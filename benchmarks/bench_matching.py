@@ -240,7 +240,7 @@ def bench_matching(feats: list[dict], repeats: int, dims_label: str, lift: tuple
 
 #: square sizes of the sweep, and unequal shapes (query × reference keypoints)
 SWEEP_KEYPOINTS = (64, 128, 256, 384, 512, 640, 768, 1024, 1536, 2048, 3072, 4096)
-SWEEP_UNEQUAL = ((512, 2048), (2048, 512), (256, 4096), (4096, 256), (1024, 4096), (4096, 1024))
+SWEEP_UNEQUAL = ((512, 2048), (2048, 512), (256, 4096), (4096, 256), (128, 4096), (1024, 4096), (4096, 1024))
 #: the other variants (exact, each first stage, no numba) are timed on these square sizes of 64+152 only
 SWEEP_VARIANTS_MAX = 2048
 
