@@ -251,7 +251,9 @@ def _sweep_repeats(entries: int, repeats: int) -> int:
         return 8 * repeats
     if entries <= 512 * 512:
         return 3 * repeats
-    return repeats if entries <= 1024 * 1024 else max(3, repeats // 3)
+    # 512²–1024² (the thin shapes 256 × 4096, 128 × 4096 ...: ~5–15 ms a call): 4× (60 rounds at the default
+    # 15), since one load burst moved a 15-round median by 40 % on this shared CPU
+    return 4 * repeats if entries <= 1024 * 1024 else max(3, repeats // 3)
 
 
 def size_sweep(feats: list[dict], repeats: int, device: str = "cpu",

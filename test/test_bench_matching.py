@@ -31,6 +31,6 @@ def test_sweep_summary_reports_identity_when_every_row_has_it():
 def test_sweep_repeats_more_rounds_where_cheap():
     assert _sweep_repeats(64 * 64, 15) == 120
     assert _sweep_repeats(512 * 512, 15) == 45
-    assert _sweep_repeats(1024 * 1024, 15) == 15
+    assert _sweep_repeats(1024 * 1024, 15) == 60
     assert _sweep_repeats(4096 * 4096, 15) == 5
     assert _sweep_repeats(4096 * 4096, 3) == 3
