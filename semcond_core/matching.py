@@ -458,13 +458,17 @@ TINY_EXACT_MAX_ENTRIES = 256 * 256
 SMALL_KERNEL_MAX_ENTRIES = 1024 * 1024
 #: ... and from this many entries its screen (product, row top-2, column top-2: the pass that costs as much
 #: as the naive matcher's product and reductions, which torch runs on its threads) runs in row chunks on the
-#: caller's torch threads (``match_kernels`` ``screen_par``; identical results)
-SMALL_PARALLEL_MIN_ENTRIES = 512 * 1024
-#: ... and wide single pairs (n1 >= 2·n0) of at least this many rows are solved transposed (n1 × n0; same
+#: caller's torch threads (``match_kernels`` ``screen_par``; identical results). Measured 2-thread / 1-thread
+#: pass (``bench_matching_screen_threads``, fountain descriptors, 60 rounds): load 3.2–4.4: 0.73–0.76 at
+#: 256 × 4096, 0.79–0.84 at 1024², 0.86–0.93 at 4096 × 256, 0.90–0.92 at 128 × 4096, ~1.0 at 768², 1.08–1.11
+#: at 640²; load 4.4–5.8: 0.87–1.0 at 1M entries but 1.05–1.06 at 128 × 4096, so the limit sits above it
+SMALL_PARALLEL_MIN_ENTRIES = 768 * 1024
+#: ... and wide single pairs (n1 >= 2·n0, at least ``SMALL_TRANSPOSE_MIN_ENTRIES``) of at least this many rows are solved transposed (n1 × n0; same
 #: results): the float32 GEMM with the long side as its output rows measured faster (round-robin in random
 #: order, load ~7: 256 × 4096 tall / wide 0.67 at 256 dims, 0.84 at 64; 512 × 2048 0.67; whole matcher
 #: 0.80–0.86 at 256 × 4096, 0.74–0.84 at 256 × 2048, 0.87–0.94 at 512 × 2048), not at 64–128 rows (1.00–1.09)
 SMALL_TRANSPOSE_MIN_ROWS = 192
+SMALL_TRANSPOSE_MIN_ENTRIES = 512 * 1024
 #: one-vs-many: the padded column count is a multiple of this (zero columns), so that the GEMM shapes of
 #: successive queries repeat — oneDNN builds a kernel per new shape, 7–15 ms per bf16 GEMM on this CPU, and
 #: caches it (the node's 10 retrieved images give a different column count every query)
@@ -823,9 +827,9 @@ def _small_core(A_list, B_list, gemm_threads: int | None = None):
 
 def _small_transposed(n0: int, n1: int) -> bool:
     """Whether the small route solves n0 × n1 as n1 × n0: wide shapes of at least ``SMALL_TRANSPOSE_MIN_ROWS``
-    rows, ``n1 >= 2·n0`` and ``SMALL_PARALLEL_MIN_ENTRIES`` entries — the float32 GEMMs with the long side as
+    rows, ``n1 >= 2·n0`` and ``SMALL_TRANSPOSE_MIN_ENTRIES`` entries — the float32 GEMMs with the long side as
     their output rows were faster there (see the constant)."""
-    return n0 >= SMALL_TRANSPOSE_MIN_ROWS and n1 >= 2 * n0 and n0 * n1 >= SMALL_PARALLEL_MIN_ENTRIES
+    return n0 >= SMALL_TRANSPOSE_MIN_ROWS and n1 >= 2 * n0 and n0 * n1 >= SMALL_TRANSPOSE_MIN_ENTRIES
 
 
 def _small_oriented(A_list, B_list, gemm_threads: int | None = None):

@@ -191,4 +191,4 @@ def test_orientation_by_shape():
     assert not mm._small_transposed(4096, 256)                # tall already
     assert not mm._small_transposed(128, 4096)                # too few rows (measured no faster)
     assert not mm._small_transposed(1024, 1024) and not mm._small_transposed(600, 1100)
-    assert not mm._small_transposed(192, 400)                 # below the parallel crossover
+    assert not mm._small_transposed(192, 400)                 # too few entries (unmeasured)
