@@ -11,7 +11,8 @@ matching``'s fountain descriptors, 64+152 and their 256+256 isometries), interle
   fp32 GEMM matcher (``bench_matching.naive_fp32``), ``auto_over_naive`` (> 1: slower than naive).
 
 Every kernel result is checked identical between the two chunk counts, and the default's to
-``mnn_reference``. ``--omp-active`` leaves ``OMP_WAIT_POLICY`` unset (OpenMP's default spin-then-sleep),
+``mnn_reference``; ``memory``: peak RSS and its growth during one parallel kernel call and one default call
+(``benchmarks.common.measure_peak_rss``; the GEMM outputs live in the matcher's reused workspace). ``--omp-active`` leaves ``OMP_WAIT_POLICY`` unset (OpenMP's default spin-then-sleep),
 to see the interaction of torch's and numba's thread pools (two libgomp copies, one pool each). Writes
 JSON with the load average before and after.
 """
@@ -24,7 +25,8 @@ import sys
 
 import numpy as np
 
-from benchmarks.common import load_average, machine_info, passive_omp_wait, set_threads, time_interleaved, write_json
+from benchmarks.common import (load_average, machine_info, measure_peak_rss, passive_omp_wait, set_threads,
+                               time_interleaved, write_json)
 
 log = logging.getLogger(__name__)
 
@@ -83,7 +85,9 @@ def run(args: argparse.Namespace) -> int:
                    **{f"{k}_ms": round(v.median_ms, 4) for k, v in t.items()},
                    "parallel_over_serial": round(t["kernel_parallel"].median_ms / t["kernel_serial"].median_ms, 3),
                    "auto_over_naive": round(t["auto"].median_ms / t["naive"].median_ms, 3),
-                   "chunks_identical": same, "auto_identical_to_reference": exact}
+                   "chunks_identical": same, "auto_identical_to_reference": exact,
+                   "memory": {"kernel_parallel": measure_peak_rss(kern[THREADS]),
+                              "auto": measure_peak_rss(lambda: mm.mnn_match(*x))}}
             rows.append(row)
             log.info("%s", row)
     worst = max(rows, key=lambda r: r["auto_over_naive"])
