@@ -579,5 +579,5 @@ def kernels() -> dict:
                 n += 1
         return oi[:n].copy(), oj[:n].copy(), osc[:n].copy(), 0
 
-    return {"product_blocks": product_blocks, "small_mnn": small_mnn, "refine_keep": refine_keep, "candidates": candidates, "screen": screen, "screen_par": screen_par, "merge_columns": merge_columns, "norm_bounds": _norm_bounds,
+    return {"product_blocks": product_blocks, "small_mnn": small_mnn, "refine_keep": refine_keep, "candidates": candidates, "screen": screen, "screen_par": screen_par, "merge_columns": merge_columns,
             "pair_dots": pair_dots}
