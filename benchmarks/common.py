@@ -217,17 +217,16 @@ def _json_default(o: Any) -> Any:
 
 def passive_omp_wait() -> dict[str, Any]:
     """Make OpenMP threads sleep instead of spin at barriers (``OMP_WAIT_POLICY=PASSIVE``), unless the
-    user set a policy. It only takes effect before torch (libgomp) is loaded, and it is inherited by the
-    subprocesses started afterwards. On a 2-core machine shared with another CPU-bound process, the
-    default spin-waiting of 2 intra-op threads made inference 4–10× slower (each thread spins while its
-    partner is descheduled); a quiet machine hardly notices the difference. Returns what is in effect."""
-    loaded = "torch" in sys.modules
-    user = os.environ.get("OMP_WAIT_POLICY")
-    if user is None and not loaded:
-        os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
-    return {"omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default (spin, then sleep)"),
-            "set_by_benchmark": user is None and not loaded,
-            "effective_in_this_process": not loaded or user is not None}
+    user set a policy: the product's entry points do the same (:mod:`semcond_core.omp_wait`). It only takes
+    effect before torch (libgomp) is loaded, and it is inherited by the subprocesses started afterwards. On a
+    2-core machine shared with another CPU-bound process, the default spin-waiting of 2 intra-op threads made
+    inference 4–10× slower (each thread spins while its partner is descheduled); a quiet machine hardly
+    notices the difference. Returns what is in effect."""
+    from semcond_core.omp_wait import prefer_passive_wait
+
+    state = prefer_passive_wait()
+    return {"omp_wait_policy": state["omp_wait_policy"], "set_by_benchmark": state["set_here"],
+            "effective_in_this_process": state["effective_in_this_process"]}
 
 
 def script_setup(threads: int = 2) -> None:

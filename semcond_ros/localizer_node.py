@@ -702,6 +702,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if _wants_help(argv):
         print(USAGE)
         return 0
+    from semcond_core.omp_wait import prefer_passive_wait
+
+    prefer_passive_wait()              # before pycolmap / torch / numba load libgomp (semcond_core.omp_wait)
 
     stop = threading.Event()
     starting = [True]
