@@ -48,9 +48,10 @@ VARIANTS: dict[str, VerificationConfig] = {
     "margin1.3": VerificationConfig(min_margin=1.3, whole_map=False),
     "support-only": VerificationConfig(whole_map=False),             # the default before the whole-map scoring
     "per-image": VerificationConfig(min_group_shared=10 ** 9),       # one hypothesis per retrieved image
-    "previous": VerificationConfig(min_rival_contradiction_rate=0.0, min_distinct=0),  # the default before #11b
-    "rival-rate": VerificationConfig(min_distinct=0),                  # … + the contradicted-rival margin rule
-    "default": VerificationConfig(),                                   # … + the distinct-evidence rule
+    "previous": VerificationConfig(min_rival_contradiction_rate=0.0, min_distinct=0, distinct_pass=False),  # before #11b
+    "rival-rate": VerificationConfig(min_distinct=0, distinct_pass=False),  # … + the contradicted-rival margin rule
+    "no-distinct-pass": VerificationConfig(distinct_pass=False),       # … + the distinct-evidence rule (session 7)
+    "default": VerificationConfig(),                                   # … + the distinct-points second pass
     "refined": VerificationConfig(refine_hypotheses=True),
     "extra10": VerificationConfig(extra_images=10),
     "refined+extra10": VerificationConfig(refine_hypotheses=True, extra_images=10),
@@ -199,6 +200,7 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
     why: dict[str, dict] = {k: {} for k in variants}
     ms: dict[str, list] = {k: [] for k in variants}
     stage: dict[str, list] = {k: [] for k in variants}
+    second: dict[str, list] = {k: [] for k in variants}     # the distinct-points pass's ms, on the frames it ran
     extract_ms = []
     query_feats = []
     for im in queries:
@@ -211,6 +213,7 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
             res = loc.localize_features(feats, im.camera)
             ms[k].append((time.perf_counter() - t) * 1e3)
             stage[k].append(res.timings_ms.get("verify", 0.0))
+            second[k].append(res.timings_ms.get("distinct_pass"))
             if res.success:
                 est[k][im.name] = res.pose
                 cov[k][im.name] = res.covariance
@@ -236,6 +239,11 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
             "within_3sigma_fraction": j["within_3sigma_fraction"],
             "nees_correct_p50_p90": [float(np.percentile(nees_ok, q)) for q in (50, 90)] if nees_ok else None,
             "localize_ms_median": float(np.median(ms[k])), "verify_ms_median": float(np.median(stage[k])),
+            "distinct_pass_runs": sum(x is not None for x in second[k]),
+            "distinct_pass_ms_median_when_run": float(np.median([x for x in second[k] if x is not None]))
+            if any(x is not None for x in second[k]) else 0.0,
+            "localize_ms_when_distinct_pass_ran": float(np.median([m for m, x in zip(ms[k], second[k]) if x is not None]))
+            if any(x is not None for x in second[k]) else 0.0,
             "total_ms_median": total, "latency_ratio_vs_today": total / base_total if base_total else None,
             "refusals": sorted({r.split(":")[0] for r in why[k].values()}),
             "failed": why[k],

@@ -189,6 +189,12 @@ class MapPoints:
             done[todo] = True
         return twin[want]
 
+    def twin_index(self, min_similarity: float, separation: float) -> tuple[np.ndarray, np.ndarray]:
+        """(twin, computed) bool per point for this setting as indexed so far by :meth:`twins` (copies)."""
+        twin, done = self._twins.get((float(min_similarity), float(separation)),
+                                     (np.zeros(len(self.xyz), bool), np.zeros(len(self.xyz), bool)))
+        return twin.copy(), done.copy()
+
     def similarity(self, rows: np.ndarray, features: Features, kp: np.ndarray) -> np.ndarray:
         """C_f between map points ``rows`` and query keypoints ``kp`` (pairwise, same length)."""
         qt = np.asarray(features.desc_texture[kp], np.float32)

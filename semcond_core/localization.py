@@ -26,6 +26,8 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .correspondence import CorrespondenceMatcher
+from .distinct_hypothesis import SOURCE as DISTINCT_SOURCE
+from .distinct_hypothesis import DistinctPointsSource
 from .errors import DatasetError, InputError
 from .guided import GuidedScore, MapPoints, guided_score
 from .keypoint_grid import KeypointGrid
@@ -84,6 +86,7 @@ class Localizer:
         self.verifier = Verifier(config.verification)
         self._matcher = CorrespondenceMatcher(bundle, method, config.matching)
         self._map_points: MapPoints | None = None
+        self._distinct: DistinctPointsSource | None = None
 
     @classmethod
     def from_map(cls, map_dir: str | Path, config: LocalizerConfig = LocalizerConfig()) -> "Localizer":
@@ -304,10 +307,20 @@ class Localizer:
                     t_cov = time.perf_counter()
                     merged_cov.append(self._covariance(pose, p2d[inl], p3d[inl], camera))
                     idle_ms[0] += (time.perf_counter() - t_cov) * 1e3
-            verify = lambda prior_matches=None: self.verifier.verify(  # noqa: E731
-                groups, features.keypoints, camera, self.bundle.points_xyz, solve, pose, self._shared_points, scorer,
-                choose, extra_groups, prepared=prepared, prior=prior_matches, idle=idle)
+            added: list[tuple[str, ImageMatches]] = []     # the second pass's distinct-points matches
+
+            def verify(prior_matches: ImageMatches | None = None):
+                return self.verifier.verify(groups, features.keypoints, camera, self.bundle.points_xyz, solve, pose,
+                                            self._shared_points, scorer, choose, extra_groups, prepared=prepared,
+                                            prior=prior_matches, idle=idle, added=added)
             verdict = verify()
+            if not verdict.accepted and vcfg.distinct_pass and vcfg.whole_map and verdict.reason.startswith("ambiguous"):
+                t_pass = time.perf_counter()     # the true place may be retrieved yet in no hypothesis (distinct_hypothesis)
+                matches = self._distinct_source().matches(features, camera)
+                if matches is not None:
+                    added.append((DISTINCT_SOURCE, matches))
+                    verdict = self._with_distinct_points(verify, matches)
+                timings["distinct_pass"] = (time.perf_counter() - t_pass) * 1e3
             if not verdict.accepted and prior_source is not None and verdict.reason.startswith("ambiguous"):
                 t_prior = time.perf_counter()
                 matches = prior_source(features, camera)     # None: no recent prior, or too few matches
@@ -355,6 +368,20 @@ class Localizer:
         """The Jacobian covariance of ``pose`` on its inliers (before the verdict's factor)."""
         return pose_covariance(pose, p2d, p3d, camera,
                                loss_scale=self._refine_options.loss_function_scale if self.config.refine else None)
+
+    @staticmethod
+    def _with_distinct_points(verify: Callable, matches: ImageMatches):
+        """The verdict once the distinct-points ``matches`` are weighed too (already in ``verify``'s sources): the same
+        rules decide; a refusal says that they were weighed."""
+        again = verify()
+        if again.accepted:
+            return again
+        return replace(again, reason=f"{again.reason} [with the map's distinct points ({len(matches.q)} matches)]")
+
+    def _distinct_source(self) -> DistinctPointsSource:
+        if self._distinct is None:
+            self._distinct = DistinctPointsSource(self)
+        return self._distinct
 
     @staticmethod
     def _with_prior_source(verify: Callable, matches: ImageMatches):

@@ -98,6 +98,8 @@ class VerificationConfig:
                                           # (guided.MapPoints.twins) …
     min_distinct_fraction: float = 0.5    # … unless they are at least this share of its matched points (few
                                           # matches, but not of repeated structure: weak evidence, not ambiguous)
+    distinct_pass: bool = True            # an ``ambiguous`` refusal is weighed again with one more hypothesis from
+                                          # the map's twin-free points (semcond_core.distinct_hypothesis)
     # geometric sanity
     min_spread: float = 0.0               # share of 4×4 image cells holding an inlier; 0 = off
     max_median_residual_px: float | None = None
@@ -386,7 +388,8 @@ class Verifier:
                merged_pose: Pose, shared: Callable[[int], dict[int, int]],
                guided: Callable[[Pose], GuidedScore] | None = None, choose: Chooser | None = None,
                extra: Sequence[ImageMatches] = (), prepared: PreparedHypotheses | None = None,
-               prior: ImageMatches | None = None, idle: Callable[[], None] | None = None) -> Verdict:
+               prior: ImageMatches | None = None, idle: Callable[[], None] | None = None,
+               added: Sequence[tuple[str, ImageMatches]] = ()) -> Verdict:
         """Score the merged pose and one PnP hypothesis per covisibility group of the retrieved images
         on all candidate correspondences; accept the best only when it clearly beats every disagreeing
         one (see module doc); ``guided`` scores a pose against the whole map (:mod:`semcond_core.guided`).
@@ -397,10 +400,12 @@ class Verifier:
         like the others, and one more hypothesis (source ``prior``) weighed next to the retrieval-based ones.
         ``idle``: the caller's own work for the merged pose (its covariance), run while this thread would wait for
         running group PnPs when the merged pose leads (after the leader's work; not at all when nothing has to be
-        waited for or a group leads, which would likely waste it)."""
+        waited for or a group leads, which would likely waste it). ``added``: more (source, matches) of the same kind as
+        ``prior`` — candidates, and one hypothesis each named by its source (the localizer's second pass of an
+        ``ambiguous`` refusal: the map's distinct points, :mod:`semcond_core.distinct_hypothesis`)."""
         cfg = self.config
-        added = [prior] if prior is not None else []
-        cands = Candidates.of(list(groups) + list(extra) + added, keypoints, points_xyz)
+        added = ([("prior", prior)] if prior is not None else []) + list(added)
+        cands = Candidates.of(list(groups) + list(extra) + [m for _, m in added], keypoints, points_xyz)
         early = _Early()
         if self.pool.threads > 1:   # while group PnPs are still running, the caller's idle thread starts the
             # leader's work (its whole-map score, a group leader's re-solve): used only if it still wins
@@ -410,7 +415,7 @@ class Verifier:
                     idle()
             early.start = start
         hyps = self.hypotheses(groups, cands, keypoints, camera, points_xyz, solve, merged_pose, shared, extra,
-                               prepared, prior, early.start)
+                               prepared, early.start, added)
         hyps.sort(key=lambda h: -h.support)
         win = hyps[0]
         rivals = [h for h in hyps[1:] if not self._agree(h, win)]
@@ -521,13 +526,14 @@ class Verifier:
                    solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
                    merged_pose: Pose, shared: Callable[[int], dict[int, int]],
                    extra: Sequence[ImageMatches] = (), prepared: PreparedHypotheses | None = None,
-                   prior: ImageMatches | None = None,
-                   waiting: Callable[[Hypothesis], None] | None = None) -> list[Hypothesis]:
+                   waiting: Callable[[Hypothesis], None] | None = None,
+                   added: Sequence[tuple[str, ImageMatches]] = ()) -> list[Hypothesis]:
         """The merged pose and one PnP pose per covisibility group of ``groups``' map images (and, apart,
-        of ``extra``'s, and of the ``prior``-guided matches), each scored on all candidate correspondences
+        of ``extra``'s, and of each ``added`` source's matches), each scored on all candidate correspondences
         ``cands`` (``prepared``: the group PnPs already submitted by :meth:`prepare` for the same arguments).
         The group results are scored as they finish (the list keeps the group order); ``waiting(leader)`` is
-        called once, with the best hypothesis so far, when the first wait for a running PnP begins."""
+        called once, with the best hypothesis so far, when the first wait for a running PnP begins. ``added``: (source,
+        matches) whose PnP is one more hypothesis each (source ``prior``: the tracking prior's guided matches)."""
         cfg = self.config
         if prepared is None:
             prepared = self.prepare(groups, keypoints, points_xyz, solve, shared, extra)
@@ -546,10 +552,11 @@ class Verifier:
                     slots[i] = cands.hypothesis(ret[0], prepared.sources[i], camera, cfg.support_px)
             todo = [i for i in todo if i not in ready]
         hyps = [merged] + [h for h in slots if h is not None]
-        if prior is not None and len(prior.q) >= cfg.min_group_matches:
-            ret = solve(keypoints[prior.q].astype(np.float64), points_xyz(prior.pids), False)
-            if ret is not None:
-                hyps.append(cands.hypothesis(ret[0], "prior", camera, cfg.support_px))
+        for source, m in added:
+            if len(m.q) >= cfg.min_group_matches:
+                ret = solve(keypoints[m.q].astype(np.float64), points_xyz(m.pids), False)
+                if ret is not None:
+                    hyps.append(cands.hypothesis(ret[0], source, camera, cfg.support_px))
         return hyps
 
     def prepare(self, groups: Sequence[ImageMatches], keypoints: np.ndarray,
