@@ -1,8 +1,8 @@
 """Is the true place among the retrieved map images? Per query of a scene (refused ones first).
 
 ``python -m benchmarks.retrieval_misses --scene NAME=DATASET@MAP_FRAMES@QUERY_FRAMES ... --json OUT``
-(maps built or reused in ``--work``, as ``bench_verification``). For every query, localized with the default
-verification:
+(maps built or reused in ``--work``, as ``bench_verification``). For every query, localized with ``--variant``'s
+verification (default ``no-distinct-pass``: the default before the second pass this measurement led to):
 
 * the *true-place images*: map images that observe at least ``--min-shared`` (the covisibility grouping's 15) of
   the map points the query matches at its ground-truth pose on the whole map (``guided.guided_score``'s
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .bench_verification import _build_map, explain
+from .bench_verification import VARIANTS, _build_map, explain
 from .common import load_average, peak_rss_mb
 
 log = logging.getLogger(__name__)
@@ -104,7 +104,7 @@ def query_record(loc, feats, camera, gt, name: str, reason: str, min_shared: int
 
 
 def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int, min_shared: int,
-              oracle_images: int) -> dict:
+              oracle_images: int, variant: str = "no-distinct-pass") -> dict:
     from semcond_core.datasets import load_dataset
     from semcond_core.localization import Localizer, LocalizerConfig
 
@@ -113,7 +113,7 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
     slug = "".join(c if c.isalnum() else "_" for c in f"{dataset}@{map_frames}")[-60:]
     map_dir = work / f"{slug}-{method}-{max_keypoints}"
     _build_map(dataset, map_frames, map_dir, method, max_keypoints)
-    loc = Localizer.from_map(map_dir, LocalizerConfig())
+    loc = Localizer.from_map(map_dir, LocalizerConfig(verification=VARIANTS[variant]))
     queries = load_dataset(query_dataset, query_frames).images
     recs = []
     for im in queries:
@@ -139,7 +139,8 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
                "refused_true_place_at_rank_1_or_2": sum(r["first_true_rank"] is not None and r["first_true_rank"] <= 2
                                                         for r in refused)}
     log.info("%s: %s", name, summary)
-    return {"dataset": dataset, "map_frames": map_frames, "query_frames": query_frames, "summary": summary,
+    return {"dataset": dataset, "map_frames": map_frames, "query_frames": query_frames, "variant": variant,
+            "summary": summary,
             "queries": recs}
 
 
@@ -151,6 +152,9 @@ def main(argv=None) -> int:
     p.add_argument("--max-keypoints", type=int, default=1024)
     p.add_argument("--min-shared", type=int, default=15)
     p.add_argument("--oracle-images", type=int, default=3, help="true-place images added in the oracle run")
+    p.add_argument("--variant", default="no-distinct-pass", choices=sorted(VARIANTS),
+                   help="the verification whose refusals are examined (bench_verification's variants; "
+                        "no-distinct-pass = the default before the distinct-points second pass)")
     p.add_argument("--json", required=True)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -158,7 +162,7 @@ def main(argv=None) -> int:
     for sc in args.scene:
         name, spec = sc.split("=", 1)
         out["scenes"][name] = run_scene(name, spec, Path(args.work), args.method, args.max_keypoints,
-                                        args.min_shared, args.oracle_images)
+                                        args.min_shared, args.oracle_images, args.variant)
         Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
     out["load_average_end"] = load_average()
     out["peak_rss_mb"] = peak_rss_mb()

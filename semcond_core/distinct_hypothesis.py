@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from .guided import GuidedConfig, MapPoints
 from .types import Camera, Features
 from .verification import ImageMatches
 
@@ -47,52 +48,51 @@ class DistinctSourceConfig:
                              f"block_points >= 1, got {self.min_similarity}, {self.min_matches}, {self.block_points}")
 
 
+def distinct_matches(points: MapPoints, features: Features, guided: GuidedConfig,
+                     config: DistinctSourceConfig = DistinctSourceConfig()) -> ImageMatches | None:
+    """Mutual best matches (``C_f`` ≥ ``config.min_similarity``) of the query keypoints to the points of ``points``
+    that have no twin under ``guided``'s setting, among those whose twins are indexed; None below ``min_matches``."""
+    if not config.enabled or len(features) == 0:
+        return None
+    twin, done = points.twin_index(guided.min_similarity, guided.twin_separation)
+    rows = np.flatnonzero(done & ~twin)
+    if not len(rows):
+        return None
+    qt = np.asarray(features.desc_texture, np.float32)
+    qs = np.asarray(features.desc_semantic, np.float32)
+    semantic = bool(points.ds.shape[1]) and qs.shape[1] == points.ds.shape[1]
+    best_kp_sim = np.full(len(features), -np.inf, np.float32)
+    best_kp_row = np.full(len(features), -1, np.int64)     # index into rows
+    best_pt_kp = np.full(len(rows), -1, np.int64)
+    for s in range(0, len(rows), config.block_points):
+        r = rows[s:s + config.block_points]
+        sim = points.dt[r] @ qt.T
+        if semantic:
+            sim *= points.ds[r] @ qs.T
+        best_pt_kp[s:s + len(r)] = np.argmax(sim, axis=1)
+        i = np.argmax(sim, axis=0)
+        v = sim[i, np.arange(sim.shape[1])]
+        better = v > best_kp_sim
+        best_kp_sim[better] = v[better]
+        best_kp_row[better] = s + i[better]
+    kp = np.flatnonzero((best_kp_sim >= config.min_similarity) & (best_kp_row >= 0))
+    kp = kp[best_pt_kp[best_kp_row[kp]] == kp]               # mutual
+    if len(kp) < config.min_matches:
+        log.debug("distinct source: %d mutual matches (< %d)", len(kp), config.min_matches)
+        return None
+    return ImageMatches(DISTINCT_IMAGE, kp.astype(np.int64), points.ids[rows[best_kp_row[kp]]],
+                        best_kp_sim[kp].astype(np.float32))
+
+
 class DistinctPointsSource:
-    """Whole-map matches of a query to the map's twin-free points (module doc); the points come from
-    ``localizer.map_points()`` and its twin index (built in the node's warm-up)."""
+    """:func:`distinct_matches` against a localizer's whole map: its points come from ``localizer.map_points()``
+    and their twin index (built in the node's warm-up)."""
 
     def __init__(self, localizer: Any, config: DistinctSourceConfig = DistinctSourceConfig()) -> None:
         self.localizer = localizer
         self.config = config
 
-    def rows(self) -> np.ndarray:
-        """Map point rows without a twin, among those whose twins are indexed."""
-        points = self.localizer.map_points()
-        g = self.localizer.config.verification.guided
-        twin, done = points.twin_index(g.min_similarity, g.twin_separation)
-        return np.flatnonzero(done & ~twin)
-
     def matches(self, features: Features, camera: Camera) -> ImageMatches | None:
-        """Mutual best matches of the query keypoints to the twin-free points, or None below ``min_matches``."""
-        cfg = self.config
-        if not cfg.enabled or len(features) == 0:
-            return None
-        rows = self.rows()
-        if not len(rows):
-            return None
-        points = self.localizer.map_points()
-        qt = np.asarray(features.desc_texture, np.float32)
-        qs = np.asarray(features.desc_semantic, np.float32)
-        semantic = points.ds.shape[1] and qs.shape[1] == points.ds.shape[1]
-        best_kp_sim = np.full(len(features), -np.inf, np.float32)
-        best_kp_row = np.full(len(features), -1, np.int64)
-        best_pt_kp = np.full(len(rows), -1, np.int64)
-        for s in range(0, len(rows), cfg.block_points):
-            r = rows[s:s + cfg.block_points]
-            sim = points.dt[r] @ qt.T
-            if semantic:
-                sim *= points.ds[r] @ qs.T
-            best_pt_kp[s:s + len(r)] = np.argmax(sim, axis=1)
-            i = np.argmax(sim, axis=0)
-            v = sim[i, np.arange(sim.shape[1])]
-            better = v > best_kp_sim
-            best_kp_sim[better] = v[better]
-            best_kp_row[better] = s + i[better]
-        kp = np.flatnonzero((best_kp_sim >= cfg.min_similarity) & (best_kp_row >= 0))
-        kp = kp[best_pt_kp[best_kp_row[kp]] == kp]               # mutual
-        if len(kp) < cfg.min_matches:
-            log.debug("distinct source: %d mutual matches (< %d)", len(kp), cfg.min_matches)
-            return None
-        return ImageMatches(DISTINCT_IMAGE, kp.astype(np.int64), points.ids[rows[best_kp_row[kp]]],
-                            best_kp_sim[kp].astype(np.float32))
-
+        """The query's mutual matches to the map's twin-free points, or None below ``min_matches``."""
+        return distinct_matches(self.localizer.map_points(), features,
+                                self.localizer.config.verification.guided, self.config)

@@ -309,3 +309,35 @@ def test_whole_map_score_equals_the_reference_on_the_weighed_poses(repeated_scen
             assert guided_score(pose, im.camera, f, points, cfg) == ref, im.name
             n += ref.matched > 0
     assert n >= 8
+
+
+#: repeated-track frame the session-7 default refused although its true place is retrieved (rank 1): the group
+#: holding it also holds the neighbouring places and its PnP lands a poster period off, so no hypothesis lies at
+#: the true place (benchmarks/results/retrieval_misses.json); the distinct-points second pass adds one, and the
+#: same rules accept it. Frame 3 of repeated-small is a view the map explains as well in two places: still refused.
+TRACK_WON_BY_DISTINCT = 72
+
+
+def test_distinct_points_pass_localizes_a_true_place_no_hypothesis_held(repeated_scene, tmp_path_factory):
+    from semcond_core.datasets.synthetic import load_synthetic
+
+    loc, test, feats, name = repeated_scene
+    if name != "repeated-small":
+        pytest.skip("repeated-track shares repeated-small's map")
+    im = load_synthetic("repeated-track", "test", cache=tmp_path_factory.mktemp("track_cache2")).images[
+        TRACK_WON_BY_DISTINCT]
+    f = {im.name: loc.extract(im.load_image())}
+    before = _run(loc, [im], f, name, VerificationConfig(distinct_pass=False))
+    assert before.localized_fraction == 0 and before.reasons[im.name].startswith("ambiguous: ")
+    now = _run(loc, [im], f, name, VerificationConfig())
+    assert now.localized_fraction == 1 and now.wrong_count == 0
+    assert now.errors[0][1] < 0.05
+
+
+def test_distinct_points_pass_keeps_an_ambiguous_view_refused(repeated_scene):
+    loc, test, feats, name = repeated_scene
+    if name != "repeated-small":
+        pytest.skip("measured on repeated-small")
+    im = test[3]
+    m = _run(loc, [im], {im.name: feats[im.name]}, name, VerificationConfig())
+    assert m.localized_fraction == 0 and m.reasons[im.name].startswith("ambiguous: ")
