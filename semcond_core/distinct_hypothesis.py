@@ -61,20 +61,25 @@ def distinct_matches(points: MapPoints, features: Features, guided: GuidedConfig
     qt = np.asarray(features.desc_texture, np.float32)
     qs = np.asarray(features.desc_semantic, np.float32)
     semantic = bool(points.ds.shape[1]) and qs.shape[1] == points.ds.shape[1]
+
+    def sim_to(r: np.ndarray) -> np.ndarray:      # (keypoints, len(r)) C_f, keypoint-major (row arg-max is cheap)
+        sim = qt @ points.dt[r].T
+        if semantic:
+            sim *= qs @ points.ds[r].T
+        return sim
     best_kp_sim = np.full(len(features), -np.inf, np.float32)
     best_kp_row = np.full(len(features), -1, np.int64)     # index into rows
-    best_pt_kp = np.full(len(rows), -1, np.int64)
     for s in range(0, len(rows), config.block_points):
-        r = rows[s:s + config.block_points]
-        sim = points.dt[r] @ qt.T
-        if semantic:
-            sim *= points.ds[r] @ qs.T
-        best_pt_kp[s:s + len(r)] = np.argmax(sim, axis=1)
-        i = np.argmax(sim, axis=0)
-        v = sim[i, np.arange(sim.shape[1])]
+        sim = sim_to(rows[s:s + config.block_points])
+        i = np.argmax(sim, axis=1)
+        v = sim[np.arange(len(sim)), i]
         better = v > best_kp_sim
         best_kp_sim[better] = v[better]
         best_kp_row[better] = s + i[better]
+    cand = np.unique(best_kp_row[best_kp_row >= 0])         # only the points some keypoint prefers need their best
+    best_pt_kp = np.full(len(rows), -1, np.int64)
+    if len(cand):
+        best_pt_kp[cand] = np.argmax(sim_to(rows[cand]), axis=0)
     kp = np.flatnonzero((best_kp_sim >= config.min_similarity) & (best_kp_row >= 0))
     kp = kp[best_pt_kp[best_kp_row[kp]] == kp]               # mutual
     if len(kp) < config.min_matches:
