@@ -187,7 +187,7 @@ def test_refusal_evidence_lists_every_hypothesis_and_the_truth(repeated_scene):
 
 
 #: repeated-track frames the previous default published ~1 m off without a prior (README: 47 lost on support to
-#: an uncontradicted place, 83 / 84 had the true place's images not retrieved)
+#: an uncontradicted place, 83 / 84 had the true place retrieved but in no hypothesis: retrieval_misses.json)
 TRACK_WRONG = (47, 83, 84)
 
 
