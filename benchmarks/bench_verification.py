@@ -38,23 +38,28 @@ from .common import load_average, peak_rss_mb
 
 log = logging.getLogger(__name__)
 
+#: the session-8 passes off: the variants measured before them keep their meaning
+BEFORE_S8 = {"distinct_pass": False, "expand_images": 0}
+
 VARIANTS: dict[str, VerificationConfig] = {
     "today": VerificationConfig(enabled=False),
-    "ratio0.9": VerificationConfig(hypotheses=False, max_ratio=0.9),
-    "hypotheses": VerificationConfig(covariance_scale=1.0, whole_map=False),
-    "hypotheses+ratio0.9": VerificationConfig(max_ratio=0.9, covariance_scale=1.0, whole_map=False),
-    "hypotheses+sanity": VerificationConfig(min_spread=0.25, max_view_angle_deg=60.0, covariance_scale=1.0,
-                                            whole_map=False),
-    "margin1.3": VerificationConfig(min_margin=1.3, whole_map=False),
-    "support-only": VerificationConfig(whole_map=False),             # the default before the whole-map scoring
-    "per-image": VerificationConfig(min_group_shared=10 ** 9),       # one hypothesis per retrieved image
-    "previous": VerificationConfig(min_rival_contradiction_rate=0.0, min_distinct=0, distinct_pass=False),  # before #11b
-    "rival-rate": VerificationConfig(min_distinct=0, distinct_pass=False),  # … + the contradicted-rival margin rule
-    "no-distinct-pass": VerificationConfig(distinct_pass=False),       # … + the distinct-evidence rule (session 7)
-    "default": VerificationConfig(),                                   # … + the distinct-points second pass
-    "refined": VerificationConfig(refine_hypotheses=True),
-    "extra10": VerificationConfig(extra_images=10),
-    "refined+extra10": VerificationConfig(refine_hypotheses=True, extra_images=10),
+    "ratio0.9": VerificationConfig(**BEFORE_S8, hypotheses=False, max_ratio=0.9),
+    "hypotheses": VerificationConfig(**BEFORE_S8, covariance_scale=1.0, whole_map=False),
+    "hypotheses+ratio0.9": VerificationConfig(**BEFORE_S8, max_ratio=0.9, covariance_scale=1.0, whole_map=False),
+    "hypotheses+sanity": VerificationConfig(**BEFORE_S8, min_spread=0.25, max_view_angle_deg=60.0,
+                                            covariance_scale=1.0, whole_map=False),
+    "margin1.3": VerificationConfig(**BEFORE_S8, min_margin=1.3, whole_map=False),
+    "support-only": VerificationConfig(**BEFORE_S8, whole_map=False),   # the default before the whole-map scoring
+    "per-image": VerificationConfig(**BEFORE_S8, min_group_shared=10 ** 9),  # one hypothesis per retrieved image
+    "previous": VerificationConfig(**BEFORE_S8, min_rival_contradiction_rate=0.0, min_distinct=0),  # before #11b
+    "rival-rate": VerificationConfig(**BEFORE_S8, min_distinct=0),      # … + the contradicted-rival margin rule
+    "no-distinct-pass": VerificationConfig(**BEFORE_S8),               # … + the distinct-evidence rule (session 7)
+    "no-expansion": VerificationConfig(expand_images=0),               # … + the distinct-points second pass
+    "default": VerificationConfig(),                                   # … + a retry with 5 covisible images more
+    "expand10": VerificationConfig(expand_images=10),
+    "refined": VerificationConfig(**BEFORE_S8, refine_hypotheses=True),
+    "extra10": VerificationConfig(**BEFORE_S8, extra_images=10),
+    "refined+extra10": VerificationConfig(**BEFORE_S8, refine_hypotheses=True, extra_images=10),
 }
 
 

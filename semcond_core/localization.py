@@ -33,7 +33,7 @@ from .guided import GuidedScore, MapPoints, guided_score
 from .keypoint_grid import KeypointGrid
 from .mapbundle import MapBundle, camera_to_pycolmap, pose_from_rigid3d
 from .prior_hypothesis import NOTE as PRIOR_NOTE
-from .retrieval import prior_candidates, retrieve, tiny_image_descriptor
+from .retrieval import covisible_expansion, prior_candidates, retrieve, tiny_image_descriptor
 from .types import Camera, Features, LocalizationResult, Pose
 from .verification import Chooser, ImageMatches, VerificationConfig, Verifier, filter_distinctive, merge_best
 
@@ -153,6 +153,17 @@ class Localizer:
         cand = retrieve(features.global_descriptor, self.bundle.global_descriptors, k + more)
         timings["retrieval"] += (time.perf_counter() - t) * 1e3
         res = self._attempt(features, camera, cand[:k], timings, t0, choose, cand[k:], prior_source)
+        n_more = self.config.verification.expand_images if self.config.verification.enabled else 0
+        if not res.success and n_more > 0 and res.reason.startswith("ambiguous"):
+            more_cand = covisible_expansion(self.bundle, cand[:k], n_more)
+            if len(more_cand):
+                t_more = time.perf_counter()
+                again = self._attempt(features, camera, np.concatenate([cand[:k], more_cand]), dict(res.timings_ms),
+                                      t0, choose, cand[k:], prior_source)
+                again.timings_ms["expanded"] = (time.perf_counter() - t_more) * 1e3
+                res = again if again.success else replace(
+                    res, reason=f"{res.reason} [{len(more_cand)} covisible images more: {again.reason[:120]}]",
+                    timings_ms={**again.timings_ms})
         if notes:
             res = replace(res, reason=f"{notes}: {res.reason}" if res.reason else notes)
         return res

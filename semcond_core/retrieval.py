@@ -70,6 +70,19 @@ def nearest_by_pose(bundle: "MapBundle", prior: "Pose", k: int, max_angle_deg: f
     return order[: max(int(k), 0)].astype(np.int64)
 
 
+def covisible_expansion(bundle: "MapBundle", candidates: np.ndarray | list[int], n: int, seeds: int = 3) -> np.ndarray:
+    """Up to ``n`` map images not in ``candidates`` that share the most 3D points with one of its first ``seeds``
+    (the best retrieved), most shared first: the rest of the best retrieved places."""
+    have = {int(i) for i in candidates}
+    shared: dict[int, int] = {}
+    for i in list(candidates)[:max(int(seeds), 0)]:
+        for j, c in bundle.covisibility(int(i)):
+            if j not in have:
+                shared[j] = max(shared.get(j, 0), int(c))
+    order = sorted(shared, key=lambda j: (-shared[j], j))
+    return np.array(order[:max(int(n), 0)], dtype=np.int64)
+
+
 def prior_candidates(bundle: "MapBundle", prior: "Pose", k: int, covisible_per_image: int = 3) -> np.ndarray:
     """Map images to match for a pose prior: its ``ceil(k/2)`` nearest images, then the covisible
     neighbours of those, then further nearest images (deduplicated), ``k`` in total at most."""

@@ -100,6 +100,8 @@ class VerificationConfig:
                                           # matches, but not of repeated structure: weak evidence, not ambiguous)
     distinct_pass: bool = True            # an ``ambiguous`` refusal is weighed again with one more hypothesis from
                                           # the map's twin-free points (semcond_core.distinct_hypothesis)
+    expand_images: int = 5                # … and, still refused, localized once more with this many more map images:
+                                          # the covisible neighbours of the best 3 retrieved (0 = off)
     # geometric sanity
     min_spread: float = 0.0               # share of 4×4 image cells holding an inlier; 0 = off
     max_median_residual_px: float | None = None
@@ -122,6 +124,8 @@ class VerificationConfig:
                              f"got {self.min_rival_contradiction_rate}, {self.min_distinct}")
         if self.threads < 1:
             raise ValueError(f"VerificationConfig.threads must be >= 1, got {self.threads}")
+        if self.expand_images < 0:
+            raise ValueError(f"VerificationConfig.expand_images must be >= 0, got {self.expand_images}")
         if self.covariance_scale <= 0:
             raise ValueError(f"VerificationConfig.covariance_scale must be > 0, got {self.covariance_scale}")
         if self.max_ratio is not None and not 0 < self.max_ratio <= 1:
