@@ -341,3 +341,30 @@ def test_distinct_points_pass_keeps_an_ambiguous_view_refused(repeated_scene):
     im = test[3]
     m = _run(loc, [im], {im.name: feats[im.name]}, name, VerificationConfig())
     assert m.localized_fraction == 0 and m.reasons[im.name].startswith("ambiguous: ")
+
+
+def test_covisible_retry_localizes_a_view_whose_place_was_thinly_retrieved(repeated_scene):
+    """repeated frame 22: the session-7 default (and the distinct-points pass) refuse it, the true place's group among
+    the retrieved images too thin for its hypothesis to beat the rival places; localized once more with the 5 map
+    images most covisible with the best 3 retrieved, the same rules accept the true pose."""
+    loc, test, feats, name = repeated_scene
+    if name != "repeated":
+        pytest.skip("measured on repeated")
+    im = test[22]
+    f = {im.name: feats[im.name]}
+    before = _run(loc, [im], f, name, VerificationConfig(expand_images=0))
+    assert before.localized_fraction == 0 and before.reasons[im.name].startswith("ambiguous: ")
+    now = _run(loc, [im], f, name, VerificationConfig())
+    assert now.localized_fraction == 1 and now.wrong_count == 0 and now.errors[0][1] < 0.05
+
+
+def test_covisible_expansion_adds_the_best_images_neighbours(repeated_scene):
+    from semcond_core.retrieval import covisible_expansion
+
+    loc = repeated_scene[0]
+    top = [0, 5]
+    more = covisible_expansion(loc.bundle, top, 4, seeds=1)
+    shared = {j: c for j, c in loc.bundle.covisibility(0) if j not in top}
+    assert len(more) == min(4, len(shared)) and not set(more.tolist()) & set(top)
+    assert [shared[j] for j in more] == sorted(shared.values(), reverse=True)[:len(more)]   # the most shared first
+    assert len(covisible_expansion(loc.bundle, top, 0)) == 0
