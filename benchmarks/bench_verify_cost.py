@@ -74,8 +74,8 @@ def _before_localizer(base, config: VerificationConfig, verifier_cls: type):
             return lambda pose: guided_score_reference(pose, camera, features, points, cfg)
 
     class BeforeVerifier(verifier_cls):
-        def verify(self, *args, idle=None, **kwargs):      # the replaced verifier had no idle-time hook
-            return super().verify(*args, **kwargs)
+        def verify(self, *args, idle=None, added=(), **kwargs):   # the replaced verifier had no idle-time hook
+            return super().verify(*args, **kwargs)               # … nor the second pass' added matches
 
     loc = Before(base.bundle, base.method, replace(base.config, verification=config))
     loc.verifier = BeforeVerifier(config)
