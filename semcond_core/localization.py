@@ -130,7 +130,9 @@ class Localizer:
         place of a query the verification finds ambiguous (:class:`~semcond_core.verification.Verifier`;
         the node's tracking prior, :meth:`semcond_core.gating.PoseGate.choose`). ``prior_source``: for a query
         refused as ``ambiguous``, matches guided by the tracking prior; the verification runs again with
-        them as one more hypothesis, and a pose it then accepts is marked ``disambiguated`` (never an anchor)."""
+        them as one more hypothesis, and a pose it then accepts is marked ``disambiguated`` (never an anchor). An
+        ``ambiguous`` refusal also gets the verification's second passes (``VerificationConfig.distinct_pass``, before the
+        prior's, and ``expand_images``, a retry with the best retrieved images' covisible neighbours)."""
         t0 = time.perf_counter()
         self._check_camera(camera, tuple(features.image_size))
         timings = {"retrieval": 0.0, "matching": 0.0, "pnp": 0.0}

@@ -26,6 +26,10 @@ the wrong one with many inliers. The stages here, each switchable in :class:`Ver
   (``min_distinct_fraction``) of its matched points, so another place explains the view as
   well, whether or not that place's images were retrieved. With ``whole_map=False`` only the support margin
   is used (the rule before). The winner is re-solved on its own consistent correspondences.
+* **second passes** (the localizer's, same rules): a query refused as ``ambiguous`` is weighed again with one
+  more hypothesis from the map's twin-free points (``distinct_pass``, :mod:`semcond_core.distinct_hypothesis`,
+  through ``Verifier.verify``'s ``added``) and, still refused, localized once more with ``expand_images`` more map
+  images, the covisible neighbours of the best retrieved (:func:`semcond_core.retrieval.covisible_expansion`).
 * **geometric sanity** of the winner — inlier spread over the image (``min_spread``, share of a
   4×4 grid of cells holding an inlier), median reprojection residual (``max_median_residual_px``),
   and viewing-direction consistency with the map images whose points are inliers
