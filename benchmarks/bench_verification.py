@@ -206,6 +206,7 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
     ms: dict[str, list] = {k: [] for k in variants}
     stage: dict[str, list] = {k: [] for k in variants}
     second: dict[str, list] = {k: [] for k in variants}     # the distinct-points pass's ms, on the frames it ran
+    retry: dict[str, list] = {k: [] for k in variants}      # the covisible retry's ms, on the frames it ran
     extract_ms = []
     query_feats = []
     for im in queries:
@@ -219,6 +220,7 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
             ms[k].append((time.perf_counter() - t) * 1e3)
             stage[k].append(res.timings_ms.get("verify", 0.0))
             second[k].append(res.timings_ms.get("distinct_pass"))
+            retry[k].append(res.timings_ms.get("expanded"))
             if res.success:
                 est[k][im.name] = res.pose
                 cov[k][im.name] = res.covariance
@@ -249,6 +251,9 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
             if any(x is not None for x in second[k]) else 0.0,
             "localize_ms_when_distinct_pass_ran": float(np.median([m for m, x in zip(ms[k], second[k]) if x is not None]))
             if any(x is not None for x in second[k]) else 0.0,
+            "retry_runs": sum(x is not None for x in retry[k]),
+            "retry_ms_median_when_run": float(np.median([x for x in retry[k] if x is not None]))
+            if any(x is not None for x in retry[k]) else 0.0,
             "total_ms_median": total, "latency_ratio_vs_today": total / base_total if base_total else None,
             "refusals": sorted({r.split(":")[0] for r in why[k].values()}),
             "failed": why[k],
