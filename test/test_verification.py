@@ -187,7 +187,7 @@ def test_refusal_evidence_lists_every_hypothesis_and_the_truth(repeated_scene):
 
 
 #: repeated-track frames the previous default published ~1 m off without a prior (README: 47 lost on support to
-#: an uncontradicted place, 83 / 84 had the true place's images not retrieved)
+#: an uncontradicted place, 83 / 84 had the true place retrieved but in no hypothesis: retrieval_misses.json)
 TRACK_WRONG = (47, 83, 84)
 
 
@@ -309,3 +309,62 @@ def test_whole_map_score_equals_the_reference_on_the_weighed_poses(repeated_scen
             assert guided_score(pose, im.camera, f, points, cfg) == ref, im.name
             n += ref.matched > 0
     assert n >= 8
+
+
+#: repeated-track frame the session-7 default refused although its true place is retrieved (rank 1): the group
+#: holding it also holds the neighbouring places and its PnP lands a poster period off, so no hypothesis lies at
+#: the true place (benchmarks/results/retrieval_misses.json); the distinct-points second pass adds one, and the
+#: same rules accept it. Frame 3 of repeated-small is a view the map explains as well in two places: still refused.
+TRACK_WON_BY_DISTINCT = 72
+
+
+def test_distinct_points_pass_localizes_a_true_place_no_hypothesis_held(repeated_scene, tmp_path_factory):
+    from semcond_core.datasets.synthetic import load_synthetic
+
+    loc, test, feats, name = repeated_scene
+    if name != "repeated-small":
+        pytest.skip("repeated-track shares repeated-small's map")
+    im = load_synthetic("repeated-track", "test", cache=tmp_path_factory.mktemp("track_cache2")).images[
+        TRACK_WON_BY_DISTINCT]
+    f = {im.name: loc.extract(im.load_image())}
+    before = _run(loc, [im], f, name, VerificationConfig(distinct_pass=False))
+    assert before.localized_fraction == 0 and before.reasons[im.name].startswith("ambiguous: ")
+    now = _run(loc, [im], f, name, VerificationConfig())
+    assert now.localized_fraction == 1 and now.wrong_count == 0
+    assert now.errors[0][1] < 0.05
+
+
+def test_distinct_points_pass_keeps_an_ambiguous_view_refused(repeated_scene):
+    loc, test, feats, name = repeated_scene
+    if name != "repeated-small":
+        pytest.skip("measured on repeated-small")
+    im = test[3]
+    m = _run(loc, [im], {im.name: feats[im.name]}, name, VerificationConfig())
+    assert m.localized_fraction == 0 and m.reasons[im.name].startswith("ambiguous: ")
+
+
+def test_covisible_retry_localizes_a_view_whose_place_was_thinly_retrieved(repeated_scene):
+    """repeated frame 22: the session-7 default (and the distinct-points pass) refuse it, the true place's group among
+    the retrieved images too thin for its hypothesis to beat the rival places; localized once more with the 5 map
+    images most covisible with the best 3 retrieved, the same rules accept the true pose."""
+    loc, test, feats, name = repeated_scene
+    if name != "repeated":
+        pytest.skip("measured on repeated")
+    im = test[22]
+    f = {im.name: feats[im.name]}
+    before = _run(loc, [im], f, name, VerificationConfig(expand_images=0))
+    assert before.localized_fraction == 0 and before.reasons[im.name].startswith("ambiguous: ")
+    now = _run(loc, [im], f, name, VerificationConfig())
+    assert now.localized_fraction == 1 and now.wrong_count == 0 and now.errors[0][1] < 0.05
+
+
+def test_covisible_expansion_adds_the_best_images_neighbours(repeated_scene):
+    from semcond_core.retrieval import covisible_expansion
+
+    loc = repeated_scene[0]
+    top = [0, 5]
+    more = covisible_expansion(loc.bundle, top, 4, seeds=1)
+    shared = {j: c for j, c in loc.bundle.covisibility(0) if j not in top}
+    assert len(more) == min(4, len(shared)) and not set(more.tolist()) & set(top)
+    assert [shared[j] for j in more] == sorted(shared.values(), reverse=True)[:len(more)]   # the most shared first
+    assert len(covisible_expansion(loc.bundle, top, 0)) == 0
