@@ -12,11 +12,18 @@ incremental SfM on copies of each database, changing one thing at a time:
 * ``radial``: the shared camera as RADIAL (k1, k2) instead of SIMPLE_RADIAL (``--camera-model RADIAL``);
 * ``principal_point``: SIMPLE_RADIAL with the principal point refined in bundle adjustment as well;
 * ``shared_then_per_image``: SfM with the shared camera as built, then one copy of it per image and a
-  global bundle adjustment that refines each image's focal length and distortion.
+  global bundle adjustment that refines each image's focal length and distortion;
+* ``gt_cameras_fixed``: the floor of this pipeline: one camera per image, set to *that image's* ground-truth
+  camera (PINHOLE, the scenes are undistorted) and held fixed through SfM (registration and every bundle
+  adjustment): what remains is the error of our tracks and of SfM, not of any focal estimate.
 
 Each variant is scored as ``sfm-accuracy`` scores a map (:func:`benchmarks.bench_sfm_accuracy.sfm_accuracy`),
 and the two-view self-calibration (:mod:`semcond_core.focal_estimation`) of the database's pairs is
-reported beside the ground truth. Features and matches are not recomputed, so the variants see exactly
+reported beside the ground truth. With ``--consistency`` the ground truth itself, the built map and every
+variant's map are scored on the same verified matches (:mod:`benchmarks.sfm_gt_consistency`: two-view and
+multi-view reprojection errors): a map cannot be proved more right than its ground truth explains the matches;
+``--from-gt`` runs bundle adjustments started at the ground truth (:mod:`benchmarks.sfm_gt_valley`): do the
+tracks prefer the ground truth's per-image focal lengths to one shared camera? Features and matches are not recomputed, so the variants see exactly
 the same pairs; COLMAP's RANSAC is randomly seeded, so ``as_built`` also shows the run-to-run spread.
 """
 from __future__ import annotations
@@ -33,16 +40,33 @@ import numpy as np
 from benchmarks.bench_sfm import shared_data
 from benchmarks.bench_sfm_accuracy import SCENES, Scene, scene_dataset, sfm_accuracy, trajectory_radius
 from benchmarks.common import load_average, machine_info, script_setup, write_json
+from benchmarks.sfm_gt_consistency import consistency, posed_from_ground_truth, posed_from_reconstruction
+from benchmarks.sfm_gt_valley import ba_from_ground_truth
 
 log = logging.getLogger(__name__)
 
 VARIANTS = ("as_built", "gt_focal_prior", "gt_focal_fixed", "per_image", "radial", "principal_point",
-            "shared_then_per_image")
+            "shared_then_per_image", "gt_cameras_fixed")
+FIXED_INTRINSICS = ("gt_focal_fixed", "gt_cameras_fixed")
 
 
-def _edit_cameras(db_path: Path, variant: str, gt_focal: float) -> None:
-    """Rewrite the cameras of a database copy for ``variant``."""
+def _one_camera_per_image(db, make_camera) -> None:
+    """Give every image of ``db`` its own camera ``make_camera(image, camera_id)`` (new ids after the existing)."""
+    next_id = max(c.camera_id for c in db.read_all_cameras()) + 1
+    for im in db.read_all_images():
+        c = make_camera(im, next_id)
+        db.write_camera(c, use_camera_id=True)
+        im.camera_id = next_id
+        db.update_image(im)
+        next_id += 1
+
+
+def _edit_cameras(db_path: Path, variant: str, gt_focal: float, gt=None) -> None:
+    """Rewrite the cameras of a database copy for ``variant`` (``gt``: the ground-truth dataset, for
+    ``gt_cameras_fixed``)."""
     import pycolmap
+
+    from semcond_core.colmap_glue import camera_to_pycolmap
 
     db = pycolmap.Database.open(str(db_path))
     try:
@@ -73,6 +97,13 @@ def _edit_cameras(db_path: Path, variant: str, gt_focal: float) -> None:
                 im.camera_id = next_id
                 db.update_image(im)
                 next_id += 1
+        elif variant == "gt_cameras_fixed":
+            def gt_camera(im, cid):
+                c = camera_to_pycolmap(gt.by_name(im.name).camera, cid)
+                c.has_prior_focal_length = True
+                return c
+
+            _one_camera_per_image(db, gt_camera)
     finally:
         db.close()
 
@@ -101,7 +132,7 @@ def split_cameras(rec):
     return out
 
 
-def _run_variant(db_src: Path, variant: str, gt_focal: float, gt, work: Path) -> dict:
+def _run_variant(db_src: Path, variant: str, gt_focal: float, gt, work: Path, score_matches: bool = False) -> dict:
     import pycolmap
 
     from semcond_core.colmap_glue import quiet_colmap
@@ -110,17 +141,17 @@ def _run_variant(db_src: Path, variant: str, gt_focal: float, gt, work: Path) ->
     try:
         db = tmp / "database.db"
         shutil.copy(db_src, db)
-        _edit_cameras(db, variant, gt_focal)
+        _edit_cameras(db, variant, gt_focal, gt)
         opts = pycolmap.IncrementalPipelineOptions()
         opts.extract_colors = False
-        fixed = variant == "gt_focal_fixed"
+        fixed = variant in FIXED_INTRINSICS
         opts.ba_refine_focal_length = not fixed
         opts.ba_refine_principal_point = variant == "principal_point"
-        opts.ba_refine_extra_params = True
+        opts.ba_refine_extra_params = variant != "gt_cameras_fixed"
         opts.mapper.abs_pose_min_num_inliers = 15      # as the build does for estimated intrinsics
         opts.mapper.abs_pose_min_inlier_ratio = 0.1
         opts.mapper.abs_pose_refine_focal_length = not fixed
-        opts.mapper.abs_pose_refine_extra_params = True
+        opts.mapper.abs_pose_refine_extra_params = variant != "gt_cameras_fixed"
         t0 = time.perf_counter()
         with quiet_colmap():
             recs = pycolmap.incremental_mapping(str(db), str(tmp), str(tmp), opts)
@@ -135,9 +166,12 @@ def _run_variant(db_src: Path, variant: str, gt_focal: float, gt, work: Path) ->
             with quiet_colmap():
                 pycolmap.bundle_adjustment(rec, ba)
         acc = sfm_accuracy(rec, gt).to_dict()
-        return {"variant": variant, "accuracy": acc, "sfm_s": round(wall, 1),
-                "mean_reprojection_error": float(rec.compute_mean_reprojection_error()),
-                "focals": [float(c.params[0]) for c in rec.cameras.values()]}
+        out = {"variant": variant, "accuracy": acc, "sfm_s": round(wall, 1),
+               "mean_reprojection_error": float(rec.compute_mean_reprojection_error()),
+               "focals": [float(c.params[0]) for c in rec.cameras.values()]}
+        if score_matches:
+            out["match_consistency"] = consistency(db_src, posed_from_reconstruction(rec)).to_dict()
+        return out
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -182,7 +216,8 @@ def per_image_errors(rec, gt) -> list[dict]:
     return out
 
 
-def diagnose_scene(scene: Scene, root: Path, maps: Path, work: Path, variants=VARIANTS) -> dict:
+def diagnose_scene(scene: Scene, root: Path, maps: Path, work: Path, variants=VARIANTS,
+                   score_matches: bool = False, from_gt: bool = False) -> dict:
     gt = scene_dataset(scene, root)
     db = maps / scene.name / "database.db"
     gt_focal = float(np.mean([np.mean(np.diag(im.camera.K)[:2]) for im in gt.images]))
@@ -191,11 +226,23 @@ def diagnose_scene(scene: Scene, root: Path, maps: Path, work: Path, variants=VA
     if (maps / scene.name / "sfm").is_dir():
         import pycolmap
 
-        out["built_map_per_image"] = per_image_errors(pycolmap.Reconstruction(str(maps / scene.name / "sfm")), gt)
+        built = pycolmap.Reconstruction(str(maps / scene.name / "sfm"))
+        out["built_map_per_image"] = per_image_errors(built, gt)
+        if score_matches:
+            out["built_map_match_consistency"] = consistency(db, posed_from_reconstruction(built)).to_dict()
+    if score_matches:
+        out["gt_match_consistency"] = consistency(db, posed_from_ground_truth(gt)).to_dict()
+    if from_gt:
+        out["ba_from_gt"] = ba_from_ground_truth(db, gt)
+        for mode, r in out["ba_from_gt"]["modes"].items():
+            log.info("%s BA from GT, %-22s reprojection %.4f -> %.4f px, centre median %.2f %% of radius, focal "
+                     "error median %.2f / max %.2f %%", scene.name, mode, r["reprojection_error_before"],
+                     r["reprojection_error_after"], 100 * r["centre_error_median_frac"],
+                     100 * r["focal_error_median"], 100 * r["focal_error_max"])
     if out["two_view"]:
         out["two_view"]["error_vs_gt"] = out["two_view"]["focal"] / gt_focal - 1.0
     for v in variants:
-        res = _run_variant(db, v, gt_focal, gt, work)
+        res = _run_variant(db, v, gt_focal, gt, work, score_matches)
         a = res.get("accuracy")
         if a:
             log.info("%s %-15s %d/%d registered, centre median %.2f %% of radius, focal error median %.2f %% "
@@ -213,6 +260,10 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", default=None, help="comma-separated scene names (default: every one found)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated variants (default: all)")
     ap.add_argument("--repeats", type=int, default=1, help="runs of each variant (COLMAP's RANSAC is random)")
+    ap.add_argument("--consistency", action="store_true",
+                    help="also score the ground truth and every map on the verified matches (reprojection errors)")
+    ap.add_argument("--from-gt", action="store_true",
+                    help="also bundle-adjust from the ground truth with the poses / per-image / shared focal freed")
     args = ap.parse_args(argv)
     script_setup()
     root = shared_data()
@@ -222,7 +273,8 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="sfm_diagnosis_") as tmp:
         for scene in scenes:
             for _ in range(args.repeats):
-                results.append(diagnose_scene(scene, root, args.work, Path(tmp), tuple(args.variants.split(","))))
+                results.append(diagnose_scene(scene, root, args.work, Path(tmp), tuple(args.variants.split(",")),
+                                              args.consistency, args.from_gt))
             write_json(args.json, {"benchmark": "sfm-diagnosis", "maps": str(args.work), "results": results,
                                    "machine": machine_info()})
     return 0
