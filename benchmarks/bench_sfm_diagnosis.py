@@ -23,7 +23,9 @@ reported beside the ground truth. With ``--consistency`` the ground truth itself
 variant's map are scored on the same verified matches (:mod:`benchmarks.sfm_gt_consistency`: two-view and
 multi-view reprojection errors): a map cannot be proved more right than its ground truth explains the matches;
 ``--from-gt`` runs bundle adjustments started at the ground truth (:mod:`benchmarks.sfm_gt_valley`): do the
-tracks prefer the ground truth's per-image focal lengths to one shared camera? Features and matches are not recomputed, so the variants see exactly
+tracks prefer the ground truth's per-image focal lengths to one shared camera? ``--focal-prior`` re-adjusts the built
+map with one focal length per image pulled towards the shared one by priors of several widths
+(:mod:`benchmarks.sfm_focal_prior_ba`). Features and matches are not recomputed, so the variants see exactly
 the same pairs; COLMAP's RANSAC is randomly seeded, so ``as_built`` also shows the run-to-run spread.
 """
 from __future__ import annotations
@@ -41,6 +43,7 @@ from benchmarks.bench_sfm import shared_data
 from benchmarks.bench_sfm_accuracy import SCENES, Scene, scene_dataset, sfm_accuracy, trajectory_radius
 from benchmarks.common import load_average, machine_info, script_setup, write_json
 from benchmarks.sfm_gt_consistency import consistency, posed_from_ground_truth, posed_from_reconstruction
+from benchmarks.sfm_focal_prior_ba import focal_prior_sweep
 from benchmarks.sfm_gt_valley import ba_from_ground_truth
 
 log = logging.getLogger(__name__)
@@ -217,7 +220,7 @@ def per_image_errors(rec, gt) -> list[dict]:
 
 
 def diagnose_scene(scene: Scene, root: Path, maps: Path, work: Path, variants=VARIANTS,
-                   score_matches: bool = False, from_gt: bool = False) -> dict:
+                   score_matches: bool = False, from_gt: bool = False, focal_prior: bool = False) -> dict:
     gt = scene_dataset(scene, root)
     db = maps / scene.name / "database.db"
     gt_focal = float(np.mean([np.mean(np.diag(im.camera.K)[:2]) for im in gt.images]))
@@ -230,6 +233,13 @@ def diagnose_scene(scene: Scene, root: Path, maps: Path, work: Path, variants=VA
         out["built_map_per_image"] = per_image_errors(built, gt)
         if score_matches:
             out["built_map_match_consistency"] = consistency(db, posed_from_reconstruction(built)).to_dict()
+        if focal_prior:
+            out["built_map_focal_prior"] = focal_prior_sweep(built, gt)
+            for r in out["built_map_focal_prior"]:
+                a = r["accuracy"]
+                log.info("%s focal prior sigma=%s: centre median %.2f %% of radius, focal error median %.2f / max "
+                         "%.2f %%", scene.name, r["sigma"], 100 * a["centre_error_median_frac"],
+                         100 * a["focal_error_median"], 100 * a["focal_error_max"])
     if score_matches:
         out["gt_match_consistency"] = consistency(db, posed_from_ground_truth(gt)).to_dict()
     if from_gt:
@@ -264,6 +274,8 @@ def main(argv=None) -> int:
                     help="also score the ground truth and every map on the verified matches (reprojection errors)")
     ap.add_argument("--from-gt", action="store_true",
                     help="also bundle-adjust from the ground truth with the poses / per-image / shared focal freed")
+    ap.add_argument("--focal-prior", action="store_true",
+                    help="also re-adjust the built map with per-image focal lengths under priors of several widths")
     args = ap.parse_args(argv)
     script_setup()
     root = shared_data()
@@ -274,7 +286,7 @@ def main(argv=None) -> int:
         for scene in scenes:
             for _ in range(args.repeats):
                 results.append(diagnose_scene(scene, root, args.work, Path(tmp), tuple(args.variants.split(",")),
-                                              args.consistency, args.from_gt))
+                                              args.consistency, args.from_gt, args.focal_prior))
             write_json(args.json, {"benchmark": "sfm-diagnosis", "maps": str(args.work), "results": results,
                                    "machine": machine_info()})
     return 0
