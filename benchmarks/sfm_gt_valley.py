@@ -26,8 +26,9 @@ from benchmarks.sfm_gt_consistency import posed_from_ground_truth, triangulate_u
 MODES = ("poses", "poses_per_image_focal", "poses_shared_focal")
 
 
-def shared_camera_copy(rec):
-    """``rec`` with all its images on one SIMPLE_PINHOLE camera: mean focal length and principal point."""
+def shared_camera_copy(rec, model: str = "SIMPLE_PINHOLE"):
+    """``rec`` with all its images on one camera: mean focal length and principal point, ``model``
+    SIMPLE_PINHOLE or SIMPLE_RADIAL (k = 0)."""
     import pycolmap
 
     cams = list(rec.cameras.values())
@@ -36,8 +37,9 @@ def shared_camera_copy(rec):
     cy = float(np.mean([c.principal_point_y for c in cams]))
     out = pycolmap.Reconstruction()
     c0 = cams[0]
-    out.add_camera_with_trivial_rig(pycolmap.Camera(model="SIMPLE_PINHOLE", width=c0.width, height=c0.height,
-                                                    params=[f, cx, cy], camera_id=1))
+    params = [f, cx, cy] + ([0.0] if model == "SIMPLE_RADIAL" else [])
+    out.add_camera_with_trivial_rig(pycolmap.Camera(model=model, width=c0.width, height=c0.height, params=params,
+                                                    camera_id=1))
     for iid, im in sorted(rec.images.items()):
         pts = pycolmap.Point2DList([pycolmap.Point2D(p.xy) for p in im.points2D])
         cfw = im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world
