@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from benchmarks.sfm_gt_consistency import cam_from_world_of
+
 SIGMAS: tuple[float | None, ...] = (0.0, 0.01, 0.03, None)
 
 
@@ -37,7 +39,7 @@ def _problem(rec):
     R, t = [], []
     for iid in ids:
         im = rec.images[iid]
-        cfw = im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world
+        cfw = cam_from_world_of(im)
         M = np.asarray(cfw.matrix(), np.float64)
         R.append(M[:, :3])
         t.append(M[:, 3])

@@ -67,6 +67,11 @@ class Consistency:
                 "fraction_in_tracks": round(self.keypoints_in_tracks / max(self.verified_keypoints, 1), 4)}
 
 
+def cam_from_world_of(image):
+    """A pycolmap image's ``cam_from_world`` (a method in pycolmap ≥ 3.12, an attribute before)."""
+    return image.cam_from_world() if callable(image.cam_from_world) else image.cam_from_world
+
+
 def triangulate_dlt(P0: np.ndarray, P1: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
     """Linear (DLT) triangulation of normalised image points ``x0``, ``x1`` (N×2) seen by 3×4 ``P0``, ``P1``."""
     A = np.stack([x0[:, :1] * P0[2] - P0[0], x0[:, 1:2] * P0[2] - P0[1],
@@ -162,7 +167,7 @@ def observation_errors(rec) -> tuple[np.ndarray, dict[int, set]]:
     for p in rec.points3D.values():
         for e in p.track.elements:
             im = rec.images[e.image_id]
-            cfw = im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world
+            cfw = cam_from_world_of(im)
             xy = np.asarray(im.points2D[e.point2D_idx].xy, np.float64)
             proj = rec.cameras[im.camera_id].img_from_cam(np.asarray(cfw * p.xyz, np.float64).reshape(1, 3))
             errs.append(float(np.linalg.norm(np.asarray(proj, np.float64).ravel() - xy)))
@@ -200,6 +205,6 @@ def posed_from_reconstruction(rec) -> dict[str, tuple]:
     out = {}
     for _, im in rec.images.items():
         if im.has_pose:
-            cfw = im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world
+            cfw = cam_from_world_of(im)
             out[im.name] = (rec.cameras[im.camera_id], np.asarray(cfw.matrix(), np.float64))
     return out

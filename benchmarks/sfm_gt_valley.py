@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.bench_sfm_accuracy import sfm_accuracy
-from benchmarks.sfm_gt_consistency import posed_from_ground_truth, triangulate_under
+from benchmarks.sfm_gt_consistency import cam_from_world_of, posed_from_ground_truth, triangulate_under
 
 MODES = ("poses", "poses_per_image_focal", "poses_shared_focal")
 
@@ -42,7 +42,7 @@ def shared_camera_copy(rec, model: str = "SIMPLE_PINHOLE"):
                                                     camera_id=1))
     for iid, im in sorted(rec.images.items()):
         pts = pycolmap.Point2DList([pycolmap.Point2D(p.xy) for p in im.points2D])
-        cfw = im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world
+        cfw = cam_from_world_of(im)
         out.add_image_with_trivial_frame(pycolmap.Image(name=im.name, points2D=pts, camera_id=1, image_id=iid), cfw)
     for p in rec.points3D.values():
         out.add_point3D(p.xyz, p.track, p.color)
