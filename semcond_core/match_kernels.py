@@ -313,17 +313,57 @@ def kernels() -> dict:
             keep[k] = V[k] + d[k] >= best[keys[k]]
         return keep
 
+    @numba.njit(cache=True, nogil=True, boundscheck=False, fastmath={"reassoc", "contract"})
+    def _dot_as(x, y, zero):
+        """x·y of two float32 rows accumulated in ``zero``'s dtype, vectorised (``reassoc``: float64 sums of
+        exact products stay within the recheck's slack; float32 sums within γ_D in any order, FMA included)."""
+        acc = zero
+        for d in range(x.shape[0]):
+            acc += type(zero)(x[d]) * type(zero)(y[d])
+        return acc
+
     @njit_par
     def pair_dots(a, b, i, j, out):
         """out[k] = a[i[k]]·b[j[k]] (float32 rows), accumulated in out's dtype (float64: every product
         exact, one rounding per addition; float32: within the usual γ_D bound), pairs on parallel threads."""
-        D = a.shape[1]
         for k in numba.prange(i.shape[0]):
-            x, y = a[i[k]], b[j[k]]
-            acc = out.dtype.type(0)
+            out[k] = _dot_as(a[i[k]], b[j[k]], out.dtype.type(0))
+
+    @njit
+    def pair_dots_serial(a, b, i, j, out):
+        """``pair_dots`` on the calling thread: for the recheck's few hundred to few thousand pairs, where
+        waking the parallel threads costs more than the dots (measured: 0.2–0.6 ms per call of 400–1000
+        pairs on 2 threads, ~0.05 ms here)."""
+        for k in range(i.shape[0]):
+            out[k] = _dot_as(a[i[k]], b[j[k]], out.dtype.type(0))
+
+    @numba.njit(cache=True, nogil=True, boundscheck=False, fastmath={"reassoc", "contract"})
+    def bf16_side(X, f, bits):
+        """The bf16 first stage's operand and its norm bounds in one pass (what ``X.to(torch.bfloat16)``
+        and ``matching._side_norms`` do in ~6 torch ops): ``bits`` (n, D) = X rounded to bf16 (nearest, ties
+        to even, as torch; NaN stays NaN); returns float64 (‖x‖·f, ‖x̃ − x‖·f) per row — sums of exact
+        float64 squares (x̃ − x is exact in float64), so ``f`` (>= 1 + 2D·2^-24) covers their rounding with
+        a wide margin."""
+        n, D = X.shape
+        nrm = np.empty(n, np.float64)
+        err = np.empty(n, np.float64)
+        for r in range(n):
+            s = 0.0
+            t = 0.0
             for d in range(D):
-                acc += out.dtype.type(x[d]) * out.dtype.type(y[d])
-            out[k] = acc
+                x = X[r, d]
+                u = _f32_to_bits(x)
+                rne = (u + np.uint32(0x7FFF) + ((u >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16)
+                nan = (u & np.uint32(0x7FFFFFFF)) > np.uint32(0x7F800000)
+                h = ((u >> np.uint32(16)) | np.uint32(0x40)) if nan else rne
+                bits[r, d] = np.uint16(h)
+                x64 = np.float64(x)
+                y = np.float64(bf16(h)) - x64
+                s += x64 * x64
+                t += y * y
+            nrm[r] = np.sqrt(s) * f
+            err[r] = np.sqrt(t) * f
+        return nrm, err
 
     @njit
     def lane_max(v, s, e):
@@ -580,4 +620,4 @@ def kernels() -> dict:
         return oi[:n].copy(), oj[:n].copy(), osc[:n].copy(), 0
 
     return {"product_blocks": product_blocks, "small_mnn": small_mnn, "refine_keep": refine_keep, "candidates": candidates, "screen": screen, "screen_par": screen_par, "merge_columns": merge_columns,
-            "pair_dots": pair_dots}
+            "pair_dots": pair_dots, "pair_dots_serial": pair_dots_serial, "bf16_side": bf16_side}

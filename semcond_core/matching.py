@@ -338,6 +338,18 @@ def _side_norms(X: torch.Tensor, resid: torch.Tensor | None) -> tuple[torch.Tens
     return n, n + e, e                                          # ‖x̃‖ <= ‖x‖ + ‖x − x̃‖
 
 
+def _bf16_side(X: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """float32 CPU ``X`` (n, D) → (x̃ in bf16, the same bits as ``X.to(torch.bfloat16)``; the float64 bounds
+    (‖x‖, ‖x̃‖, ‖x − x̃‖) of :func:`_side_norms`), from one compiled pass (``match_kernels`` ``bf16_side``;
+    the torch ops cost ~0.6 ms per 2048 × 152 side in per-op overhead and temporaries)."""
+    n, D = X.shape
+    bits = np.empty((n, D), np.uint16)
+    nrm, res = match_kernels.kernels()["bf16_side"](X.detach().contiguous().numpy(), 1 + 2 * D * _U32 + 1e-6, bits)
+    nrm = torch.from_numpy(nrm)
+    e = torch.from_numpy(res).add_(nrm, alpha=4 * _U32)
+    return torch.from_numpy(bits).view(torch.bfloat16), (nrm, nrm + e, e)
+
+
 def _quantize_int8(X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, tuple]:
     """Per-row symmetric int8: x̃ = s·q, s = max|x| / 127, q = round(x / s) in [-127, 127]."""
     amax = torch.maximum(X.amax(dim=1), X.amin(dim=1).neg_()).clamp_min_(1e-30)   # max |x|, no temporary
@@ -380,13 +392,20 @@ class _Bf16Branch(_Branch):
     def __init__(self, A: torch.Tensor, B: torch.Tensor | None, prepared: tuple | None = None) -> None:
         """``prepared``: (B̃ᵀ in bf16, B's side norms) computed beforehand (``B`` unused)."""
         D = A.shape[1]
-        self.a = A.to(torch.bfloat16)
-        if prepared is None:
-            b = B.to(torch.bfloat16)
-            prepared = (b.T.contiguous(), _side_norms(B, b.float().sub_(B)))
+        if A.device.type == "cpu" and match_kernels.available():
+            self.a, side0 = _bf16_side(A)                      # one compiled pass per side (see there)
+            if prepared is None:
+                b, side1 = _bf16_side(B)
+                prepared = (b.T, side1)                        # a transposed view: the GEMM is as fast
+        else:
+            self.a = A.to(torch.bfloat16)
+            side0 = _side_norms(A, self.a.float().sub_(A))
+            if prepared is None:
+                b = B.to(torch.bfloat16)
+                prepared = (b.T.contiguous(), _side_norms(B, b.float().sub_(B)))
         self.bT = prepared[0]
         extra = (2.0 ** -8 + _gamma(D)) * (1 + 2.0 ** -8)
-        self._set_bounds(_side_norms(A, self.a.float().sub_(A)), prepared[1], extra)
+        self._set_bounds(side0, prepared[1], extra)
 
     def raw(self, r0: int, r1: int, out: torch.Tensor | None = None) -> torch.Tensor:
         return torch.mm(self.a[r0:r1], self.bT, out=out)       # bf16
@@ -961,13 +980,19 @@ def _windows(branches: list[_Branch]) -> tuple[torch.Tensor, torch.Tensor]:
             2 * (err_col + 16 * _U32 * mag_col + 1e-36) * (1 + 1e-5))
 
 
+#: up to this many multiply-adds (pairs × depth) the exact recheck's pair dots run on the calling thread
+#: (``pair_dots_serial``): waking the parallel kernel's threads cost more than the dots (issue #12 round 7)
+_PAIR_DOTS_SERIAL_MAX = 1 << 20
+
+
 def _pair_dots(a: np.ndarray, b: np.ndarray, i: np.ndarray, j: np.ndarray, dtype, step: int = 2048) -> np.ndarray:
     """a[i]·b[j] per pair, accumulated in ``dtype``: compiled (``match_kernels`` ``pair_dots``, no gathered
     copies) for float32 rows when numba is there, else chunked gathers (they stay in cache) and einsum."""
     out = np.empty(len(i), dtype)
     if match_kernels.available() and a.dtype == b.dtype == np.float32 and a.flags.c_contiguous and \
             b.flags.c_contiguous and len(i):
-        match_kernels.kernels()["pair_dots"](a, b, np.asarray(i, np.int64), np.asarray(j, np.int64), out)
+        kind = "pair_dots_serial" if len(i) * a.shape[1] <= _PAIR_DOTS_SERIAL_MAX else "pair_dots"
+        match_kernels.kernels()[kind](a, b, np.asarray(i, np.int64), np.asarray(j, np.int64), out)
         return out
     for k in range(0, len(i), step):
         x, y = np.take(a, i[k:k + step], axis=0), np.take(b, j[k:k + step], axis=0)
