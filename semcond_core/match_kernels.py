@@ -157,6 +157,20 @@ def kernels() -> dict:
         for k in range(m.shape[0]):
             m[k] = m[k] - w
 
+    @njit
+    def _block_max32(row, s, t16):
+        """max of row[s:s + 32] (the matcher's row blocks) as a tree of elementwise maxima over 16 lanes,
+        which the compiler vectorises (a running maximum is a serial chain of compares: measured 1.19 → 0.67
+        ms for a 1024 × 2048 chunk's pass, statistics only). Max is exact: the same value either way."""
+        for lane in range(16):
+            x, y = row[s + lane], row[s + 16 + lane]
+            t16[lane] = x if x > y else y
+        for w in (8, 4, 2, 1):
+            for lane in range(w):
+                x, y = t16[lane], t16[lane + w]
+                t16[lane] = x if x > y else y
+        return t16[0]
+
     @njit_par
     def product_blocks(rt, rs, nreal, pad, out, col_blocks, cb, row_blocks, rb, seg_block, w_row, slots, counts):
         """The fast matcher's chunk statistics in one pass (what torch does in four: ``G.copy_(rt);
@@ -179,6 +193,7 @@ def kernels() -> dict:
             acc = np.empty(n1, np.float32)
             row = np.empty(n1, np.float32)
             m = np.empty(K, np.float32)
+            t16 = np.empty(16, np.float32)
             for j in range(n1):
                 acc[j] = -np.inf
             for r in range(b * cb, b * cb + cb):
@@ -194,12 +209,16 @@ def kernels() -> dict:
                     row[pad[q]] = -np.inf
                 if out.shape[0]:                              # (an empty ``out``: not written)
                     out[r, :] = row
-                for q in range(nb):
-                    mx = row[q * rb]
-                    for lane in range(1, rb):
-                        y = row[q * rb + lane]
-                        mx = y if y > mx else mx
-                    row_blocks[r, q] = mx
+                if rb == 32:
+                    for q in range(nb):
+                        row_blocks[r, q] = _block_max32(row, q * rb, t16)
+                else:
+                    for q in range(nb):
+                        mx = row[q * rb]
+                        for lane in range(1, rb):
+                            y = row[q * rb + lane]
+                            mx = y if y > mx else mx
+                        row_blocks[r, q] = mx
                 if cap == 0:
                     continue
                 _thresholds(row_blocks[r], seg_block, w_row[r], m)
