@@ -133,7 +133,9 @@ _NEG_INF = float("-inf")
 class MatcherConfig:
     mode: str = "product"          # "product" (C_t ⊙ C_s) | "texture" (C_t) | "semantic" (C_s) — ablations
     min_score: float | None = None  # keep mutual pairs with C_f >= min_score
-    chunk_size: int = 1024         # rows per block: memory ~4 × chunk_size × N2 floats; results never change
+    chunk_size: int | None = None  # rows per block (memory ~4 × chunk_size × N2 floats; results never change);
+    #                                None: the fast path's blocks hold up to FAST_CHUNK_ENTRIES similarities (>= 1024
+    #                                rows), the exact path's 1024 rows
     fast: bool = True              # approximate first stage + exact recheck; False = exact float64 chunked path
     approx: str = "auto"           # first stage of the fast path: auto (by size and CPU, fp32 on CUDA) | int8 | bf16 | fp32
     device: str | None = None      # run on this device (numpy inputs are moved there); None = the inputs' device
@@ -141,7 +143,7 @@ class MatcherConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise InputError(f"MatcherConfig.mode must be one of {', '.join(MODES)}; got {self.mode!r}")
-        if int(self.chunk_size) < 1:
+        if self.chunk_size is not None and int(self.chunk_size) < 1:
             raise InputError(f"MatcherConfig.chunk_size must be >= 1, got {self.chunk_size}")
         if self.approx not in APPROX:
             raise InputError(f"MatcherConfig.approx must be one of {', '.join(APPROX)}; got {self.approx!r}")
@@ -492,6 +494,12 @@ SMALL_TRANSPOSE_MIN_ENTRIES = 512 * 1024
 #: successive queries repeat — oneDNN builds a kernel per new shape, 7–15 ms per bf16 GEMM on this CPU, and
 #: caches it (the node's 10 retrieved images give a different column count every query)
 _ONE_TO_MANY_COLUMNS = 256
+#: the fast path's blocks (``MatcherConfig.chunk_size=None``) hold up to this many similarities: each block costs
+#: fixed work (GEMM calls, parallel-region wake-ups, per-block kernels), and one 2048-row block at 2048 × 2048
+#: measured faster than two of 1024 (round-robin, load ~1: 11.0 vs 12.5 ms at 64+152 dims, 14.6 vs 16.1 ms at
+#: 256+256; at 4096 × 4096, 2048 vs 1024 rows: 34.2 vs 33.5 and 43.4 vs 43.6 ms, so no larger)
+FAST_CHUNK_ENTRIES = 2048 * 2048
+_EXACT_CHUNK_ROWS = 1024         # rows per block of the exact float64 path (and the fast path's least)
 _SCREEN_CHUNK_ENTRIES = 1 << 21  # rows per chunk of a screen: ~this many similarities (8 MB per float32 GEMM)
 
 
@@ -586,6 +594,14 @@ def _threads(n: int):
 def clear_workspace() -> None:
     """Free this thread's cached chunk buffers (kept between calls to avoid page faults)."""
     _WS.pool = {}
+
+
+def _fast_chunk(chunk_size: int | None, n1: int) -> int:
+    """Rows per block of the fast path: ``chunk_size``, or (None) as many as hold ``FAST_CHUNK_ENTRIES``
+    similarities, at least ``_EXACT_CHUNK_ROWS``."""
+    if chunk_size:
+        return int(chunk_size)
+    return max(_EXACT_CHUNK_ROWS, FAST_CHUNK_ENTRIES // max(1, n1))
 
 
 def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads: int = 1, preps=None):
@@ -1095,7 +1111,7 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
     A_sub, B_sub, idx0, live, idx1s, seg_bounds = prep
     live_preps = [preps[k] for k in live] if preps is not None and all(preps[k] is not None for k in live) \
         else None
-    chunk = int(config.chunk_size)
+    chunk = int(config.chunk_size or _EXACT_CHUNK_ROWS)
     core = None
     path = auto_path(A_sub[0].shape[0], B_sub[0].shape[0], len(seg_bounds), A_sub[0].device) \
         if config.approx == "auto" else "fast"
@@ -1117,7 +1133,8 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
             # single-threaded (faster on small tensors, and every parallel region costs a thread
             # wake-up that takes milliseconds on a loaded CPU with OpenMP's default active waiting)
             with _threads(1 if A_sub[0].device.type == "cpu" else gemm_threads), match_kernels.threads(gemm_threads):
-                core = _fast_core(A_sub, B_sub, seg_bounds, chunk, config.approx, gemm_threads, live_preps)
+                core = _fast_core(A_sub, B_sub, seg_bounds, _fast_chunk(config.chunk_size, B_sub[0].shape[0]),
+                                  config.approx, gemm_threads, live_preps)
         except _Fallback:
             log.debug("fast matcher: candidate sets too large (degenerate descriptors); using the exact path")
     if core is None:
