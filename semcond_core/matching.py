@@ -615,8 +615,8 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
 
     # layout: rows padded to whole column-statistics blocks, each segment padded to whole row blocks
     cb = max(1, min(_COL_BLOCK, chunk, n0))
-    chunk = max(cb, (min(chunk, n0) // cb) * cb)
     n0p = -(-n0 // cb) * cb
+    chunk = n0p if chunk >= n0 else max(cb, (chunk // cb) * cb)     # (all rows: one block, padding included)
     rb = _ROW_BLOCK
     widths = [-(-(e - s) // rb) * rb for s, e in seg_bounds]
     extra = (-sum(widths)) % _ONE_TO_MANY_COLUMNS if K > 1 else 0
