@@ -117,13 +117,8 @@ def test_fast_path_at_2048_equals_reference_with_planted_ties(monkeypatch, n0, n
     ref = mnn_reference(t0, t1, s0, s1)
     assert len(ref) > n0 // 4
     assert mm.auto_path(n0, n1, 1).startswith("fast_")
-    blocks = []
-    real = mm._bf16_blocks
-
-    def spy(*args):
-        blocks.append(args[1])
-        return real(*args)
-    monkeypatch.setattr(mm, "_bf16_blocks", spy)
+    blocks, real = [], mm._bf16_blocks
+    monkeypatch.setattr(mm, "_bf16_blocks", lambda *args: blocks.append(args[1]) or real(*args))
     assert_same(mnn_match(t0, t1, s0, s1), ref)               # default: one block up to 2048² entries
     if mm.auto_path(n0, n1, 1) == "fast_bf16":
         assert len(blocks) == 1                               # (padded rows included: no 16-row tail block)
