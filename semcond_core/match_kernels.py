@@ -23,6 +23,11 @@ ops (identical results). Kernels are compiled on first use and cached on disk by
   to one serial pass; the small route runs it (and its norm bounds on threads) from
   ``matching.SMALL_PARALLEL_MIN_ENTRIES`` similarities when the caller runs several torch threads under
   ``OMP_WAIT_POLICY=PASSIVE`` (:func:`passive_wait`).
+* ``bf16_side`` — the bf16 first stage's operand of one side (the same bits as torch's conversion) and its
+  float64 norm bounds (‖x‖, ‖x̃ − x‖) in one pass (issue #12 round 7: ~8 torch ops and a transposed copy before,
+  ~2.4 ms per 2048-keypoint pair in per-op overhead and temporaries).
+* ``pair_dots_serial`` — ``pair_dots`` on the calling thread, for the exact recheck's few hundred to few
+  thousand pairs (waking the parallel kernel's threads cost 0.2–0.6 ms per call there).
 * ``small_mnn`` — everything of :func:`semcond_core.matching._small_core` after its two float32 GEMMs in one
   call (norm bounds, windows, ``screen``, exact values inside the windows of undecided rows/columns, mutual
   check, scores). Its float64 norm and dot reductions are compiled with ``fastmath={"reassoc", "contract"}``
