@@ -23,6 +23,11 @@ ops (identical results). Kernels are compiled on first use and cached on disk by
   to one serial pass; the small route runs it (and its norm bounds on threads) from
   ``matching.SMALL_PARALLEL_MIN_ENTRIES`` similarities when the caller runs several torch threads under
   ``OMP_WAIT_POLICY=PASSIVE`` (:func:`passive_wait`).
+* ``bf16_side`` — the bf16 first stage's operand of one side (the same bits as torch's conversion) and its
+  float64 norm bounds (‖x‖, ‖x̃ − x‖) in one pass (issue #12 round 7: ~8 torch ops and a transposed copy before,
+  ~2.4 ms per 2048-keypoint pair in per-op overhead and temporaries).
+* ``pair_dots_serial`` — ``pair_dots`` on the calling thread, for the exact recheck's few hundred to few
+  thousand pairs (waking the parallel kernel's threads cost 0.2–0.6 ms per call there).
 * ``small_mnn`` — everything of :func:`semcond_core.matching._small_core` after its two float32 GEMMs in one
   call (norm bounds, windows, ``screen``, exact values inside the windows of undecided rows/columns, mutual
   check, scores). Its float64 norm and dot reductions are compiled with ``fastmath={"reassoc", "contract"}``
@@ -157,6 +162,20 @@ def kernels() -> dict:
         for k in range(m.shape[0]):
             m[k] = m[k] - w
 
+    @njit
+    def _block_max32(row, s, t16):
+        """max of row[s:s + 32] (the matcher's row blocks) as a tree of elementwise maxima over 16 lanes,
+        which the compiler vectorises (a running maximum is a serial chain of compares: measured 1.19 → 0.67
+        ms for a 1024 × 2048 chunk's pass, statistics only). Max is exact: the same value either way."""
+        for lane in range(16):
+            x, y = row[s + lane], row[s + 16 + lane]
+            t16[lane] = x if x > y else y
+        for w in (8, 4, 2, 1):
+            for lane in range(w):
+                x, y = t16[lane], t16[lane + w]
+                t16[lane] = x if x > y else y
+        return t16[0]
+
     @njit_par
     def product_blocks(rt, rs, nreal, pad, out, col_blocks, cb, row_blocks, rb, seg_block, w_row, slots, counts):
         """The fast matcher's chunk statistics in one pass (what torch does in four: ``G.copy_(rt);
@@ -179,6 +198,7 @@ def kernels() -> dict:
             acc = np.empty(n1, np.float32)
             row = np.empty(n1, np.float32)
             m = np.empty(K, np.float32)
+            t16 = np.empty(16, np.float32)
             for j in range(n1):
                 acc[j] = -np.inf
             for r in range(b * cb, b * cb + cb):
@@ -194,12 +214,16 @@ def kernels() -> dict:
                     row[pad[q]] = -np.inf
                 if out.shape[0]:                              # (an empty ``out``: not written)
                     out[r, :] = row
-                for q in range(nb):
-                    mx = row[q * rb]
-                    for lane in range(1, rb):
-                        y = row[q * rb + lane]
-                        mx = y if y > mx else mx
-                    row_blocks[r, q] = mx
+                if rb == 32:
+                    for q in range(nb):
+                        row_blocks[r, q] = _block_max32(row, q * rb, t16)
+                else:
+                    for q in range(nb):
+                        mx = row[q * rb]
+                        for lane in range(1, rb):
+                            y = row[q * rb + lane]
+                            mx = y if y > mx else mx
+                        row_blocks[r, q] = mx
                 if cap == 0:
                     continue
                 _thresholds(row_blocks[r], seg_block, w_row[r], m)
@@ -313,17 +337,57 @@ def kernels() -> dict:
             keep[k] = V[k] + d[k] >= best[keys[k]]
         return keep
 
+    @numba.njit(cache=True, nogil=True, boundscheck=False, fastmath={"reassoc", "contract"})
+    def _dot_as(x, y, zero):
+        """x·y of two float32 rows accumulated in ``zero``'s dtype, vectorised (``reassoc``: float64 sums of
+        exact products stay within the recheck's slack; float32 sums within γ_D in any order, FMA included)."""
+        acc = zero
+        for d in range(x.shape[0]):
+            acc += type(zero)(x[d]) * type(zero)(y[d])
+        return acc
+
     @njit_par
     def pair_dots(a, b, i, j, out):
         """out[k] = a[i[k]]·b[j[k]] (float32 rows), accumulated in out's dtype (float64: every product
         exact, one rounding per addition; float32: within the usual γ_D bound), pairs on parallel threads."""
-        D = a.shape[1]
         for k in numba.prange(i.shape[0]):
-            x, y = a[i[k]], b[j[k]]
-            acc = out.dtype.type(0)
+            out[k] = _dot_as(a[i[k]], b[j[k]], out.dtype.type(0))
+
+    @njit
+    def pair_dots_serial(a, b, i, j, out):
+        """``pair_dots`` on the calling thread: for the recheck's few hundred to few thousand pairs, where
+        waking the parallel threads costs more than the dots (measured: 0.2–0.6 ms per call of 400–1000
+        pairs on 2 threads, ~0.05 ms here)."""
+        for k in range(i.shape[0]):
+            out[k] = _dot_as(a[i[k]], b[j[k]], out.dtype.type(0))
+
+    @numba.njit(cache=True, nogil=True, boundscheck=False, fastmath={"reassoc", "contract"})
+    def bf16_side(X, f, bits):
+        """The bf16 first stage's operand and its norm bounds in one pass (what ``X.to(torch.bfloat16)``
+        and ``matching._side_norms`` do in ~6 torch ops): ``bits`` (n, D) = X rounded to bf16 (nearest, ties
+        to even, as torch; NaN stays NaN); returns float64 (‖x‖·f, ‖x̃ − x‖·f) per row — sums of exact
+        float64 squares (x̃ − x is exact in float64), so ``f`` (>= 1 + 2D·2^-24) covers their rounding with
+        a wide margin."""
+        n, D = X.shape
+        nrm = np.empty(n, np.float64)
+        err = np.empty(n, np.float64)
+        for r in range(n):
+            s = 0.0
+            t = 0.0
             for d in range(D):
-                acc += out.dtype.type(x[d]) * out.dtype.type(y[d])
-            out[k] = acc
+                x = X[r, d]
+                u = _f32_to_bits(x)
+                rne = (u + np.uint32(0x7FFF) + ((u >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16)
+                nan = (u & np.uint32(0x7FFFFFFF)) > np.uint32(0x7F800000)
+                h = ((u >> np.uint32(16)) | np.uint32(0x40)) if nan else rne
+                bits[r, d] = np.uint16(h)
+                x64 = np.float64(x)
+                y = np.float64(bf16(h)) - x64
+                s += x64 * x64
+                t += y * y
+            nrm[r] = np.sqrt(s) * f
+            err[r] = np.sqrt(t) * f
+        return nrm, err
 
     @njit
     def lane_max(v, s, e):
@@ -580,4 +644,4 @@ def kernels() -> dict:
         return oi[:n].copy(), oj[:n].copy(), osc[:n].copy(), 0
 
     return {"product_blocks": product_blocks, "small_mnn": small_mnn, "refine_keep": refine_keep, "candidates": candidates, "screen": screen, "screen_par": screen_par, "merge_columns": merge_columns,
-            "pair_dots": pair_dots}
+            "pair_dots": pair_dots, "pair_dots_serial": pair_dots_serial, "bf16_side": bf16_side}

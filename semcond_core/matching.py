@@ -133,7 +133,9 @@ _NEG_INF = float("-inf")
 class MatcherConfig:
     mode: str = "product"          # "product" (C_t ⊙ C_s) | "texture" (C_t) | "semantic" (C_s) — ablations
     min_score: float | None = None  # keep mutual pairs with C_f >= min_score
-    chunk_size: int = 1024         # rows per block: memory ~4 × chunk_size × N2 floats; results never change
+    chunk_size: int | None = None  # rows per block (memory ~4 × chunk_size × N2 floats; results never change);
+    #                                None: the fast path's blocks hold up to FAST_CHUNK_ENTRIES similarities (>= 1024
+    #                                rows), the exact path's 1024 rows
     fast: bool = True              # approximate first stage + exact recheck; False = exact float64 chunked path
     approx: str = "auto"           # first stage of the fast path: auto (by size and CPU, fp32 on CUDA) | int8 | bf16 | fp32
     device: str | None = None      # run on this device (numpy inputs are moved there); None = the inputs' device
@@ -141,7 +143,7 @@ class MatcherConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise InputError(f"MatcherConfig.mode must be one of {', '.join(MODES)}; got {self.mode!r}")
-        if int(self.chunk_size) < 1:
+        if self.chunk_size is not None and int(self.chunk_size) < 1:
             raise InputError(f"MatcherConfig.chunk_size must be >= 1, got {self.chunk_size}")
         if self.approx not in APPROX:
             raise InputError(f"MatcherConfig.approx must be one of {', '.join(APPROX)}; got {self.approx!r}")
@@ -338,6 +340,18 @@ def _side_norms(X: torch.Tensor, resid: torch.Tensor | None) -> tuple[torch.Tens
     return n, n + e, e                                          # ‖x̃‖ <= ‖x‖ + ‖x − x̃‖
 
 
+def _bf16_side(X: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """float32 CPU ``X`` (n, D) → (x̃ in bf16, the same bits as ``X.to(torch.bfloat16)``; the float64 bounds
+    (‖x‖, ‖x̃‖, ‖x − x̃‖) of :func:`_side_norms`), from one compiled pass (``match_kernels`` ``bf16_side``;
+    the torch ops cost ~0.6 ms per 2048 × 152 side in per-op overhead and temporaries)."""
+    n, D = X.shape
+    bits = np.empty((n, D), np.uint16)
+    nrm, res = match_kernels.kernels()["bf16_side"](X.detach().contiguous().numpy(), 1 + 2 * D * _U32 + 1e-6, bits)
+    nrm = torch.from_numpy(nrm)
+    e = torch.from_numpy(res).add_(nrm, alpha=4 * _U32)
+    return torch.from_numpy(bits).view(torch.bfloat16), (nrm, nrm + e, e)
+
+
 def _quantize_int8(X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, tuple]:
     """Per-row symmetric int8: x̃ = s·q, s = max|x| / 127, q = round(x / s) in [-127, 127]."""
     amax = torch.maximum(X.amax(dim=1), X.amin(dim=1).neg_()).clamp_min_(1e-30)   # max |x|, no temporary
@@ -380,13 +394,20 @@ class _Bf16Branch(_Branch):
     def __init__(self, A: torch.Tensor, B: torch.Tensor | None, prepared: tuple | None = None) -> None:
         """``prepared``: (B̃ᵀ in bf16, B's side norms) computed beforehand (``B`` unused)."""
         D = A.shape[1]
-        self.a = A.to(torch.bfloat16)
-        if prepared is None:
-            b = B.to(torch.bfloat16)
-            prepared = (b.T.contiguous(), _side_norms(B, b.float().sub_(B)))
+        if A.device.type == "cpu" and match_kernels.available():
+            self.a, side0 = _bf16_side(A)                      # one compiled pass per side (see there)
+            if prepared is None:
+                b, side1 = _bf16_side(B)
+                prepared = (b.T, side1)                        # a transposed view: the GEMM is as fast
+        else:
+            self.a = A.to(torch.bfloat16)
+            side0 = _side_norms(A, self.a.float().sub_(A))
+            if prepared is None:
+                b = B.to(torch.bfloat16)
+                prepared = (b.T.contiguous(), _side_norms(B, b.float().sub_(B)))
         self.bT = prepared[0]
         extra = (2.0 ** -8 + _gamma(D)) * (1 + 2.0 ** -8)
-        self._set_bounds(_side_norms(A, self.a.float().sub_(A)), prepared[1], extra)
+        self._set_bounds(side0, prepared[1], extra)
 
     def raw(self, r0: int, r1: int, out: torch.Tensor | None = None) -> torch.Tensor:
         return torch.mm(self.a[r0:r1], self.bT, out=out)       # bf16
@@ -473,6 +494,12 @@ SMALL_TRANSPOSE_MIN_ENTRIES = 512 * 1024
 #: successive queries repeat — oneDNN builds a kernel per new shape, 7–15 ms per bf16 GEMM on this CPU, and
 #: caches it (the node's 10 retrieved images give a different column count every query)
 _ONE_TO_MANY_COLUMNS = 256
+#: the fast path's blocks (``MatcherConfig.chunk_size=None``) hold up to this many similarities: each block costs
+#: fixed work (GEMM calls, parallel-region wake-ups, per-block kernels), and one 2048-row block at 2048 × 2048
+#: measured faster than two of 1024 (round-robin, load ~1: 11.0 vs 12.5 ms at 64+152 dims, 14.6 vs 16.1 ms at
+#: 256+256; at 4096 × 4096, 2048 vs 1024 rows: 34.2 vs 33.5 and 43.4 vs 43.6 ms, so no larger)
+FAST_CHUNK_ENTRIES = 2048 * 2048
+_EXACT_CHUNK_ROWS = 1024         # rows per block of the exact float64 path (and the fast path's least)
 _SCREEN_CHUNK_ENTRIES = 1 << 21  # rows per chunk of a screen: ~this many similarities (8 MB per float32 GEMM)
 
 
@@ -569,6 +596,14 @@ def clear_workspace() -> None:
     _WS.pool = {}
 
 
+def _fast_chunk(chunk_size: int | None, n1: int) -> int:
+    """Rows per block of the fast path: ``chunk_size``, or (None) as many as hold ``FAST_CHUNK_ENTRIES``
+    similarities, at least ``_EXACT_CHUNK_ROWS``."""
+    if chunk_size:
+        return int(chunk_size)
+    return max(_EXACT_CHUNK_ROWS, FAST_CHUNK_ENTRIES // max(1, n1))
+
+
 def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads: int = 1, preps=None):
     """Fast MNN of finite A rows vs B columns split into segments. Same return as ``_exact_core``.
     ``preps`` (one per segment, or None): prepared references whose bf16 blocks the bf16 first stage
@@ -580,8 +615,8 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
 
     # layout: rows padded to whole column-statistics blocks, each segment padded to whole row blocks
     cb = max(1, min(_COL_BLOCK, chunk, n0))
-    chunk = max(cb, (min(chunk, n0) // cb) * cb)
     n0p = -(-n0 // cb) * cb
+    chunk = n0p if chunk >= n0 else max(cb, (chunk // cb) * cb)     # (all rows: one block, padding included)
     rb = _ROW_BLOCK
     widths = [-(-(e - s) // rb) * rb for s, e in seg_bounds]
     extra = (-sum(widths)) % _ONE_TO_MANY_COLUMNS if K > 1 else 0
@@ -961,13 +996,19 @@ def _windows(branches: list[_Branch]) -> tuple[torch.Tensor, torch.Tensor]:
             2 * (err_col + 16 * _U32 * mag_col + 1e-36) * (1 + 1e-5))
 
 
+#: up to this many multiply-adds (pairs × depth) the exact recheck's pair dots run on the calling thread
+#: (``pair_dots_serial``): waking the parallel kernel's threads cost more than the dots (issue #12 round 7)
+_PAIR_DOTS_SERIAL_MAX = 1 << 20
+
+
 def _pair_dots(a: np.ndarray, b: np.ndarray, i: np.ndarray, j: np.ndarray, dtype, step: int = 2048) -> np.ndarray:
     """a[i]·b[j] per pair, accumulated in ``dtype``: compiled (``match_kernels`` ``pair_dots``, no gathered
     copies) for float32 rows when numba is there, else chunked gathers (they stay in cache) and einsum."""
     out = np.empty(len(i), dtype)
     if match_kernels.available() and a.dtype == b.dtype == np.float32 and a.flags.c_contiguous and \
             b.flags.c_contiguous and len(i):
-        match_kernels.kernels()["pair_dots"](a, b, np.asarray(i, np.int64), np.asarray(j, np.int64), out)
+        kind = "pair_dots_serial" if len(i) * a.shape[1] <= _PAIR_DOTS_SERIAL_MAX else "pair_dots"
+        match_kernels.kernels()[kind](a, b, np.asarray(i, np.int64), np.asarray(j, np.int64), out)
         return out
     for k in range(0, len(i), step):
         x, y = np.take(a, i[k:k + step], axis=0), np.take(b, j[k:k + step], axis=0)
@@ -1070,7 +1111,7 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
     A_sub, B_sub, idx0, live, idx1s, seg_bounds = prep
     live_preps = [preps[k] for k in live] if preps is not None and all(preps[k] is not None for k in live) \
         else None
-    chunk = int(config.chunk_size)
+    chunk = int(config.chunk_size or _EXACT_CHUNK_ROWS)
     core = None
     path = auto_path(A_sub[0].shape[0], B_sub[0].shape[0], len(seg_bounds), A_sub[0].device) \
         if config.approx == "auto" else "fast"
@@ -1092,7 +1133,8 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
             # single-threaded (faster on small tensors, and every parallel region costs a thread
             # wake-up that takes milliseconds on a loaded CPU with OpenMP's default active waiting)
             with _threads(1 if A_sub[0].device.type == "cpu" else gemm_threads), match_kernels.threads(gemm_threads):
-                core = _fast_core(A_sub, B_sub, seg_bounds, chunk, config.approx, gemm_threads, live_preps)
+                core = _fast_core(A_sub, B_sub, seg_bounds, _fast_chunk(config.chunk_size, B_sub[0].shape[0]),
+                                  config.approx, gemm_threads, live_preps)
         except _Fallback:
             log.debug("fast matcher: candidate sets too large (degenerate descriptors); using the exact path")
     if core is None:
