@@ -39,6 +39,7 @@ from __future__ import annotations
 import functools
 import logging
 import os
+import sys
 from contextlib import contextmanager
 from typing import Iterator
 
@@ -54,6 +55,7 @@ def _numba():
     except ImportError:                                       # pragma: no cover - depends on the install
         log.info("numba is not installed: the matcher uses its torch paths")
         return None
+    _keeping_torch_threads(numba.get_num_threads)()           # launch numba's pool now, torch's threads kept
     return numba
 
 
@@ -95,6 +97,30 @@ def threads(n: int) -> Iterator[None]:
         yield
     finally:
         numba.set_num_threads(cur)
+
+
+
+
+def _keeping_torch_threads(fn):
+    """``fn`` that leaves torch's intra-op thread count as it found it. Launching numba's thread pool (its
+    first parallel region, or its first ``get_num_threads``/``set_num_threads``) sets the launching thread's
+    OpenMP thread count to numba's pool size (every core), and torch, reading the same OpenMP setting, then
+    runs that thread's next ops on that many threads: a Ray map-building worker set to 1 thread extracted its
+    next images on 2 after its first small-route match, with results different in the last bits
+    (``test_ray_mapping``). So :func:`_numba` launches the pool at once through it (a parallel region that
+    numba runs later, in any thread, leaves torch's count alone: measured)."""
+    def call(*args):
+        torch = sys.modules.get("torch")
+        if torch is None:
+            return fn(*args)
+        cur = torch.get_num_threads()
+        try:
+            return fn(*args)
+        finally:
+            if torch.get_num_threads() != cur:
+                torch.set_num_threads(cur)
+
+    return call
 
 
 @functools.lru_cache(maxsize=1)
