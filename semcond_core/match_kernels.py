@@ -544,19 +544,29 @@ def kernels() -> dict:
             acc += np.float64(x[d]) * np.float64(y[d])
         return acc
 
-    @numba.njit(cache=True, nogil=True, boundscheck=False, parallel=True, fastmath={"reassoc", "contract"})
-    def _norm_bounds_par(X, f):
-        """``_norm_bounds`` with rows on parallel threads."""
-        out = np.empty(X.shape[0], np.float64)
-        for r in numba.prange(X.shape[0]):
+    @njit_sum
+    def _norm_rows(X, out, f, p, P):
+        """``_norm_bounds`` of the ``p``-th of ``P`` row ranges of X, into ``out``."""
+        n = X.shape[0]
+        for r in range(n * p // P, n * (p + 1) // P):
             out[r] = np.sqrt(_dot64(X[r], X[r])) * f
-        return out
 
-    @njit
-    def _norms(X, f, P):
-        """``_norm_bounds``, on parallel threads when ``P`` > 1 (the small route's thin shapes: 4096 rows of
-        256 dims cost ~0.15 ms per side)."""
-        return _norm_bounds_par(X, f) if P > 1 else _norm_bounds(X, f)
+    @numba.njit(cache=True, nogil=True, boundscheck=False, parallel=True, fastmath={"reassoc", "contract"})
+    def _norms_sides_par(at, bt, as_, bs, ft, fs, two, P):
+        """The norm bounds of all four operands (``_norm_bounds``; the semantic ones only when ``two``) in
+        *one* parallel region of ``P`` chunks, each a row range of every operand: under
+        ``OMP_WAIT_POLICY=PASSIVE`` every region wakes sleeping threads (tens of µs), and four regions
+        (one per operand) cost more than the thin shapes' passes gained on two threads."""
+        na, nb = np.empty(at.shape[0], np.float64), np.empty(bt.shape[0], np.float64)
+        sa = np.empty(as_.shape[0] if two else 0, np.float64)
+        sb = np.empty(bs.shape[0] if two else 0, np.float64)
+        for p in numba.prange(P):
+            _norm_rows(at, na, ft, p, P)
+            _norm_rows(bt, nb, ft, p, P)
+            if two:
+                _norm_rows(as_, sa, fs, p, P)
+                _norm_rows(bs, sb, fs, p, P)
+        return na, nb, sa, sb
 
     @njit
     def _exact(at, bt, as_, bs, two, i, j):
@@ -610,14 +620,17 @@ def kernels() -> dict:
         u = 2.0 ** -24
         Dt, Ds = at.shape[1], as_.shape[1]
         empty = np.zeros(0, np.int64)
-        na = _norms(at, 1 + 2 * Dt * u + 1e-6, P) * (1 + g_t)   # ‖ã‖ bounds (float32 GEMM: ã = a)
-        nb = _norms(bt, 1 + 2 * Dt * u + 1e-6, P) * (1 + g_t)
+        ft, fs = (1 + 2 * Dt * u + 1e-6) * (1 + g_t), 1 + 2 * Ds * u + 1e-6
+        if P > 1:                                             # one parallel region for the four passes
+            na, nb, sa, sb = _norms_sides_par(at, bt, as_, bs, ft, fs, two, P)
+        else:
+            na, nb = _norm_bounds(at, ft), _norm_bounds(bt, ft)   # ‖ã‖ bounds (float32 GEMM: ã = a)
+            sa = _norm_bounds(as_, fs) if two else np.empty(0, np.float64)
+            sb = _norm_bounds(bs, fs) if two else np.empty(0, np.float64)
         mx_a, mx_b = na.max(), nb.max()
         w_row = np.empty(n0, np.float64)
         w_col = np.empty(n1, np.float64)
         if two:
-            sa = _norms(as_, 1 + 2 * Ds * u + 1e-6, P)
-            sb = _norms(bs, 1 + 2 * Ds * u + 1e-6, P)
             mx_sa, mx_sb = sa.max(), sb.max()
             if not (_finite(na) and _finite(nb) and _finite(sa) and _finite(sb)):   # a NaN/inf entry
                 return empty, empty, np.zeros(0, np.float32), 2
