@@ -683,4 +683,5 @@ def kernels() -> dict:
         return oi[:n].copy(), oj[:n].copy(), osc[:n].copy(), 0
 
     return {"product_blocks": product_blocks, "small_mnn": small_mnn, "refine_keep": refine_keep, "candidates": candidates, "screen": screen, "screen_par": screen_par, "merge_columns": merge_columns,
-            "pair_dots": pair_dots, "pair_dots_serial": pair_dots_serial, "bf16_side": bf16_side}
+            "pair_dots": pair_dots, "pair_dots_serial": pair_dots_serial, "bf16_side": bf16_side,
+            "norm_bounds": _norm_bounds, "norms_sides_par": _norms_sides_par}
