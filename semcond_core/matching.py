@@ -483,15 +483,11 @@ SMALL_KERNEL_MAX_ENTRIES = 1024 * 1024
 #: pass (``bench_matching_screen_threads``, fountain descriptors, 60 rounds): load 3.2–4.4: 0.73–0.76 at
 #: 256 × 4096, 0.79–0.84 at 1024², 0.86–0.93 at 4096 × 256, 0.90–0.92 at 128 × 4096, ~1.0 at 768², 1.08–1.11
 #: at 640²; load 4.4–5.8: 0.87–1.0 at 1M entries but 1.05–1.06 at 128 × 4096, so the limit sits above it
+#: (session 9, after the screen's one-segment fix made the serial pass ~1.5× faster: 2-thread / 1-thread
+#: whole call, 4 blocks of 40 rounds at load 2.0–3.5, 1.00–1.09 at 128 × 4096, 256 × 4096, 4096 × 256,
+#: 1024², 512 × 2048, 2048 × 512, both dims — 22 of 24 blocks slower; not re-measured on a quiet machine,
+#: where round 6's gains came from, so the limit stays)
 SMALL_PARALLEL_MIN_ENTRIES = 768 * 1024
-#: ... and from ``SMALL_PARALLEL_NORM_MIN_ENTRIES`` when the norm passes (``(n0 + n1)·(D_t + D_s)``
-#: multiply-adds over the long side's operands, which the naive GEMM never reads twice) reach this size: the
-#: thin 256+256 shapes (issue #12 session 9, after the four norm passes became one parallel region;
-#: 2-thread / 1-thread whole call, round-robin, 4 blocks of 40, load 1.2–1.6: 128 × 4096 0.93 / 0.96 / 1.05 /
-#: 0.88, 256 × 4096 0.94–0.99; 64+152 at the same shapes, 640², 768² and 512 × 1024 at either size: 0.97–1.08,
-#: so those stay serial)
-SMALL_PARALLEL_NORM_MIN_WORK = 2 * 1024 * 1024
-SMALL_PARALLEL_NORM_MIN_ENTRIES = 512 * 1024
 #: ... and wide single pairs (n1 >= 2·n0, at least ``SMALL_TRANSPOSE_MIN_ENTRIES``) of at least this many rows are solved transposed (n1 × n0; same
 #: results): the float32 GEMM with the long side as its output rows measured faster (round-robin in random
 #: order, load ~7: 256 × 4096 tall / wide 0.67 at 256 dims, 0.84 at 64; 512 × 2048 0.67; whole matcher
@@ -838,14 +834,12 @@ def _bf16_blocks(raws: list[torch.Tensor], nreal: int, pad: np.ndarray, G: torch
     return Bc, Bm
 
 
-def _screen_chunks(n0: int, n1: int, threads: int | None = None, dims: int = 0) -> int:
+def _screen_chunks(n0: int, n1: int, threads: int | None = None) -> int:
     """How many row chunks (threads) the small route's screen runs in: 1 below ``SMALL_PARALLEL_MIN_ENTRIES``
-    similarities (``SMALL_PARALLEL_NORM_MIN_ENTRIES`` when the norm passes over ``dims`` = D_t + D_s reach
-    ``SMALL_PARALLEL_NORM_MIN_WORK``), when the caller runs one torch thread or when OpenMP threads spin-wait
-    (not ``OMP_WAIT_POLICY=PASSIVE``: ``match_kernels.passive_wait``), else the caller's torch threads
-    (``threads``, None: ``torch.get_num_threads()``), at most numba's pool and ``n0``."""
-    norm_heavy = n0 * n1 >= SMALL_PARALLEL_NORM_MIN_ENTRIES and (n0 + n1) * dims >= SMALL_PARALLEL_NORM_MIN_WORK
-    if (n0 * n1 < SMALL_PARALLEL_MIN_ENTRIES and not norm_heavy) or not match_kernels.passive_wait():
+    similarities, when the caller runs one torch thread or when OpenMP threads spin-wait (not
+    ``OMP_WAIT_POLICY=PASSIVE``: ``match_kernels.passive_wait``), else the caller's torch threads (``threads``,
+    None: ``torch.get_num_threads()``), at most numba's pool and ``n0``."""
+    if n0 * n1 < SMALL_PARALLEL_MIN_ENTRIES or not match_kernels.passive_wait():
         return 1
     t = torch.get_num_threads() if threads is None else threads
     return max(1, min(t, match_kernels.max_threads(), n0))
@@ -890,8 +884,7 @@ def _small_oriented(A_list, B_list, gemm_threads: int | None = None):
     g = [_gamma(a.shape[1]) + rel_in for a in A_list]
     i, j, sc, status = match_kernels.kernels()["small_mnn"](A_np[0], B_np[0], A_np[-1], B_np[-1], G[0], G[-1],
                                                              len(A_np) > 1, g[0], g[-1],
-                                                             _screen_chunks(n0, n1, gemm_threads,
-                                                                            sum(a.shape[1] for a in A_list)))
+                                                             _screen_chunks(n0, n1, gemm_threads))
     if status == 2:
         raise _NonFinite()
     if status:

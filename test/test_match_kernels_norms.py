@@ -1,7 +1,7 @@
-"""The small route's norm bounds in one parallel region (issue #12, session 9) and the thread rule of the
-norm-heavy thin shapes: every row of all four operands bounded as the serial pass does, in every chunk count,
-and thin 256+256 pairs with planted near-ties, exact ties and duplicate rows identical to the reference with
-one and two threads."""
+"""The small route's norm bounds in one parallel region and its one-segment screen (issue #12, session 9):
+every row of all four operands bounded as the serial pass does, in every chunk count; the screen equal to its
+definition with ties; thin 256+256 pairs with planted near-ties, exact ties and duplicate rows identical to
+the reference with one and two threads."""
 from __future__ import annotations
 
 import numpy as np
@@ -33,16 +33,37 @@ def test_norms_in_one_region_bound_every_row_like_the_serial_pass(P, two):
         assert sa.shape == (0,) and sb.shape == (0,)
 
 
-def test_norm_heavy_thin_shapes_take_two_threads(monkeypatch):
-    monkeypatch.setattr(mk, "passive_wait", lambda: True)
-    two = min(2, mk.max_threads())
-    assert mm._screen_chunks(128, 4096, 2, 512) == two          # 256+256: the norm passes pay on 2 threads
-    assert mm._screen_chunks(128, 4096, 2, 216) == 1            # 64+152: serial
-    assert mm._screen_chunks(768, 768, 2, 512) == 1             # too few norm multiply-adds
-    assert mm._screen_chunks(64, 4096, 2, 4096) == 1            # too few entries
-    assert mm._screen_chunks(128, 4096, 1, 512) == 1            # the caller asked for one thread
-    monkeypatch.setattr(mk, "passive_wait", lambda: False)
-    assert mm._screen_chunks(128, 4096, 2, 512) == 1            # spinning OpenMP threads: serial
+def test_one_segment_screen_equals_its_definition():
+    """The screen's one-segment branch (the small route): per row the arg-max when it is the only entry within
+    the window (else -1), per column the best, second best (ties: equal) and first row of the best."""
+    rng = np.random.default_rng(3)
+    n0, n1 = 67, 1003
+    gt = rng.standard_normal((n0, n1)).astype(np.float32)
+    gs = rng.standard_normal((n0, n1)).astype(np.float32)
+    top = int(np.argmax(gt[5] * gs[5]))
+    far = 0 if top > n1 // 2 else n1 - 1
+    gt[5, far], gs[5, far] = gt[5, top], gs[5, top]               # the row maximum tied far apart
+    gt[9] = np.nextafter(gt[8], np.float32(9))                     # near-ties of whole rows: column ties
+    gs[9] = gs[8]
+    gt[40], gs[40] = gt[39], gs[39]                                # exact duplicate rows
+    gt[20, 0] = gs[20, 0] = 10                                    # maxima at the segment's ends
+    gt[21, n1 - 1] = gs[21, n1 - 1] = 10
+    win = np.abs(rng.standard_normal(n0)).astype(np.float32) * 0.05
+    win[5] = 0
+    v = gt * gs
+    m = v.max(1)
+    alone = (v >= (m - win)[:, None]).sum(1) == 1
+    want_rows = np.where(alone, v.argmax(1), -1)
+    srt = np.sort(v, axis=0)
+    row_arg = np.empty((n0, 1), np.int64)
+    c1, c2 = np.full(n1, -np.inf, np.float32), np.full(n1, -np.inf, np.float32)
+    ca = np.full(n1, -1, np.int32)
+    mk.kernels()["screen"](gt, gs, True, 0, np.array([0, n1], np.int64), win, row_arg, c1, c2, ca)
+    np.testing.assert_array_equal(row_arg[:, 0], want_rows)
+    assert row_arg[5, 0] == -1 and (want_rows >= 0).sum() > n0 // 2
+    np.testing.assert_array_equal(c1, srt[-1])
+    np.testing.assert_array_equal(c2, srt[-2])
+    np.testing.assert_array_equal(ca, v.argmax(0))
 
 
 def _thin(rng, n0: int, n1: int) -> list[np.ndarray]:
@@ -76,4 +97,5 @@ def test_thin_256_dims_one_and_two_threads_identical_to_reference(monkeypatch, n
             np.testing.assert_array_equal(got.scores, ref.scores)
     finally:
         torch.set_num_threads(cur)
-    assert chunks[0] == 1 and chunks[1] == min(2, mk.max_threads())
+    two = min(2, mk.max_threads()) if n0 * n1 >= mm.SMALL_PARALLEL_MIN_ENTRIES else 1
+    assert chunks == [1, two]                                   # one torch thread: serial
