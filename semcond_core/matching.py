@@ -608,10 +608,13 @@ def _fast_chunk(chunk_size: int | None, n1: int) -> int:
     return max(_EXACT_CHUNK_ROWS, FAST_CHUNK_ENTRIES // max(1, n1))
 
 
-def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads: int = 1, preps=None):
+def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads: int = 1, preps=None,
+               check_finite: bool = False):
     """Fast MNN of finite A rows vs B columns split into segments. Same return as ``_exact_core``.
     ``preps`` (one per segment, or None): prepared references whose bf16 blocks the bf16 first stage
-    concatenates instead of padding and converting B."""
+    concatenates instead of padding and converting B. ``check_finite``: the rows were not filtered —
+    raises :class:`_NonFinite` when a side's norm bound is not finite (a NaN/inf entry: squares of finite
+    float32 values cannot overflow float64; a float32 norm that overflows only sends the call back)."""
     dev = A_list[0].device
     n0 = A_list[0].shape[0]
     K = len(seg_bounds)
@@ -654,6 +657,9 @@ def _fast_core(A_list, B_list, seg_bounds, chunk: int, approx: str, gemm_threads
             Bp = B.new_zeros((n1p, B.shape[1]))
             Bp[real_pos_t] = B
         branches.append(_BRANCHES[approx](Ap, Bp))
+    if check_finite and not all(bool(torch.isfinite(b.mag0).all()) and bool(torch.isfinite(b.mag1).all())
+                                for b in branches):
+        raise _NonFinite()
 
     # coarse windows (per row over all columns, per column over all rows) for the block scan:
     # 2 × the largest possible error, so the exact argmax and all its ties are inside
@@ -1106,6 +1112,10 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
     prepared reference (:mod:`semcond_core.match_refs`) or None."""
     results: list[Matches] = [_empty() for _ in Bs]
     gemm_threads = torch.get_num_threads()
+    if len(Bs) == 1 and preps is None:
+        m = _pair_unfiltered(A_list, Bs[0], config, gemm_threads)
+        if m is not None:
+            return [m]
     # CPU: the input checks and copies run single-threaded like the fast path's bookkeeping (a parallel
     # region per small tensor costs a thread wake-up: measured 0.23 ms per check at load 2.5)
     with _threads(1 if A_list[0].device.type == "cpu" else gemm_threads):
@@ -1150,6 +1160,31 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
             i, j, sc = i[keep], j[keep], sc[keep]
         results[k] = Matches(i0[i].astype(np.int64), idx1[j].astype(np.int64), sc.astype(np.float32))
     return results
+
+
+def _pair_unfiltered(A_list: list[torch.Tensor], B_list: list[torch.Tensor], config: MatcherConfig,
+                     gemm_threads: int) -> Matches | None:
+    """A single pair on the fast path without the finite-row filtering of :func:`_prepare` (0.7 ms of a
+    2048² call: torch row sums of all four operands): the first stage's norm pass reads every entry anyway, so
+    :func:`_fast_core` checks its norm bounds instead (``check_finite``). None when the pair is not for the
+    fast path or a row holds a NaN/inf: the caller's general path then runs (the same results: with every row
+    finite, the filtered problem is this one; overflowing candidate sets take its exact route here)."""
+    n0, n1 = A_list[0].shape[0], B_list[0].shape[0]
+    if not (config.fast and n0 and n1) or (config.approx == "auto" and not auto_path(n0, n1, 1, A_list[0].device).startswith("fast_")):
+        return None
+    try:
+        with _threads(1 if A_list[0].device.type == "cpu" else gemm_threads), match_kernels.threads(gemm_threads):
+            (i, j, sc), = _fast_core(A_list, B_list, [(0, n1)], _fast_chunk(config.chunk_size, n1), config.approx,
+                                     gemm_threads, None, check_finite=True)
+    except _NonFinite:
+        return None
+    except _Fallback:                  # (every row finite: checked first) the general path's exact route, directly
+        log.debug("fast matcher: candidate sets too large (degenerate descriptors); using the exact path")
+        (i, j, sc), = _exact_core(A_list, B_list, [(0, n1)], int(config.chunk_size or _EXACT_CHUNK_ROWS))
+    if config.min_score is not None:
+        keep = sc >= np.float32(config.min_score)
+        i, j, sc = i[keep], j[keep], sc[keep]
+    return Matches(i.astype(np.int64), j.astype(np.int64), sc.astype(np.float32))
 
 
 def _prepare(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]],

@@ -348,9 +348,9 @@ def test_auto_path_by_size_and_cpu(monkeypatch):
     used = []
     real_fast = mm._fast_core
 
-    def spy(A, B, seg, chunk, approx, threads=1, preps=None):
+    def spy(A, B, seg, chunk, approx, threads=1, preps=None, **kw):
         used.append(mm._resolve_approx(approx, A[0].device))
-        return real_fast(A, B, seg, chunk, approx, threads, preps)
+        return real_fast(A, B, seg, chunk, approx, threads, preps, **kw)
 
     monkeypatch.setattr(mm, "_fast_core", spy)
     assert_same(mnn_match(*small), mnn_reference(*small))
