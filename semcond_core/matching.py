@@ -1170,7 +1170,9 @@ def _pair_unfiltered(A_list: list[torch.Tensor], B_list: list[torch.Tensor], con
     fast path or a row holds a NaN/inf: the caller's general path then runs (the same results: with every row
     finite, the filtered problem is this one; overflowing candidate sets take its exact route here)."""
     n0, n1 = A_list[0].shape[0], B_list[0].shape[0]
-    if not (config.fast and n0 and n1) or (config.approx == "auto" and not auto_path(n0, n1, 1, A_list[0].device).startswith("fast_")):
+    if not (config.fast and n0 and n1):
+        return None
+    if config.approx == "auto" and not auto_path(n0, n1, 1, A_list[0].device).startswith("fast_"):
         return None
     try:
         with _threads(1 if A_list[0].device.type == "cpu" else gemm_threads), match_kernels.threads(gemm_threads):
