@@ -464,3 +464,39 @@ def run(args: argparse.Namespace) -> int:
     if getattr(args, "plot", None):
         plot(results, results_256, args.plot, sweep)
     return 0
+
+
+def run_sweep(args: argparse.Namespace) -> int:
+    """The size sweep alone (both dims, the same descriptors and rounds as ``run``'s), ~1–2 min instead of the
+    whole benchmark: ``python -m benchmarks.bench_matching --sweep-only --json OUT``."""
+    omp = passive_omp_wait()
+    set_threads(THREADS)
+    device = str(getattr(args, "device", None) or "cpu")
+    pair = load_pair()
+    imgs, source = pair[:2], pair[2]
+    load_start = load_average()
+    feats, size = extract_descriptors(imgs, max(KEYPOINTS))
+    lift = (isometry(feats[0]["texture"].shape[1], 256, 1), isometry(feats[0]["semantic"].shape[1], 256, 2))
+    repeats = 3 if getattr(args, "quick", False) else 15
+    sweep = size_sweep(feats, repeats, device) + size_sweep(feats, repeats, device, lift)
+    write_json(args.json, {"benchmark": "matching size_sweep", "device": device, "threads": THREADS, "openmp": omp,
+                           "load_average": {"before": load_start, "end": load_average()},
+                           "descriptors": {"images": source, "match_image_size": f"{size[0]}x{size[1]}"},
+                           "size_sweep": sweep, "size_sweep_summary": sweep_summary(sweep)})
+    return 0
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--json", required=True)
+    p.add_argument("--plot")
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--sweep-only", action="store_true", help="only the size sweep (default matcher vs naive GEMM)")
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    args = p.parse_args()
+    return run_sweep(args) if args.sweep_only else run(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
