@@ -69,7 +69,7 @@ def test_non_finite_rows_are_found_and_dropped(calls, bad, where):
 def test_huge_finite_entries_are_not_dropped(calls):
     t0, t1, s0, s1 = _pair(3)
     t0[9] *= np.float32(1e20)                               # its float32 squares overflow; the row is finite
-    assert np.isfinite(t0[9]).all() and not np.isfinite(np.float32(1e20) ** 2)
+    assert np.isfinite(t0[9]).all() and np.abs(t0[9]).max() > np.sqrt(np.finfo(np.float32).max)
     ref = mnn_reference(t0, t1, s0, s1)
     assert_same(mnn_match(t0, t1, s0, s1), ref)
 
