@@ -73,9 +73,17 @@ def run(args: argparse.Namespace) -> int:
             for n0, n1 in args.pairs:
                 x = [torch.from_numpy(np.ascontiguousarray(a)) for a in
                      (d[0]["texture"][:n0], d[1]["texture"][:n1], d[0]["semantic"][:n0], d[1]["semantic"][:n1])]
+                reps = args.repeats if n0 * n1 <= 1024 ** 2 else max(3, args.repeats // 3)
+                for approx in args.approx:                    # explicit first stages (their own round-robin)
+                    cf = (before.MatcherConfig(approx=approx), after.MatcherConfig(approx=approx))
+                    fa = {"before": lambda c=cf[0]: before.mnn_match(*x, config=c),
+                          "after": lambda c=cf[1]: after.mnn_match(*x, config=c)}
+                    rows.append(_row(dims, f"pair {n0}x{n1} approx={approx}", time_interleaved(fa, repeats=reps),
+                                     _same(fa["before"](), fa["after"]())))
+                    log.info("%s", rows[-1])
                 fns = {"before": lambda: before.mnn_match(*x), "after": lambda: after.mnn_match(*x)}
                 same = _same(fns["before"](), fns["after"]())
-                t = time_interleaved(fns, repeats=args.repeats if n0 * n1 <= 1024 ** 2 else max(3, args.repeats // 3))
+                t = time_interleaved(fns, repeats=reps)
                 if args.naive:                                # its own round-robin (see the docstring)
                     t.update(time_interleaved({"naive": lambda: naive_fp32(*x), "after_vs_naive": fns["after"]},
                                               repeats=args.repeats if n0 * n1 <= 1024 ** 2 else max(3, args.repeats // 3)))
@@ -130,6 +138,8 @@ def main() -> int:
     p.add_argument("--naive", action="store_true",
                    help="also time 'after' against the naive fp32 GEMM (a separate round-robin per pair)")
     p.add_argument("--no-one-to-many", dest="one_to_many", action="store_false")
+    p.add_argument("--approx", nargs="*", default=[], choices=("int8", "bf16", "fp32"),
+                   help="also time these explicit first stages per pair (before vs after)")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     return run(p.parse_args())
 

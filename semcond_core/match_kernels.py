@@ -24,7 +24,7 @@ ops (identical results). Kernels are compiled on first use and cached on disk by
   ``matching.SMALL_PARALLEL_MIN_ENTRIES`` similarities when the caller runs several torch threads under
   ``OMP_WAIT_POLICY=PASSIVE`` (:func:`passive_wait`).
 * ``bf16_side`` — the bf16 first stage's operand of one side (the same bits as torch's conversion) and its
-  float64 norm bounds (‖x‖, ‖x̃ − x‖) in one pass (issue #12 round 7: ~8 torch ops and a transposed copy before,
+  float64 norm bounds (‖x‖, ‖x̃ − x‖, each + ``NORM_FLOOR``) in one pass (issue #12 round 7: ~8 torch ops and a transposed copy before,
   ~2.4 ms per 2048-keypoint pair in per-op overhead and temporaries).
 * ``pair_dots_serial`` — ``pair_dots`` on the calling thread, for the exact recheck's few hundred to few
   thousand pairs (waking the parallel kernel's threads cost 0.2–0.6 ms per call there).
@@ -46,6 +46,24 @@ from typing import Iterator
 import numpy as np
 
 log = logging.getLogger(__name__)
+
+#: added to every norm bound of the matcher (float32 ``vector_norm`` or float64 sums alike: ``matching._side_norms``,
+#: ``matching._bf16_side``, ``_norm_bounds`` here) so that the certificate's GEMM bounds hold where float32 underflows.
+#: Derivation (D <= 2^20 entries per row; every float32 operation, IEEE gradual underflow *or* flush-to-zero /
+#: denormals-are-zero — AMX bf16 GEMMs flush, measured — has an absolute error < 2^-126 besides its relative one):
+#: (1) a float32 norm whose squares underflow (entries below ~2^-75 square to 0): its 2D − 1 operations add
+#:     < 2D·2^-126·(1 + γ_D), so ‖x‖² <= (fl(‖x‖)²·(1 + 2u) + 2D·2^-126·(1 + γ_D)) / (1 − γ_D) and
+#:     ‖x‖ <= fl(‖x‖)·f + √(4D)·2^-63 <= fl(‖x‖)·f + 2^-52 < fl(‖x‖)·f + τ (f = 1 + 2Du + 1e-6, sqrt(a + b) <= √a + √b);
+#: (2) a GEMM entry: flushed or subnormal products, partial sums and outputs add < (2D + 1)·2^-126, flushed inputs
+#:     < 2^-126·√D·(‖a‖ + ‖b‖) (Cauchy–Schwarz); the bound γ·(‖a‖ + τ)(‖b‖ + τ) exceeds γ·‖a‖‖b‖ by
+#:     γτ(‖a‖ + ‖b‖) + γτ², with γ >= D·2^-24 for a float32 GEMM (γ_D), >= 2^-8 for bf16: γτ² >= D·2^-124 =
+#:     4D·2^-126 >= (2D + 2)·2^-126 and γτ >= D·2^-74 >= √D·2^-126. The int8 branch's bound
+#:     ‖a‖(‖e_b‖ + τ) + (‖e_a‖ + τ)(‖b̃‖ + τ) gains >= τ² = 2^-100, which covers its two float32 scale products'
+#:     underflow (< 2·2^-126); the product of the branches propagates these absolute terms through the same
+#:     formulas (every factor there is a bound that includes τ). The last float32 product's underflow
+#:     (< 2^-126) is the 1e-36 of the windows.
+#: For descriptors of norm ~1 this widens the windows by a relative ~2^-49: nothing changes there.
+NORM_FLOOR = 2.0 ** -50
 
 
 @functools.lru_cache(maxsize=1)
@@ -411,8 +429,8 @@ def kernels() -> dict:
                 y = np.float64(bf16(h)) - x64
                 s += x64 * x64
                 t += y * y
-            nrm[r] = np.sqrt(s) * f
-            err[r] = np.sqrt(t) * f
+            nrm[r] = np.sqrt(s) * f + NORM_FLOOR                # (+ τ: a GEMM's underflow, see NORM_FLOOR)
+            err[r] = np.sqrt(t) * f + NORM_FLOOR
         return nrm, err
 
     @njit
@@ -529,14 +547,14 @@ def kernels() -> dict:
 
     @njit_sum
     def _norm_bounds(X, f):
-        """Per row: a float64 upper bound of ‖x‖ (as ``matching._side_norms``: × f)."""
+        """Per row: a float64 upper bound of ‖x‖ (as ``matching._side_norms``: × f, + ``NORM_FLOOR``)."""
         out = np.empty(X.shape[0], np.float64)
         for r in range(X.shape[0]):
             x = X[r]
             acc = 0.0
             for d in range(X.shape[1]):
                 acc += np.float64(x[d]) * np.float64(x[d])
-            out[r] = np.sqrt(acc) * f
+            out[r] = np.sqrt(acc) * f + NORM_FLOOR
         return out
 
     @njit_sum
@@ -554,7 +572,7 @@ def kernels() -> dict:
         """``_norm_bounds`` of the ``p``-th of ``P`` row ranges of X, into ``out``."""
         n = X.shape[0]
         for r in range(n * p // P, n * (p + 1) // P):
-            out[r] = np.sqrt(_dot64(X[r], X[r])) * f
+            out[r] = np.sqrt(_dot64(X[r], X[r])) * f + NORM_FLOOR
 
     @numba.njit(cache=True, nogil=True, boundscheck=False, parallel=True, fastmath={"reassoc", "contract"})
     def _norms_sides_par(at, bt, as_, bs, ft, fs, two, P):

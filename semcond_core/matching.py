@@ -127,6 +127,7 @@ _U32 = 2.0 ** -24          # float32 unit roundoff
 _ROW_BLOCK = 32            # columns per block for the row statistics
 _COL_BLOCK = 16            # rows per block for the column statistics
 _NEG_INF = float("-inf")
+_NORM_FLOOR = match_kernels.NORM_FLOOR   # added to every norm bound: float32 underflow (derived there)
 
 
 @dataclass(frozen=True)
@@ -330,13 +331,15 @@ class _Branch:
 def _side_norms(X: torch.Tensor, resid: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Float64 upper bounds of (‖x‖, ‖x̃‖, ‖x − x̃‖) per row from float32 ``X`` and the float32 residual
     ``resid`` = x̃ − x as computed (None: x̃ = x). The float32 norm is within D·2^-24 relative of the
-    true one; the computed residual within 4·2^-24·|x_k| per entry of the true one."""
+    true one; the computed residual within 4·2^-24·|x_k| per entry of the true one. Every bound has
+    ``match_kernels.NORM_FLOOR`` added: where squares underflow float32 (entries below ~2^-75: the float32
+    norm is 0) and where a GEMM's products underflow, relative bounds alone are wrong (derived there)."""
     D = X.shape[1]
     f = 1 + 2 * D * _U32 + 1e-6
-    n = torch.linalg.vector_norm(X, dim=1).double() * f
+    n = torch.linalg.vector_norm(X, dim=1).double().mul_(f).add_(_NORM_FLOOR)   # + τ: underflow (see there)
     if resid is None:
-        return n, n, torch.zeros_like(n)
-    e = torch.linalg.vector_norm(resid, dim=1).double() * f + 4 * _U32 * n
+        return n, n, torch.zeros_like(n)                         # (x̃ = x: no residual)
+    e = torch.linalg.vector_norm(resid, dim=1).double().mul_(f).add_(n, alpha=4 * _U32).add_(_NORM_FLOOR)
     return n, n + e, e                                          # ‖x̃‖ <= ‖x‖ + ‖x − x̃‖
 
 
@@ -347,7 +350,7 @@ def _bf16_side(X: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, torch
     n, D = X.shape
     bits = np.empty((n, D), np.uint16)
     nrm, res = match_kernels.kernels()["bf16_side"](X.detach().contiguous().numpy(), 1 + 2 * D * _U32 + 1e-6, bits)
-    nrm = torch.from_numpy(nrm)
+    nrm = torch.from_numpy(nrm)                                # (both with match_kernels.NORM_FLOOR added)
     e = torch.from_numpy(res).add_(nrm, alpha=4 * _U32)
     return torch.from_numpy(bits).view(torch.bfloat16), (nrm, nrm + e, e)
 
