@@ -25,7 +25,9 @@ bound, then an exact recheck of whatever the bound leaves undecided.
    ``|a·b − ã·b̃| <= ‖a‖‖e_b‖ + ‖e_a‖‖b̃‖`` (an identity plus Cauchy–Schwarz, per pair, from the
    measured residual norms). bf16 (error from the residual + output rounding) and fp32
    (``γ_D‖a‖‖b‖``, widened when TF32/bf16 GEMMs are allowed) are selectable (``approx=``); CUDA uses
-   fp32. Product: ``|C_t C_s − C̃_t C̃_s| <= δ_t(|C̃_s| + δ_s) + |C̃_t| δ_s``.
+   fp32. Product: ``|C_t C_s − C̃_t C̃_s| <= δ_t(|C̃_s| + δ_s) + |C̃_t| δ_s``. Every norm bound carries
+   ``match_kernels.NORM_FLOOR`` (2^-50, derived there): relative bounds alone fail where float32 underflows
+   (a row of entries below ~2^-75 has float32 norm 0; AMX bf16 GEMMs flush subnormal products to zero).
 2. In the same pass, maxima of 32-column blocks give every row's maximum ``m_i`` and maxima of 16-row
    blocks a running column maximum ``M_j``; only the blocks within the window ``2δ`` are read again, and
    their entries within it are the candidates: every entry that can be the exact argmax, ties included.
