@@ -1006,7 +1006,8 @@ def _windows(branches: list[_Branch]) -> tuple[torch.Tensor, torch.Tensor]:
         mag_col = t.gmag0.max() * t.gmag1 * s.gmag0.max() * s.gmag1
     if not float(torch.maximum(mag_row.max(), mag_col.max())) <= 1e30:     # (NaN-safe)
         raise _Fallback()                                      # float32 could overflow: exact path
-    # + 1e-36: float32 underflow (subnormal results) for descriptors of tiny magnitude
+    # + 1e-36: the underflow of the last float32 product (< 2^-126); a GEMM's own underflow is covered by the
+    # norm bounds' NORM_FLOOR (match_kernels)
     return (2 * (err_row + 16 * _U32 * mag_row + 1e-36) * (1 + 1e-5),
             2 * (err_col + 16 * _U32 * mag_col + 1e-36) * (1 + 1e-5))
 

@@ -155,3 +155,27 @@ def test_gemm_entry_bound_holds_with_subnormal_products(dtype):
     nb, _, _ = mm._side_norms(torch.from_numpy(Y), None)
     bound = gamma * na.numpy()[:, None] * nb.numpy()[None, :]
     assert (np.abs(G - exact) <= bound).all()
+
+
+@pytest.mark.parametrize("tiny_branch", ["texture", "semantic"])
+def test_tiny_rows_one_to_many_with_prepared_references(tiny_branch):
+    """The node's call: read-only references (their bf16 blocks and norm bounds prepared once,
+    ``semcond_core.match_refs``), tiny rows on the query side and in a reference, equal to the reference
+    definition per image."""
+    from semcond_core.matching import match_one_to_many
+    from semcond_core.types import Features
+
+    def feat(t, s):
+        t, s = np.ascontiguousarray(t), np.ascontiguousarray(s)
+        t.setflags(write=False)
+        s.setflags(write=False)
+        return Features(np.zeros((len(t), 2), np.float32), np.ones(len(t), np.float32), t, s, (640, 480))
+    rng = np.random.default_rng(11 + (tiny_branch == "semantic"))
+    t0, t1, s0, s1 = planted(rng, tiny_branch, TINY[0])
+    u0, u1, v0, v1 = planted(rng, tiny_branch, TINY[0])
+    q = feat(t0, s0)
+    refs = [feat(t1, s1), feat(u0, v0)]                       # the second: tiny rows on the reference side
+    for _ in range(2):                                        # (the second call reads the prepared blocks)
+        got = match_one_to_many(q, refs)
+        for m, r in zip(got, refs):
+            assert_same(m, mnn_reference(t0, r.desc_texture, s0, r.desc_semantic))
