@@ -282,7 +282,15 @@ class Localizer:
         n = len(q)
         if n < max(cfg.min_inliers, 4):
             return self._fail(f"only {n} 2D-3D matches (< {max(cfg.min_inliers, 4)})", n, 0, timings, t0, names)
-        solve = lambda a, b, final: self._solve_pose(a, b, camera, final)  # noqa: E731
+        final_cov: dict[int, tuple[Pose, np.ndarray]] = {}   # re-solved poses' covariances, from the re-solve's job
+
+        def solve(a: np.ndarray, b: np.ndarray, final: bool) -> tuple[Pose, np.ndarray] | None:
+            ret = self._solve_pose(a, b, camera, final)
+            if final and ret is not None and vcfg.enabled and cfg.covariance == "jacobian":
+                # the covariance computed below for the winner's own correspondences (keypoints[q], points(pids),
+                # q, pids = the solve's inliers): the same values, on the pool's thread while the caller decides
+                final_cov[id(ret[0])] = (ret[0], self._covariance(ret[0], a[ret[1]], b[ret[1]], camera))
+            return ret
         prepared, pre_ms = None, 0.0
         if vcfg.enabled and not len(extra):   # the group PnPs run on the verifier's threads during the merged PnP
             t = time.perf_counter()
@@ -369,6 +377,8 @@ class Localizer:
                 cov = colmap_covariance_to_ros(np.asarray(ret["covariance"]), pose) * sigma2
             elif merged_cov:
                 cov = merged_cov[0]
+            elif final_cov.get(id(pose), (None,))[0] is pose:    # (the pose is kept: its id is not reused)
+                cov = final_cov[id(pose)][1]
             else:
                 cov = self._covariance(pose, p2d[inl], p3d[inl], camera)
             cov = cov * factor

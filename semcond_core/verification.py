@@ -449,6 +449,8 @@ class Verifier:
             if why_not:
                 if choice is not None:
                     reason = f"{reason}; {choice.reason}, but {why_not}"
+                for pending in list(resolved.values()) + list(early.resolved.values()):
+                    pending.cancel()      # refused: a re-solve no thread has started is not needed
                 return Verdict(False, reason, hypotheses=weighed, **common)
             win, note = places[choice.index][0], f"{choice.reason} ({reason})"
         else:
@@ -458,6 +460,9 @@ class Verifier:
         if win.source != "merged":
             pending = resolved.get(id(win)) or early.resolved.get(id(win)) or \
                 self._resolve(win, cands, camera, keypoints, points_xyz, solve)
+            for other in list(resolved.values()) + list(early.resolved.values()):
+                if other is not pending:
+                    other.cancel()    # another hypothesis' re-solve (a leader that lost, a place not chosen)
             qq, pp, ret = pending.result()
             if ret is None:
                 return Verdict(False, "ambiguous: the winning hypothesis does not re-solve", hypotheses=weighed,
@@ -466,6 +471,8 @@ class Verifier:
             q_w, p_w = qq[inl], pp[inl]
         else:
             q_w = p_w = None
+            for other in early.resolved.values():
+                other.cancel()        # a group leader's re-solve, started while it led
         factor = cfg.covariance_scale * (1.0 + cfg.ambiguity_inflation * s2 / max(win.support, 1))
         return Verdict(True, "", pose, q_w, p_w, factor, hypotheses=weighed, disambiguated=note, **common)
 
@@ -483,7 +490,7 @@ class Verifier:
         if len(qq) < 4:
             return Pending(call=lambda: (qq, pp, None))
         p2d, p3d = keypoints[qq].astype(np.float64), points_xyz(pp)
-        return self.pool.submit(lambda: (qq, pp, solve(p2d, p3d, True)))
+        return self.pool.submit(lambda: (qq, pp, solve(p2d, p3d, True)), optional=True)   # cancelled when refused
 
     def _places(self, hyps: Sequence[Hypothesis]) -> list[list[Hypothesis]]:
         """Hypotheses (best supported first) grouped into places: each joins the first place whose best
@@ -583,14 +590,19 @@ class Verifier:
             cs = group_images(list(by_image), shared, cfg.min_group_shared)
             if len(cs) > 1 or alone_ok:                      # one group of the first k = the merged hypothesis
                 comps += [(c, by_image) for c in cs]
-        sources, solves = [], []
-        for comp, by_image in comps:
-            if sum(len(by_image[i].q) for i in comp) < cfg.min_group_matches:
-                continue          # fewer rows than matches needed (merge_best keeps at most one per row)
-            sources.append("group:" + ",".join(map(str, sorted(comp))))
-            solves.append(self.pool.submit(_group_solve, [by_image[i] for i in comp], keypoints, points_xyz, solve,
-                                           cfg.min_group_matches))
-        return PreparedHypotheses(tuple(sources), tuple(solves))
+        jobs = [(comp, by_image) for comp, by_image in comps
+                if sum(len(by_image[i].q) for i in comp) >= cfg.min_group_matches]   # (merge_best: ≤ 1 per row)
+        # submitted with the best-retrieved image's group last: it is most often the true place, whose RANSAC stops
+        # early, while a group of another place runs to its trial cap — so the long ones start first and the short
+        # one fills a free thread (or the waiting caller, SolvePool.help); only the timing depends on this order
+        order = list(range(1, len(jobs))) + [0] if jobs else []
+        pending: dict[int, Pending] = {}
+        for k in order:
+            comp, by_image = jobs[k]
+            pending[k] = self.pool.submit(_group_solve, [by_image[i] for i in comp], keypoints, points_xyz, solve,
+                                          cfg.min_group_matches)
+        return PreparedHypotheses(tuple("group:" + ",".join(map(str, sorted(c))) for c, _ in jobs),
+                                  tuple(pending[k] for k in range(len(jobs))))
 
     def _refusal(self, win: Hypothesis, rivals: Sequence[Hypothesis],
                  guided: Callable[[Pose], GuidedScore] | None) -> str:

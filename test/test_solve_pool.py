@@ -25,7 +25,46 @@ def test_results_come_back_in_submission_order_from_the_pool_threads():
     finally:
         pool.close()
     assert [v for v, _ in values] == [0, 1, 4, 9]
-    assert all(name.startswith("semcond-verify") for _, name in values)
+    assert values[0][1].startswith("semcond-verify")     # the others may be taken by the waiting caller
+
+
+def test_a_waiting_caller_computes_the_jobs_no_thread_has_started():
+    """Both pool threads are busy: reading a queued job computes it in the caller's thread at once, and waiting
+    for a running job first takes the queued ones; every value is the function's, read in any order."""
+    pool = SolvePool(2)
+    gate = threading.Event()
+    try:
+        busy = [pool.submit(lambda i=i: (gate.wait(5), i, threading.current_thread().name)[1:]) for i in range(2)]
+        queued = [pool.submit(_slow_square, i, 0.0) for i in range(2, 5)]
+        me = threading.current_thread().name
+        assert queued[1].result() == (9, me)              # not started: computed here, not after the busy ones
+        threading.Timer(0.2, gate.set).start()
+        assert busy[0].result()[0] == 0                    # while it runs, the queued jobs are taken here
+        assert [q.result() for q in queued] == [(4, me), (9, me), (16, me)]
+        assert busy[1].result()[0] == 1 and busy[1].result()[1].startswith("semcond-verify")
+    finally:
+        gate.set()
+        pool.close()
+
+
+def test_a_cancelled_job_never_runs_and_a_started_one_is_not_cancelled():
+    pool = SolvePool(2)
+    gate = threading.Event()
+    calls: list[int] = []
+    try:
+        started = threading.Barrier(3)
+        busy = [pool.submit(lambda: started.wait(5) is not None and gate.wait(5)) for _ in range(2)]
+        started.wait(5)
+        dropped = pool.submit(lambda: calls.append(1))
+        assert dropped.cancel()
+        assert not busy[0].cancel()                       # running: cannot be dropped
+        gate.set()
+        assert all(b.result() for b in busy)
+        time.sleep(0.05)
+        assert calls == []
+    finally:
+        gate.set()
+        pool.close()
 
 
 def test_one_thread_runs_nothing_until_read_and_then_in_the_callers_thread():
