@@ -88,8 +88,8 @@ def instrument(loc, tl: Timeline) -> None:
     solve_pool.Pending.result = waited
     submit = solve_pool.SolvePool.submit
 
-    def labelled(self: Any, fn: Callable, *args: Any) -> Any:
-        p = submit(self, fn, *args)
+    def labelled(self: Any, fn: Callable, *args: Any, **kwargs: Any) -> Any:
+        p = submit(self, fn, *args, **kwargs)
         p.label = {"_group_solve": "group_pnp", "timed": "group_pnp"}.get(getattr(fn, "__name__", ""), "") or \
             ("whole_map_score" if args else "resolve")
         return p

@@ -33,6 +33,7 @@ from .guided import GuidedScore, MapPoints, guided_score
 from .keypoint_grid import KeypointGrid
 from .mapbundle import MapBundle, camera_to_pycolmap, pose_from_rigid3d
 from .prior_hypothesis import NOTE as PRIOR_NOTE
+from .query_reuse import QueryReuse
 from .retrieval import covisible_expansion, prior_candidates, retrieve, tiny_image_descriptor
 from .types import Camera, Features, LocalizationResult, Pose
 from .verification import Chooser, ImageMatches, VerificationConfig, Verifier, filter_distinctive, merge_best
@@ -154,14 +155,15 @@ class Localizer:
         k, more = self.config.retrieval_k, self.config.verification.extra_images if self.config.verification.enabled else 0
         cand = retrieve(features.global_descriptor, self.bundle.global_descriptors, k + more)
         timings["retrieval"] += (time.perf_counter() - t) * 1e3
-        res = self._attempt(features, camera, cand[:k], timings, t0, choose, cand[k:], prior_source)
+        reuse = QueryReuse()      # what the covisible retry takes from the first attempt (query_reuse)
+        res = self._attempt(features, camera, cand[:k], timings, t0, choose, cand[k:], prior_source, reuse)
         n_more = self.config.verification.expand_images if self.config.verification.enabled else 0
         if not res.success and n_more > 0 and res.reason.startswith("ambiguous"):
             more_cand = covisible_expansion(self.bundle, cand[:k], n_more)
             if len(more_cand):
                 t_more = time.perf_counter()
                 again = self._attempt(features, camera, np.concatenate([cand[:k], more_cand]), dict(res.timings_ms),
-                                      t0, choose, cand[k:], prior_source)
+                                      t0, choose, cand[k:], prior_source, reuse)
                 again.timings_ms["expanded"] = (time.perf_counter() - t_more) * 1e3
                 res = again if again.success else replace(
                     res, reason=f"{res.reason} [{len(more_cand)} covisible images more: {again.reason[:120]}]",
@@ -256,7 +258,7 @@ class Localizer:
 
     def _attempt(self, features: Features, camera: Camera, candidates: np.ndarray, timings: dict,
                  t0: float, choose: Chooser | None = None, extra: Sequence[int] = (),
-                 prior_source: PriorSource | None = None) -> LocalizationResult:
+                 prior_source: PriorSource | None = None, reuse: QueryReuse | None = None) -> LocalizationResult:
         cfg = self.config
         vcfg = cfg.verification
         names = tuple(self.bundle.names[int(i)] for i in candidates)
@@ -264,7 +266,9 @@ class Localizer:
             return self._fail("no map image to match against", 0, 0, timings, t0, names)
         t = time.perf_counter()
         if vcfg.enabled or cfg.matching in ("segments", "per_image"):
-            groups = self.image_matches(features, candidates, ratio=vcfg.enabled and vcfg.max_ratio is not None)
+            ratio = vcfg.enabled and vcfg.max_ratio is not None
+            groups = reuse.image_matches(lambda c: self.image_matches(features, c), candidates) \
+                if reuse is not None and not ratio else self.image_matches(features, candidates, ratio=ratio)
             q, pids, _ = merge_best(groups)[:3]
         else:
             groups = []
@@ -295,7 +299,7 @@ class Localizer:
         if vcfg.enabled and not len(extra):   # the group PnPs run on the verifier's threads during the merged PnP
             t = time.perf_counter()
             prepared = self.verifier.prepare(groups, features.keypoints, self.bundle.points_xyz, solve,
-                                             self._shared_points)
+                                             self._shared_points, known=None if reuse is None else reuse.group_solves)
             pre_ms = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
         p2d = features.keypoints[q].astype(np.float64)
@@ -318,7 +322,12 @@ class Localizer:
         if vcfg.enabled:
             t = time.perf_counter()
             extra_groups = self.image_matches(features, extra) if len(extra) else []
-            scorer = self._guided_scorer(features, camera) if vcfg.whole_map else None
+            scorer = None
+            if vcfg.whole_map:
+                scorer = reuse.scorer if reuse is not None and reuse.scorer is not None else \
+                    self._guided_scorer(features, camera)
+                if reuse is not None:
+                    reuse.scorer = scorer
 
             idle_ms = [0.0]
 
@@ -337,7 +346,8 @@ class Localizer:
             verdict = verify()
             if not verdict.accepted and vcfg.distinct_pass and vcfg.whole_map and verdict.reason.startswith("ambiguous"):
                 t_pass = time.perf_counter()     # the true place may be retrieved yet in no hypothesis (distinct_hypothesis)
-                matches = self._distinct_source().matches(features, camera)
+                matches = reuse.distinct(lambda: self._distinct_source().matches(features, camera)) \
+                    if reuse is not None else self._distinct_source().matches(features, camera)
                 if matches is not None:
                     added.append((DISTINCT_SOURCE, matches))
                     verdict = self._with_distinct_points(verify, matches)

@@ -577,10 +577,13 @@ class Verifier:
     def prepare(self, groups: Sequence[ImageMatches], keypoints: np.ndarray,
                 points_xyz: Callable[[np.ndarray], np.ndarray],
                 solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
-                shared: Callable[[int], dict[int, int]], extra: Sequence[ImageMatches] = ()) -> PreparedHypotheses:
+                shared: Callable[[int], dict[int, int]], extra: Sequence[ImageMatches] = (),
+                known: dict[tuple, tuple[list[ImageMatches], Pending]] | None = None) -> PreparedHypotheses:
         """Submit the PnP of every covisibility group of ``groups``' map images (and, apart, of ``extra``'s)
         with at least ``min_group_matches`` matches to the verifier's :class:`SolvePool`. They need neither
-        the merged pose nor each other, so the localizer calls this before its merged PnP."""
+        the merged pose nor each other, so the localizer calls this before its merged PnP. ``known``: the same
+        query's group PnPs of an earlier attempt (filled in here), reused for a group of the same images in the same
+        order with the same match objects — the same inputs to the same seeded solve (the covisible retry)."""
         cfg = self.config
         if not cfg.hypotheses:
             return PreparedHypotheses()
@@ -599,8 +602,15 @@ class Verifier:
         pending: dict[int, Pending] = {}
         for k in order:
             comp, by_image = jobs[k]
+            key = tuple((i, id(by_image[i])) for i in comp)
+            hit = None if known is None else known.get(key)
+            if hit is not None and all(m is by_image[i] for m, i in zip(hit[0], comp)):
+                pending[k] = hit[1]
+                continue
             pending[k] = self.pool.submit(_group_solve, [by_image[i] for i in comp], keypoints, points_xyz, solve,
                                           cfg.min_group_matches)
+            if known is not None:      # the match objects are kept with it: their ids are not reused
+                known[key] = ([by_image[i] for i in comp], pending[k])
         return PreparedHypotheses(tuple("group:" + ",".join(map(str, sorted(c))) for c, _ in jobs),
                                   tuple(pending[k] for k in range(len(jobs))))
 

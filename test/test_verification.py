@@ -368,3 +368,35 @@ def test_covisible_expansion_adds_the_best_images_neighbours(repeated_scene):
     assert len(more) == min(4, len(shared)) and not set(more.tolist()) & set(top)
     assert [shared[j] for j in more] == sorted(shared.values(), reverse=True)[:len(more)]   # the most shared first
     assert len(covisible_expansion(loc.bundle, top, 0)) == 0
+
+
+def test_covisible_retry_reuses_the_first_attempts_work_with_the_same_results(repeated_scene):
+    """The retry of an ``ambiguous`` query (query_reuse): only the added images are matched, groups of the same
+    images keep their PnP, and every result — outcome, reason, inliers, pose and covariance bit for bit — is the
+    one of a localizer that recomputes everything (the retry without the shared state)."""
+    from semcond_core.localization import Localizer
+
+    loc, test, feats, _ = repeated_scene
+    locs, matched, groups = {}, {}, {}
+    for k in ("fresh", "shared"):
+        lo = locs[k] = Localizer(loc.bundle, loc.method, loc.config)
+        lo._map_points = loc.map_points()
+        matched[k], groups[k] = [], []
+        image_matches, submit = lo.image_matches, lo.verifier.pool.submit
+        lo.image_matches = lambda f, c, ratio=False, m=matched[k], im=image_matches: \
+            m.extend(int(i) for i in c) or im(f, c, ratio)
+        lo.verifier.pool.submit = lambda fn, *a, g=groups[k], sub=submit, **kw: \
+            g.append(fn.__name__ == "_group_solve") or sub(fn, *a, **kw)
+    attempt = locs["fresh"]._attempt
+    locs["fresh"]._attempt = lambda *a, **k: attempt(*a[:8], reuse=None)      # every attempt from scratch
+    outcomes = _assert_same_results(locs["fresh"], locs["shared"], test, feats)
+    assert any(outcomes) and not all(outcomes)
+    retried = [im for im in test if "expanded" in locs["shared"].localize_features(feats[im.name], im.camera).timings_ms]
+    assert retried
+    for im in retried:
+        for k in locs:
+            matched[k].clear()
+            groups[k].clear()
+            locs[k].localize_features(feats[im.name], im.camera)
+        assert len(matched["shared"]) == len(set(matched["shared"])) < len(matched["fresh"])   # none matched twice
+        assert sum(groups["shared"]) <= sum(groups["fresh"])
