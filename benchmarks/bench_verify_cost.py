@@ -77,6 +77,9 @@ def _before_localizer(base, config: VerificationConfig, verifier_cls: type):
         def verify(self, *args, idle=None, added=(), **kwargs):   # the replaced verifier had no idle-time hook
             return super().verify(*args, **kwargs)               # … nor the second pass' added matches
 
+        def prepare(self, *args, known=None, **kwargs):           # … nor the retry's reused group PnPs
+            return super().prepare(*args, **kwargs)
+
     loc = Before(base.bundle, base.method, replace(base.config, verification=config))
     loc.verifier = BeforeVerifier(config)
     return loc

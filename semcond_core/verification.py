@@ -595,13 +595,8 @@ class Verifier:
                 comps += [(c, by_image) for c in cs]
         jobs = [(comp, by_image) for comp, by_image in comps
                 if sum(len(by_image[i].q) for i in comp) >= cfg.min_group_matches]   # (merge_best: ≤ 1 per row)
-        # submitted with the best-retrieved image's group last: it is most often the true place, whose RANSAC stops
-        # early, while a group of another place runs to its trial cap — so the long ones start first and the short
-        # one fills a free thread (or the waiting caller, SolvePool.help); only the timing depends on this order
-        order = list(range(1, len(jobs))) + [0] if jobs else []
         pending: dict[int, Pending] = {}
-        for k in order:
-            comp, by_image = jobs[k]
+        for k, (comp, by_image) in enumerate(jobs):
             key = tuple((i, id(by_image[i])) for i in comp)
             hit = None if known is None else known.get(key)
             if hit is not None and all(m is by_image[i] for m, i in zip(hit[0], comp)):
