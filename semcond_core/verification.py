@@ -42,7 +42,10 @@ the wrong one with many inliers. The stages here, each switchable in :class:`Ver
 **Cost**: the group PnPs need neither the merged pose nor each other, so the localizer submits them
 (:meth:`Verifier.prepare`) to the verifier's :class:`~semcond_core.solve_pool.SolvePool` (``threads``) before its
 merged PnP; the near rivals' whole-map scores and a winning group's re-solve go there as soon as the winner is
-known. Results are read in the sequential order: the verdict is bit-identical to ``threads=1``.
+known. Results are read in the sequential order: the verdict is bit-identical to ``threads=1``. A caller that waits
+computes the pool's unstarted jobs itself, and re-solves the verdict does not read are cancelled
+(:mod:`semcond_core.solve_pool`). No group PnP is skipped for its size: a group's support counts all candidates, so a
+group of a few matches can propose the deciding pose (``test_verify_group_skip``).
 
 A refusal is ``Verdict(accepted=False, reason=...)`` whose ``reason`` starts with one of
 :data:`REFUSAL_KINDS`; the localizer turns it into a failed ``LocalizationResult``. An ``ambiguous``
@@ -595,19 +598,18 @@ class Verifier:
                 comps += [(c, by_image) for c in cs]
         jobs = [(comp, by_image) for comp, by_image in comps
                 if sum(len(by_image[i].q) for i in comp) >= cfg.min_group_matches]   # (merge_best: ≤ 1 per row)
-        pending: dict[int, Pending] = {}
-        for k, (comp, by_image) in enumerate(jobs):
+        solves: list[Pending] = []
+        for comp, by_image in jobs:
             key = tuple((i, id(by_image[i])) for i in comp)
             hit = None if known is None else known.get(key)
             if hit is not None and all(m is by_image[i] for m, i in zip(hit[0], comp)):
-                pending[k] = hit[1]
+                solves.append(hit[1])
                 continue
-            pending[k] = self.pool.submit(_group_solve, [by_image[i] for i in comp], keypoints, points_xyz, solve,
-                                          cfg.min_group_matches)
+            solves.append(self.pool.submit(_group_solve, [by_image[i] for i in comp], keypoints, points_xyz, solve,
+                                           cfg.min_group_matches))
             if known is not None:      # the match objects are kept with it: their ids are not reused
-                known[key] = ([by_image[i] for i in comp], pending[k])
-        return PreparedHypotheses(tuple("group:" + ",".join(map(str, sorted(c))) for c, _ in jobs),
-                                  tuple(pending[k] for k in range(len(jobs))))
+                known[key] = ([by_image[i] for i in comp], solves[-1])
+        return PreparedHypotheses(tuple("group:" + ",".join(map(str, sorted(c))) for c, _ in jobs), tuple(solves))
 
     def _refusal(self, win: Hypothesis, rivals: Sequence[Hypothesis],
                  guided: Callable[[Pose], GuidedScore] | None) -> str:
