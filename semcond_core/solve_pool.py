@@ -27,7 +27,7 @@ class Pending:
     def __init__(self, future: Future | None = None, call: Callable[[], Any] | None = None,
                  pool: "SolvePool | None" = None, optional: bool = False) -> None:
         self._future, self._call, self._pool = future, call, pool
-        self._done, self._value = False, None
+        self._done, self._value, self._error = False, None, None
         self.optional = optional           # may turn out unneeded (cancelled): taken by a waiting caller last
 
     def done(self) -> bool:
@@ -42,7 +42,11 @@ class Pending:
             return True
         if self._future is None or self._future.cancel():
             self._future = None
-            self._value, self._done, self._call = self._call(), True, None
+            try:
+                self._value = self._call()
+            except Exception as err:           # raised where this result is read, not where it was taken
+                self._error = err
+            self._done, self._call = True, None
             return True
         return False
 
@@ -55,15 +59,14 @@ class Pending:
         return self._done or self._future is None or self._future.done()
 
     def result(self) -> Any:
-        if self._done:
-            return self._value
-        if self.take():                      # lazy, or queued: computed here
-            return self._value
-        if self._pool is not None:           # running: take the pool's queued jobs meanwhile
-            self._pool.help(self)
-        if self._done:
-            return self._value
-        return self._future.result()
+        if not self._done and not self.take():   # lazy, or queued: computed here
+            if self._pool is not None:           # running: take the pool's queued jobs meanwhile
+                self._pool.help(self)
+            if not self._done:
+                return self._future.result()
+        if self._error is not None:
+            raise self._error
+        return self._value
 
 
 class SolvePool:

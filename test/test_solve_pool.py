@@ -97,3 +97,22 @@ def test_pycolmap_pnp_on_the_pool_equals_the_inline_solve():
         pool.close()
     for m in out:
         np.testing.assert_array_equal(m, inline)
+
+
+def test_an_error_of_a_job_taken_by_the_caller_is_raised_where_that_job_is_read():
+    pool = SolvePool(2)
+    gate = threading.Event()
+    try:
+        started = threading.Barrier(3)
+        busy = [pool.submit(lambda i=i: started.wait(5) is not None and gate.wait(5) and i) for i in range(2)]
+        started.wait(5)
+        failing = pool.submit(lambda: 1 // 0)
+        threading.Timer(0.2, gate.set).start()
+        assert busy[0].result() == 0                      # takes the failing job meanwhile: no error here
+        with pytest.raises(ZeroDivisionError):
+            failing.result()
+        with pytest.raises(ZeroDivisionError):             # and again on every read
+            failing.result()
+    finally:
+        gate.set()
+        pool.close()
