@@ -42,7 +42,10 @@ the wrong one with many inliers. The stages here, each switchable in :class:`Ver
 **Cost**: the group PnPs need neither the merged pose nor each other, so the localizer submits them
 (:meth:`Verifier.prepare`) to the verifier's :class:`~semcond_core.solve_pool.SolvePool` (``threads``) before its
 merged PnP; the near rivals' whole-map scores and a winning group's re-solve go there as soon as the winner is
-known. Results are read in the sequential order: the verdict is bit-identical to ``threads=1``.
+known. Results are read in the sequential order: the verdict is bit-identical to ``threads=1``. A caller that waits
+computes the pool's unstarted jobs itself, and re-solves the verdict does not read are cancelled
+(:mod:`semcond_core.solve_pool`). No group PnP is skipped for its size: a group's support counts all candidates, so a
+group of a few matches can propose the deciding pose (``test_verify_group_skip``).
 
 A refusal is ``Verdict(accepted=False, reason=...)`` whose ``reason`` starts with one of
 :data:`REFUSAL_KINDS`; the localizer turns it into a failed ``LocalizationResult``. An ``ambiguous``
@@ -449,6 +452,8 @@ class Verifier:
             if why_not:
                 if choice is not None:
                     reason = f"{reason}; {choice.reason}, but {why_not}"
+                for pending in list(resolved.values()) + list(early.resolved.values()):
+                    pending.cancel()      # refused: a re-solve no thread has started is not needed
                 return Verdict(False, reason, hypotheses=weighed, **common)
             win, note = places[choice.index][0], f"{choice.reason} ({reason})"
         else:
@@ -458,6 +463,9 @@ class Verifier:
         if win.source != "merged":
             pending = resolved.get(id(win)) or early.resolved.get(id(win)) or \
                 self._resolve(win, cands, camera, keypoints, points_xyz, solve)
+            for other in list(resolved.values()) + list(early.resolved.values()):
+                if other is not pending:
+                    other.cancel()    # another hypothesis' re-solve (a leader that lost, a place not chosen)
             qq, pp, ret = pending.result()
             if ret is None:
                 return Verdict(False, "ambiguous: the winning hypothesis does not re-solve", hypotheses=weighed,
@@ -466,6 +474,8 @@ class Verifier:
             q_w, p_w = qq[inl], pp[inl]
         else:
             q_w = p_w = None
+            for other in early.resolved.values():
+                other.cancel()        # a group leader's re-solve, started while it led
         factor = cfg.covariance_scale * (1.0 + cfg.ambiguity_inflation * s2 / max(win.support, 1))
         return Verdict(True, "", pose, q_w, p_w, factor, hypotheses=weighed, disambiguated=note, **common)
 
@@ -483,7 +493,7 @@ class Verifier:
         if len(qq) < 4:
             return Pending(call=lambda: (qq, pp, None))
         p2d, p3d = keypoints[qq].astype(np.float64), points_xyz(pp)
-        return self.pool.submit(lambda: (qq, pp, solve(p2d, p3d, True)))
+        return self.pool.submit(lambda: (qq, pp, solve(p2d, p3d, True)), optional=True)   # cancelled when refused
 
     def _places(self, hyps: Sequence[Hypothesis]) -> list[list[Hypothesis]]:
         """Hypotheses (best supported first) grouped into places: each joins the first place whose best
@@ -570,10 +580,13 @@ class Verifier:
     def prepare(self, groups: Sequence[ImageMatches], keypoints: np.ndarray,
                 points_xyz: Callable[[np.ndarray], np.ndarray],
                 solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
-                shared: Callable[[int], dict[int, int]], extra: Sequence[ImageMatches] = ()) -> PreparedHypotheses:
+                shared: Callable[[int], dict[int, int]], extra: Sequence[ImageMatches] = (),
+                known: dict[tuple, tuple[list[ImageMatches], Pending]] | None = None) -> PreparedHypotheses:
         """Submit the PnP of every covisibility group of ``groups``' map images (and, apart, of ``extra``'s)
         with at least ``min_group_matches`` matches to the verifier's :class:`SolvePool`. They need neither
-        the merged pose nor each other, so the localizer calls this before its merged PnP."""
+        the merged pose nor each other, so the localizer calls this before its merged PnP. ``known``: the same
+        query's group PnPs of an earlier attempt (filled in here), reused for a group of the same images in the same
+        order with the same match objects — the same inputs to the same seeded solve (the covisible retry)."""
         cfg = self.config
         if not cfg.hypotheses:
             return PreparedHypotheses()
@@ -583,14 +596,20 @@ class Verifier:
             cs = group_images(list(by_image), shared, cfg.min_group_shared)
             if len(cs) > 1 or alone_ok:                      # one group of the first k = the merged hypothesis
                 comps += [(c, by_image) for c in cs]
-        sources, solves = [], []
-        for comp, by_image in comps:
-            if sum(len(by_image[i].q) for i in comp) < cfg.min_group_matches:
-                continue          # fewer rows than matches needed (merge_best keeps at most one per row)
-            sources.append("group:" + ",".join(map(str, sorted(comp))))
+        jobs = [(comp, by_image) for comp, by_image in comps
+                if sum(len(by_image[i].q) for i in comp) >= cfg.min_group_matches]   # (merge_best: ≤ 1 per row)
+        solves: list[Pending] = []
+        for comp, by_image in jobs:
+            key = tuple((i, id(by_image[i])) for i in comp)
+            hit = None if known is None else known.get(key)
+            if hit is not None and all(m is by_image[i] for m, i in zip(hit[0], comp)):
+                solves.append(hit[1])
+                continue
             solves.append(self.pool.submit(_group_solve, [by_image[i] for i in comp], keypoints, points_xyz, solve,
                                            cfg.min_group_matches))
-        return PreparedHypotheses(tuple(sources), tuple(solves))
+            if known is not None:      # the match objects are kept with it: their ids are not reused
+                known[key] = ([by_image[i] for i in comp], solves[-1])
+        return PreparedHypotheses(tuple("group:" + ",".join(map(str, sorted(c))) for c, _ in jobs), tuple(solves))
 
     def _refusal(self, win: Hypothesis, rivals: Sequence[Hypothesis],
                  guided: Callable[[Pose], GuidedScore] | None) -> str:
