@@ -64,6 +64,8 @@ log = logging.getLogger(__name__)
 #:     (< 2^-126) is the 1e-36 of the windows.
 #: For descriptors of norm ~1 this widens the windows by a relative ~2^-49: nothing changes there.
 NORM_FLOOR = 2.0 ** -50
+#: the widest descriptor the derivation above covers (D <= 2^20); ``matching`` refuses wider ones.
+MAX_DIM = 2 ** 20
 
 
 @functools.lru_cache(maxsize=1)

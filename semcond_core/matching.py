@@ -210,6 +210,9 @@ def _branches(dt0, dt1, ds0, ds1, mode: str, device: str | None = None
         A, B = _as_tensor(a, na, dev), _as_tensor(b, nb, dev)
         if A.shape[1] != B.shape[1]:
             raise InputError(f"{branch} descriptors have different sizes: {na} is {A.shape[1]}-d, {nb} is {B.shape[1]}-d")
+        if A.shape[1] > match_kernels.MAX_DIM:
+            raise InputError(f"{na}/{nb} are {A.shape[1]}-d: the exact matcher's error bound is derived for at most "
+                             f"{match_kernels.MAX_DIM} dimensions (match_kernels.NORM_FLOOR); reduce the descriptor size")
         if A.shape[1] == 0 and (A.shape[0] or B.shape[0]):
             hint = " (this extractor has no semantics: use mode='texture')" if branch == "semantic" else ""
             raise InputError(f"{na}/{nb} are 0-dimensional; mode {mode!r} needs {branch} descriptors{hint}")

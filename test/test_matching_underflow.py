@@ -179,3 +179,24 @@ def test_tiny_rows_one_to_many_with_prepared_references(tiny_branch):
         got = match_one_to_many(q, refs)
         for m, r in zip(got, refs):
             assert_same(m, mnn_reference(t0, r.desc_texture, s0, r.desc_semantic))
+
+
+def test_descriptors_wider_than_the_derivation_are_refused():
+    """The NORM_FLOOR derivation covers D <= 2^20: one dimension more is a clear InputError, not silent matches."""
+    from semcond_core.errors import InputError
+    rng = np.random.default_rng(0)
+    wide = _unit(rng.standard_normal((2, mk.MAX_DIM + 1)))
+    with pytest.raises(InputError, match="at most 1048576 dimensions"):
+        mnn_match(wide, wide, config=MatcherConfig(mode="texture"))
+
+
+def test_the_width_limit_is_the_only_refusal(monkeypatch):
+    """At the limit the matcher answers (equal to the reference); one above it, it refuses."""
+    from semcond_core.errors import InputError
+    monkeypatch.setattr(mk, "MAX_DIM", 16)
+    rng = np.random.default_rng(1)
+    a, b = _unit(rng.standard_normal((9, 16))), _unit(rng.standard_normal((11, 16)))
+    cfg = MatcherConfig(mode="texture")
+    assert_same(mnn_match(a, b, config=cfg), mnn_reference(a, b, mode="texture"))
+    with pytest.raises(InputError, match="at most 16 dimensions"):
+        mnn_match(np.pad(a, ((0, 0), (0, 1))), np.pad(b, ((0, 0), (0, 1))), config=cfg)
