@@ -17,6 +17,8 @@ before/after of the compiled matcher kernels (``poses_sha1`` equal = identical p
 extracted with every CNN runtime × precision (:mod:`semcond_core.runtime`; the map stays as built), each
 combination one row ``<strategy>@<runtime>-<precision>``, compared with the first one
 (``loses_nothing_vs_first``) — the before/after check of a runtime change, same maps and queries, same run.
+``--semantic-precisions fp32,auto`` (session 10) adds the semantic backbone's precision
+(``LocalizerConfig.semantic_precision``) to the combinations: rows ``<strategy>@<runtime>-<precision>-sem_<sp>``.
 """
 from __future__ import annotations
 
@@ -47,6 +49,7 @@ SCENES: dict[str, str] = {
 VARIANTS = ("per_image", "union", "points")
 RUNTIMES = ("auto",)
 PRECISIONS = ("fp32",)
+SEMANTIC_PRECISIONS = ("auto",)
 TOLERANCE = {"median_error_m": 0.002, "relative": 0.15}
 
 
@@ -57,6 +60,7 @@ class DevConfig:
     max_keypoints: int = 1024
     runtimes: tuple[str, ...] = RUNTIMES
     precisions: tuple[str, ...] = PRECISIONS
+    semantic_precisions: tuple[str, ...] = SEMANTIC_PRECISIONS
     data_root: str = str(DATA)
     threads: int = 2
 
@@ -80,14 +84,15 @@ def ensure_dev_map(scene: str, dataset: str, max_keypoints: int) -> Path:
 
 
 def localize_variants(map_dir: Path, dataset: str, variants: Sequence[str], max_keypoints: int,
-                      runtime: str = "auto", precision: str = "fp32", suffix: str = "") -> dict[str, Any]:
+                      runtime: str = "auto", precision: str = "fp32", suffix: str = "",
+                      semantic_precision: str = "auto") -> dict[str, Any]:
     from semcond_core.correspondence import CorrespondenceMatcher
     from semcond_core.datasets import load_dataset
     from semcond_core.evaluation import evaluate_localization, recall_key
     from semcond_core.localization import Localizer, LocalizerConfig
 
     loc = Localizer.from_map(map_dir, LocalizerConfig(device="cpu", max_keypoints=max_keypoints, runtime=runtime,
-                                                      precision=precision))
+                                                      precision=precision, semantic_precision=semantic_precision))
     queries = list(load_dataset(dataset, "odd").images)
     feats = [(q, loc.extract(q.load_image())) for q in queries]
     cfg = loc.config
@@ -144,22 +149,30 @@ def loses_nothing(ref: dict, alt: dict) -> bool:
 
 
 def run_dev(config: DevConfig = DevConfig()) -> dict[str, Any]:
+    from semcond_core.runtime import native_bf16
+
+    before = load_average()
     rows = {}
     for scene in config.scenes:
         dataset = SCENES[scene].format(data=config.data_root)
         t = time.perf_counter()
         map_dir = ensure_dev_map(scene, dataset, config.max_keypoints)
-        combos = [(r, p) for r in config.runtimes for p in config.precisions]
+        sems = config.semantic_precisions
+        combos = [(r, p, sp) for r in config.runtimes for p in config.precisions for sp in sems]
+
+        def tag(r: str, p: str, sp: str) -> str:
+            return f"@{r}-{p}" + (f"-sem_{sp}" if len(sems) > 1 else "")
+
         res: dict[str, Any] = {}
-        for r, p in combos:
-            suffix = "" if len(combos) == 1 else f"@{r}-{p}"
-            res.update(localize_variants(map_dir, dataset, config.variants, config.max_keypoints, r, p, suffix))
+        for r, p, sp in combos:
+            suffix = "" if len(combos) == 1 else tag(r, p, sp)
+            res.update(localize_variants(map_dir, dataset, config.variants, config.max_keypoints, r, p, suffix, sp))
         if len(combos) > 1:
-            first = [k for k in res if k.endswith(f"@{combos[0][0]}-{combos[0][1]}")]
+            first = [k for k in res if k.endswith(tag(*combos[0]))]
             for k in first:
                 base = k.split("@")[0]
-                for r, p in combos[1:]:
-                    res[f"{base}@{r}-{p}"]["loses_nothing_vs_first"] = loses_nothing(res[k], res[f"{base}@{r}-{p}"])
+                for c in combos[1:]:
+                    res[base + tag(*c)]["loses_nothing_vs_first"] = loses_nothing(res[k], res[base + tag(*c)])
         elif "per_image" in res:
             for v in config.variants:
                 if v != "per_image":
@@ -169,7 +182,8 @@ def run_dev(config: DevConfig = DevConfig()) -> dict[str, Any]:
         log.info("%s: %s", scene, json.dumps(res))
     return {"benchmark": "dev_localization", "max_keypoints": config.max_keypoints,
             "map": "even frames, known poses, conditioned without reasoning", "queries": "odd frames",
-            "tolerance": TOLERANCE, "scenes": rows, "load_average": load_average()}
+            "tolerance": TOLERANCE, "scenes": rows, "load_average": load_average(), "load_average_before": before,
+            "native_bf16": native_bf16()}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -180,13 +194,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--max-keypoints", type=int, default=1024)
     p.add_argument("--runtimes", default=",".join(RUNTIMES), help="CNN runtimes for the queries: torch,auto,openvino")
     p.add_argument("--precisions", default=",".join(PRECISIONS), help="fp32,bf16")
+    p.add_argument("--semantic-precisions", default=",".join(SEMANTIC_PRECISIONS), help="auto,fp32,bf16")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     passive_omp_wait()
     set_threads(2)
     cfg = DevConfig(scenes=tuple(args.scenes.split(",")), variants=tuple(args.variants.split(",")),
                     max_keypoints=args.max_keypoints, runtimes=tuple(args.runtimes.split(",")),
-                    precisions=tuple(args.precisions.split(",")))
+                    precisions=tuple(args.precisions.split(",")),
+                    semantic_precisions=tuple(args.semantic_precisions.split(",")))
     write_json(args.json, run_dev(cfg))
     return 0
 

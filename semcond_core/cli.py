@@ -110,6 +110,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-inliers", type=int, default=30)
     p.add_argument("--device", default="auto")
     p.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"))
+    p.add_argument("--semantic-precision", default="auto", choices=("auto", "fp32", "bf16"),
+                   help="semantic backbone on OpenVINO: auto = bf16 on CPUs with native bf16 (AMX/AVX512-BF16)")
     p.set_defaults(func=_handler("semcond_core.localization:cli_localize"))
 
     p = sub.add_parser("evaluate", help="7Scenes-style table of an hloc results file against ground truth")

@@ -65,6 +65,7 @@ class LocalizerConfig:
     verification: VerificationConfig = VerificationConfig()  # checks before a pose is returned (verification.py)
     matching: str = "segments"       # 2D–3D strategy: segments | union | points | per_image (semcond_core.correspondence)
     runtime: str = "auto"            # CNNs on CPU: auto (OpenVINO when installed) | torch | openvino (semcond_core.runtime)
+    semantic_precision: str = "auto"  # semantic backbone on OpenVINO: auto (bf16 on native-bf16 CPUs) | fp32 | bf16
 
 
 class Localizer:
@@ -98,7 +99,7 @@ class Localizer:
         method = bundle.settings.build(device=config.device, precision=config.precision,
                                        max_keypoints=config.max_keypoints)
         loc = cls(bundle, method, config)
-        loc.runtime = accelerate(method, config.runtime)
+        loc.runtime = accelerate(method, config.runtime, config.semantic_precision)
         return loc
 
     # ------------------------------------------------------------------ public
@@ -579,7 +580,8 @@ def cli_localize(args) -> int:
 
     config = LocalizerConfig(retrieval_k=args.retrieval_k, ransac_max_error=args.ransac_max_error,
                              min_inliers=args.min_inliers, max_keypoints=args.max_keypoints,
-                             device=args.device, precision=args.precision)
+                             device=args.device, precision=args.precision,
+                             semantic_precision=args.semantic_precision)
     loc = Localizer.from_map(args.map, config)
     dataset = load_dataset(args.dataset, args.frames)
     poses: dict[str, Pose] = {}

@@ -57,6 +57,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
                              "with 3D points, one GEMM) | union (one MNN over them) | points (one descriptor per "
                              "map point) | per_image (all keypoints)"),
     "runtime": ("auto", "CNN runtime on the CPU: auto (OpenVINO when installed, else torch) | torch | openvino"),
+    "semantic_precision": ("auto", "semantic backbone on OpenVINO: auto (bf16 on native-bf16 CPUs) | fp32 | bf16"),
     "ransac_max_error": (12.0, "PnP RANSAC inlier threshold in pixels"),
     "min_inliers": (30, "PnP inliers needed to report a pose"),
     "max_rate_hz": (0.0, "process at most this many frames per second; 0 = as fast as possible"),
@@ -257,7 +258,8 @@ def _make_node_class():
                                       max_keypoints=int(p["max_keypoints"]) or None,
                                       device=str(p["device"]), precision=str(p["precision"]),
                                       verification=VerificationConfig(enabled=bool(p["verify"])),
-                                      matching=str(p["matching"]), runtime=str(p["runtime"]))
+                                      matching=str(p["matching"]), runtime=str(p["runtime"]),
+                                      semantic_precision=str(p["semantic_precision"]))
                 self.gate = PoseGate(GateConfig(enabled=bool(p["gate"]), max_speed_mps=float(p["max_speed_mps"]),
                                                 max_angular_dps=float(p["max_angular_dps"]),
                                                 confirm_frames=int(p["confirm_frames"]),

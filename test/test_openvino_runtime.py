@@ -78,8 +78,8 @@ def test_accelerate_method_and_bad_runtime(ov_cache):
     assert accelerate(m, "auto") == "openvino"                 # auto, fp32: both CNNs (each pays >= 1.5x)
     assert m.extractor.backbone._runtime is not None and m.extractor.extractor._runtime is not None
     b = build_method("conditioned", max_keypoints=256, reasoning=False, device="cpu", precision="bf16")
-    assert accelerate(b, "auto") == "openvino"                 # auto, bf16: XFeat stays on torch (autocast)
-    assert b.extractor.backbone._runtime is not None and b.extractor.extractor._runtime is None
+    assert accelerate(b, "auto") == "openvino"                 # auto, bf16: XFeat on OpenVINO f32 (session 10)
+    assert b.extractor.backbone._runtime is not None and b.extractor.extractor._runtime.hint == "f32"
     assert accelerate(b, "openvino") == "openvino" and b.extractor.extractor._runtime is not None
     with pytest.raises(InputError, match="runtime"):
         accelerate(m, "tensorrt")
