@@ -1,6 +1,6 @@
 """Precision of the extraction stage's two CNNs on OpenVINO, same process (issue #12, session 10).
 
-``python -m benchmarks.bench_extract_precision --json OUT [--repeats N] [--skip-pairs]``:
+``python -m benchmarks.bench_extract_precision --json OUT [--repeats N] [--parts speed,accuracy]``:
 
 * **speed** (round-robin, :func:`benchmarks.common.time_interleaved`, ≥ 30 rounds on the latency bench's
   640×480 test frames, 1024 keypoints, weight-free conditioned): the semantic backbone alone in f32 vs bf16
@@ -153,13 +153,14 @@ def deviation_and_matches(skip_auc: bool = False) -> dict[str, Any]:
     return out
 
 
-def run(repeats: int = 30, skip_pairs: bool = False) -> dict[str, Any]:
+def run(repeats: int = 30, parts: Sequence[str] = ("speed", "accuracy")) -> dict[str, Any]:
     before = load_average()
     payload: dict[str, Any] = {"benchmark": "extract_precision", "keypoints": KEYPOINTS,
                                "combos": {k: dict(zip(("precision", "runtime", "semantic_precision", "xfeat_torch"), v))
-                                          for k, v in COMBOS.items()},
-                               "speed": speed(repeats), "load_average_after_speed": load_average()}
-    if not skip_pairs:
+                                          for k, v in COMBOS.items()}}
+    if "speed" in parts:
+        payload.update(speed=speed(repeats), load_average_after_speed=load_average())
+    if "accuracy" in parts:
         payload["accuracy"] = deviation_and_matches()
     payload.update(load_average_before=before, load_average_after=load_average(), machine=machine_info())
     return payload
@@ -169,14 +170,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", required=True)
     ap.add_argument("--repeats", type=int, default=30)
-    ap.add_argument("--skip-pairs", action="store_true", help="speed only")
+    ap.add_argument("--parts", default="speed,accuracy", help="speed, accuracy or both")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     passive_omp_wait()
     set_threads(2)
-    payload = run(args.repeats, args.skip_pairs)
+    payload = run(args.repeats, tuple(args.parts.split(",")))
     write_json(args.json, payload)
-    log.info("speed: %s", payload["speed"])
+    if "speed" in payload:
+        log.info("speed: %s", payload["speed"])
     if "accuracy" in payload:
         log.info("accuracy: %s", payload["accuracy"])
     return 0

@@ -29,10 +29,12 @@ KNOBS: dict[str, dict[str, Any]] = {
     "no_cpu_pinning": {"ENABLE_CPU_PINNING": False},
     "hint_latency_no_pinning": {"PERFORMANCE_HINT": "LATENCY", "ENABLE_CPU_PINNING": False},
     "one_thread": {"INFERENCE_NUM_THREADS": 1},
+    "core_type_any": {"SCHEDULING_CORE_TYPE": "ANY_CORE"},
+    "core_type_pcore": {"SCHEDULING_CORE_TYPE": "PCORE_ONLY"},
 }
 
 #: what the compiled models report (the default already runs one stream, pinned, on torch's threads)
-PROPERTIES = ("PERFORMANCE_HINT", "NUM_STREAMS", "INFERENCE_NUM_THREADS", "ENABLE_CPU_PINNING")
+PROPERTIES = ("PERFORMANCE_HINT", "NUM_STREAMS", "INFERENCE_NUM_THREADS", "ENABLE_CPU_PINNING", "SCHEDULING_CORE_TYPE")
 #: a knob counts as faster from this same-run speed-up on: ``num_streams_1`` compiles to the default's very
 #: properties (see ``effective_properties``), and its "speed-up" — pure noise — reached 1.06× on this shared
 #: 2-core machine
@@ -67,6 +69,49 @@ def measure(runtime: Any, shape: tuple[int, ...], repeats: int) -> dict[str, Any
             "faster": [k for k, v in t.items() if k != "default" and d / v.median_ms >= KEEP_SPEEDUP and equal[k]]}
 
 
+def measure_layout(rts: dict[str, Any], repeats: int) -> dict[str, Any]:
+    """The two networks' thread layout on the node's shapes (session 10): one after the other, each on the
+    runtime's threads (``sequential``, what the extractor does) vs both at once, each compiled with one
+    thread (``concurrent_1_thread``: the semantic request started asynchronously, XFeat's run meanwhile; also
+    with CPU pinning off, ``_unpinned``, so the two one-thread models need not share a pinned core)."""
+    (xf, xs), (se, ss) = [(rts[n], rts[n].shapes[0]) for n in ("xfeat", "effnet")]
+    rng = np.random.default_rng(0)
+    xx, xe = rng.random(xs, dtype=np.float32), rng.random(ss, dtype=np.float32)
+
+    def compiled(rt: Any, shape: tuple[int, ...], threads: int, pin: bool = True) -> Any:
+        return rt.core.compile_model(rt.core.read_model(str(rt.ir_path(shape))), "CPU",
+                                     {"INFERENCE_NUM_THREADS": threads, "INFERENCE_PRECISION_HINT": rt.hint,
+                                      **({} if pin else {"ENABLE_CPU_PINNING": False})})
+
+    req = {k: compiled(*v).create_infer_request() for k, v in
+           {"x2": (xf, xs, xf.threads), "s2": (se, ss, se.threads), "x1": (xf, xs, 1), "s1": (se, ss, 1),
+            "x1u": (xf, xs, 1, False), "s1u": (se, ss, 1, False)}.items()}
+
+    def sequential() -> None:
+        req["x2"].infer([xx])
+        req["s2"].infer([xe])
+
+    def concurrent(suffix: str) -> Any:
+        def fn() -> None:
+            req["s1" + suffix].start_async([xe])
+            req["x1" + suffix].infer([xx])
+            req["s1" + suffix].wait()
+        return fn
+
+    fns = {"sequential": sequential, "concurrent_1_thread": concurrent(""),
+           "concurrent_1_thread_unpinned": concurrent("u")}
+    for fn in fns.values():
+        fn()
+    equal = all(np.array_equal(a.data, b.data) for p, q in (("x2", "x1"), ("s2", "s1"), ("x2", "x1u"), ("s2", "s1u"))
+                for a, b in zip(req[p].output_tensors, req[q].output_tensors))
+    t = time_interleaved(fns, repeats=repeats, warmup=2)
+    seq = t["sequential"].median_ms
+    return {"median_ms": {k: round(v.median_ms, 2) for k, v in t.items()},
+            "p95_ms": {k: round(v.p95_ms, 2) for k, v in t.items()},
+            "speedup_vs_sequential": {k: round(seq / v.median_ms, 3) for k, v in t.items()},
+            "outputs_equal": bool(equal), "precisions": {"xfeat": xf.hint, "effnet": se.hint}}
+
+
 def run_benchmark(keypoints: int = 1024, repeats: int = 30) -> dict[str, Any]:
     from benchmarks.bench_latency import SCENE, ensure_map
     from semcond_core.datasets import load_dataset
@@ -77,11 +122,13 @@ def run_benchmark(keypoints: int = 1024, repeats: int = 30) -> dict[str, Any]:
                              LocalizerConfig(device="cpu", max_keypoints=keypoints))
     try:
         loc.extract(load_dataset(SCENE, "test").images[0].load_image())   # compiles the node's shapes
-        rows = {name: [measure(rt, s, repeats) for s in rt.shapes] for name, rt in _runtimes(loc.method).items()}
+        rts = _runtimes(loc.method)
+        rows = {name: [measure(rt, s, repeats) for s in rt.shapes] for name, rt in rts.items()}
+        layout = measure_layout(rts, repeats) if {"xfeat", "effnet"} <= set(rts) else None
     finally:
         loc.bundle.close()
     return {"benchmark": "openvino_knobs", "scene": SCENE, "keypoints": keypoints, "repeats": repeats,
-            "knobs": KNOBS, "networks": rows, "load_average_before": before, "load_average_after": load_average(),
+            "knobs": KNOBS, "networks": rows, "layout": layout, "load_average_before": before, "load_average_after": load_average(),
             "machine": machine_info()}
 
 

@@ -12,6 +12,7 @@ For every keypoint count, on the benchmark's own test frames and map, each pair 
   second round) vs the separable max filter; ``texture_total``: that "before" vs the localizer's XFeat;
   ``texture_openvino_f32``: XFeat torch vs OpenVINO f32 (``runtime=openvino``);
   ``texture_openvino_bf16`` / ``semantic_openvino_bf16``: torch f32 vs OpenVINO with bf16 inference precision;
+  ``semantic_precision``: the backbone on OpenVINO f32 vs what the node runs (bf16 on native-bf16 CPUs, session 10);
 * ``branches``: texture then semantic in sequence (what the extractor does) vs both at once in two threads
   (``concurrent``, one torch thread each) — kept only if faster;
 * ``matching``: 2D–3D correspondences per retrieved image with all keypoints (``per_image``, before) vs
@@ -98,7 +99,9 @@ def extraction_fns(loc: Any, image: np.ndarray) -> dict[str, Callable[[], Any]]:
 
     bf16_ok = ext.device.type == "cpu" and enable(xfeat_ov_bf16, "bf16") and enable(sem_ov_bf16, "bf16")
     xfeat_ov_f32 = build_extractor(ext.config.extractor, **dict(ext.config.extractor_options)).to(ext.device).eval()
-    f32_ok = ext.device.type == "cpu" and enable(xfeat_ov_f32, "fp32")
+    sem_ov_f32 = build_backbone(ext.config.semantic, weights=ext.config.semantic_weights,
+                                **dict(ext.config.semantic_options)).to(ext.device).eval()
+    f32_ok = ext.device.type == "cpu" and enable(xfeat_ov_f32, "fp32") and enable(sem_ov_f32, "fp32")
     pool = ThreadPoolExecutor(1)
 
     def run(fn: Callable[[], Any], bf16: bool = False) -> Callable[[], Any]:
@@ -125,7 +128,8 @@ def extraction_fns(loc: Any, image: np.ndarray) -> dict[str, Callable[[], Any]]:
             "texture_torch": run(lambda: xfeat_torch(x)), "texture": run(lambda: ext.extractor(x)),
             "texture_torch_bf16": run(lambda: xfeat_torch(x), True),
             "texture_torch_maxpool": run(lambda: xfeat_maxpool(x)),
-            **({"texture_openvino_f32": run(lambda: xfeat_ov_f32(x))} if f32_ok else {}),
+            **({"texture_openvino_f32": run(lambda: xfeat_ov_f32(x)),
+                "semantic_openvino_f32": run(lambda: sem_ov_f32(x))} if f32_ok else {}),
             **({"texture_openvino_bf16": run(lambda: xfeat_ov_bf16(x)),
                 "semantic_openvino_bf16": run(lambda: sem_ov_bf16(x))} if bf16_ok else {}),
             "branches_sequential": run(lambda: (ext.extractor(x), ext.backbone(x))),
@@ -182,7 +186,8 @@ def run_ablation(maps: Sequence[tuple[int, str]], frames: Sequence[tuple[Any, np
                      ("matching_kernels", f"matching_{default}_torch", f"matching_{default}"),
                      ("matching_prepared", f"matching_{default}_unprepared", f"matching_{default}")]
             if "texture_openvino_f32" in t:
-                pairs.append(("texture_openvino_f32", "texture_torch", "texture_openvino_f32"))
+                pairs += [("texture_openvino_f32", "texture_torch", "texture_openvino_f32"),
+                          ("semantic_precision", "semantic_openvino_f32", "semantic_chosen")]
             if "texture_openvino_bf16" in t:
                 pairs += [("texture_openvino_bf16", "texture_torch", "texture_openvino_bf16"),
                           ("semantic_openvino_bf16", "semantic_chosen_torch", "semantic_openvino_bf16")]

@@ -8,7 +8,8 @@
     max_keypoints: 0           # 0 = the map's setting
     retrieval_k: 10
     matching: segments         # segments | union | points | per_image (2D-3D matching strategy)
-    runtime: auto              # CNNs on the CPU: auto (OpenVINO for both CNNs in fp32, the semantic one in bf16) | torch | openvino
+    runtime: auto              # CNNs on the CPU: auto (OpenVINO for both CNNs; XFeat always f32) | torch | openvino
+    semantic_precision: auto   # semantic backbone on OpenVINO: auto (bf16 on CPUs with AMX/AVX512-BF16, else as precision) | fp32 | bf16
     ransac_max_error: 12.0     # px
     min_inliers: 30
     max_rate_hz: 0.0           # 0 = as fast as possible

@@ -199,6 +199,22 @@ def test_stage_ablation_tiny():
         assert out[stage]["before_ms"] > 0 and out[stage]["after_ms"] > 0 and out[stage]["speedup"] > 0
     assert out["matching"]["before"] == "matching_per_image" and out["default_matching"] == "segments"
     assert set(out["matching_all_strategies_ms"]) == set(STRATEGIES)
+    if "texture_openvino_f32" in out:       # OpenVINO installed: f32 vs the node's semantic precision
+        assert out["semantic_precision"]["before"] == "semantic_openvino_f32" and out["semantic_precision"]["after_ms"] > 0
+
+
+def test_dev_seed_noise_rule():
+    """Seed ranges that overlap are noise; a precision whose best seed is below the other's worst is not."""
+    from benchmarks.bench_dev_seed_noise import within_noise
+
+    def row(r, e):
+        return {"recall_5cm_5deg": {"min": r[0], "max": r[1]}, "median_error_m": {"min": e[0], "max": e[1]}}
+
+    ref = row((0.8, 0.9), (0.031, 0.035))
+    assert within_noise(ref, row((0.8, 0.9), (0.030, 0.033)))
+    assert within_noise(ref, row((0.9, 0.9), (0.020, 0.025)))        # better is never outside the noise
+    assert not within_noise(ref, row((0.6, 0.7), (0.030, 0.033)))    # recall below every seed of ref
+    assert not within_noise(ref, row((0.8, 0.9), (0.036, 0.040)))    # median above every seed of ref
 
 
 def test_reasoning_size_benchmark_tiny(tmp_path):
