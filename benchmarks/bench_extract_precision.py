@@ -2,7 +2,7 @@
 
 ``python -m benchmarks.bench_extract_precision --json OUT [--repeats N] [--parts speed,accuracy]``:
 
-* **speed** (round-robin, :func:`benchmarks.common.time_interleaved`, ≥ 30 rounds on the latency bench's
+* **speed** (round-robin, :func:`benchmarks.common.time_interleaved`, on each of the latency bench's ten
   640×480 test frames, 1024 keypoints, weight-free conditioned): the semantic backbone alone in f32 vs bf16
   (``semantic_*``), and the whole ``extract`` of every combination in :data:`COMBOS` (``extract_*``) —
   fp32 with the semantic map in f32 (before) or bf16 (after), and for ``precision="bf16"`` the combination
@@ -53,7 +53,10 @@ def build(precision: str, runtime: str, semantic_precision: str, xfeat_torch: bo
     return m
 
 
-def speed(repeats: int, n_frames: int = 2) -> dict[str, Any]:
+def speed(repeats: int, n_frames: int = 10) -> dict[str, Any]:
+    """Every variant timed round-robin on each of ``n_frames`` test frames (``repeats`` rounds per frame);
+    per variant the median over frames of the per-frame medians, and the per-frame ratio to the f32 baseline
+    (min / median / max: the pairing — both sides of a ratio saw the same frame and the same load)."""
     import torch
 
     from benchmarks.bench_latency import SCENE
@@ -75,13 +78,14 @@ def speed(repeats: int, n_frames: int = 2) -> dict[str, Any]:
         fns = {"semantic_f32": sem(methods["fp32_semantic_f32"]), "semantic_bf16": sem(methods["fp32_semantic_bf16"])}
         fns.update({f"extract_{k}": (lambda m=m: m.extract(img)) for k, m in methods.items()})
         for k, t in time_interleaved(fns, repeats=repeats, warmup=2).items():
-            rows.setdefault(k, []).extend([t.median_ms, t.p95_ms])
-    out = {k: {"median_ms": round(float(np.median(v[0::2])), 2), "p95_ms": round(float(np.max(v[1::2])), 2)}
-           for k, v in rows.items()}
-    ref = out["extract_fp32_semantic_f32"]["median_ms"]
-    for k in out:
-        out[k]["ratio_to_fp32_semantic_f32"] = round(out[k]["median_ms"] / ref, 3) if k.startswith("extract_") else None
-    out["semantic_speedup_bf16"] = round(out["semantic_f32"]["median_ms"] / out["semantic_bf16"]["median_ms"], 3)
+            rows.setdefault(k, []).append(t.median_ms)
+    base = {"semantic": np.asarray(rows["semantic_f32"]), "extract": np.asarray(rows["extract_fp32_semantic_f32"])}
+    out: dict[str, Any] = {}
+    for k, v in rows.items():
+        r = np.asarray(v) / base[k.split("_")[0]]
+        out[k] = {"median_ms": round(float(np.median(v)), 2), "per_frame_ms": [round(x, 2) for x in v],
+                  "ratio_to_f32_per_frame": {"min": round(float(r.min()), 3), "median": round(float(np.median(r)), 3),
+                                             "max": round(float(r.max()), 3)}}
     out["frames"], out["rounds_per_frame"] = len(frames), repeats
     return out
 
@@ -153,7 +157,7 @@ def deviation_and_matches(skip_auc: bool = False) -> dict[str, Any]:
     return out
 
 
-def run(repeats: int = 30, parts: Sequence[str] = ("speed", "accuracy")) -> dict[str, Any]:
+def run(repeats: int = 5, parts: Sequence[str] = ("speed", "accuracy")) -> dict[str, Any]:
     before = load_average()
     payload: dict[str, Any] = {"benchmark": "extract_precision", "keypoints": KEYPOINTS,
                                "combos": {k: dict(zip(("precision", "runtime", "semantic_precision", "xfeat_torch"), v))
@@ -169,7 +173,7 @@ def run(repeats: int = 30, parts: Sequence[str] = ("speed", "accuracy")) -> dict
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", required=True)
-    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--repeats", type=int, default=5, help="rounds per frame (10 frames)")
     ap.add_argument("--parts", default="speed,accuracy", help="speed, accuracy or both")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")

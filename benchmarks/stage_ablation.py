@@ -204,3 +204,35 @@ def run_ablation(maps: Sequence[tuple[int, str]], frames: Sequence[tuple[Any, np
         finally:
             loc.bundle.close()
     return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m benchmarks.stage_ablation --json OUT [--keypoints 1024] [--repeats 5] [--frames 2]``: the
+    before/after pairs alone, on ``bench latency``'s map and test frames (no nodes)."""
+    import argparse
+
+    from benchmarks.bench_latency import SCENE, ensure_map
+    from benchmarks.common import load_average, machine_info, passive_omp_wait, set_threads, write_json
+    from semcond_core.datasets import load_dataset
+
+    ap = argparse.ArgumentParser(description=main.__doc__.splitlines()[0])
+    ap.add_argument("--json", required=True)
+    ap.add_argument("--keypoints", type=int, nargs="+", default=[1024])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--frames", type=int, default=2)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    passive_omp_wait()
+    set_threads(2)
+    before = load_average()
+    frames = [(f, f.load_image()) for f in load_dataset(SCENE, "test").images[:args.frames]]
+    maps = [(kp, str(ensure_map(SCENE, kp, progress=False))) for kp in args.keypoints]
+    out = run_ablation(maps, frames, repeats=args.repeats, n_frames=args.frames)
+    write_json(args.json, {"benchmark": "stages_before_after", "scene": SCENE, "stages_before_after": out,
+                           "load_average_before": before, "load_average_after": load_average(),
+                           "machine": machine_info()})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
