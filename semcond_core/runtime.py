@@ -14,15 +14,18 @@ Precision per network (:func:`network_precisions`, session 10):
 
 * **XFeat runs OpenVINO f32 under ``auto`` whatever ``precision`` says**: OpenVINO's bf16 XFeat cost one
   fern query its 5 cm recall (``dev_localization_runtime.json``), and torch bf16 autocast — what ``auto``
-  ran for ``precision="bf16"`` before — is ~2× slower than OpenVINO f32 on this CPU
-  (``benchmarks/results/extract_precision_session10.json``). So the keypoints and texture descriptors of
-  ``precision="bf16"`` equal those of fp32. ``runtime="openvino"`` still runs XFeat in ``precision``.
+  ran for ``precision="bf16"`` before — is slower than OpenVINO f32 on this CPU (whole extraction 81.1 vs
+  54.9 ms in one process, ``benchmarks/results/extract_precision_session10.json``; XFeat alone 50.8 vs
+  28.9 ms, ``stages_session10_extract.json``). So ``precision="bf16"`` keeps fp32's keypoints and texture
+  descriptors. ``runtime="openvino"`` still runs XFeat in ``precision``.
 * **The semantic backbone** follows ``semantic_precision``: ``auto`` (default) = OpenVINO bf16 on CPUs with
   native bf16 (:func:`native_bf16`: AMX or AVX512-BF16), else ``precision`` as before; ``fp32`` forces f32,
   ``bf16`` forces bf16. Its map is only sampled at the keypoints (stride 8/16) and enters the product
-  similarity, so bf16 changes the semantic descriptors by ~1e-2 relative (tested against torch f32:
-  ``BF16_COSINE_MIN``) and few matches; measured on every dev scene
-  (``benchmarks/results/dev_localization_session10_semantic_bf16.json``, README "CNN precision").
+  similarity. Measured: backbone 23.7 → 16.6 ms, extraction 62.3 → 52.3 ms (×0.855 per frame); at 25,600
+  keypoints of the Herz-Jesus dev pairs the semantic descriptors' cosine to f32 is 0.99964 median / 0.9938
+  min (``extract_precision_session10_accuracy.json``; tested per map cell against torch f32:
+  ``BF16_COSINE_MIN``), ~2 % of the product-MNN matches per pair change, and dev localization is within
+  the RANSAC-seed noise on all five dev scenes (``dev_localization_session10_*.json``, README "CNN precision").
 
 The features equal torch's within that module's tested tolerance in f32, so maps and identities do not
 depend on the runtime. The localizer (and so the node) uses ``runtime="auto"`` by default; library users
@@ -43,7 +46,8 @@ RUNTIMES = ("auto", "torch", "openvino")
 SEMANTIC_PRECISIONS = ("auto", "fp32", "bf16")
 #: CPU flags (Linux ``/proc/cpuinfo``) of a native bf16 path: AMX tiles or AVX512-BF16 dot products
 NATIVE_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
-#: min cosine of the bf16 semantic map against torch f32, per map cell (tested; measured ≥ 0.999 median)
+#: min cosine of the bf16 semantic map against torch f32, per map cell (tested; measured min 0.990, median
+#: 0.9992 on the synthetic 640×480 frame; 0.9938 / 0.99964 at real keypoints)
 BF16_COSINE_MIN = 0.98
 
 
