@@ -2,8 +2,8 @@
 
 ``python -m benchmarks.bench_extract_precision --json OUT [--repeats N] [--parts speed,accuracy]``:
 
-* **speed** (round-robin, :func:`benchmarks.common.time_interleaved`, on each of the latency bench's ten
-  640×480 test frames, 1024 keypoints, weight-free conditioned): the semantic backbone alone in f32 vs bf16
+* **speed** (round-robin, :func:`benchmarks.common.time_interleaved`, on each of the latency bench scene's 30
+  640×480 frames, 1024 keypoints, weight-free conditioned): the semantic backbone alone in f32 vs bf16
   (``semantic_*``), and the whole ``extract`` of every combination in :data:`COMBOS` (``extract_*``) —
   fp32 with the semantic map in f32 (before) or bf16 (after), and for ``precision="bf16"`` the combination
   ``auto`` ran before (XFeat on torch bf16 autocast), the one it runs now (XFeat on OpenVINO f32) and
@@ -53,7 +53,7 @@ def build(precision: str, runtime: str, semantic_precision: str, xfeat_torch: bo
     return m
 
 
-def speed(repeats: int, n_frames: int = 10) -> dict[str, Any]:
+def speed(repeats: int, n_frames: int = 30) -> dict[str, Any]:
     """Every variant timed round-robin on each of ``n_frames`` test frames (``repeats`` rounds per frame);
     per variant the median over frames of the per-frame medians, and the per-frame ratio to the f32 baseline
     (min / median / max: the pairing — both sides of a ratio saw the same frame and the same load)."""
@@ -64,7 +64,7 @@ def speed(repeats: int, n_frames: int = 10) -> dict[str, Any]:
     from semcond_core.imageio import to_tensor_rgb
 
     methods = {k: build(*v) for k, v in COMBOS.items()}
-    frames = [im.load_image() for im in load_dataset(SCENE, "test").images[:n_frames]]
+    frames = [im.load_image() for im in load_dataset(SCENE, "all").images[:n_frames]]
     rows: dict[str, list[float]] = {}
     for img in frames:
         x = to_tensor_rgb(img, torch.device("cpu"))
@@ -173,7 +173,7 @@ def run(repeats: int = 5, parts: Sequence[str] = ("speed", "accuracy")) -> dict[
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", required=True)
-    ap.add_argument("--repeats", type=int, default=5, help="rounds per frame (10 frames)")
+    ap.add_argument("--repeats", type=int, default=5, help="rounds per frame (30 frames)")
     ap.add_argument("--parts", default="speed,accuracy", help="speed, accuracy or both")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
