@@ -128,7 +128,8 @@ def test_bad_map_exits_2_with_one_line(case, tmp_path):
     assert str(target.name if case != "none" else "map:=") in lines[0]
 
 
-@pytest.mark.parametrize("params", [["-p", "max_keypoints:=many"], ["-p", "qos:=fast"], ["-p"]])
+@pytest.mark.parametrize("params", [["-p", "max_keypoints:=many"], ["-p", "qos:=fast"], ["-p"],
+                                    ["-p", "semantic_precision:=half"]])
 def test_bad_parameters_exit_2(params, map_dir):
     args = [sys.executable, "-m", "semcond_ros.localizer_node", "--ros-args", "-p", f"map:={map_dir}", *params]
     out = subprocess.run(args, capture_output=True, text=True, timeout=120, env=ros_utils.ros_env())
