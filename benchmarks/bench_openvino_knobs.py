@@ -5,7 +5,10 @@ each input shape the node compiled, the cached IR is compiled again with every s
 :data:`KNOBS` (the runtime's own setting ``default`` first: ``INFERENCE_NUM_THREADS`` = torch's threads,
 f32) and the compiled models are timed round-robin on the same random input
 (:func:`benchmarks.common.time_interleaved`), outputs compared with ``default``'s. A knob would be kept only
-if it measured ≥ ``KEEP_SPEEDUP`` faster in this same run with equal outputs. JSON: ``benchmarks/results/openvino_knobs.json``.
+if it measured ≥ ``KEEP_SPEEDUP`` faster in this same run with equal outputs. ``layout`` (session 10,
+:func:`measure_layout`): both networks one after the other on the runtime's threads vs at the same time on one
+thread each (pinned and unpinned). JSON: ``benchmarks/results/openvino_knobs.json`` (session 10:
+``openvino_knobs_session10*.json``).
 
     python -m benchmarks.bench_openvino_knobs [--json OUT] [--repeats N]
 """

@@ -93,8 +93,10 @@ class Localizer:
     @classmethod
     def from_map(cls, map_dir: str | Path, config: LocalizerConfig = LocalizerConfig()) -> "Localizer":
         """Load a map and build the method it was built with (``map.yaml`` settings), checking identity."""
+        from .runtime import accelerate, check_semantic_precision
+
+        check_semantic_precision(config.semantic_precision)      # before the map is opened
         bundle = MapBundle.load(map_dir)
-        from .runtime import accelerate
 
         method = bundle.settings.build(device=config.device, precision=config.precision,
                                        max_keypoints=config.max_keypoints)

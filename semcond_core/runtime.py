@@ -76,13 +76,18 @@ class NetworkPrecisions:
     semantic: str
 
 
+def check_semantic_precision(value: str) -> str:
+    """``value`` if it is a valid ``semantic_precision``, else :class:`InputError` (one line)."""
+    if value not in SEMANTIC_PRECISIONS:
+        raise InputError(f"semantic_precision must be one of {', '.join(SEMANTIC_PRECISIONS)}, got {value!r}")
+    return value
+
+
 def network_precisions(runtime: str, precision: str, semantic_precision: str = "auto",
                        flags: Iterable[str] | None = None) -> NetworkPrecisions:
     """Per-network OpenVINO precision for ``runtime`` (``auto`` | ``openvino``) and the method's
     ``precision`` (module doc)."""
-    if semantic_precision not in SEMANTIC_PRECISIONS:
-        raise InputError(f"semantic_precision must be one of {', '.join(SEMANTIC_PRECISIONS)}, "
-                         f"got {semantic_precision!r}")
+    check_semantic_precision(semantic_precision)
     base = "fp32" if precision == "fp32" else "bf16"
     texture = "fp32" if runtime == "auto" else base
     if semantic_precision == "auto":
