@@ -139,3 +139,20 @@ def test_knob_benchmark_compiles_every_setting_with_equal_outputs(ov_cache):
     assert all(row["outputs_equal_default"].values())
     assert row["effective_properties"]["one_thread"]["INFERENCE_NUM_THREADS"] == "1"
     assert set(row["faster"]) <= set(bk.KNOBS) - {"default"}
+
+
+def test_layout_benchmark_runs_both_networks_at_once_with_equal_outputs(ov_cache):
+    """bench_openvino_knobs.measure_layout on the two real networks (small inputs): the one-thread models run
+    concurrently (pinned and unpinned) give the sequential two-thread models' outputs bit for bit."""
+    from benchmarks import bench_openvino_knobs as bk
+    from semcond_core.semantic.openvino_runtime import OpenVinoModule, _Prefix
+
+    xfeat, effnet = build_extractor("xfeat"), build_backbone("efficientnet_lite0")
+    rts = {"xfeat": OpenVinoModule(xfeat.net, "xfeat", xfeat.identity(), "fp32", threads=2),
+           "effnet": OpenVinoModule(_Prefix(effnet), "effnet", effnet.identity(), "bf16", threads=2)}
+    rts["xfeat"](torch.rand(1, 3, 64, 96))
+    rts["effnet"](torch.rand(1, 3, 64, 64))
+    row = bk.measure_layout(rts, repeats=1)
+    assert row["outputs_equal"] and row["precisions"] == {"xfeat": "f32", "effnet": "bf16"}
+    assert set(row["median_ms"]) == {"sequential", "concurrent_1_thread", "concurrent_1_thread_unpinned"}
+    assert row["speedup_vs_sequential"]["sequential"] == 1.0
