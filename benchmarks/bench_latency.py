@@ -19,10 +19,12 @@
 * **stages** (``stages_ms``, medians): what the node reports per frame in ``~/frame_status``
   (``time_<stage>_ms``: ``extract``, ``retrieval``, ``matching``, ``pnp``, and ``total`` = the
   localization after extraction); ``outside_node_ms``: end-to-end minus the node's own receipt →
-  answer latency (DDS transport, message conversion, callbacks). ``stages_ms_inprocess``: the first
-  timed frames also go through :class:`~semcond_core.localization.Localizer` in this process, each
-  right after the node answered it (so under the same machine load), with the extraction split into
-  ``texture`` / ``semantic`` / ``reasoning``;
+  answer latency (DDS transport, message conversion, callbacks); ``node_unaccounted_ms_p50``: per frame, the
+  node's latency minus its ``extract`` and ``total`` (median; the difference of the medians is not it).
+  ``stages_ms_inprocess``: the first timed frames also go through
+  :class:`~semcond_core.localization.Localizer` in this process, each right after the node answered it (so
+  under the same machine load), with the extraction split into ``texture`` / ``semantic`` / ``reasoning``;
+  ``stages_ms_node_same_frames``: the node's stages on those same frames (compare these, not ``stages_ms``);
 * **memory**: the node's peak RSS (``VmHWM`` of ``/proc/PID/status``) at the end of the run;
 * **accuracy**: per configuration the median camera-centre / rotation error against the ground truth
   (an unlocalized frame counts as infinite), and fp32 vs bf16 on the same frames (``precision``).
@@ -205,7 +207,7 @@ def _frame_row(io: _NodeIO, stamps: Sequence[int], gts: dict[int, Any]) -> dict[
     """Latency, stages, accuracy of one configuration over the timed ``stamps``."""
     from semcond_core.evaluation import pose_error
 
-    lat, node_lat, outside, errs = [], [], [], []
+    lat, node_lat, outside, errs, unaccounted = [], [], [], [], []
     stages: dict[str, list[float]] = {}
     answered = localized = 0
     for ns in stamps:
@@ -226,6 +228,10 @@ def _frame_row(io: _NodeIO, stamps: Sequence[int], gts: dict[int, Any]) -> dict[
         if math.isfinite(nl):
             node_lat.append(nl)
             outside.append(e2e - nl)
+            try:   # the node's latency that neither extraction nor localization accounts for, this frame
+                unaccounted.append(nl - float(vals["time_extract_ms"]) - float(vals["time_total_ms"]))
+            except (KeyError, ValueError):
+                pass
         for k, v in vals.items():
             if k.startswith("time_") and k.endswith("_ms"):
                 try:
@@ -258,6 +264,7 @@ def _frame_row(io: _NodeIO, stamps: Sequence[int], gts: dict[int, Any]) -> dict[
         "stages_p95_ms": {k: round(float(np.percentile(v, 95)), 2) for k, v in stages.items()},
         "node_latency_p50_ms": round(float(np.median(node_lat)), 2) if node_lat else None,
         "outside_node_ms_p50": round(float(np.median(outside)), 2) if outside else None,
+        "node_unaccounted_ms_p50": round(float(np.median(unaccounted)), 2) if unaccounted else None,
         "frames": len(stamps),
         "answered": answered,
         "localized": localized,
@@ -333,6 +340,7 @@ def measure_nodes(configs: Sequence[NodeConfig], frames: Sequence[tuple[Any, np.
 
         gts: dict[int, Any] = {}
         timed: list[int] = []
+        inproc_stamps: list[int] = []   # the timed frames that also went through InProcessStages
         bar = tqdm(total=len(sequence) * len(ios), desc="bench latency", unit="frame", disable=not progress)
         for k, (frame, img) in enumerate(sequence):
             ns = T0_NS + k * 100_000_000
@@ -360,6 +368,8 @@ def measure_nodes(configs: Sequence[NodeConfig], frames: Sequence[tuple[Any, np.
                 if inproc is not None and io.config.label in inproc.locs and \
                         (k == 0 or warmup_frames <= k < warmup_frames + inprocess_frames):
                     inproc.step(io.config.label, frame, img, record=k >= warmup_frames)
+                    if k >= warmup_frames and ns not in inproc_stamps:
+                        inproc_stamps.append(ns)
                 bar.update(1)
         bar.close()
         for io in ios:
@@ -376,6 +386,8 @@ def measure_nodes(configs: Sequence[NodeConfig], frames: Sequence[tuple[Any, np.
                 if st:
                     est = st.pop("reasoning_estimate", None)
                     row["stages_ms_inprocess"] = st
+                    # the node's own stages on exactly those frames (a paired comparison; stages_ms covers all)
+                    row["stages_ms_node_same_frames"] = _frame_row(io, inproc_stamps, gts)["stages_ms"]
                     if est is not None:
                         row["reasoning_ms_estimate"] = est
             rows.append(row)
@@ -658,7 +670,10 @@ def run_benchmark(config: LatencyConfig = LatencyConfig()) -> dict[str, Any]:
                          "extraction: retrieval + matching + pnp + bookkeeping)",
             "stages_ms_inprocess": "the first timed frames also through semcond_core.localization.Localizer in "
                                    "this process, each right after the node answered it (same machine load); "
-                                   "extract.* = ConditionedExtractor stages",
+                                   "extract.* = ConditionedExtractor stages; compare with stages_ms_node_same_frames (the "
+                                   "node's stages on those same frames), not with stages_ms (all frames)",
+            "node_unaccounted_ms_p50": "median over frames of node latency - extract - total (the node's time in no "
+                                       "stage: queue hand-off, publishing, counters)",
             "reasoning_ms_estimate": "only without a checkpoint: a random-init reasoning module timed in this "
                                      "process on each in-process frame's raw descriptors, under the config's "
                                      "precision; NOT included in p50/p95",

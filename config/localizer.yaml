@@ -35,3 +35,5 @@
     max_prior_age_s: 3.0       # … only while the last pose accepted on its own evidence is this recent (s)
     prior_hypotheses: true     # ambiguous frame + recent prior: also weigh the place the prior predicts
     prior_retrieval: false     # retrieve near the last pose instead of by appearance (unsafe with repeated structure)
+    raw_image: true            # read sensor_msgs/Image from its serialized bytes (no deserialization copy); false = rclpy's
+    profile: false             # debug: per-frame timestamps of the frame path in ~/frame_status (prof_* keys)

@@ -42,11 +42,24 @@ def _check_float_range(t: torch.Tensor) -> torch.Tensor:
     return t.clamp(0.0, 1.0) if (lo < 0.0 or hi > 1.0) else t  # never modify the caller's tensor
 
 
+def _uint8_to_rgb(image: np.ndarray) -> torch.Tensor:
+    """uint8 ``(H, W)`` grey or ``(H, W, 3)`` BGR → contiguous float32 ``(1, 3, H, W)`` RGB ``x / 255``, in two passes
+    (one uint8 copy to planar RGB, one division), bit-identical to ``float(x) / 255`` of the general path."""
+    if image.ndim == 2:
+        grey = torch.div(torch.from_numpy(np.require(image, requirements=("C", "W"))), 255.0)
+        return grey[None, None].expand(1, 3, -1, -1).contiguous()
+    planar = np.ascontiguousarray(image.transpose(2, 0, 1)[::-1])   # BGR (H, W, 3) → RGB (3, H, W), a new array
+    return torch.div(torch.from_numpy(planar), 255.0)[None]
+
+
 def _from_numpy(image: np.ndarray) -> torch.Tensor:
     if image.size == 0:
         raise InputError(f"empty image (array shape {image.shape})")
     if image.ndim == 3 and image.shape[2] == 1:
         image = image[..., 0]
+    if image.dtype == np.uint8 and (image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)):
+        _check_size(*image.shape[:2])
+        return _uint8_to_rgb(image)   # the frequent case (camera frames): fewer passes, same values
     if image.ndim == 2:
         _check_size(*image.shape)
         image = np.repeat(image[..., None], 3, axis=2)

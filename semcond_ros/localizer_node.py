@@ -3,8 +3,9 @@
 Run it as ``ros2 run semcond_ros localizer --ros-args -p map:=DIR`` (or the ``localizer`` console
 script, or ``python -m semcond_ros.localizer_node``); ``localizer --help`` lists the parameters.
 
-Data flow: the image callback only converts the message (zero-copy for bgr8/mono8) and stores it as
-the latest frame (a bounded queue that drops the oldest frame, counted); a worker thread extracts
+Data flow: the image subscription takes the serialized bytes (``raw_image``; :mod:`semcond_ros.raw_image` reads
+the fields, the pixels stay a view of the bytes, no deserialization copy), the callback only converts them
+(zero-copy for bgr8/mono8) and stores the frame as the latest frame (a bounded queue that drops the oldest frame, counted); a worker thread extracts
 features (recent frames' features stay in a small LRU cache), localizes against the map, verifies the
 pose (``semcond_core.verification``; a refusal is a failure with its reason), lets the last published pose
 — the tracking prior — pick the place of an ambiguous frame (weighing the place it predicts too,
@@ -88,9 +89,18 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
                              "recent (image stamps, seconds)"),
     "prior_hypotheses": (True, "for a frame refused as ambiguous while the prior is recent, weigh the place the prior "
                                "predicts too (whole-map points matched around the constant-velocity prediction)"),
+    "raw_image": (True, "read sensor_msgs/Image from its serialized bytes (pixels a view of them, no deserialization "
+                        "copy: semcond_ros.raw_image); false = rclpy's deserialization"),
+    "profile": (False, "debug: per-frame timestamps of the frame path in ~/frame_status (prof_* keys, "
+                       "semcond_ros.frame_clock; benchmarks/node_profile.py)"),
     "prior_retrieval": (False, "retrieve the map images near the last published pose instead of by appearance "
                                "(unsafe with repeated structure: the other places go unseen by the verification)"),
 }
+
+#: the executor's wait when nothing arrives: each idle turn of rclpy's executor costs ~0.8 ms of CPU (10 turns a
+#: second took 8 ms/s of an idle node, competing with other nodes' extraction); a stop request (SIGINT/SIGTERM) is
+#: seen within this time
+SPIN_TIMEOUT_S = 0.5
 
 #: map images whose features the warm-up reads into memory (the bundle's LRU keeps up to 64 by default)
 WARMUP_PRELOAD_MAX = 64
@@ -120,6 +130,7 @@ class Frame:
     received: float            # time.monotonic() at receipt
     key: tuple                 # feature-cache key
     original_size: tuple[int, int] = (0, 0)  # (width, height) as received, before shrinking
+    clock: Any = None                        # FrameClock with the ``profile`` parameter (frame_clock.py)
 
 
 @dataclass
@@ -228,6 +239,11 @@ def _make_node_class():
     from semcond_core.prior_hypothesis import helped as prior_helped
 
     from . import conversions as conv
+    from builtin_interfaces.msg import Time
+    from rclpy.serialization import deserialize_message
+
+    from . import raw_image
+    from .frame_clock import FrameClock, GcMeter
     from .handoff import Handoff
 
     class LocalizerNode(Node):
@@ -299,6 +315,7 @@ def _make_node_class():
             self._agreement_checked = None   # the last CameraInfo camera compared with the map's estimate
             self._last_accept = 0.0
             self._last_diag = (time.monotonic(), 0, 0)
+            self.gc_meter = GcMeter() if p["profile"] else None
 
             if p["warmup"]:
                 self._warmup()
@@ -318,13 +335,17 @@ def _make_node_class():
                 except ImportError:
                     self.get_logger().info("tf2_ros is not installed: no TF broadcast (poses are still published)")
             self._msgs = (DiagnosticArray, DiagnosticStatus, KeyValue)
+            self._stamp_msg = lambda sec, nanosec: Time(sec=sec, nanosec=nanosec)
             self._conv = conv
 
             # inputs
             in_qos = qos_profile_sensor_data if p["qos"] == "sensor_data" else \
                 QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
             self.create_subscription(CameraInfo, p["camera_info_topic"], self._on_camera_info, in_qos)
-            self.create_subscription(Image, p["image_topic"], self._on_image, in_qos)
+            if p["raw_image"]:   # the serialized bytes; parsed in _on_image_raw (semcond_ros/raw_image.py)
+                self.create_subscription(Image, p["image_topic"], self._on_image_raw, in_qos, raw=True)
+            else:
+                self.create_subscription(Image, p["image_topic"], self._on_image_msg, in_qos)
             if p["compressed_topic"]:
                 self.create_subscription(CompressedImage, p["compressed_topic"], self._on_compressed, in_qos)
             self.create_service(Trigger, "relocalize", self._on_relocalize)
@@ -381,14 +402,37 @@ def _make_node_class():
                     self.stats.camera_info_malformed += 1
                 self._malformed("camera_info", err)
 
-        def _on_image(self, msg) -> None:
+        def _on_image_raw(self, buf: bytes, info) -> None:   # two parameters: rclpy passes the MessageInfo
+            t_ns = time.time_ns()
+            try:
+                msg = raw_image.parse_image(buf, self._stamp_msg)
+            except raw_image.RawFormatError:   # not a layout read there: rclpy's deserialization decides
+                try:
+                    msg = deserialize_message(buf, Image)
+                except Exception as err:
+                    with self.stats.lock:
+                        self.stats.received += 1
+                    self._malformed("image", conv.ConversionError("serialization", f"cannot deserialize: {err}"))
+                    return
+            self._on_image(msg, info, t_ns)
+
+        def _on_image_msg(self, msg, info) -> None:
+            self._on_image(msg, info, time.time_ns())
+
+        def _on_image(self, msg, info=None, t_ns: int = 0) -> None:
+            """``info``: the rclpy MessageInfo (DDS timestamps), ``t_ns``: ``time.time_ns()`` at the callback's entry
+            (with ``profile``: how long the frame took from the publisher to here)."""
             self._accept(msg, lambda m: frame_policy.prepare_image_message(m, self.max_side, conv.image_msg_to_bgr),
-                         "image")
+                         "image", info, t_ns)
 
         def _on_compressed(self, msg) -> None:
             self._accept(msg, lambda m: frame_policy.prepare_compressed(m, self.max_side), "compressed image")
 
-        def _accept(self, msg, convert, what: str) -> None:
+        def _accept(self, msg, convert, what: str, info=None, t_ns: int = 0) -> None:
+            clock = FrameClock() if self.gc_meter is not None else None
+            if clock is not None and info:   # DDS write (publisher) and receipt → the callback (system clock)
+                clock.before = {"source_to_callback": (t_ns - int(info["source_timestamp"])) * 1e-6,
+                                "receipt_to_callback": (t_ns - int(info["received_timestamp"])) * 1e-6}
             now = time.monotonic()
             with self.stats.lock:
                 self.stats.received += 1
@@ -407,13 +451,17 @@ def _make_node_class():
             image = prepared.image
             frame = Frame(msg.header.stamp, stamp_ns, msg.header.frame_id, image, now,
                           (stamp_ns, msg.header.frame_id, image.shape, prepared.original_size),
-                          prepared.original_size)
+                          prepared.original_size, clock)
+            if clock is not None:
+                clock.mark("converted")
             with self.cond:
                 if len(self.queue) == self.queue.maxlen:
                     with self.stats.lock:
                         self.stats.dropped += 1
                 self.queue.append(frame)
                 self.cond.notify()
+            if clock is not None:
+                clock.mark("queued")
 
         def _on_relocalize(self, request, response):
             with self.prior_lock:
@@ -460,10 +508,12 @@ def _make_node_class():
             while not self.stop_event.is_set():
                 with self.cond:
                     while not self.queue and not self.stop_event.is_set():
-                        self.cond.wait(timeout=0.2)
+                        self.cond.wait(timeout=1.0)   # shutdown() notifies
                     if self.stop_event.is_set():
                         return
                     frame = self.queue.popleft()
+                if frame.clock is not None:
+                    frame.clock.mark("dequeued")
                 if self.handoff is None:
                     self._guarded(frame, lambda: self._process(frame))
                     continue
@@ -478,6 +528,8 @@ def _make_node_class():
                 if item is None:
                     return
                 frame, staged = item
+                if frame.clock is not None:
+                    frame.clock.mark("handed_over")
                 self._guarded(frame, lambda: self._finish(frame, *staged))
 
         def _guarded(self, frame: Frame, fn):
@@ -509,6 +561,8 @@ def _make_node_class():
                 return None
             loc = self.localizer
             timings: dict[str, float] = {}
+            if frame.clock is not None:
+                frame.clock.mark("camera")
             extract = getattr(loc, "extract", None) or getattr(getattr(loc, "method", None), "extract", None)
             feats = None
             if extract is not None and hasattr(loc, "localize_features"):
@@ -520,6 +574,9 @@ def _make_node_class():
                     self.features.put(frame.key, feats)
                 else:
                     timings["extract"] = 0.0
+                if frame.clock is not None:
+                    frame.clock.mark("extracted")
+                    frame.clock.parts = dict(getattr(getattr(loc, "method", None), "timings", None) or {})
             return camera, camera_note, feats, timings
 
         def _finish(self, frame: Frame, camera, camera_note: str, feats, timings: dict) -> None:
@@ -532,13 +589,20 @@ def _make_node_class():
                     prior = self.gate.prior if self.tracker.prior_retrieval else None
                 tracked = self.tracker.gated(self.localizer.localize(frame.image, camera, prior), stamp_s)
             result, gate_state = tracked.result, tracked.gate_state
+            clock = frame.clock
+            if clock is not None:
+                clock.mark("localized")
             for k, v in (result.timings_ms or {}).items():
                 timings.setdefault(k, float(v))
             if result.success and result.pose is not None:
                 frame_id = self.params["map_frame"]
                 self.pub_pose.publish(conv.pose_stamped_msg(result.pose, frame_id, frame.stamp))
+                if clock is not None:
+                    clock.mark("pose_published")
                 self.pub_pose_cov.publish(conv.pose_with_covariance_msg(result.pose, result.covariance,
                                                                         frame_id, frame.stamp))
+                if clock is not None:
+                    clock.mark("pose_cov_published")
                 if self.tf is not None:
                     child = self.params["camera_frame"] or frame.frame_id or "camera"
                     self.tf.sendTransform(conv.transform_msg(result.pose, frame_id, child, frame.stamp))
@@ -565,6 +629,8 @@ def _make_node_class():
                 s.inliers.append(int(result.num_inliers))
                 for k, v in timings.items():
                     s.stage_ms.setdefault(k, deque(maxlen=50)).append(v)
+            if clock is not None:
+                clock.mark("counted")
             self._publish_status(frame, result, s.last_reason, timings, latency, gate_state)
 
         def _publish_status(self, frame: Frame, result, reason: str, timings: dict, latency_ms: float,
@@ -586,6 +652,8 @@ def _make_node_class():
             if kind:
                 values.append(KeyValue(key="refusal", value=kind))
             values += [KeyValue(key=f"time_{k}_ms", value=f"{v:.2f}") for k, v in timings.items()]
+            if frame.clock is not None:
+                values += self._profile_values(frame.clock)
             status = DiagnosticStatus(level=DiagnosticStatus.OK if ok else DiagnosticStatus.WARN,
                                       name=f"{self.get_fully_qualified_name()}: frame", message=reason[:200],
                                       hardware_id=frame.frame_id, values=values)
@@ -593,6 +661,19 @@ def _make_node_class():
             msg.header.stamp = frame.stamp
             msg.header.frame_id = frame.frame_id
             self.pub_status.publish(msg)
+
+        def _profile_values(self, clock) -> list:
+            """``prof_*`` values of a frame (parameter ``profile``): its marks, the extraction's own stages, GC."""
+            KeyValue = self._msgs[2]
+            vals = clock.values()
+            for k, v in clock.parts.items():
+                vals[f"prof_dur_{k}_ms"] = f"{float(v):.3f}"
+            for k, v in clock.before.items():
+                vals[f"prof_before_{k}_ms"] = f"{float(v):.3f}"
+            gc_ms, gc_n = self.gc_meter.take()
+            vals.update({"prof_gc_ms": f"{gc_ms:.3f}", "prof_gc_collections": str(gc_n),
+                         "prof_thread": str(threading.get_native_id())})
+            return [KeyValue(key=k, value=v) for k, v in vals.items()]
 
         # ---------------------------------------------------------------- diagnostics (timer)
         def _publish_diagnostics(self) -> None:
@@ -766,7 +847,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok():
             try:
-                executor.spin_once(timeout_sec=0.1)
+                executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
             except Exception as err:  # a callback raised: one line (throttled per kind), keep running
                 with node.stats.lock:
                     node.stats.errors += 1

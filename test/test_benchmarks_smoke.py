@@ -168,6 +168,8 @@ def test_latency_node_tiny(tmp_path):
     st = r["stages_ms_inprocess"]
     assert {"extract", "extract.texture", "extract.semantic", "matching", "pnp", "total"} <= set(st)
     assert st["total"] >= st["extract"] and r["reasoning_ms_estimate"] > 0
+    assert {"extract", "total"} <= set(r["stages_ms_node_same_frames"])   # the node's stages on those frames
+    assert r["node_unaccounted_ms_p50"] is not None and r["node_unaccounted_ms_p50"] >= -0.05   # latency ⊇ stages
     payload = {"results": rows, "precision_comparison": bl.compare_precisions(rows),
                "target": bl.target_check(rows)}
     back = json.loads(write_json(tmp_path / "latency.json", payload).read_text())
