@@ -287,8 +287,8 @@ def run(trees: dict[str, str], keypoints: Sequence[int], passes: int, warmup: in
                             inproc_counts[kp].append(_delta(c0, proc_counters(), 1))
             log.info("frame %d/%d", k + 1, len(sequence))
         rows = []
-        nodes = nodes[: len(trees) * len(keypoints) * copies]
-        for n in nodes:
+        profiled_nodes = nodes[: len(trees) * len(keypoints) * copies]   # the companions are not reported
+        for n in profiled_nodes:
             c0, t0 = before[n.label]
             t1 = thread_cpu(n.proc.pid)
             busy = sorted(((tid, t1[tid][0], 1e3 * (t1[tid][1] - (t0.get(tid, ("", 0.0))[1])) / len(timed))
@@ -311,7 +311,8 @@ def run(trees: dict[str, str], keypoints: Sequence[int], passes: int, warmup: in
                 "frames_per_node": len(timed), "warmup_frames": warmup,
                 "settings": "synthetic:small, 640x480, fp32, verify on, num_threads 2, reliable QoS, ack pacing, "
                             "gate off, round-robin over all nodes",
-                "profile": profile, "nodes": rows, "paired": _paired(nodes, timed), "inprocess": inproc_summary,
+                "profile": profile, "nodes": rows, "paired": _paired(profiled_nodes, timed),
+                "inprocess": inproc_summary,
                 "load_average": {"before": load_before, "end": load_average()}}
     finally:
         if inproc is not None:
