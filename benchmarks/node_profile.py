@@ -17,8 +17,10 @@ minor page faults, voluntary / involuntary context switches per frame, threads, 
 :class:`~semcond_core.localization.Localizer` in this process (per keypoint count; page faults and context
 switches of this process around it), as ``bench latency``'s ``stages_ms_inprocess`` does.
 
-Paired: per frame, the end-to-end ratio of every tree to the first one, medians of those ratios, and whether
-the published poses (and inlier counts) are identical. Writes JSON; asserts nothing (a benchmark).
+Paired: per frame, the end-to-end ratio of every tree to the first one (each the mean over the tree's ``--copies``
+nodes: identical code in separate processes spread by ~5 % in p50, so a tree is best measured in several), the ratio
+of their p50s, and whether every node published the same poses (and inlier counts). ``--companion`` nodes get the
+frames too (the other configurations of ``bench latency``) and are not reported. Writes JSON; asserts nothing.
 """
 from __future__ import annotations
 
