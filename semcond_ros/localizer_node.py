@@ -5,7 +5,8 @@ script, or ``python -m semcond_ros.localizer_node``); ``localizer --help`` lists
 
 Data flow: the image subscription takes the serialized bytes (``raw_image``; :mod:`semcond_ros.raw_image` reads
 the fields, the pixels stay a view of the bytes, no deserialization copy), the callback only converts them
-(zero-copy for bgr8/mono8) and stores the frame as the latest frame (a bounded queue that drops the oldest frame, counted); a worker thread extracts
+(zero-copy for bgr8/mono8) and stores the frame as the latest frame (a bounded queue that drops the oldest
+frame, counted); a worker thread extracts
 features (recent frames' features stay in a small LRU cache), localizes against the map, verifies the
 pose (``semcond_core.verification``; a refusal is a failure with its reason), lets the last published pose
 — the tracking prior — pick the place of an ambiguous frame (weighing the place it predicts too,
@@ -224,11 +225,13 @@ def _map_frame(localizer: Any) -> str:
 
 def _make_node_class():
     """Build the Node subclass (imports rclpy only when the node is actually run)."""
+    from builtin_interfaces.msg import Time
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
     from rcl_interfaces.msg import ParameterDescriptor
     from rclpy.node import Node
     from rclpy.qos import QoSProfile, ReliabilityPolicy, HistoryPolicy, qos_profile_sensor_data
+    from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import CameraInfo, CompressedImage, Image
     from std_srvs.srv import Trigger
 
@@ -239,9 +242,6 @@ def _make_node_class():
     from semcond_core.prior_hypothesis import helped as prior_helped
 
     from . import conversions as conv
-    from builtin_interfaces.msg import Time
-    from rclpy.serialization import deserialize_message
-
     from . import raw_image
     from .frame_clock import FrameClock, GcMeter
     from .handoff import Handoff
