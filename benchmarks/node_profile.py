@@ -191,8 +191,10 @@ def _paired(nodes: Sequence[_Node], stamps: Sequence[int]) -> list[dict[str, Any
 
 def run(trees: dict[str, str], keypoints: Sequence[int], passes: int, warmup: int, inprocess: bool,
         domain_id: int, timeout_s: float = 60.0, companions: Sequence[str] = (), profile: bool = True,
-        copies: int = 1) -> dict[str, Any]:
-    """``companions``: ``KP:PRECISION[:METHOD]`` nodes of the first tree that get every frame too (after the
+        copies: int = 1, idle_s: float = 0.0) -> dict[str, Any]:
+    """``idle_s`` > 0: every other timed frame waits that long before it is sent (all nodes idle meanwhile, as
+    the conditioned nodes of ``bench latency`` do while its LighterGlue nodes work); ``after_idle`` compares the two
+    kinds of frame, with each node's page faults around them. ``companions``: ``KP:PRECISION[:METHOD]`` nodes of the first tree that get every frame too (after the
     profiled ones, like the other configurations of ``bench latency``), not reported."""
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseStamped
@@ -261,6 +263,8 @@ def run(trees: dict[str, str], keypoints: Sequence[int], passes: int, warmup: in
             inproc = InProcessStages([NodeConfig(kp, "fp32", maps[kp]) for kp in keypoints])
         sequence = [frames[i % len(frames)] for i in range(warmup)] + [f for _ in range(passes) for f in frames]
         timed: list[int] = []
+        idle_stamps: set[int] = set()
+        faults: dict[tuple[str, int], tuple[float, float]] = {}   # (node, stamp) → (minor, major) faults
         before: dict[str, dict] = {}
         inproc_counts: dict[int, list[dict]] = {kp: [] for kp in keypoints}
         for k, (frame, img) in enumerate(sequence):
@@ -271,15 +275,22 @@ def run(trees: dict[str, str], keypoints: Sequence[int], passes: int, warmup: in
                 before = {n.label: (proc_counters(n.proc.pid), thread_cpu(n.proc.pid)) for n in nodes}
             if k >= warmup:
                 timed.append(ns)
+                if idle_s > 0 and k % 2 == 0:
+                    idle_stamps.add(ns)
+                    time.sleep(idle_s)
             profiled = len(trees) * len(keypoints) * copies
             shift = k % profiled   # rotate the profiled nodes' order: none always follows the same one
             for n in nodes[shift:profiled] + nodes[:shift] + nodes[profiled:]:
+                c0 = proc_counters(n.proc.pid) if idle_s > 0 else {}
                 n.pub_info.publish(info)
                 n.sent[ns] = time.monotonic()
                 n.pub_image.publish(msg)
                 if client.wait_for(lambda: ns in n.status, timeout_s, poll=0.002, abort=lambda: not n.proc.alive) \
                         and n.status[ns][0].get("localized") == "true":
                     client.wait_for(lambda: ns in n.poses, 1.0, poll=0.002)
+                if c0:
+                    c1 = proc_counters(n.proc.pid)
+                    faults[(n.label, ns)] = (c1["minflt"] - c0["minflt"], c1["majflt"] - c0["majflt"])
                 if inproc is not None and n is nodes[(shift - 1) % profiled]:   # the last profiled one
                     for kp in keypoints:
                         label = NodeConfig(kp, "fp32", maps[kp]).label
@@ -299,6 +310,17 @@ def run(trees: dict[str, str], keypoints: Sequence[int], passes: int, warmup: in
                        for tid, comm, ms in busy if ms > 0]
             rows.append(_node_row(n, timed, {**_delta(c0, proc_counters(n.proc.pid), len(timed)),
                                              "threads": proc_counters(n.proc.pid).get("threads")}, threads))
+        after_idle = {}
+        if idle_s > 0:
+            for n in profiled_nodes:
+                split = {}
+                for kind, group in (("after_idle", [ns for ns in timed if ns in idle_stamps]),
+                                    ("no_idle", [ns for ns in timed if ns not in idle_stamps])):
+                    r = _node_row(n, group, {}, [])
+                    split[kind] = {"p50_ms": r["p50_ms"], "stages_ms": r["stages_ms"],
+                                   "minflt": _med([faults[(n.label, ns)][0] for ns in group if (n.label, ns) in faults]),
+                                   "majflt": _med([faults[(n.label, ns)][1] for ns in group if (n.label, ns) in faults])}
+                after_idle[n.label] = split
         inproc_summary = {}
         if inproc is not None:
             for kp in keypoints:
@@ -314,7 +336,7 @@ def run(trees: dict[str, str], keypoints: Sequence[int], passes: int, warmup: in
                 "settings": "synthetic:small, 640x480, fp32, verify on, num_threads 2, reliable QoS, ack pacing, "
                             "gate off, round-robin over all nodes",
                 "profile": profile, "nodes": rows, "paired": _paired(profiled_nodes, timed),
-                "inprocess": inproc_summary,
+                "inprocess": inproc_summary, "idle_s": idle_s, "after_idle": after_idle,
                 "load_average": {"before": load_before, "end": load_average()}}
     finally:
         if inproc is not None:
@@ -336,6 +358,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--inprocess", action="store_true")
     ap.add_argument("--copies", type=int, default=1, help="nodes per tree and keypoint count (process-to-process "
                                                               "spread is ~5%%: pair trees over several processes)")
+    ap.add_argument("--idle-s", type=float, default=0.0, help="every other frame waits this long before it is sent")
     ap.add_argument("--no-profile", action="store_true", help="nodes without the profile parameter (no prof_* marks)")
     ap.add_argument("--companion", action="append", default=[], help="KP:PRECISION[:METHOD] node that gets the "
                                                                      "frames too (not reported)")
@@ -347,7 +370,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     here = str(Path(__file__).resolve().parents[1])
     trees = dict(t.split("=", 1) for t in args.tree) or {"this": here}
     out = run(trees, args.keypoints, args.passes, args.warmup, args.inprocess, args.domain_id,
-              companions=args.companion, profile=not args.no_profile, copies=args.copies)
+              companions=args.companion, profile=not args.no_profile, copies=args.copies,
+              idle_s=args.idle_s)
     write_json(args.json, out)
     for r in out["nodes"]:
         log.info("%s %d kp: p50 %s ms (node %s, outside %s), stages %s", r["tree"], r["keypoints"], r["p50_ms"],
