@@ -670,8 +670,9 @@ def run_benchmark(config: LatencyConfig = LatencyConfig()) -> dict[str, Any]:
                          "extraction: retrieval + matching + pnp + bookkeeping)",
             "stages_ms_inprocess": "the first timed frames also through semcond_core.localization.Localizer in "
                                    "this process, each right after the node answered it (same machine load); "
-                                   "extract.* = ConditionedExtractor stages; compare with stages_ms_node_same_frames (the "
-                                   "node's stages on those same frames), not with stages_ms (all frames)",
+                                   "extract.* = ConditionedExtractor stages; compare with "
+                                   "stages_ms_node_same_frames (the node's stages on those same frames), not with "
+                                   "stages_ms (all frames)",
             "node_unaccounted_ms_p50": "median over frames of node latency - extract - total (the node's time in no "
                                        "stage: queue hand-off, publishing, counters)",
             "reasoning_ms_estimate": "only without a checkpoint: a random-init reasoning module timed in this "

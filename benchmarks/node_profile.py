@@ -194,8 +194,9 @@ def run(trees: dict[str, str], keypoints: Sequence[int], passes: int, warmup: in
         copies: int = 1, idle_s: float = 0.0) -> dict[str, Any]:
     """``idle_s`` > 0: every other timed frame waits that long before it is sent (all nodes idle meanwhile, as
     the conditioned nodes of ``bench latency`` do while its LighterGlue nodes work); ``after_idle`` compares the two
-    kinds of frame, with each node's page faults around them. ``companions``: ``KP:PRECISION[:METHOD]`` nodes of the first tree that get every frame too (after the
-    profiled ones, like the other configurations of ``bench latency``), not reported."""
+    kinds of frame, with each node's page faults around them. ``companions``: ``KP:PRECISION[:METHOD]`` nodes of
+    the first tree that get every frame too (after the profiled ones, like the other configurations of
+    ``bench latency``), not reported."""
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseStamped
     from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -317,9 +318,9 @@ def run(trees: dict[str, str], keypoints: Sequence[int], passes: int, warmup: in
                 for kind, group in (("after_idle", [ns for ns in timed if ns in idle_stamps]),
                                     ("no_idle", [ns for ns in timed if ns not in idle_stamps])):
                     r = _node_row(n, group, {}, [])
+                    got = [faults[(n.label, ns)] for ns in group if (n.label, ns) in faults]
                     split[kind] = {"p50_ms": r["p50_ms"], "stages_ms": r["stages_ms"],
-                                   "minflt": _med([faults[(n.label, ns)][0] for ns in group if (n.label, ns) in faults]),
-                                   "majflt": _med([faults[(n.label, ns)][1] for ns in group if (n.label, ns) in faults])}
+                                   "minflt": _med([f[0] for f in got]), "majflt": _med([f[1] for f in got])}
                 after_idle[n.label] = split
         inproc_summary = {}
         if inproc is not None:
