@@ -774,11 +774,6 @@ def _wants_help(argv: Sequence[str]) -> bool:
     return any(a in ("-h", "--help") for a in user)
 
 
-class StartupInterrupted(BaseException):
-    """SIGINT/SIGTERM while the node starts: unwinds the start-up (a BaseException, so that the start-up's
-    ``except Exception`` handlers do not take it for an error)."""
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``localizer`` executable. Returns the exit code (also via sys.exit)."""
     argv = list(sys.argv if argv is None else argv)
@@ -790,15 +785,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     prefer_passive_wait()              # before pycolmap / torch / numba load libgomp (semcond_core.omp_wait)
 
     stop = threading.Event()
-    starting = [True]
 
     def on_signal(signum, _frame) -> None:
         stop.set()
-        if starting[0]:  # still loading the map: abort start-up
-            # not KeyboardInterrupt: raised inside code that an extension runs with PyRun_* during an import,
-            # that sets CPython's "unhandled KeyboardInterrupt" flag, and the process then kills itself with
-            # SIGINT at exit (exit code -2, no message) although the exception was caught here
-            raise StartupInterrupted(signum)
 
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -811,9 +800,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     # pycolmap's glog installs a SIGTERM "failure" handler (it kills the process) when it is imported: import it
     # before ours is installed the first time, so that ours is never replaced once in place. SIGINT/SIGTERM stay
     # blocked through the heavy imports (pycolmap, rclpy, torch, numba, OpenVINO): a signal that comes meanwhile
-    # waits and reaches our handler after them. Before, it killed the node with glog's handler (-15), or our
-    # exception, raised inside an extension's import, aborted it (-6) or left CPython's unhandled-interrupt flag
-    # set (-2).
+    # waits and reaches our handler after them. They stay blocked until the node is built, too: building it
+    # imports more extensions lazily (OpenVINO, cv2, kornia, h5py, the XFeat package) and compiles kernels, and
+    # an exception raised by a handler inside one of those aborted the node (-6, seen under load in session 10);
+    # so a signal during start-up stops the node as soon as the map is loaded (the handler only sets ``stop``).
+    # Before, it killed the node with glog's handler (-15), or an exception raised inside an extension's import
+    # aborted it (-6) or left CPython's unhandled-interrupt flag set (-2).
     deferred = {signal.SIGINT, signal.SIGTERM}
     signal.pthread_sigmask(signal.SIG_BLOCK, deferred)
     try:
@@ -834,7 +826,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         import semcond_core.localization  # noqa: F401  (heavy imports first, then re-install handlers)
 
         install()
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, deferred)   # a deferred signal is handled from here on
         try:
             node = _make_node_class()()
         except StartupError as err:
@@ -844,7 +835,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         except Exception as err:  # last resort: one line, never a traceback (unless debug logging is on)
             return _startup_error(_unexpected(err, argv, "while starting"))
         install()
-        starting[0] = False
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, deferred)   # a deferred signal is handled from here on
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok():
@@ -859,7 +850,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 node.get_logger().error("the localization worker stopped unexpectedly; exiting")
                 code = 1
                 break
-    except (KeyboardInterrupt, StartupInterrupted):
+    except KeyboardInterrupt:
         pass
     except Exception as err:  # last resort (e.g. a broken install failing an import): one line, exit 2
         code = _startup_error(_unexpected(err, argv, "in the localizer"))
