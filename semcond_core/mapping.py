@@ -80,6 +80,9 @@ class MapBuildConfig:
                                          # default: the dataset), e.g. calibration_file.Calibration.record(...)
     focal_search: FocalSearchConfig = field(default_factory=FocalSearchConfig)  # two-view check of guessed focals
     consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)  # SfM vs its pairs (pair_consistency.py)
+    ransac_seed: int = 0                 # two-view RANSAC seed (COLMAP's -1 draws one per call: pairs vary run to run)
+    sfm_options: tuple[tuple[str, object], ...] = ()  # COLMAP IncrementalPipelineOptions overrides, applied last:
+                                         # (("mapper.init_min_num_inliers", 50), ("min_model_size", 5), ...)
     feature_cache_size: int = 256        # images whose descriptors are kept in RAM while matching
     progress: bool = True
 
@@ -223,6 +226,7 @@ def verify_pair(m: Matches, kp0: np.ndarray, kp1: np.ndarray, cam0: Camera, cam1
     opts = pycolmap.TwoViewGeometryOptions()
     opts.ransac.max_error = float(config.ransac_max_error)
     opts.min_num_inliers = int(config.min_verified_matches)
+    opts.ransac.random_seed = int(config.ransac_seed)
     p0, p1 = kp0.astype(np.float64) + 0.5, kp1.astype(np.float64) + 0.5
     tvg = pycolmap.estimate_two_view_geometry(col[0], p0, col[1], p1, mm.astype(np.uint32), opts)
     n = len(tvg.inlier_matches)
@@ -250,6 +254,34 @@ def _align_to_known_poses(rec, dataset):
     log.info("SfM map aligned to %d known camera centres (scale %.4g, RMS %.3g)", fit.num_images,
              fit.similarity.scale, fit.rms)
     return fit
+
+
+def sfm_pipeline_options(config: MapBuildConfig, estimate: bool, colors: bool = True):
+    """COLMAP's options for the reconstruction of a build: intrinsics refined when they are ``estimate``d,
+    registration thresholds for wide-baseline pairs, then ``config.sfm_options`` (dotted attribute names)."""
+    import pycolmap
+
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.extract_colors = bool(config.extract_colors and colors)
+    opts.triangulation.ignore_two_view_tracks = not config.keep_two_view_tracks
+    refine = bool(estimate and config.refine_intrinsics)
+    opts.ba_refine_focal_length = refine
+    opts.ba_refine_principal_point = False
+    opts.ba_refine_extra_params = refine
+    opts.mapper.abs_pose_refine_focal_length = refine
+    opts.mapper.abs_pose_refine_extra_params = refine
+    if estimate:
+        opts.mapper.abs_pose_min_num_inliers = int(config.sfm_abs_pose_min_num_inliers)
+        opts.mapper.abs_pose_min_inlier_ratio = float(config.sfm_abs_pose_min_inlier_ratio)
+    for name, value in config.sfm_options:
+        *parents, leaf = str(name).split(".")
+        target = opts
+        for part in parents:
+            target = getattr(target, part)
+        if not hasattr(target, leaf):
+            raise InputError(f"unknown COLMAP mapper option {name!r}")
+        setattr(target, leaf, value)
+    return opts
 
 
 def _incremental_sfm(db_path: Path, image_dir: str, tmp: Path, opts):
@@ -382,7 +414,7 @@ def _match_and_verify(pairs: list[tuple[int, int]], images: Sequence, feats: _Fe
     names = [im.name for im in images]
     ctx = context_sha({"identity": identity_sha(identity), "known": known,
                        "verify": [config.epipolar_max_error, config.ransac_max_error, config.min_verified_matches,
-                                  min_inlier_ratio, config.chance_test.to_list()],
+                                  min_inlier_ratio, config.chance_test.to_list(), config.ransac_seed],
                        "images": [(im.name, cameras[k].to_dict(), focal_priors[k], camera_ids[k], None if im.cam_from_world is None
                                    else np.round(im.cam_from_world.matrix, 12).tolist()) for k, im in enumerate(images)]})
     with PairStore(out / PAIRS_FILE, ctx) as cache:
@@ -512,18 +544,7 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
             shutil.rmtree(sfm)
         sfm.mkdir()
         image_root = _image_root(dataset)
-        opts = pycolmap.IncrementalPipelineOptions()
-        opts.extract_colors = bool(config.extract_colors and image_root is not None)
-        opts.triangulation.ignore_two_view_tracks = not config.keep_two_view_tracks
-        refine = bool(estimate and config.refine_intrinsics)
-        opts.ba_refine_focal_length = refine
-        opts.ba_refine_principal_point = False
-        opts.ba_refine_extra_params = refine
-        opts.mapper.abs_pose_refine_focal_length = refine
-        opts.mapper.abs_pose_refine_extra_params = refine
-        if estimate:
-            opts.mapper.abs_pose_min_num_inliers = int(config.sfm_abs_pose_min_num_inliers)
-            opts.mapper.abs_pose_min_inlier_ratio = float(config.sfm_abs_pose_min_inlier_ratio)
+        opts = sfm_pipeline_options(config, estimate, image_root is not None)
         image_dir = str(image_root) if image_root is not None else str(out)
         if known:
             rec = pycolmap.Reconstruction()

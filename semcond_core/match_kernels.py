@@ -150,6 +150,13 @@ def kernels() -> dict:
     from llvmlite import ir
     from numba import types
     from numba.extending import intrinsic, overload
+    # Module globals, not closure cells: numba keys its disk cache on a function's closure variables, and a
+    # kernel referencing another through a cell (a dispatcher, pickled with a per-process uuid) missed the
+    # cache in every new process -- each map build or node start recompiled the kernels (7-140 s of JIT).
+    global _approx, _as_f32, _bits_to_f32, _block_max32, _dot64, _dot_as, _entry_bound, _exact, _f32_bits
+    global _f32_to_bits, _finite, _norm_bounds, _norm_rows, _norms_sides_par, _put, _thresholds, _window_arg
+    global as_f32, bf16, bf16_side, candidates, count_at_least, lane_max, merge_columns, pair_dots
+    global pair_dots_serial, product_blocks, refine_keep, screen, screen_par, small_mnn
 
     @intrinsic
     def _bits_to_f32(typingctx, x):
