@@ -90,7 +90,7 @@ def run_config(cfg: Config, root: Path, work: Path, features: Path | None) -> di
 
 
 def sfm_variant(map_dir: Path, gt, name: str, drop: set = frozenset(), sfm_options: tuple = (),
-                edit_cameras: str | None = None, consistency: bool = True) -> dict:
+                edit_cameras: str | None = None, consistency: bool = True, gt_focal: float = 0.0) -> dict:
     """SfM again on a copy of a built map's database: ``drop`` (pairs of image names) removed, COLMAP options
     ``sfm_options`` (:attr:`~semcond_core.mapping.MapBuildConfig.sfm_options`), cameras edited like
     :func:`benchmarks.bench_sfm_diagnosis._edit_cameras` (``per_image``), the view-graph check as in a build."""
@@ -121,7 +121,7 @@ def sfm_variant(map_dir: Path, gt, name: str, drop: set = frozenset(), sfm_optio
     finally:
         db.close()
     if edit_cameras:
-        _edit_cameras(db_path, edit_cameras, 0.0)
+        _edit_cameras(db_path, edit_cameras, gt_focal)
     config = MapBuildConfig(sfm_options=tuple(sfm_options))
     opts = sfm_pipeline_options(config, True, False)
     t0 = time.perf_counter()
@@ -137,6 +137,9 @@ def sfm_variant(map_dir: Path, gt, name: str, drop: set = frozenset(), sfm_optio
     if rec is None:
         return {**res, "error": "no reconstruction"}
     res["accuracy"] = sfm_accuracy(rec, gt).to_dict()
+    from benchmarks.bench_sfm_diagnosis import per_image_errors
+
+    res["per_image"] = per_image_errors(rec, gt)
     if vg is not None:
         res["consistency"] = {"first": vg.first.contradicted_fraction, "final": vg.final.contradicted_fraction,
                               "checked": vg.first.num_checked, "dropped": len(vg.dropped), "rounds": vg.rounds}
@@ -149,14 +152,69 @@ def sfm_variant(map_dir: Path, gt, name: str, drop: set = frozenset(), sfm_optio
     return res
 
 
+_FOCAL_FIXED = (("ba_refine_focal_length", False), ("ba_refine_extra_params", False),
+                ("mapper.abs_pose_refine_focal_length", False), ("mapper.abs_pose_refine_extra_params", False))
+GT_FOCAL = 2081.0   # the ground truth's one camera (../shared/data/README.md)
+
+
+def variant_specs(stats: list[dict]) -> dict[str, dict]:
+    """The SfM variants (keyword arguments of :func:`sfm_variant`) on one built database, from its pair evidence:
+    the build again (run-to-run spread), the GT-false pairs dropped (an oracle: what perfect pair acceptance would
+    give), acceptance rules the verification does not apply (inlier ratio, coverage), COLMAP's registration defaults,
+    one camera per image, a stricter initial pair, and the oracle with the GT focal length fixed or per-image cameras."""
+    false = {tuple(x["pair"]) for x in stats if not x["real"]}
+    return {
+        "as_built": {},
+        "oracle_gt_false_dropped": {"drop": false},
+        "colmap_abs_pose_defaults": {"sfm_options": (("mapper.abs_pose_min_num_inliers", 30),
+                                                     ("mapper.abs_pose_min_inlier_ratio", 0.25))},
+        "ratio_ge_0.4": {"drop": {tuple(x["pair"]) for x in stats if x["inlier_ratio"] < 0.4}},
+        "coverage_ge_0.2": {"drop": {tuple(x["pair"]) for x in stats if x["coverage"] < 0.2}},
+        "per_image_cameras": {"edit_cameras": "per_image"},
+        "init_min_inliers_200": {"sfm_options": (("mapper.init_min_num_inliers", 200),)},
+        "oracle_gt_focal_fixed": {"drop": false, "edit_cameras": "gt_focal_fixed", "gt_focal": GT_FOCAL,
+                                  "sfm_options": _FOCAL_FIXED},
+        "oracle_per_image": {"drop": false, "edit_cameras": "per_image"},
+    }
+
+
+def run_variants(map_dir: Path, frames: str, names: list[str], root: Path) -> dict:
+    """:func:`sfm_variant` ``names`` on the database of ``map_dir`` (built for ``frames``)."""
+    gt = scene_dataset(Scene("statue-of-liberty", SPEC, frames), root)
+    stats = pair_stats(map_dir, gt)
+    false = {tuple(x["pair"]) for x in stats if not x["real"]}
+    specs = variant_specs(stats)
+    out = {}
+    for name in names:
+        r = sfm_variant(map_dir, gt, name, **specs[name])
+        r["dropped_gt_false"] = len(set(specs[name].get("drop", set())) & false)
+        out[name] = r
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", required=True)
     ap.add_argument("--work", required=True)
     ap.add_argument("--features", default=None, help="features.h5 of all 135 images (same method) to seed from")
     ap.add_argument("--configs", default=None, help="comma-separated names (default: all)")
+    ap.add_argument("--variants", default=None,
+                    help="CONFIG:v1,v2,... SfM variants on that configuration's built database instead of building")
     args = ap.parse_args(argv)
     script_setup()
+    if args.variants:
+        import json
+
+        name, _, names = args.variants.partition(":")
+        cfg = next(c for c in ALL_CONFIGS if c.name == name)
+        map_dir = Path(args.work) / f"{cfg.frames.replace('=', '')}_{cfg.pairs.replace('=', '')}"
+        path = Path(args.json)
+        data = json.loads(path.read_text()) if path.is_file() else {"results": []}
+        variants = data.setdefault("variants", {}).setdefault(cfg.name, {})
+        for v in names.split(","):
+            variants.update(run_variants(map_dir, cfg.frames, [v], shared_data()))
+            write_json(path, data)
+        return 0
     wanted = args.configs.split(",") if args.configs else None
     todo = [c for c in ALL_CONFIGS if wanted is None or c.name in wanted]
     path = Path(args.json)
