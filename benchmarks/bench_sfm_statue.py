@@ -10,6 +10,10 @@ done once and later configurations redo only the database and SfM; ``--features`
 ``features.h5`` (the same method) so nothing is extracted twice. Per configuration: the accuracy of
 :func:`benchmarks.bench_sfm_accuracy.sfm_accuracy`, the view-graph check, and the per-pair evidence against the
 ground-truth labels (:mod:`benchmarks.sfm_pair_stats`).
+
+``--variants CONFIG:v1,v2`` instead re-runs only SfM on the database that configuration built, one thing changed
+(:func:`variant_specs`: the GT-false pairs dropped — an oracle of perfect pair acceptance —, acceptance rules,
+COLMAP options, cameras), and adds them to the JSON under ``variants``.
 """
 from __future__ import annotations
 
@@ -206,7 +210,7 @@ def main(argv=None) -> int:
         import json
 
         name, _, names = args.variants.partition(":")
-        cfg = next(c for c in ALL_CONFIGS if c.name == name)
+        cfg = next(c for c in CONFIGS if c.name == name)
         map_dir = Path(args.work) / f"{cfg.frames.replace('=', '')}_{cfg.pairs.replace('=', '')}"
         path = Path(args.json)
         data = json.loads(path.read_text()) if path.is_file() else {"results": []}
@@ -216,7 +220,7 @@ def main(argv=None) -> int:
             write_json(path, data)
         return 0
     wanted = args.configs.split(",") if args.configs else None
-    todo = [c for c in ALL_CONFIGS if wanted is None or c.name in wanted]
+    todo = [c for c in CONFIGS if wanted is None or c.name in wanted]
     path = Path(args.json)
     results = []
     if path.is_file():   # keep what an earlier invocation measured (other configurations)
@@ -238,7 +242,6 @@ def main(argv=None) -> int:
     return 0
 
 
-ALL_CONFIGS = CONFIGS
 
 if __name__ == "__main__":
     raise SystemExit(main())
