@@ -173,6 +173,7 @@ def variant_specs(stats: list[dict]) -> dict[str, dict]:
         "colmap_abs_pose_defaults": {"sfm_options": (("mapper.abs_pose_min_num_inliers", 30),
                                                      ("mapper.abs_pose_min_inlier_ratio", 0.25))},
         "ratio_ge_0.4": {"drop": {tuple(x["pair"]) for x in stats if x["inlier_ratio"] < 0.4}},
+        "ratio_ge_0.5": {"drop": {tuple(x["pair"]) for x in stats if x["inlier_ratio"] < 0.5}},
         "coverage_ge_0.2": {"drop": {tuple(x["pair"]) for x in stats if x["coverage"] < 0.2}},
         "per_image_cameras": {"edit_cameras": "per_image"},
         "init_min_inliers_200": {"sfm_options": (("mapper.init_min_num_inliers", 200),)},
