@@ -31,6 +31,7 @@ from .mapbundle import (DATABASE, FEATURES, FORMAT, MAP_YAML, SFM_DIR, VERSION, 
                         quiet_colmap, write_map_yaml)
 from .pair_chance import ChanceTestConfig, beats_chance
 from .pair_consistency import ConsistencyConfig, describe_consistency
+from .registration_check import WARN_REGISTERED_BELOW, RegistrationCheck, describe_registration
 from .retrieval import retrieve, tiny_image_descriptor, topk_neighbours
 from .sfm_cameras import (camera_ids_for, camera_summary, colmap_prior_cameras, describe_camera, focal_search_cameras,
                           refined_cameras)
@@ -80,6 +81,7 @@ class MapBuildConfig:
                                          # default: the dataset), e.g. calibration_file.Calibration.record(...)
     focal_search: FocalSearchConfig = field(default_factory=FocalSearchConfig)  # two-view check of guessed focals
     consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)  # SfM vs its pairs (pair_consistency.py)
+    warn_registered_below: float = WARN_REGISTERED_BELOW  # SfM: warn when fewer images register (registration_check.py)
     ransac_seed: int = 0                 # two-view RANSAC seed (COLMAP's -1 draws one per call: pairs vary run to run)
     sfm_options: tuple[tuple[str, object], ...] = ()  # COLMAP IncrementalPipelineOptions overrides, applied last:
                                          # (("mapper.init_min_num_inliers", 50), ("min_model_size", 5), ...)
@@ -606,6 +608,11 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
                     "map may be wrong", view_graph.first.num_contradicted, view_graph.first.num_checked,
                     100 * view_graph.first.contradicted_fraction, view_graph.rounds, view_graph.final.num_contradicted,
                     view_graph.final.num_checked, 100 * config.consistency.warn_fraction)
+    registration = RegistrationCheck(num_reg, len(images), config.warn_registered_below) if mode == "sfm" else None
+    if registration is not None and registration.partial:
+        log.warning("SfM registered only %d of %d images (%.0f %%; warning below %.0f %%): the map covers part of the "
+                    "images, and its view-graph check saw only their pairs", num_reg, len(images),
+                    100 * registration.fraction, 100 * registration.warn_below)
     report = MapBuildReport(
         out_dir=out, mode=mode, num_images=len(images), num_registered=num_reg,
         num_points=int(rec.num_points3D()), mean_track_length=float(rec.compute_mean_track_length()),
@@ -629,6 +636,7 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
         "cameras": list(summaries),
         "frame": frame,
         **({"consistency": consistency} if consistency is not None else {}),
+        **({"registration": registration.to_dict()} if registration is not None else {}),
         "counts": {"images": num_reg, "dataset_images": len(images), "points": report.num_points,
                    "mean_track_length": round(report.mean_track_length, 4),
                    "mean_reprojection_error": round(report.mean_reprojection_error, 4),
@@ -703,6 +711,9 @@ def cli_map_build(args) -> int:
         f"{report.num_cached} from cache)\n")
     for cam in report.cameras:
         sys.stdout.write(f"camera {describe_camera(cam)}\n")
+    if report.mode == "sfm":
+        check = RegistrationCheck(report.num_registered, report.num_images, config.warn_registered_below)
+        sys.stdout.write(f"{describe_registration(check.to_dict())}\n")
     if report.consistency is not None:
         sys.stdout.write(f"{describe_consistency(report.consistency)}\n")
     if report.frame == FRAME_UP_TO_SCALE:
