@@ -190,7 +190,8 @@ def frame_kind(meta: Mapping[str, Any]) -> str:
 
 def describe_frame(meta: Mapping[str, Any]) -> str:
     """One line for logs and diagnostics: what units/frame the map's poses are in (and, for an SfM map whose
-    reconstruction contradicted its verified pairs, that it may be wrong: ``pair_consistency.py``)."""
+    reconstruction contradicted its verified pairs, that it may be wrong: ``pair_consistency.py``; that placed too
+    few of its images, that it is partial: ``registration_check.py``)."""
     kind = frame_kind(meta)
     if kind == FRAME_UP_TO_SCALE:
         line = "up to scale (SfM map, not aligned: poses are in arbitrary units)"
@@ -203,6 +204,9 @@ def describe_frame(meta: Mapping[str, Any]) -> str:
     if isinstance(check, Mapping) and check.get("agrees") is False:
         line += (f"; MAY BE WRONG: the SfM reconstruction contradicted {check.get('pairs_contradicted')}/"
                  f"{check.get('pairs_checked')} of its verified pairs")
+    reg = meta.get("registration")   # registration_check.py
+    if isinstance(reg, Mapping) and reg.get("agrees") is False:
+        line += f"; PARTIAL: the SfM placed only {reg.get('registered')}/{reg.get('images')} of its images"
     return line
 
 

@@ -57,6 +57,8 @@ def test_partial_sfm_map_warns_records_and_prints(folder, tmp_path, capsys, capl
     printed = capsys.readouterr().out
     assert f"registration: {reg['registered']}/12 images placed" in printed and "COVERS ONLY PART" in printed
     assert any("SfM registered only" in r.getMessage() for r in caplog.records)
+    from semcond_core.alignment import describe_frame   # what the node's /diagnostics map_frame says
+    assert f"PARTIAL: the SfM placed only {reg['registered']}/12" in describe_frame(meta)
 
     # the same images without the noise: every image placed, no warning, the record says so
     for p in folder.glob("zz_noise_*"):
@@ -69,4 +71,5 @@ def test_partial_sfm_map_warns_records_and_prints(folder, tmp_path, capsys, capl
     assert reg2 == {"registered": 10, "images": 10, "fraction": 1.0, "warn_below": WARN_REGISTERED_BELOW,
                     "agrees": True}
     assert "COVERS ONLY PART" not in capsys.readouterr().out
+    assert "PARTIAL" not in describe_frame(read_map_yaml(out2))
     assert not any("SfM registered only" in r.getMessage() for r in caplog.records)
