@@ -83,6 +83,8 @@ class MapBuildConfig:
     consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)  # SfM vs its pairs (pair_consistency.py)
     warn_registered_below: float = WARN_REGISTERED_BELOW  # SfM: warn when fewer images register (registration_check.py)
     ransac_seed: int = 0                 # two-view RANSAC seed (COLMAP's -1 draws one per call: pairs vary run to run)
+    sfm_seed: int = 0                    # COLMAP mapper seed (-1: per-thread streams that carry over between builds
+                                         # of one process: the synthetic loop's focal alternated 531 / 536 px)
     sfm_options: tuple[tuple[str, object], ...] = ()  # COLMAP IncrementalPipelineOptions overrides, applied last:
                                          # (("mapper.init_min_num_inliers", 50), ("min_model_size", 5), ...)
     feature_cache_size: int = 256        # images whose descriptors are kept in RAM while matching
@@ -264,6 +266,7 @@ def sfm_pipeline_options(config: MapBuildConfig, estimate: bool, colors: bool = 
     import pycolmap
 
     opts = pycolmap.IncrementalPipelineOptions()
+    opts.random_seed = int(config.sfm_seed)
     opts.extract_colors = bool(config.extract_colors and colors)
     opts.triangulation.ignore_two_view_tracks = not config.keep_two_view_tracks
     refine = bool(estimate and config.refine_intrinsics)

@@ -273,6 +273,12 @@ def test_sfm_without_intrinsics_recovers_focal_and_centres(sfm_loop, tmp_path, m
     # The wrong fixed prior of before gave several times more.
     assert np.median(err) <= CENTRE_MEDIAN_FRAC * radius, (np.median(err) / radius, np.max(err) / radius)
 
+    # a second build in the same process gives the same camera (seeded mapper: with COLMAP's -1 the focal length
+    # alternated 531 / 536 px between builds of one process, and the CI's got the one 2.1 % off)
+    again = build_map(ds, tmp_path / "again", settings.build(device="cpu"),
+                      MapBuildConfig(settings=settings, pairs="sequential=4", progress=False))
+    assert again.cameras[0]["params"][0] == pytest.approx(cam["params"][0], rel=1e-6)
+
     # semcond map align: the map moves into the ground-truth frame and says so
     monkeypatch.setenv("SEMCOND_CACHE", str(sfm_loop.root.parent.parent))
     assert cli_main(["map", "align", str(out), "--to", "synthetic:sfm"]) == 0
