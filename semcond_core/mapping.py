@@ -110,6 +110,7 @@ class MapBuildReport:
     frame: str = FRAME_DATASET      # dataset | aligned | up_to_scale (alignment.py)
     num_pairs_cached: int = 0       # pairs whose matches + verification came from pairs.h5
     consistency: dict | None = None  # SfM: verified pairs the reconstruction contradicts (pair_consistency.py)
+    registration: dict | None = None  # SfM: how many of the images it placed (registration_check.py)
 
     def to_dict(self) -> dict:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -611,18 +612,20 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
                     "map may be wrong", view_graph.first.num_contradicted, view_graph.first.num_checked,
                     100 * view_graph.first.contradicted_fraction, view_graph.rounds, view_graph.final.num_contradicted,
                     view_graph.final.num_checked, 100 * config.consistency.warn_fraction)
-    registration = RegistrationCheck(num_reg, len(images), config.warn_registered_below) if mode == "sfm" else None
-    if registration is not None and registration.partial:
+    check = RegistrationCheck(num_reg, len(images), config.warn_registered_below) if mode == "sfm" else None
+    registration = None if check is None else check.to_dict()
+    if check is not None and check.partial:
         log.warning("SfM registered only %d of %d images (%.0f %%; warning below %.0f %%): the map covers part of the "
                     "images, and its view-graph check saw only their pairs", num_reg, len(images),
-                    100 * registration.fraction, 100 * registration.warn_below)
+                    100 * check.fraction, 100 * check.warn_below)
     report = MapBuildReport(
         out_dir=out, mode=mode, num_images=len(images), num_registered=num_reg,
         num_points=int(rec.num_points3D()), mean_track_length=float(rec.compute_mean_track_length()),
         mean_reprojection_error=float(rec.compute_mean_reprojection_error()),
         num_pairs=len(pairs), num_verified_pairs=len(verified), num_verified_matches=n_inl,
         num_extracted=n_extracted, num_cached=n_cached, timings_s=timings, cameras=summaries,
-        frame=frame["kind"], num_pairs_cached=n_pairs_cached, consistency=consistency)
+        frame=frame["kind"], num_pairs_cached=n_pairs_cached, consistency=consistency,
+        registration=registration)
     timings["total"] = time.perf_counter() - t_start
     meta = {
         "format": FORMAT,
@@ -639,7 +642,7 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
         "cameras": list(summaries),
         "frame": frame,
         **({"consistency": consistency} if consistency is not None else {}),
-        **({"registration": registration.to_dict()} if registration is not None else {}),
+        **({"registration": registration} if registration is not None else {}),
         "counts": {"images": num_reg, "dataset_images": len(images), "points": report.num_points,
                    "mean_track_length": round(report.mean_track_length, 4),
                    "mean_reprojection_error": round(report.mean_reprojection_error, 4),
@@ -714,9 +717,8 @@ def cli_map_build(args) -> int:
         f"{report.num_cached} from cache)\n")
     for cam in report.cameras:
         sys.stdout.write(f"camera {describe_camera(cam)}\n")
-    if report.mode == "sfm":
-        check = RegistrationCheck(report.num_registered, report.num_images, config.warn_registered_below)
-        sys.stdout.write(f"{describe_registration(check.to_dict())}\n")
+    if report.registration is not None:
+        sys.stdout.write(f"{describe_registration(report.registration)}\n")
     if report.consistency is not None:
         sys.stdout.write(f"{describe_consistency(report.consistency)}\n")
     if report.frame == FRAME_UP_TO_SCALE:
