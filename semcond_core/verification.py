@@ -71,6 +71,8 @@ log = logging.getLogger(__name__)
 
 #: the first word of every refusal reason (counted per kind in the node's diagnostics)
 REFUSAL_KINDS = ("ambiguous", "low_distinctiveness", "low_spread", "high_residual", "view_direction")
+#: how the localizer matches ahead of the merged PnP (:mod:`semcond_core.group_matching`)
+MATCH_AHEAD = ("others", "groups", "off")
 
 
 @dataclass(frozen=True)
@@ -86,6 +88,9 @@ class VerificationConfig:
     hypothesis_max_trials: int = 2000     # RANSAC trials of a group's PnP (no refinement: it is only scored)
     threads: int = 2                      # the group PnPs run on this many threads (solve_pool; 1 = inline),
                                           # submitted before the merged PnP: same hypotheses, in the same order
+    match_ahead: str = "others"           # with threads > 1, the localizer matches the covisibility groups apart from
+                                          # the best-retrieved image's first and submits their PnPs before matching
+                                          # that one (semcond_core.group_matching): others | groups | off
     refine_hypotheses: bool = False       # … refined (the caller's solve; a rival's whole-map score fits its place)
     extra_images: int = 0                 # map images of retrieval ranks k+1..k+this: hypotheses of their own
                                           # covisibility groups (never merged with the first k's), scored like all
@@ -131,6 +136,9 @@ class VerificationConfig:
                              f"got {self.min_rival_contradiction_rate}, {self.min_distinct}")
         if self.threads < 1:
             raise ValueError(f"VerificationConfig.threads must be >= 1, got {self.threads}")
+        if self.match_ahead not in MATCH_AHEAD:
+            raise ValueError(f"VerificationConfig.match_ahead must be one of {', '.join(MATCH_AHEAD)}, "
+                             f"got {self.match_ahead!r}")
         if self.expand_images < 0:
             raise ValueError(f"VerificationConfig.expand_images must be >= 0, got {self.expand_images}")
         if self.covariance_scale <= 0:
@@ -598,18 +606,45 @@ class Verifier:
                 comps += [(c, by_image) for c in cs]
         jobs = [(comp, by_image) for comp, by_image in comps
                 if sum(len(by_image[i].q) for i in comp) >= cfg.min_group_matches]   # (merge_best: ≤ 1 per row)
-        solves: list[Pending] = []
-        for comp, by_image in jobs:
-            key = tuple((i, id(by_image[i])) for i in comp)
-            hit = None if known is None else known.get(key)
-            if hit is not None and all(m is by_image[i] for m, i in zip(hit[0], comp)):
-                solves.append(hit[1])
-                continue
-            solves.append(self.pool.submit(_group_solve, [by_image[i] for i in comp], keypoints, points_xyz, solve,
-                                           cfg.min_group_matches))
-            if known is not None:      # the match objects are kept with it: their ids are not reused
-                known[key] = ([by_image[i] for i in comp], solves[-1])
+        solves = [self._group_pending([by_image[i] for i in comp], keypoints, points_xyz, solve, known)
+                  for comp, by_image in jobs]
         return PreparedHypotheses(tuple("group:" + ",".join(map(str, sorted(c))) for c, _ in jobs), tuple(solves))
+
+    def prepare_group(self, matches: Sequence[ImageMatches], keypoints: np.ndarray,
+                      points_xyz: Callable[[np.ndarray], np.ndarray],
+                      solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
+                      shared: Callable[[int], dict[int, int]],
+                      known: dict[tuple, tuple[list[ImageMatches], Pending]]) -> list[Pending]:
+        """Submit now the group PnPs that :meth:`prepare` will ask for ``matches``' images, registered in ``known``
+        under :meth:`prepare`'s keys. ``matches``: the matches of every image of a set of retrieved images that no
+        other retrieved image shares ``min_group_shared`` points with (a covisibility component of all of them), in
+        the candidates' order; its covisibility groups among the images with matches are then the ones
+        :meth:`prepare` forms (the components of a component), with the same members in the same order, so
+        :meth:`prepare` takes these jobs for the same inputs and submits the rest (the localizer matching group
+        by group, :mod:`semcond_core.group_matching`). A job :meth:`prepare` does not take (the other components got
+        no matches: one group left, the merged hypothesis) is the caller's to cancel."""
+        cfg = self.config
+        if not cfg.hypotheses:
+            return []
+        by_image = {g.image: g for g in matches if len(g.q)}
+        return [self._group_pending([by_image[i] for i in comp], keypoints, points_xyz, solve, known)
+                for comp in group_images(list(by_image), shared, cfg.min_group_shared)
+                if sum(len(by_image[i].q) for i in comp) >= cfg.min_group_matches]
+
+    def _group_pending(self, matches: list[ImageMatches], keypoints: np.ndarray,
+                       points_xyz: Callable[[np.ndarray], np.ndarray],
+                       solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
+                       known: dict[tuple, tuple[list[ImageMatches], Pending]] | None) -> Pending:
+        """The PnP of one group of ``matches``: ``known``'s job for the same images and match objects, else
+        submitted (and registered in ``known``)."""
+        key = tuple((m.image, id(m)) for m in matches)
+        hit = None if known is None else known.get(key)
+        if hit is not None and all(a is b for a, b in zip(hit[0], matches)):
+            return hit[1]
+        pending = self.pool.submit(_group_solve, matches, keypoints, points_xyz, solve, self.config.min_group_matches)
+        if known is not None:      # the match objects are kept with it: their ids are not reused
+            known[key] = (matches, pending)
+        return pending
 
     def _refusal(self, win: Hypothesis, rivals: Sequence[Hypothesis],
                  guided: Callable[[Pose], GuidedScore] | None) -> str:
