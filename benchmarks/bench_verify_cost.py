@@ -39,6 +39,7 @@ VARIANTS: dict[str, VerificationConfig] = {
     "off": VerificationConfig(enabled=False),
     "reference": VerificationConfig(threads=1),
     "default": VerificationConfig(),
+    "ahead": VerificationConfig(match_ahead="others"),   # group PnPs submitted during matching (group_matching)
 }
 
 

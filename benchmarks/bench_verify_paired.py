@@ -70,9 +70,11 @@ def run_size(kp: int, frames: list, before: Any, passes: int, map_dir: Path, mod
     locs = {"now-on": new_on,
             "now-off": Localizer(new_on.bundle, new_on.method,
                                  dataclasses.replace(cfg, verification=VerificationConfig(enabled=False)))}
-    for mode in modes:       # today's code with another VerificationConfig.match_ahead (group_matching)
+    for mode in modes:       # today's code with another VerificationConfig.match_ahead[:match_ahead_threads]
+        ahead, _, threads = mode.partition(":")
+        extra = {"match_ahead_threads": int(threads)} if threads else {}
         locs[f"now-on-{mode}"] = Localizer(new_on.bundle, new_on.method, dataclasses.replace(
-            cfg, verification=VerificationConfig(match_ahead=mode)))
+            cfg, verification=VerificationConfig(match_ahead=ahead, **extra)))
     ocfg = old_loc.LocalizerConfig(max_keypoints=kp, device="cpu")
     old_on = old_loc.Localizer.from_map(map_dir, ocfg)
     locs["before-on"] = old_on
@@ -139,8 +141,9 @@ def main(argv=None) -> int:
     p.add_argument("--scene", help="NAME=DATASET@MAP_FRAMES@QUERY_FRAMES instead of the latency bench's scene (map in "
                                    "--work, benchmarks.bench_verification's cache)")
     p.add_argument("--work", default="out/bench_verification")
-    p.add_argument("--match-ahead", default="", help="comma-separated VerificationConfig.match_ahead modes timed "
-                                                     "too, as variants now-on-MODE (today's default is now-on)")
+    p.add_argument("--match-ahead", default="", help="comma-separated VerificationConfig.match_ahead modes "
+                                                     "(MODE or MODE:THREADS, match_ahead_threads) timed too, as variants "
+                                                     "now-on-MODE (today's default is now-on)")
     args = p.parse_args(argv)
     passive_omp_wait()
     set_threads(2)

@@ -18,6 +18,7 @@ call more than before), ``groups`` one call per component (earlier starts, more 
 """
 from __future__ import annotations
 
+import contextlib
 from typing import Callable, Sequence
 
 from .query_reuse import QueryReuse
@@ -46,10 +47,18 @@ def matching_batches(candidates: Sequence[int], shared: Callable[[int], dict[int
 
 
 def match_ahead(match: Match, candidates: Sequence[int], batches: Sequence[Sequence[int]], reuse: QueryReuse,
-                on_batch: Callable[[list[ImageMatches]], object]) -> list[ImageMatches]:
+                on_batch: Callable[[list[ImageMatches]], object], threads_after: int | None = None) -> list[ImageMatches]:
     """Match ``candidates`` in ``batches`` (:func:`matching_batches`) through ``reuse`` (images matched before are not
     matched again); ``on_batch`` gets each batch's matches but the last's as soon as they are there (the caller
-    submits their group PnPs). Returns the matches of all candidates in the candidates' order, as one call gives."""
-    for batch in list(batches)[:-1]:
-        on_batch(reuse.image_matches(match, batch))
-    return reuse.image_matches(match, candidates)
+    submits their group PnPs). ``threads_after``: torch intra-op threads for the batches after the first (None: as
+    the caller), so that the matcher's parallel GEMMs do not wait for a core the group PnPs hold (the matches are
+    the same with any thread count: :mod:`semcond_core.matching`). Returns the matches of all candidates in the
+    candidates' order, as one call gives."""
+    from .matching import intra_op_threads
+
+    batches = list(batches)
+    for k, batch in enumerate(batches[:-1]):
+        with intra_op_threads(threads_after) if k and threads_after else contextlib.nullcontext():
+            on_batch(reuse.image_matches(match, batch))
+    with intra_op_threads(threads_after) if len(batches) > 1 and threads_after else contextlib.nullcontext():
+        return reuse.image_matches(match, candidates)

@@ -290,7 +290,7 @@ class Localizer:
                                      reuse if reuse is not None else QueryReuse(),
                                      lambda ms: early.extend(self.verifier.prepare_group(
                                          ms, features.keypoints, self.bundle.points_xyz, solve, self._shared_points,
-                                         known)))
+                                         known)), threads_after=vcfg.match_ahead_threads)
             else:
                 groups = reuse.image_matches(lambda c: self.image_matches(features, c), candidates) \
                     if reuse is not None and not ratio else self.image_matches(features, candidates, ratio=ratio)

@@ -88,9 +88,10 @@ class VerificationConfig:
     hypothesis_max_trials: int = 2000     # RANSAC trials of a group's PnP (no refinement: it is only scored)
     threads: int = 2                      # the group PnPs run on this many threads (solve_pool; 1 = inline),
                                           # submitted before the merged PnP: same hypotheses, in the same order
-    match_ahead: str = "others"           # with threads > 1, the localizer matches the covisibility groups apart from
+    match_ahead: str = "off"              # with threads > 1, the localizer matches the covisibility groups apart from
                                           # the best-retrieved image's first and submits their PnPs before matching
                                           # that one (semcond_core.group_matching): others | groups | off
+    match_ahead_threads: int = 1          # … with this many torch threads once group PnPs run (0: the caller's)
     refine_hypotheses: bool = False       # … refined (the caller's solve; a rival's whole-map score fits its place)
     extra_images: int = 0                 # map images of retrieval ranks k+1..k+this: hypotheses of their own
                                           # covisibility groups (never merged with the first k's), scored like all
@@ -136,9 +137,9 @@ class VerificationConfig:
                              f"got {self.min_rival_contradiction_rate}, {self.min_distinct}")
         if self.threads < 1:
             raise ValueError(f"VerificationConfig.threads must be >= 1, got {self.threads}")
-        if self.match_ahead not in MATCH_AHEAD:
-            raise ValueError(f"VerificationConfig.match_ahead must be one of {', '.join(MATCH_AHEAD)}, "
-                             f"got {self.match_ahead!r}")
+        if self.match_ahead not in MATCH_AHEAD or self.match_ahead_threads < 0:
+            raise ValueError(f"VerificationConfig.match_ahead must be one of {', '.join(MATCH_AHEAD)} and "
+                             f"match_ahead_threads >= 0, got {self.match_ahead!r}, {self.match_ahead_threads}")
         if self.expand_images < 0:
             raise ValueError(f"VerificationConfig.expand_images must be >= 0, got {self.expand_images}")
         if self.covariance_scale <= 0:
@@ -596,6 +597,7 @@ class Verifier:
         query's group PnPs of an earlier attempt (filled in here), reused for a group of the same images in the same
         order with the same match objects — the same inputs to the same seeded solve (the covisible retry)."""
         cfg = self.config
+        self.pool.widen()          # matching is done: the jobs of prepare_group may use every pool thread now
         if not cfg.hypotheses:
             return PreparedHypotheses()
         comps: list[tuple[list[int], dict[int, ImageMatches]]] = []
@@ -621,27 +623,29 @@ class Verifier:
         the candidates' order; its covisibility groups among the images with matches are then the ones
         :meth:`prepare` forms (the components of a component), with the same members in the same order, so
         :meth:`prepare` takes these jobs for the same inputs and submits the rest (the localizer matching group
-        by group, :mod:`semcond_core.group_matching`). A job :meth:`prepare` does not take (the other components got
+        by group, :mod:`semcond_core.group_matching`). They run on the pool's one-thread lane, one at a time, so
+        that the caller's matching keeps a core, until :meth:`prepare` hands them to all pool threads. A job :meth:`prepare` does not take (the other components got
         no matches: one group left, the merged hypothesis) is the caller's to cancel."""
         cfg = self.config
         if not cfg.hypotheses:
             return []
         by_image = {g.image: g for g in matches if len(g.q)}
-        return [self._group_pending([by_image[i] for i in comp], keypoints, points_xyz, solve, known)
+        return [self._group_pending([by_image[i] for i in comp], keypoints, points_xyz, solve, known, lane=True)
                 for comp in group_images(list(by_image), shared, cfg.min_group_shared)
                 if sum(len(by_image[i].q) for i in comp) >= cfg.min_group_matches]
 
     def _group_pending(self, matches: list[ImageMatches], keypoints: np.ndarray,
                        points_xyz: Callable[[np.ndarray], np.ndarray],
                        solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
-                       known: dict[tuple, tuple[list[ImageMatches], Pending]] | None) -> Pending:
+                       known: dict[tuple, tuple[list[ImageMatches], Pending]] | None, lane: bool = False) -> Pending:
         """The PnP of one group of ``matches``: ``known``'s job for the same images and match objects, else
-        submitted (and registered in ``known``)."""
+        submitted (and registered in ``known``); ``lane``: to the pool's one-thread lane (during matching)."""
         key = tuple((m.image, id(m)) for m in matches)
         hit = None if known is None else known.get(key)
         if hit is not None and all(a is b for a, b in zip(hit[0], matches)):
             return hit[1]
-        pending = self.pool.submit(_group_solve, matches, keypoints, points_xyz, solve, self.config.min_group_matches)
+        pending = self.pool.submit(_group_solve, matches, keypoints, points_xyz, solve, self.config.min_group_matches,
+                                   lane=lane)
         if known is not None:      # the match objects are kept with it: their ids are not reused
             known[key] = (matches, pending)
         return pending

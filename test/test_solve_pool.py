@@ -116,3 +116,44 @@ def test_an_error_of_a_job_taken_by_the_caller_is_raised_where_that_job_is_read(
     finally:
         gate.set()
         pool.close()
+
+
+def test_lane_jobs_run_one_at_a_time_until_widened_then_on_the_pool_threads():
+    """``lane=True`` jobs run on one thread of their own, one after another; :meth:`SolvePool.widen` moves the ones
+    not started to the pool's threads (a cancelled one stays cancelled); every value is the function's."""
+    pool = SolvePool(2)
+    gate = threading.Event()
+    running: list[int] = []
+    peak = [0]
+    lock = threading.Lock()
+
+    def job(i: int) -> tuple[int, str]:
+        with lock:
+            running.append(i)
+            peak[0] = max(peak[0], len(running))
+        gate.wait(5) if i == 0 else time.sleep(0.01)
+        with lock:
+            running.remove(i)
+        return i * i, threading.current_thread().name
+    try:
+        lane = [pool.submit(job, i, lane=True) for i in range(4)]
+        time.sleep(0.05)
+        assert running == [0]                          # one lane thread: the others wait behind the first
+        assert lane[3].cancel()
+        pool.widen()                                   # 1 and 2 go to the pool threads while 0 still runs
+        assert not lane[1].result()[1].startswith("semcond-verify-lane")   # a pool thread's, or the caller's
+        gate.set()
+        values = [p.result() for p in lane[:3]]
+        assert [v for v, _ in values] == [0, 1, 4]
+        assert values[0][1].startswith("semcond-verify-lane")
+        assert lane[3].done() is False and lane[3].take() and lane[3].result()[0] == 9   # dropped, computable lazily
+    finally:
+        gate.set()
+        pool.close()
+
+
+def test_one_thread_ignores_the_lane():
+    pool = SolvePool(1)
+    p = pool.submit(_slow_square, 3, 0.0, lane=True)
+    pool.widen()
+    assert p.result() == (9, threading.current_thread().name)
