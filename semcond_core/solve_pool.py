@@ -11,6 +11,8 @@ is computed in the caller's thread, and while the one it waits for is running, t
 other jobs that have not started (oldest first). Every job is a pure function of its arguments, so which
 thread runs it changes no result; it only keeps a job from queueing behind long ones while a thread idles.
 :meth:`Pending.cancel` drops a job that no thread has started (e.g. a re-solve whose frame is refused).
+Jobs submitted with ``lane=True`` run one at a time on a thread of their own until :meth:`SolvePool.widen` hands the
+unstarted ones to the pool's threads (group PnPs submitted while the caller still matches: one core each).
 """
 from __future__ import annotations
 

@@ -45,7 +45,9 @@ merged PnP; the near rivals' whole-map scores and a winning group's re-solve go 
 known. Results are read in the sequential order: the verdict is bit-identical to ``threads=1``. A caller that waits
 computes the pool's unstarted jobs itself, and re-solves the verdict does not read are cancelled
 (:mod:`semcond_core.solve_pool`). No group PnP is skipped for its size: a group's support counts all candidates, so a
-group of a few matches can propose the deciding pose (``test_verify_group_skip``).
+group of a few matches can propose the deciding pose (``test_verify_group_skip``). With ``match_ahead`` (off by
+default: measured slower on 2 cores, README *Matching ahead*) the localizer submits the other places' group PnPs
+during matching (:meth:`Verifier.prepare_group`, :mod:`semcond_core.group_matching`); ``prepare`` takes those jobs.
 
 A refusal is ``Verdict(accepted=False, reason=...)`` whose ``reason`` starts with one of
 :data:`REFUSAL_KINDS`; the localizer turns it into a failed ``LocalizationResult``. An ``ambiguous``
