@@ -56,7 +56,6 @@ VARIANTS: dict[str, VerificationConfig] = {
     "no-distinct-pass": VerificationConfig(**BEFORE_S8),               # … + the distinct-evidence rule (session 7)
     "no-expansion": VerificationConfig(expand_images=0),               # … + the distinct-points second pass
     "default": VerificationConfig(),                                   # … + a retry with 5 covisible images more
-    "match-ahead": VerificationConfig(match_ahead="others"),           # default, group PnPs started during matching
     "expand10": VerificationConfig(expand_images=10),
     "refined": VerificationConfig(**BEFORE_S8, refine_hypotheses=True),
     "extra10": VerificationConfig(**BEFORE_S8, extra_images=10),

@@ -39,7 +39,6 @@ VARIANTS: dict[str, VerificationConfig] = {
     "off": VerificationConfig(enabled=False),
     "reference": VerificationConfig(threads=1),
     "default": VerificationConfig(),
-    "ahead": VerificationConfig(match_ahead="others"),   # group PnPs submitted during matching (group_matching)
 }
 
 
@@ -149,7 +148,7 @@ def run_scene(name: str, spec: str, work: Path, max_keypoints: int, variants: di
         med = {s: float(np.median(v)) for s, v in ms[k].items()}
         over = None if off is None else float(np.median(np.asarray(ms[k]["total"]) - np.asarray(ms[off]["total"])))
         out["variants"][k] = {
-            "config": {f: getattr(configs[k], f) for f in ("enabled", "threads", "match_ahead")},
+            "config": {f: getattr(configs[k], f) for f in ("enabled", "threads")},
             "overhead_ms_median": over,
             "ratio_total_vs_off": med["total"] / float(np.median(ms[off]["total"])) if off else None,
             "verify_ms_median": med["verify"], "pnp_verify_ms_median": med["pnp+verify"],

@@ -58,7 +58,7 @@ def same(a, b) -> bool:
                 (a.covariance is None and b.covariance is None or np.array_equal(a.covariance, b.covariance)))
 
 
-def run_size(kp: int, frames: list, before: Any, passes: int, map_dir: Path, modes: tuple[str, ...] = ()) -> dict:
+def run_size(kp: int, frames: list, before: Any, passes: int, map_dir: Path) -> dict:
     from semcond_core.localization import Localizer, LocalizerConfig
     from semcond_core.verification import VerificationConfig
 
@@ -70,11 +70,6 @@ def run_size(kp: int, frames: list, before: Any, passes: int, map_dir: Path, mod
     locs = {"now-on": new_on,
             "now-off": Localizer(new_on.bundle, new_on.method,
                                  dataclasses.replace(cfg, verification=VerificationConfig(enabled=False)))}
-    for mode in modes:       # today's code with another VerificationConfig.match_ahead[:match_ahead_threads]
-        ahead, _, threads = mode.partition(":")
-        extra = {"match_ahead_threads": int(threads)} if threads else {}
-        locs[f"now-on-{mode}"] = Localizer(new_on.bundle, new_on.method, dataclasses.replace(
-            cfg, verification=VerificationConfig(match_ahead=ahead, **extra)))
     ocfg = old_loc.LocalizerConfig(max_keypoints=kp, device="cpu")
     old_on = old_loc.Localizer.from_map(map_dir, ocfg)
     locs["before-on"] = old_on
@@ -105,14 +100,15 @@ def run_size(kp: int, frames: list, before: Any, passes: int, map_dir: Path, mod
             feats = new_on.extract(img)
             extract.append((time.perf_counter() - t) * 1e3)
             res = {}
-            for k in order[n % len(order):] + order[:n % len(order)]:      # rotate which variant runs first
+            for k in order[n % 4:] + order[:n % 4]:      # rotate which variant runs first
                 a = inputs(k, feats, f.camera)
                 t, c = time.perf_counter(), time.process_time()
                 res[k] = locs[k].localize_features(*a)
                 ms[k].append((time.perf_counter() - t) * 1e3)
                 cpu[k].append((time.process_time() - c) * 1e3)
             n += 1
-            differing += [f"{f.name}:{k}" for k in res if k.startswith("now-on") and not same(res["before-on"], res[k])]
+            if not same(res["before-on"], res["now-on"]):
+                differing.append(f.name)
     med = {k: statistics.median(v) for k, v in ms.items()}
     e = statistics.median(extract)
     out: dict[str, Any] = {"keypoints": kp, "frames": n, "extract_ms_median": e,
@@ -123,10 +119,6 @@ def run_size(kp: int, frames: list, before: Any, passes: int, map_dir: Path, mod
         over = [a - b for a, b in zip(ms[f"{code}-on"], ms[f"{code}-off"])]
         out[f"{code}_overhead_ms_median"] = statistics.median(over)
         out[f"{code}_ratio_extract_plus_localize"] = (e + med[f"{code}-on"]) / (e + med[f"{code}-off"])
-    for mode in modes:
-        over = [a - b for a, b in zip(ms[f"now-on-{mode}"], ms["now-off"])]
-        out[f"now_{mode}_overhead_ms_median"] = statistics.median(over)
-        out[f"now_{mode}_ratio_extract_plus_localize"] = (e + med[f"now-on-{mode}"]) / (e + med["now-off"])
     for loc in (new_on, old_on):
         loc.bundle.close()
     return out
@@ -141,9 +133,6 @@ def main(argv=None) -> int:
     p.add_argument("--scene", help="NAME=DATASET@MAP_FRAMES@QUERY_FRAMES instead of the latency bench's scene (map in "
                                    "--work, benchmarks.bench_verification's cache)")
     p.add_argument("--work", default="out/bench_verification")
-    p.add_argument("--match-ahead", default="", help="comma-separated VerificationConfig.match_ahead modes "
-                                                     "(MODE or MODE:THREADS, match_ahead_threads) timed too, as variants "
-                                                     "now-on-MODE (today's default is now-on)")
     args = p.parse_args(argv)
     passive_omp_wait()
     set_threads(2)
@@ -167,7 +156,7 @@ def main(argv=None) -> int:
             _build_map(scene, map_frames, map_dir, "conditioned", kp)
         else:
             map_dir = ensure_map(SCENE, kp, progress=False)
-        r = run_size(kp, frames, before, args.passes, map_dir, tuple(m for m in args.match_ahead.split(",") if m))
+        r = run_size(kp, frames, before, args.passes, map_dir)
         r["load_average_after"] = load_average()
         payload["sizes"].append(r)
         log.info("%d kp: overhead now %.1f ms (x%.3f) vs before %.1f ms (x%.3f); localize (wall, CPU) %s; extract %.0f ms; "

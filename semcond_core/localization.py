@@ -29,14 +29,12 @@ from .correspondence import CorrespondenceMatcher
 from .distinct_hypothesis import SOURCE as DISTINCT_SOURCE
 from .distinct_hypothesis import DistinctPointsSource
 from .errors import DatasetError, InputError
-from .group_matching import match_ahead, matching_batches
 from .guided import GuidedScore, MapPoints, guided_score
 from .keypoint_grid import KeypointGrid
 from .mapbundle import MapBundle, camera_to_pycolmap, pose_from_rigid3d
 from .prior_hypothesis import NOTE as PRIOR_NOTE
 from .query_reuse import QueryReuse
 from .retrieval import covisible_expansion, prior_candidates, retrieve, tiny_image_descriptor
-from .solve_pool import Pending
 from .types import Camera, Features, LocalizationResult, Pose
 from .verification import Chooser, ImageMatches, VerificationConfig, Verifier, filter_distinctive, merge_best
 
@@ -269,31 +267,11 @@ class Localizer:
         names = tuple(self.bundle.names[int(i)] for i in candidates)
         if len(candidates) == 0:
             return self._fail("no map image to match against", 0, 0, timings, t0, names)
-        final_cov: dict[int, tuple[Pose, np.ndarray]] = {}   # re-solved poses' covariances, from the re-solve's job
-
-        def solve(a: np.ndarray, b: np.ndarray, final: bool) -> tuple[Pose, np.ndarray] | None:
-            ret = self._solve_pose(a, b, camera, final)
-            if final and ret is not None and vcfg.enabled and cfg.covariance == "jacobian":
-                # the covariance computed below for the winner's own correspondences (keypoints[q], points(pids),
-                # q, pids = the solve's inliers): the same values, on the pool's thread while the caller decides
-                final_cov[id(ret[0])] = (ret[0], self._covariance(ret[0], a[ret[1]], b[ret[1]], camera))
-            return ret
-        known = reuse.group_solves if reuse is not None else {}   # group PnPs by images + match objects (prepare)
-        early: list[Pending] = []      # group PnPs submitted during matching (group_matching)
         t = time.perf_counter()
         if vcfg.enabled or cfg.matching in ("segments", "per_image"):
             ratio = vcfg.enabled and vcfg.max_ratio is not None
-            batches = matching_batches(candidates, self._shared_points, vcfg.min_group_shared, vcfg.match_ahead) \
-                if vcfg.enabled and vcfg.hypotheses and vcfg.threads > 1 and not ratio and not len(extra) else []
-            if len(batches) > 1:       # the other places' group PnPs run while the best-retrieved group is matched
-                groups = match_ahead(lambda c: self.image_matches(features, c), candidates, batches,
-                                     reuse if reuse is not None else QueryReuse(),
-                                     lambda ms: early.extend(self.verifier.prepare_group(
-                                         ms, features.keypoints, self.bundle.points_xyz, solve, self._shared_points,
-                                         known)), threads_after=vcfg.match_ahead_threads)
-            else:
-                groups = reuse.image_matches(lambda c: self.image_matches(features, c), candidates) \
-                    if reuse is not None and not ratio else self.image_matches(features, candidates, ratio=ratio)
+            groups = reuse.image_matches(lambda c: self.image_matches(features, c), candidates) \
+                if reuse is not None and not ratio else self.image_matches(features, candidates, ratio=ratio)
             q, pids, _ = merge_best(groups)[:3]
         else:
             groups = []
@@ -310,14 +288,21 @@ class Localizer:
         timings["matching"] += (time.perf_counter() - t) * 1e3
         n = len(q)
         if n < max(cfg.min_inliers, 4):
-            _cancel_unused(early, ())
             return self._fail(f"only {n} 2D-3D matches (< {max(cfg.min_inliers, 4)})", n, 0, timings, t0, names)
+        final_cov: dict[int, tuple[Pose, np.ndarray]] = {}   # re-solved poses' covariances, from the re-solve's job
+
+        def solve(a: np.ndarray, b: np.ndarray, final: bool) -> tuple[Pose, np.ndarray] | None:
+            ret = self._solve_pose(a, b, camera, final)
+            if final and ret is not None and vcfg.enabled and cfg.covariance == "jacobian":
+                # the covariance computed below for the winner's own correspondences (keypoints[q], points(pids),
+                # q, pids = the solve's inliers): the same values, on the pool's thread while the caller decides
+                final_cov[id(ret[0])] = (ret[0], self._covariance(ret[0], a[ret[1]], b[ret[1]], camera))
+            return ret
         prepared, pre_ms = None, 0.0
         if vcfg.enabled and not len(extra):   # the group PnPs run on the verifier's threads during the merged PnP
             t = time.perf_counter()
             prepared = self.verifier.prepare(groups, features.keypoints, self.bundle.points_xyz, solve,
-                                             self._shared_points, known=known)
-            _cancel_unused(early, prepared.solves)
+                                             self._shared_points, known=None if reuse is None else reuse.group_solves)
             pre_ms = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
         p2d = features.keypoints[q].astype(np.float64)
@@ -489,13 +474,6 @@ class Localizer:
         if np.mean(depth > 0) < 0.99:
             return f"{int(np.sum(depth <= 0))} inlier points behind the camera"
         return ""
-
-
-def _cancel_unused(early: Sequence[Pending], used: Sequence[Pending]) -> None:
-    """Drop the group PnPs submitted during matching that the verification does not read (not started ones)."""
-    for p in early:
-        if all(p is not u for u in used):
-            p.cancel()
 
 
 # ------------------------------------------------------------------------------------------- covariance

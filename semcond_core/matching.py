@@ -603,10 +603,6 @@ def _threads(n: int):
         torch.set_num_threads(cur)
 
 
-#: the block runs with ``n`` torch intra-op threads (public name, e.g. for :mod:`semcond_core.group_matching`)
-intra_op_threads = _threads
-
-
 def clear_workspace() -> None:
     """Free this thread's cached chunk buffers (kept between calls to avoid page faults)."""
     _WS.pool = {}

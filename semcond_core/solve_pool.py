@@ -11,8 +11,6 @@ is computed in the caller's thread, and while the one it waits for is running, t
 other jobs that have not started (oldest first). Every job is a pure function of its arguments, so which
 thread runs it changes no result; it only keeps a job from queueing behind long ones while a thread idles.
 :meth:`Pending.cancel` drops a job that no thread has started (e.g. a re-solve whose frame is refused).
-Jobs submitted with ``lane=True`` run one at a time on a thread of their own until :meth:`SolvePool.widen` hands the
-unstarted ones to the pool's threads (group PnPs submitted while the caller still matches: one core each).
 """
 from __future__ import annotations
 
@@ -52,14 +50,6 @@ class Pending:
             return True
         return False
 
-    def requeue(self, executor: ThreadPoolExecutor) -> bool:
-        """Move the job to ``executor`` if no thread has started it and it is not cancelled (the same call: the same
-        result)."""
-        if self._future is not None and not self._future.cancelled() and self._future.cancel():
-            self._future = executor.submit(self._call)
-            return True
-        return False
-
     def cancel(self) -> bool:
         """Drop the job if no thread has started it (its result is not needed); True when dropped."""
         return self._future is not None and self._future.cancel()
@@ -87,37 +77,20 @@ class SolvePool:
         self._pool: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
         self._queued: deque[Pending] = deque()
-        self._lane: ThreadPoolExecutor | None = None
-        self._lane_jobs: list[Pending] = []
 
-    def submit(self, fn: Callable[..., Any], *args: Any, optional: bool = False, lane: bool = False) -> Pending:
+    def submit(self, fn: Callable[..., Any], *args: Any, optional: bool = False) -> Pending:
         """Run ``fn(*args)`` on a pool thread; ``optional``: a job the caller may :meth:`Pending.cancel` (a waiting
-        caller takes it only when no other job is queued); ``lane``: on one thread of its own, one job at a time,
-        until :meth:`widen` (jobs submitted while the caller's thread still has its own work for the cores, e.g. the
-        group PnPs submitted during matching: one core for them, one for the caller)."""
+        caller takes it only when no other job is queued)."""
         if self.threads <= 1:
             return Pending(call=lambda: fn(*args))
         with self._lock:
             if self._pool is None:
                 self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="semcond-verify")
-            if lane and self._lane is None:
-                self._lane = ThreadPoolExecutor(1, thread_name_prefix="semcond-verify-lane")
-            pending = Pending((self._lane if lane else self._pool).submit(fn, *args), call=lambda: fn(*args), pool=self,
-                              optional=optional)
+            pending = Pending(self._pool.submit(fn, *args), call=lambda: fn(*args), pool=self, optional=optional)
             self._queued.append(pending)
-            if lane:
-                self._lane_jobs.append(pending)
             while self._queued and self._queued[0]._settled():
                 self._queued.popleft()
         return pending
-
-    def widen(self) -> None:
-        """The lane's jobs that its thread has not started go to the pool's threads (in their order, before the jobs
-        submitted after this call)."""
-        with self._lock:
-            for p in self._lane_jobs:
-                p.requeue(self._pool)
-            self._lane_jobs.clear()
 
     def help(self, waiting: Pending) -> None:
         """Until ``waiting`` is done, compute the queued jobs no thread has started in this thread: oldest first,
@@ -137,8 +110,6 @@ class SolvePool:
     def close(self) -> None:
         with self._lock:
             self._queued.clear()
-            self._lane_jobs.clear()
-            for ex in (self._pool, self._lane):
-                if ex is not None:
-                    ex.shutdown(wait=True)
-            self._pool = self._lane = None
+            if self._pool is not None:
+                self._pool.shutdown(wait=True)
+                self._pool = None

@@ -45,9 +45,7 @@ merged PnP; the near rivals' whole-map scores and a winning group's re-solve go 
 known. Results are read in the sequential order: the verdict is bit-identical to ``threads=1``. A caller that waits
 computes the pool's unstarted jobs itself, and re-solves the verdict does not read are cancelled
 (:mod:`semcond_core.solve_pool`). No group PnP is skipped for its size: a group's support counts all candidates, so a
-group of a few matches can propose the deciding pose (``test_verify_group_skip``). With ``match_ahead`` (off by
-default: measured slower on 2 cores, README *Matching ahead*) the localizer submits the other places' group PnPs
-during matching (:meth:`Verifier.prepare_group`, :mod:`semcond_core.group_matching`); ``prepare`` takes those jobs.
+group of a few matches can propose the deciding pose (``test_verify_group_skip``).
 
 A refusal is ``Verdict(accepted=False, reason=...)`` whose ``reason`` starts with one of
 :data:`REFUSAL_KINDS`; the localizer turns it into a failed ``LocalizationResult``. An ``ambiguous``
@@ -73,8 +71,6 @@ log = logging.getLogger(__name__)
 
 #: the first word of every refusal reason (counted per kind in the node's diagnostics)
 REFUSAL_KINDS = ("ambiguous", "low_distinctiveness", "low_spread", "high_residual", "view_direction")
-#: how the localizer matches ahead of the merged PnP (:mod:`semcond_core.group_matching`)
-MATCH_AHEAD = ("others", "groups", "off")
 
 
 @dataclass(frozen=True)
@@ -90,10 +86,6 @@ class VerificationConfig:
     hypothesis_max_trials: int = 2000     # RANSAC trials of a group's PnP (no refinement: it is only scored)
     threads: int = 2                      # the group PnPs run on this many threads (solve_pool; 1 = inline),
                                           # submitted before the merged PnP: same hypotheses, in the same order
-    match_ahead: str = "off"              # with threads > 1, the localizer matches the covisibility groups apart from
-                                          # the best-retrieved image's first and submits their PnPs before matching
-                                          # that one (semcond_core.group_matching): others | groups | off
-    match_ahead_threads: int = 1          # … with this many torch threads once group PnPs run (0: the caller's)
     refine_hypotheses: bool = False       # … refined (the caller's solve; a rival's whole-map score fits its place)
     extra_images: int = 0                 # map images of retrieval ranks k+1..k+this: hypotheses of their own
                                           # covisibility groups (never merged with the first k's), scored like all
@@ -139,9 +131,6 @@ class VerificationConfig:
                              f"got {self.min_rival_contradiction_rate}, {self.min_distinct}")
         if self.threads < 1:
             raise ValueError(f"VerificationConfig.threads must be >= 1, got {self.threads}")
-        if self.match_ahead not in MATCH_AHEAD or self.match_ahead_threads < 0:
-            raise ValueError(f"VerificationConfig.match_ahead must be one of {', '.join(MATCH_AHEAD)} and "
-                             f"match_ahead_threads >= 0, got {self.match_ahead!r}, {self.match_ahead_threads}")
         if self.expand_images < 0:
             raise ValueError(f"VerificationConfig.expand_images must be >= 0, got {self.expand_images}")
         if self.covariance_scale <= 0:
@@ -599,7 +588,6 @@ class Verifier:
         query's group PnPs of an earlier attempt (filled in here), reused for a group of the same images in the same
         order with the same match objects — the same inputs to the same seeded solve (the covisible retry)."""
         cfg = self.config
-        self.pool.widen()          # matching is done: the jobs of prepare_group may use every pool thread now
         if not cfg.hypotheses:
             return PreparedHypotheses()
         comps: list[tuple[list[int], dict[int, ImageMatches]]] = []
@@ -610,47 +598,18 @@ class Verifier:
                 comps += [(c, by_image) for c in cs]
         jobs = [(comp, by_image) for comp, by_image in comps
                 if sum(len(by_image[i].q) for i in comp) >= cfg.min_group_matches]   # (merge_best: ≤ 1 per row)
-        solves = [self._group_pending([by_image[i] for i in comp], keypoints, points_xyz, solve, known)
-                  for comp, by_image in jobs]
+        solves: list[Pending] = []
+        for comp, by_image in jobs:
+            key = tuple((i, id(by_image[i])) for i in comp)
+            hit = None if known is None else known.get(key)
+            if hit is not None and all(m is by_image[i] for m, i in zip(hit[0], comp)):
+                solves.append(hit[1])
+                continue
+            solves.append(self.pool.submit(_group_solve, [by_image[i] for i in comp], keypoints, points_xyz, solve,
+                                           cfg.min_group_matches))
+            if known is not None:      # the match objects are kept with it: their ids are not reused
+                known[key] = ([by_image[i] for i in comp], solves[-1])
         return PreparedHypotheses(tuple("group:" + ",".join(map(str, sorted(c))) for c, _ in jobs), tuple(solves))
-
-    def prepare_group(self, matches: Sequence[ImageMatches], keypoints: np.ndarray,
-                      points_xyz: Callable[[np.ndarray], np.ndarray],
-                      solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
-                      shared: Callable[[int], dict[int, int]],
-                      known: dict[tuple, tuple[list[ImageMatches], Pending]]) -> list[Pending]:
-        """Submit now the group PnPs that :meth:`prepare` will ask for ``matches``' images, registered in ``known``
-        under :meth:`prepare`'s keys. ``matches``: the matches of every image of a set of retrieved images that no
-        other retrieved image shares ``min_group_shared`` points with (a covisibility component of all of them), in
-        the candidates' order; its covisibility groups among the images with matches are then the ones
-        :meth:`prepare` forms (the components of a component), with the same members in the same order, so
-        :meth:`prepare` takes these jobs for the same inputs and submits the rest (the localizer matching group
-        by group, :mod:`semcond_core.group_matching`). They run on the pool's one-thread lane, one at a time, so
-        that the caller's matching keeps a core, until :meth:`prepare` hands them to all pool threads. A job :meth:`prepare` does not take (the other components got
-        no matches: one group left, the merged hypothesis) is the caller's to cancel."""
-        cfg = self.config
-        if not cfg.hypotheses:
-            return []
-        by_image = {g.image: g for g in matches if len(g.q)}
-        return [self._group_pending([by_image[i] for i in comp], keypoints, points_xyz, solve, known, lane=True)
-                for comp in group_images(list(by_image), shared, cfg.min_group_shared)
-                if sum(len(by_image[i].q) for i in comp) >= cfg.min_group_matches]
-
-    def _group_pending(self, matches: list[ImageMatches], keypoints: np.ndarray,
-                       points_xyz: Callable[[np.ndarray], np.ndarray],
-                       solve: Callable[[np.ndarray, np.ndarray, bool], tuple[Pose, np.ndarray] | None],
-                       known: dict[tuple, tuple[list[ImageMatches], Pending]] | None, lane: bool = False) -> Pending:
-        """The PnP of one group of ``matches``: ``known``'s job for the same images and match objects, else
-        submitted (and registered in ``known``); ``lane``: to the pool's one-thread lane (during matching)."""
-        key = tuple((m.image, id(m)) for m in matches)
-        hit = None if known is None else known.get(key)
-        if hit is not None and all(a is b for a, b in zip(hit[0], matches)):
-            return hit[1]
-        pending = self.pool.submit(_group_solve, matches, keypoints, points_xyz, solve, self.config.min_group_matches,
-                                   lane=lane)
-        if known is not None:      # the match objects are kept with it: their ids are not reused
-            known[key] = (matches, pending)
-        return pending
 
     def _refusal(self, win: Hypothesis, rivals: Sequence[Hypothesis],
                  guided: Callable[[Pose], GuidedScore] | None) -> str:

@@ -243,11 +243,10 @@ def test_verify_cost_benchmark_tiny(tmp_path):
 
     spec = f"7scenes:{ros_utils.scene_root()}@train@test"
     out = bench_verify_cost.run_scene("tiny", spec, tmp_path, 256, bench_verify_cost.VARIANTS, repeats=1)
-    assert out["queries"] == 6 and set(out["variants"]) == {"off", "reference", "default", "ahead"}
+    assert out["queries"] == 6 and set(out["variants"]) == {"off", "reference", "default"}
     ref, new, off = (out["variants"][k] for k in ("reference", "default", "off"))
     assert ref["config"]["threads"] == 1 and new["config"]["threads"] == 2 and off["config"]["enabled"] is False
     assert new["identical"] and not new["decisions_differing"]
-    assert out["variants"]["ahead"]["identical"] and out["variants"]["ahead"]["config"]["match_ahead"] == "others"
     assert all(v["total_ms_median"] >= v["pnp_verify_ms_median"] >= v["verify_ms_median"] > 0 for v in (ref, new))
     # verification off: no verify stage, its own overhead is 0 and the others' is measured against it
     assert off["verify_ms_median"] == 0 and off["overhead_ms_median"] == 0 and off["identical"] is None
