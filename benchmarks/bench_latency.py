@@ -260,6 +260,7 @@ def _frame_row(io: _NodeIO, stamps: Sequence[int], gts: dict[int, Any]) -> dict[
         "p95_ms": round(t.p95_ms, 2) if t else None,
         "mean_ms": round(t.mean_ms, 2) if t else None,
         "min_ms": round(t.min_ms, 2) if t else None,
+        "latency_ms": [round(v, 2) for v in lat],     # per answered frame, in order (verification_cost's interval)
         "stages_ms": {k: round(float(np.median(v)), 2) for k, v in stages.items()},
         "stages_p95_ms": {k: round(float(np.percentile(v, 95)), 2) for k, v in stages.items()},
         "node_latency_p50_ms": round(float(np.median(node_lat)), 2) if node_lat else None,
@@ -501,19 +502,54 @@ def measure_inprocess(configs: Sequence[NodeConfig], frames: Sequence[tuple[Any,
 # ----------------------------------------------------------------------------------------------
 # report
 # ----------------------------------------------------------------------------------------------
+VERIFY_RATIO_MAX = 1.1     # issue #11: the median latency rises by at most 10 % with verification
+
+
+def median_ratio_interval(on: Sequence[float], off: Sequence[float], resamples: int = 2000, level: float = 0.9,
+                          seed: int = 0) -> tuple[float, float] | None:
+    """Bootstrap interval (percentile, ``level``) of median(on) / median(off): the two runs are separate node runs,
+    so each is resampled on its own (frames with replacement); seeded, so a JSON is reproducible from its
+    latencies. None with fewer than 5 frames in either."""
+    a, b = np.asarray(on, float), np.asarray(off, float)
+    if len(a) < 5 or len(b) < 5:
+        return None
+    rng = np.random.default_rng(seed)
+    ra = np.median(a[rng.integers(0, len(a), (resamples, len(a)))], axis=1)
+    rb = np.median(b[rng.integers(0, len(b), (resamples, len(b)))], axis=1)
+    lo, hi = np.quantile(ra / rb, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
 def verification_cost(rows: Sequence[dict]) -> list[dict]:
     """Per keypoint count (fp32, the conditioned method): p50 with verification / p50 without, same run
-    (issue #11: ≤ 1.1). Rows of the LighterGlue baseline nodes are not part of the pairing."""
+    (issue #11: ≤ 1.1), with a 90 % bootstrap interval of that ratio over the frames (``ratio_ci90``; ``met``: the
+    ratio is within the bound, ``met_robustly``: the whole interval is). Rows of the LighterGlue baseline nodes are
+    not part of the pairing."""
     by = {(r["keypoints"], r.get("verify", True)): r for r in rows
           if r["precision"] == "fp32" and r.get("method", "conditioned") == "conditioned"}
     out = []
     for (kp, verify), r in sorted(by.items()):
         base = by.get((kp, False))
         if verify and base is not None and r["p50_ms"] and base["p50_ms"]:
+            ratio = r["p50_ms"] / base["p50_ms"]
+            ci = median_ratio_interval(r.get("latency_ms") or [], base.get("latency_ms") or [])
             out.append({"keypoints": kp, "p50_ms_verify": r["p50_ms"], "p50_ms_noverify": base["p50_ms"],
-                        "ratio": round(r["p50_ms"] / base["p50_ms"], 4),
+                        "ratio": round(ratio, 4),
+                        "ratio_ci90": None if ci is None else [round(ci[0], 4), round(ci[1], 4)],
+                        "met": bool(ratio <= VERIFY_RATIO_MAX),
+                        "met_robustly": None if ci is None else bool(ci[1] <= VERIFY_RATIO_MAX),
                         "localized_verify": r["localized"], "localized_noverify": base["localized"]})
     return out
+
+
+def describe_verification_cost(c: dict) -> str:
+    """One line of :func:`verification_cost`: the ratio, its interval and what it says about the ≤ 1.1 bound."""
+    ci = c.get("ratio_ci90")
+    where = "" if ci is None else f" (90 % interval {ci[0]:.3f}-{ci[1]:.3f}: " + (
+        "below the bound" if c["met_robustly"] else "straddles the bound" if ci[0] <= VERIFY_RATIO_MAX
+        else "above the bound") + ")"
+    return (f"{c['keypoints']} kp: p50 {c['p50_ms_verify']:.0f} ms with verification, {c['p50_ms_noverify']:.0f} ms "
+            f"without: x{c['ratio']:.3f}{where}")
 
 
 def compare_precisions(rows: Sequence[dict]) -> list[dict]:
@@ -715,6 +751,8 @@ def run(args: argparse.Namespace) -> int:
         log.info("%s %d kp %s: p50 %.0f ms, p95 %.0f ms, %d/%d localized, peak RSS %s MB, ratio to LighterGlue %s",
                  r["method"], r["keypoints"], r["precision"], r["p50_ms"] or math.nan, r["p95_ms"] or math.nan,
                  r["localized"], r["frames"], r["peak_rss_mb"], r.get("ratio_to_lighterglue"))
+    for r in payload["verification_cost"]:
+        log.info("%s", describe_verification_cost(r))
     if getattr(args, "plot", None):
         plot(payload, args.plot)
     return 0

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from benchmarks.bench_latency import LatencyConfig, run_benchmark
+from benchmarks.bench_latency import LatencyConfig, describe_verification_cost, run_benchmark
 from benchmarks.common import passive_omp_wait, set_threads, write_json
 
 log = logging.getLogger(__name__)
@@ -31,8 +31,7 @@ def main(argv=None) -> int:
                                           inprocess_frames=0, passes=args.passes))
     write_json(args.json, payload)
     for r in payload["verification_cost"]:
-        log.info("%d kp: p50 %.0f ms with verification, %.0f ms without: x%.3f (load %s)", r["keypoints"],
-                 r["p50_ms_verify"], r["p50_ms_noverify"], r["ratio"], payload["load_average"])
+        log.info("%s (load %s)", describe_verification_cost(r), payload["load_average"])
     return 0
 
 

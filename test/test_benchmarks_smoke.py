@@ -187,6 +187,36 @@ def test_verification_cost_pairs_fp32_rows_of_the_same_run():
     cost = bl.verification_cost(rows)
     assert [c["keypoints"] for c in cost] == [1024] and cost[0]["ratio"] == pytest.approx(1.1)
     assert bl.NodeConfig(1024, "fp32", "m", verify=False).label == "1024kp-fp32-noverify"
+    assert cost[0]["ratio_ci90"] is None and cost[0]["met_robustly"] is None   # 3 frames: no interval
+
+
+def test_verification_cost_interval_from_the_frames():
+    """The ratio's bootstrap interval: seeded, around the point ratio, narrow when the runs are steady and wide
+    when they are not; the one-line summary says on which side of the 1.1 bound it lies."""
+    from benchmarks import bench_latency as bl
+
+    rng = np.random.default_rng(3)
+    off = list(100 + rng.normal(0, 2, 30))
+
+    def cost(on: list[float]) -> dict:
+        rows = [dict(_row(1024, "fp32", float(np.median(on)), 30, [0.01] * 30), verify=True, latency_ms=on),
+                dict(_row(1024, "fp32", float(np.median(off)), 30, [0.01] * 30), verify=False, latency_ms=off)]
+        return bl.verification_cost(rows)[0]
+
+    steady = cost(list(105 + rng.normal(0, 2, 30)))
+    lo, hi = steady["ratio_ci90"]
+    assert lo <= steady["ratio"] <= hi and hi - lo < 0.05 and steady["met_robustly"] and steady["met"]
+    assert cost(list(105 + rng.normal(0, 2, 30)))["ratio_ci90"] != steady["ratio_ci90"]   # depends on the frames
+    assert bl.median_ratio_interval(steady_on := [105.0 + k % 7 for k in range(30)], off) == \
+        bl.median_ratio_interval(steady_on, off)                                          # seeded
+    noisy = cost(list(108 + rng.normal(0, 15, 30)))
+    lo2, hi2 = noisy["ratio_ci90"]
+    assert hi2 - lo2 > hi - lo and lo2 < 1.1 < hi2 and not noisy["met_robustly"]
+    assert "straddles the bound" in bl.describe_verification_cost(noisy)
+    slow = cost(list(125 + rng.normal(0, 2, 30)))
+    assert not slow["met"] and slow["ratio_ci90"][0] > 1.1
+    assert "above the bound" in bl.describe_verification_cost(slow)
+    assert "below the bound" in bl.describe_verification_cost(steady)
 def test_stage_ablation_tiny():
     """In-process before/after of every stage on the test map: each pair timed, every strategy present."""
     import ros_utils
