@@ -146,15 +146,12 @@ def cpu_model() -> str:
 
 
 def cpu_flags() -> list[str]:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
-                keep = ("avx2", "avx512f", "avx512_bf16", "avx512_vnni", "amx_bf16", "amx_int8", "avx512_fp16")
-                return [f for f in keep if f in flags]
-    except OSError:
-        pass
-    return []
+    """The CPU flags that matter to the matcher's and the networks' paths (empty off Linux)."""
+    from semcond_core.runtime import cpu_flags as all_flags
+
+    flags = all_flags()
+    keep = ("avx2", "avx512f", "avx512_bf16", "avx512_vnni", "amx_bf16", "amx_int8", "avx512_fp16")
+    return [f for f in keep if f in flags]
 
 
 def machine_info() -> dict[str, Any]:

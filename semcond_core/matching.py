@@ -114,6 +114,7 @@ import torch
 
 from . import match_kernels, match_refs
 from .errors import InputError
+from .runtime import cpu_flags
 from .types import Features, Matches
 
 log = logging.getLogger(__name__)
@@ -517,14 +518,7 @@ _SCREEN_CHUNK_ENTRIES = 1 << 21  # rows per chunk of a screen: ~this many simila
 
 @functools.lru_cache(maxsize=1)
 def _cpu_flags() -> frozenset[str]:
-    try:
-        with open("/proc/cpuinfo", encoding="ascii", errors="ignore") as fh:
-            for line in fh:
-                if line.startswith("flags"):
-                    return frozenset(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return frozenset()
+    return cpu_flags()         # read once: auto_path asks per call
 
 
 def auto_path(n0: int, n1: int, segments: int, device: torch.device | str = "cpu") -> str:

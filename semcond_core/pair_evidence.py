@@ -3,7 +3,8 @@
 A pair that verifies on a small patch (a sign, a logo, a window repeated on several sides of a building, the
 same silhouette seen from the front and the back) puts its inliers in a few cells of the image, where a pair
 that sees the same scene puts them all over the overlap. ``inlier_coverage`` is the fraction of the cells of
-a ``grid`` × ``grid`` partition of the image that hold at least one inlier.
+a ``grid`` × ``grid`` partition of the image that hold at least one inlier (also the localizer's inlier spread,
+:func:`semcond_core.verification.spread`).
 """
 from __future__ import annotations
 

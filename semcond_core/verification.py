@@ -64,6 +64,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .guided import GuidedConfig, GuidedScore
+from .pair_evidence import inlier_coverage
 from .solve_pool import Pending, SolvePool
 from .types import Camera, Pose
 
@@ -297,11 +298,7 @@ def group_images(images: Sequence[int], shared: Callable[[int], dict[int, int]],
 
 def spread(p2d: np.ndarray, camera: Camera, cells: int = 4) -> float:
     """Share of a ``cells``×``cells`` grid over the image that holds at least one of ``p2d``."""
-    if len(p2d) == 0:
-        return 0.0
-    cx = np.clip((p2d[:, 0] / camera.width * cells).astype(int), 0, cells - 1)
-    cy = np.clip((p2d[:, 1] / camera.height * cells).astype(int), 0, cells - 1)
-    return float(len(np.unique(cy * cells + cx)) / cells ** 2)
+    return inlier_coverage(p2d, camera.width, camera.height, cells)
 
 
 @dataclass(frozen=True)
