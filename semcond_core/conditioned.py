@@ -26,7 +26,7 @@ import time
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -123,6 +123,39 @@ class StageTimer:
             if self.device.type == "cuda":
                 torch.cuda.synchronize(self.device)
             self.timings[stage] = self.timings.get(stage, 0.0) + (time.perf_counter() - t0) * 1e3
+
+
+def extract_one(image: Any, device: torch.device, run: Callable[[torch.Tensor], list[Features]]) -> Features:
+    """``run`` (a (B, 3, H, W) batch → features per image) on one image, as :func:`to_tensor_rgb` reads it."""
+    batch = to_tensor_rgb(image, device)
+    if batch.shape[0] != 1:
+        raise InputError(f"extract() takes one image, got a batch of {batch.shape[0]}: use extract_batch()")
+    return run(batch)[0]
+
+
+def extract_by_size(images: Sequence[Any] | torch.Tensor, device: torch.device,
+                    run: Callable[[torch.Tensor], list[Features]], timer: StageTimer,
+                    stages: Sequence[str]) -> list[Features]:
+    """``run`` on several images, those of one size as one batch (results equal single-image calls); ``timer``
+    ends with each stage's milliseconds summed over the batches (``stages`` at 0 for no images)."""
+    if isinstance(images, torch.Tensor) and images.ndim == 4:
+        return run(to_tensor_rgb(images, device))
+    tensors = [to_tensor_rgb(im, device) for im in images]
+    for i, t in enumerate(tensors):
+        if t.shape[0] != 1:
+            raise InputError(f"extract_batch(): item {i} is itself a batch of {t.shape[0]} images")
+    out: list[Features | None] = [None] * len(tensors)
+    groups: dict[tuple[int, int], list[int]] = {}
+    for i, t in enumerate(tensors):
+        groups.setdefault(tuple(t.shape[-2:]), []).append(i)
+    timings: dict[str, float] = {}
+    for idx in groups.values():
+        for i, f in zip(idx, run(torch.cat([tensors[i] for i in idx]))):
+            out[i] = f
+        for k, v in timer.timings.items():
+            timings[k] = timings.get(k, 0.0) + v
+    timer.timings = timings or {s: 0.0 for s in stages}
+    return out  # type: ignore[return-value]
 
 
 def default_checkpoint(extractor: str, semantic: str) -> Path | None:
@@ -272,32 +305,11 @@ class ConditionedExtractor:
     # ------------------------------------------------------------------ extraction
     def extract(self, image: Any) -> Features:
         """One image: numpy uint8 BGR (H, W, 3) / grey (H, W), numpy float [0, 1], or torch RGB (3, H, W)."""
-        batch = to_tensor_rgb(image, self.device)
-        if batch.shape[0] != 1:
-            raise InputError(f"extract() takes one image, got a batch of {batch.shape[0]}: use extract_batch()")
-        return self._run(batch)[0]
+        return extract_one(image, self.device, self._run)
 
     def extract_batch(self, images: Sequence[Any] | torch.Tensor) -> list[Features]:
         """Several images; images of one size run as one batch (results equal single-image calls)."""
-        if isinstance(images, torch.Tensor) and images.ndim == 4:
-            return self._run(to_tensor_rgb(images, self.device))
-        tensors = [to_tensor_rgb(im, self.device) for im in images]
-        for i, t in enumerate(tensors):
-            if t.shape[0] != 1:
-                raise InputError(f"extract_batch(): item {i} is itself a batch of {t.shape[0]} images")
-        out: list[Features | None] = [None] * len(tensors)
-        groups: dict[tuple[int, int], list[int]] = {}
-        for i, t in enumerate(tensors):
-            groups.setdefault(tuple(t.shape[-2:]), []).append(i)
-        timings: dict[str, float] = {}
-        for idx in groups.values():
-            feats = self._run(torch.cat([tensors[i] for i in idx]))
-            for i, f in zip(idx, feats):
-                out[i] = f
-            for k, v in self._timer.timings.items():
-                timings[k] = timings.get(k, 0.0) + v
-        self._timer.timings = timings or {"texture": 0.0, "semantic": 0.0, "reasoning": 0.0}
-        return out  # type: ignore[return-value]
+        return extract_by_size(images, self.device, self._run, self._timer, ("texture", "semantic", "reasoning"))
 
     @torch.inference_mode()
     def _run(self, images: torch.Tensor) -> list[Features]:

@@ -21,10 +21,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .conditioned import (ConditionedConfig, ConditionedExtractor, StageTimer, autocast_context,
-                          resolve_device, resolve_precision)
+from .conditioned import (ConditionedConfig, ConditionedExtractor, StageTimer, autocast_context, extract_by_size,
+                          extract_one, resolve_device, resolve_precision)
 from .errors import CheckpointError, InputError
-from .imageio import to_tensor_rgb
 from .types import Features, Matches
 
 log = logging.getLogger(__name__)
@@ -193,25 +192,10 @@ class _BaseExtractorMethod:
         return dict(self._timer.timings)
 
     def extract(self, image: np.ndarray) -> Features:
-        batch = to_tensor_rgb(image, self.device)
-        if batch.shape[0] != 1:
-            raise InputError(f"extract() takes one image, got a batch of {batch.shape[0]}: use extract_batch()")
-        return self._run(batch)[0]
+        return extract_one(image, self.device, self._run)
 
     def extract_batch(self, images: Sequence[np.ndarray]) -> list[Features]:
-        tensors = [to_tensor_rgb(im, self.device) for im in images]
-        out: list[Features | None] = [None] * len(tensors)
-        groups: dict[tuple[int, int], list[int]] = {}
-        for i, t in enumerate(tensors):
-            groups.setdefault(tuple(t.shape[-2:]), []).append(i)
-        total: dict[str, float] = {}
-        for idx in groups.values():
-            for i, f in zip(idx, self._run(torch.cat([tensors[i] for i in idx]))):
-                out[i] = f
-            for k, v in self._timer.timings.items():
-                total[k] = total.get(k, 0.0) + v
-        self._timer.timings = total
-        return out  # type: ignore[return-value]
+        return extract_by_size(images, self.device, self._run, self._timer, ("texture", "global"))
 
     @torch.inference_mode()
     def _run(self, images: torch.Tensor) -> list[Features]:

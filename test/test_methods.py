@@ -108,6 +108,21 @@ def test_method_matches_shifted_copy(name, pair, random_checkpoint, globals_seen
         np.testing.assert_allclose(g, f0.global_descriptor, atol=1e-5, err_msg=f"{name} vs {other}")
 
 
+@pytest.mark.parametrize("name", ["conditioned-raw", "xfeat-mnn", "sift"])
+def test_extract_batch_refuses_an_item_that_is_itself_a_batch(name, pair, random_checkpoint):
+    """One batching rule for every method: a (B, 3, H, W) batch runs as it is; a list item holding several
+    images is an error (it once shifted every later image's features onto the wrong item, silently)."""
+    method = _build(name, random_checkpoint)
+    t0, t1 = (torch.from_numpy(np.ascontiguousarray(im[..., ::-1])).permute(2, 0, 1).float()[None] / 255.0
+              for im in pair)
+    with pytest.raises(InputError, match="item 0 is itself a batch of 2 images"):
+        method.extract_batch([torch.cat([t0, t1]), t1])
+    whole = method.extract_batch(torch.cat([t0, t1]))
+    assert len(whole) == 2
+    np.testing.assert_array_equal(whole[1].keypoints, method.extract(t1).keypoints)
+    assert method.extract_batch([]) == [] and set(method.timings) >= {"texture"}
+
+
 def test_empty_features_match_to_nothing(pair):
     method = build_method("lighterglue", max_keypoints=64, device="cpu")
     blank = method.extract(np.full((240, 320, 3), 90, np.uint8))
