@@ -67,7 +67,7 @@ def test_segments_is_per_image_mnn_without_pointless_keypoints(setup):
         ps.append(table[keep][m.idx1])
         ss.append(m.scores)
     want = best_per_query(np.concatenate(qs), np.concatenate(ps), np.concatenate(ss))
-    for a, b in zip(got, want):
+    for a, b in zip(got, want, strict=True):
         np.testing.assert_array_equal(a, b)
     # segments keeps at least what per_image keeps (the same mutual pairs, minus pointless competitors)
     per_image = CorrespondenceMatcher(bundle, smap.method, "per_image")(feats, cand)

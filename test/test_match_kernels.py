@@ -117,7 +117,7 @@ def test_one_to_many_segments_with_kernel_equal_per_image_reference():
     cuts = [0, 33, 250, 251, 700, 1101, 1400]                 # odd widths: padding inside the concatenation
     refs = [feats(t1[a:b], s1[a:b]) for a, b in zip(cuts[:-1], cuts[1:])]
     got = match_one_to_many(feats(t0, s0), refs, MatcherConfig(approx="bf16"))
-    for r, m in zip(refs, got):
+    for r, m in zip(refs, got, strict=True):
         assert_same(m, mnn_reference(t0, r.desc_texture, s0, r.desc_semantic))
 
 
@@ -153,7 +153,7 @@ def test_screen_core_segments_equal_per_image_reference():
     A = [torch.from_numpy(t0), torch.from_numpy(s0)]
     B = [torch.from_numpy(t1), torch.from_numpy(s1)]
     core = mm._screen_core(A, B, list(zip(cuts[:-1], cuts[1:])))
-    for (a, b), (i, j, sc) in zip(zip(cuts[:-1], cuts[1:]), core):
+    for (a, b), (i, j, sc) in zip(zip(cuts[:-1], cuts[1:]), core, strict=True):
         assert_same(Matches(i.astype(np.int64), j.astype(np.int64), sc),
                     mnn_reference(t0, t1[a:b], s0, s1[a:b]))
 
@@ -190,7 +190,7 @@ def test_compiled_candidates_equal_torch_candidates(monkeypatch, n0, sizes, nois
     assert len(seen["calls"]) == 2
     for a, b in zip(*seen["calls"]):
         np.testing.assert_array_equal(a, b)
-    for g, w, r in zip(got, want, refs):
+    for g, w, r in zip(got, want, refs, strict=True):
         assert_same(g, w)
         assert_same(g, mnn_reference(t0, r.desc_texture, s0, r.desc_semantic))
 

@@ -129,5 +129,5 @@ def test_prepare_references_ahead_of_the_first_query(monkeypatch):
     monkeypatch.setattr(mr.PreparedReference, "__init__", lambda self, *a: built.append(1) or real(self, *a))
     got = match_one_to_many(q, refs)
     assert built == []
-    for g, r in zip(got, refs):
+    for g, r in zip(got, refs, strict=True):
         assert_same(g, mnn_reference(q.desc_texture, r.desc_texture, q.desc_semantic, r.desc_semantic))

@@ -177,7 +177,7 @@ def test_tiny_rows_one_to_many_with_prepared_references(tiny_branch):
     refs = [feat(t1, s1), feat(u0, v0)]                       # the second: tiny rows on the reference side
     for _ in range(2):                                        # (the second call reads the prepared blocks)
         got = match_one_to_many(q, refs)
-        for m, r in zip(got, refs):
+        for m, r in zip(got, refs, strict=True):
             assert_same(m, mnn_reference(t0, r.desc_texture, s0, r.desc_semantic))
 
 

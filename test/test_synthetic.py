@@ -183,4 +183,5 @@ def test_cache_and_loader(synthetic_small, synthetic_cache, monkeypatch, tmp_pat
     assert '"seed": 9' in (root / "synthetic.json").read_text()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tiny")]   # no temp dirs left behind
     assert config_for_name("small").n_map == 20 and config_for_name("demo").n_map == 60
-    assert config_for_name("demo").seed == config_for_name("demo").seed != config_for_name("demo2").seed
+    # seed = crc32(name), the same in every process (scenes cached on disk and measured results depend on it)
+    assert config_for_name("demo").seed == 1447223200 and config_for_name("demo2").seed == 1289051962

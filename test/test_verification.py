@@ -32,7 +32,7 @@ def test_merge_best_equals_the_stable_sort_with_ties_and_repeated_keypoints(seed
                            rng.choice(np.float32([0.5, 0.7, 0.7, 0.9]), 80)) for i in range(6)]
     cat = [np.concatenate([getattr(g, f) for g in groups]) for f in ("q", "pids", "scores")]
     ref = _merge_best_sorted(*cat)
-    for got, want in zip(merge_best(groups), ref):
+    for got, want in zip(merge_best(groups), ref, strict=True):
         assert np.array_equal(got, want)
     nan = [ImageMatches(0, np.array([0, 0, 1]), np.array([5, 6, 7]), np.float32([np.nan, 0.5, 0.2]))]
     assert [x.tolist() for x in merge_best(nan)[:2]] == [x.tolist() for x in _merge_best_sorted(
