@@ -158,14 +158,14 @@ def sfm_variant(map_dir: Path, gt, name: str, drop: set = frozenset(), sfm_optio
 
 _FOCAL_FIXED = (("ba_refine_focal_length", False), ("ba_refine_extra_params", False),
                 ("mapper.abs_pose_refine_focal_length", False), ("mapper.abs_pose_refine_extra_params", False))
-GT_FOCAL = 2081.0   # the ground truth's one camera (../shared/data/README.md)
 
 
-def variant_specs(stats: list[dict]) -> dict[str, dict]:
+def variant_specs(stats: list[dict], gt_focal: float) -> dict[str, dict]:
     """The SfM variants (keyword arguments of :func:`sfm_variant`) on one built database, from its pair evidence:
     the build again (run-to-run spread), the GT-false pairs dropped (an oracle: what perfect pair acceptance would
     give), acceptance rules the verification does not apply (inlier ratio, coverage), COLMAP's registration defaults,
-    one camera per image, a stricter initial pair, and the oracle with the GT focal length fixed or per-image cameras."""
+    one camera per image, a stricter initial pair, and the oracle with the GT focal length (``gt_focal``) fixed or
+    per-image cameras."""
     false = {tuple(x["pair"]) for x in stats if not x["real"]}
     return {
         "as_built": {},
@@ -177,7 +177,7 @@ def variant_specs(stats: list[dict]) -> dict[str, dict]:
         "coverage_ge_0.2": {"drop": {tuple(x["pair"]) for x in stats if x["coverage"] < 0.2}},
         "per_image_cameras": {"edit_cameras": "per_image"},
         "init_min_inliers_200": {"sfm_options": (("mapper.init_min_num_inliers", 200),)},
-        "oracle_gt_focal_fixed": {"drop": false, "edit_cameras": "gt_focal_fixed", "gt_focal": GT_FOCAL,
+        "oracle_gt_focal_fixed": {"drop": false, "edit_cameras": "gt_focal_fixed", "gt_focal": gt_focal,
                                   "sfm_options": _FOCAL_FIXED},
         "oracle_per_image": {"drop": false, "edit_cameras": "per_image"},
     }
@@ -185,10 +185,12 @@ def variant_specs(stats: list[dict]) -> dict[str, dict]:
 
 def run_variants(map_dir: Path, frames: str, names: list[str], root: Path) -> dict:
     """:func:`sfm_variant` ``names`` on the database of ``map_dir`` (built for ``frames``)."""
+    from benchmarks.bench_sfm_diagnosis import mean_focal
+
     gt = scene_dataset(Scene("statue-of-liberty", SPEC, frames), root)
     stats = pair_stats(map_dir, gt)
     false = {tuple(x["pair"]) for x in stats if not x["real"]}
-    specs = variant_specs(stats)
+    specs = variant_specs(stats, mean_focal(gt))
     out = {}
     for name in names:
         r = sfm_variant(map_dir, gt, name, **specs[name])
