@@ -30,6 +30,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from .datasets.base import data_lines
 from .errors import DatasetError, InputError
 from .evaluation import pose_auc, relative_pose_error
 
@@ -72,32 +73,28 @@ def read_pairs(path: str | Path) -> list[PairSpec]:
     """Parse a SuperGlue/LoFTR pairs file with ground truth; :class:`DatasetError` names file:line."""
     path = Path(path)
     pairs = []
-    with path.open() as f:
-        for lineno, raw in enumerate(f, start=1):
-            line = raw.strip()
-            if not line or line.startswith("#"):
-                continue
-            fields = line.split()
-            where = f"{path}:{lineno}"
-            if len(fields) != _NUM_FIELDS:
-                raise DatasetError(
-                    f"{where}: expected {_NUM_FIELDS} fields 'name0 name1 rot0 rot1 K0(9) K1(9) T_0to1(16)', "
-                    f"got {len(fields)}" + (" (a pairs list without ground truth cannot be evaluated)"
-                                            if len(fields) == 2 else ""))
-            try:
-                rot0, rot1 = int(fields[2]), int(fields[3])
-                vals = np.array([float(v) for v in fields[4:]], dtype=np.float64)
-            except ValueError:
-                raise DatasetError(f"{where}: rot0/rot1 must be integers and K0, K1, T_0to1 numbers") from None
-            if not np.all(np.isfinite(vals)):
-                raise DatasetError(f"{where}: non-finite value")
-            K0, K1, T = vals[:9].reshape(3, 3), vals[9:18].reshape(3, 3), vals[18:].reshape(4, 4)
-            for kn, K in (("K0", K0), ("K1", K1)):
-                if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
-                    raise DatasetError(f"{where}: {kn} is not an intrinsics matrix: {K.ravel().tolist()}")
-            if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4):
-                raise DatasetError(f"{where}: T_0to1 is not a rigid 4x4 transform")
-            pairs.append(PairSpec(fields[0], fields[1], K0, K1, T, rot0, rot1))
+    for lineno, line in data_lines(path):
+        fields = line.split()
+        where = f"{path}:{lineno}"
+        if len(fields) != _NUM_FIELDS:
+            raise DatasetError(
+                f"{where}: expected {_NUM_FIELDS} fields 'name0 name1 rot0 rot1 K0(9) K1(9) T_0to1(16)', "
+                f"got {len(fields)}" + (" (a pairs list without ground truth cannot be evaluated)"
+                                        if len(fields) == 2 else ""))
+        try:
+            rot0, rot1 = int(fields[2]), int(fields[3])
+            vals = np.array([float(v) for v in fields[4:]], dtype=np.float64)
+        except ValueError:
+            raise DatasetError(f"{where}: rot0/rot1 must be integers and K0, K1, T_0to1 numbers") from None
+        if not np.all(np.isfinite(vals)):
+            raise DatasetError(f"{where}: non-finite value")
+        K0, K1, T = vals[:9].reshape(3, 3), vals[9:18].reshape(3, 3), vals[18:].reshape(4, 4)
+        for kn, K in (("K0", K0), ("K1", K1)):
+            if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
+                raise DatasetError(f"{where}: {kn} is not an intrinsics matrix: {K.ravel().tolist()}")
+        if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4):
+            raise DatasetError(f"{where}: T_0to1 is not a rigid 4x4 transform")
+        pairs.append(PairSpec(fields[0], fields[1], K0, K1, T, rot0, rot1))
     return pairs
 
 

@@ -12,6 +12,7 @@ from typing import Mapping
 
 import numpy as np
 
+from .datasets.base import data_lines
 from .errors import DatasetError, InputError
 from .types import Pose
 
@@ -40,36 +41,33 @@ def write_results(path: str | Path, poses: Mapping[str, Pose], header: str | Non
 def read_results(path: str | Path) -> dict[str, Pose]:
     """Read an hloc results file into name → cam_from_world.
 
-    Raises :class:`DatasetError` naming the file and line for a malformed line or a repeated name,
-    and ``FileNotFoundError`` when the file does not exist.
+    Raises :class:`DatasetError` naming the file and line for a malformed line or a repeated name, and
+    naming the file when it cannot be read (missing, not text).
     """
     path = Path(path)
     poses: dict[str, Pose] = {}
-    with path.open() as f:
-        for lineno, raw in enumerate(f, start=1):
-            line = raw.strip()
-            if not line or line.startswith("#"):
-                continue
-            fields = line.split()
-            where = f"{path}:{lineno}"
-            if len(fields) != 8:
-                raise DatasetError(
-                    f"{where}: expected 'name qw qx qy qz tx ty tz' (8 fields), got {len(fields)}: {line[:80]!r}")
-            name = fields[0]
-            try:
-                vals = np.array([float(v) for v in fields[1:]], dtype=np.float64)
-            except ValueError:
-                raise DatasetError(f"{where}: non-numeric pose value in {line[:80]!r}") from None
-            if not np.all(np.isfinite(vals)):
-                raise DatasetError(f"{where}: non-finite pose value in {line[:80]!r}")
-            qn = np.linalg.norm(vals[:4])
-            if qn < 1e-8:
-                raise DatasetError(f"{where}: zero quaternion for {name!r}")
-            if abs(qn - 1.0) > 1e-3:
-                log.warning("%s: quaternion of %s has norm %.4f; normalising", where, name, qn)
-            if name in poses:
-                raise DatasetError(f"{where}: image {name!r} appears twice")
-            poses[name] = Pose.from_qt(vals[:4], vals[4:])
+    for lineno, raw in data_lines(path):
+        line = raw.strip()
+        fields = line.split()
+        where = f"{path}:{lineno}"
+        if len(fields) != 8:
+            raise DatasetError(
+                f"{where}: expected 'name qw qx qy qz tx ty tz' (8 fields), got {len(fields)}: {line[:80]!r}")
+        name = fields[0]
+        try:
+            vals = np.array([float(v) for v in fields[1:]], dtype=np.float64)
+        except ValueError:
+            raise DatasetError(f"{where}: non-numeric pose value in {line[:80]!r}") from None
+        if not np.all(np.isfinite(vals)):
+            raise DatasetError(f"{where}: non-finite pose value in {line[:80]!r}")
+        qn = np.linalg.norm(vals[:4])
+        if qn < 1e-8:
+            raise DatasetError(f"{where}: zero quaternion for {name!r}")
+        if abs(qn - 1.0) > 1e-3:
+            log.warning("%s: quaternion of %s has norm %.4f; normalising", where, name, qn)
+        if name in poses:
+            raise DatasetError(f"{where}: image {name!r} appears twice")
+        poses[name] = Pose.from_qt(vals[:4], vals[4:])
     return poses
 
 
@@ -100,17 +98,14 @@ def write_covariances(path: str | Path, covariances: Mapping[str, np.ndarray]) -
 def read_covariances(path: str | Path) -> dict[str, np.ndarray]:
     """Read a ``.cov`` sidecar; a malformed line is a :class:`DatasetError` naming file and line."""
     out: dict[str, np.ndarray] = {}
-    with Path(path).open() as f:
-        for lineno, raw in enumerate(f, start=1):
-            fields = raw.split()
-            if not fields or fields[0].startswith("#"):
-                continue
-            if len(fields) != 37:
-                raise DatasetError(f"{path}:{lineno}: expected 'name' + 36 covariance values, got {len(fields)} fields")
-            try:
-                out[fields[0]] = np.array([float(v) for v in fields[1:]], dtype=np.float64).reshape(6, 6)
-            except ValueError:
-                raise DatasetError(f"{path}:{lineno}: non-numeric covariance value") from None
+    for lineno, raw in data_lines(Path(path)):
+        fields = raw.split()
+        if len(fields) != 37:
+            raise DatasetError(f"{path}:{lineno}: expected 'name' + 36 covariance values, got {len(fields)} fields")
+        try:
+            out[fields[0]] = np.array([float(v) for v in fields[1:]], dtype=np.float64).reshape(6, 6)
+        except ValueError:
+            raise DatasetError(f"{path}:{lineno}: non-numeric covariance value") from None
     return out
 
 
@@ -121,8 +116,7 @@ def write_failures(path: str | Path, reasons: Mapping[str, str]) -> None:
 
 def read_failures(path: str | Path) -> dict[str, str]:
     out: dict[str, str] = {}
-    for raw in Path(path).read_text().splitlines():
+    for _, raw in data_lines(Path(path)):
         name, _, reason = raw.strip().partition(" ")
-        if name and not name.startswith("#"):
-            out[name] = reason
+        out[name] = reason
     return out

@@ -10,7 +10,7 @@ import pytest
 
 from semcond_core import evaluation as ev
 from semcond_core.errors import DatasetError, InputError
-from semcond_core.results_io import read_results, write_results
+from semcond_core.results_io import read_covariances, read_failures, read_results, write_results
 from semcond_core.types import Pose
 
 
@@ -203,6 +203,13 @@ def test_read_results_hloc_line_and_errors(tmp_path):
     p.write_text("a 1 0 0 0 0 0 0\na 1 0 0 0 0 0 0\n")
     with pytest.raises(DatasetError, match="r.txt:2: .*twice"):
         read_results(p)
+    # an unreadable file is one error naming it (the sidecars are read the same way)
+    p.write_bytes(b"img.png \xff\xfe 0 0 0 0 0 0\n")
+    for reader in (read_results, read_covariances, read_failures):
+        with pytest.raises(DatasetError, match="r.txt is not a text file"):
+            reader(p)
+    with pytest.raises(DatasetError, match="cannot read .*nope.txt"):
+        read_results(tmp_path / "nope.txt")
 
 
 # ----------------------------------------------------------------------------- CLI

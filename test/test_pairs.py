@@ -210,6 +210,9 @@ def test_read_pairs_superglue_line_and_errors(tmp_path):
         p.write_text(f"#\nok ok 0 0 {Kv} {Kv} {Tv}\n{bad}\n")
         with pytest.raises(DatasetError, match=r"pairs.txt:3"):
             pr.read_pairs(p)
+    p.write_bytes(b"\xff\xd8\xff\xe0 a JPEG, not a pairs file\n")
+    with pytest.raises(DatasetError, match="pairs.txt is not a text file"):
+        pr.read_pairs(p)
 
 
 def test_make_pairs_from_dataset_relative_transform():
