@@ -158,7 +158,7 @@ class MatcherConfig:
 # ----------------------------------------------------------------------------------------------
 # inputs
 # ----------------------------------------------------------------------------------------------
-def _empty() -> Matches:
+def empty_matches() -> Matches:
     return Matches(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32))
 
 
@@ -233,7 +233,7 @@ def mnn_reference(dt0, dt1, ds0=None, ds1=None, mode: str = "product", min_score
     index), mutual check, optional ``min_score``. Slow and memory-hungry (N1 × N2 float64) on purpose."""
     branches, n0, n1 = _branches(dt0, dt1, ds0, ds1, mode)
     if n0 == 0 or n1 == 0:
-        return _empty()
+        return empty_matches()
     np_br = [(a.cpu().numpy().astype(np.float64), b.cpu().numpy().astype(np.float64)) for a, b in branches]
     ok0 = np.all([np.isfinite(a).all(1) for a, _ in np_br], axis=0)
     ok1 = np.all([np.isfinite(b).all(1) for _, b in np_br], axis=0)
@@ -1113,7 +1113,7 @@ def _run(A_list: list[torch.Tensor], Bs: list[list[torch.Tensor]], config: Match
     """Image-0 branch tensors vs K images' branch tensors: drops non-finite rows, skips empty images,
     runs one fast (or exact) pass over the concatenation, maps indices back. ``preps``: per image its
     prepared reference (:mod:`semcond_core.match_refs`) or None."""
-    results: list[Matches] = [_empty() for _ in Bs]
+    results: list[Matches] = [empty_matches() for _ in Bs]
     gemm_threads = torch.get_num_threads()
     if len(Bs) == 1 and preps is None:
         m = _pair_unfiltered(A_list, Bs[0], config, gemm_threads)
@@ -1238,7 +1238,7 @@ def mnn_match(dt0, dt1, ds0=None, ds1=None, config: MatcherConfig = MatcherConfi
     numpy or torch inputs on any device; results identical to :func:`mnn_reference`."""
     branches, n0, n1 = _branches(dt0, dt1, ds0, ds1, config.mode, config.device)
     if n0 == 0 or n1 == 0:
-        return _empty()
+        return empty_matches()
     A, B = [a for a, _ in branches], [b for _, b in branches]
     if config.fast and config.approx == "auto" and auto_path(n0, n1, 1, A[0].device) == "small_f32":
         m = _small_match(A, B, config.min_score)               # the direct route (None: NaN/inf rows, overflow)
@@ -1274,9 +1274,9 @@ def match_one_to_many(q: Features, refs: Sequence[Features], config: MatcherConf
         A_list = [a for a, _ in branches] if A_list is None else A_list
         Bs.append([b for _, b in branches] if n1 else None)
     if len(q) == 0:
-        return [_empty() for _ in refs]
+        return [empty_matches() for _ in refs]
     live = [k for k, B in enumerate(Bs) if B is not None]
-    out = [_empty() for _ in refs]
+    out = [empty_matches() for _ in refs]
     if live:
         # read-only map images: their query-independent parts are prepared once (semcond_core.match_refs)
         cpu = A_list[0].device.type == "cpu"

@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from .conditioned import (ConditionedConfig, ConditionedExtractor, StageTimer, autocast_context, extract_by_size,
                           extract_one, resolve_device, resolve_precision)
 from .errors import CheckpointError, InputError
+from .matching import empty_matches
 from .types import Features, Matches
 
 log = logging.getLogger(__name__)
@@ -39,10 +40,6 @@ class Method(Protocol):
     def match(self, f0: Features, f1: Features) -> Matches: ...
     def match_many(self, q: Features, refs: Sequence[Features]) -> list[Matches]: ...
     def identity(self) -> dict: ...
-
-
-def empty_matches() -> Matches:
-    return Matches(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32))
 
 
 def _timed(timer: StageTimer, stage: str, fn: Callable[[], Any]) -> Any:

@@ -1,7 +1,6 @@
 """The base-extractor interface: an image batch in, keypoints + texture descriptors out."""
 from __future__ import annotations
 
-import hashlib
 import logging
 from dataclasses import dataclass
 from functools import lru_cache
@@ -10,6 +9,7 @@ from typing import Any, ClassVar
 
 import torch
 
+from ..checkpoint import file_sha256 as sha256_of_file
 from ..errors import InputError
 from ..imageio import module_device, to_tensor_rgb
 
@@ -80,12 +80,8 @@ class BaseExtractor(torch.nn.Module):
 
 @lru_cache(maxsize=16)
 def file_sha256(path: str | Path, length: int = 16) -> str:
-    """First ``length`` hex digits of a file's SHA-256 (weights identity)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:length]
+    """First ``length`` hex digits of a file's SHA-256 (weights identity; cached per path: packaged weights)."""
+    return sha256_of_file(path, length)
 
 
 def resolve_max_keypoints(max_keypoints: int | None, top_k: int | None) -> int:
