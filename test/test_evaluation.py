@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 import math
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -216,32 +215,39 @@ def test_read_results_hloc_line_and_errors(tmp_path):
 
 
 @pytest.fixture
-def fake_dataset(monkeypatch):
-    """A stand-in for semcond_core.datasets.load_dataset (owned by another module, not under test)."""
-    import semcond_core.datasets as datasets
+def scene(tmp_path):
+    """A real scene on disk in the 7-Scenes layout: frames q0..q4 at the ground-truth pose GT, frame "nogt"
+    (the sixth) without a pose.txt. Returns the DATASET spec and the frame name of each case name."""
+    import cv2
 
-    calls = []
+    from semcond_core.datasets.sevenscenes import write_pose_file
 
-    def load_dataset(spec, frames="all"):
-        calls.append((spec, frames))
-        ims = [SimpleNamespace(name=f"q{i}", cam_from_world=GT) for i in range(5)]
-        ims.append(SimpleNamespace(name="nogt", cam_from_world=None))
-        return SimpleNamespace(images=ims)
+    seq = tmp_path / "scene" / "seq-01"
+    seq.mkdir(parents=True)
+    names = {}
+    for i, key in enumerate(["q0", "q1", "q2", "q3", "q4", "nogt"]):
+        cv2.imwrite(str(seq / f"frame-{i:06d}.color.png"), np.full((48, 64, 3), 40 * i, np.uint8))
+        if key != "nogt":
+            write_pose_file(seq / f"frame-{i:06d}.pose.txt", GT)
+        names[key] = f"seq-01/frame-{i:06d}.color.png"
+    return f"7scenes:{seq.parent}", names
 
-    monkeypatch.setattr(datasets, "load_dataset", load_dataset, raising=False)
-    return calls
+
+def renamed(d: dict, names: dict[str, str]) -> dict:
+    """A case's dict with its q-names replaced by the frames' names (other keys as they are)."""
+    return {names.get(k, k): v for k, v in d.items()}
 
 
-def test_cli_evaluate_table_and_json(tmp_path, capsys, fake_dataset):
+def test_cli_evaluate_table_and_json(tmp_path, capsys, scene):
     from semcond_core.cli import main
 
+    spec, names = scene
     est, _ = make_case()
     res = tmp_path / "res.txt"
-    write_results(res, {k: v for k, v in est.items() if v is not None})
+    write_results(res, renamed({k: v for k, v in est.items() if v is not None}, names))
     out = tmp_path / "o" / "m.json"
-    rc = main(["evaluate", str(res), "synthetic:x", "--frames", "odd", "--json", str(out)])
+    rc = main(["evaluate", str(res), spec, "--json", str(out)])
     assert rc == 0
-    assert fake_dataset == [("synthetic:x", "odd")]
     stdout = capsys.readouterr().out
     assert "60.0 %" in stdout and "20.0 %" in stdout
     j = json.loads(out.read_text())
@@ -249,17 +255,23 @@ def test_cli_evaluate_table_and_json(tmp_path, capsys, fake_dataset):
     assert j["recall"]["0.25m,2deg"] == pytest.approx(0.4)
     assert j["recall"]["0.5m,5deg"] == pytest.approx(0.6)
     assert j["median_translation_m"] == pytest.approx(0.2)
+    # --frames reaches the loader: every=2 keeps q0, q2, q4 (q4 not localized)
+    assert main(["evaluate", str(res), spec, "--frames", "every=2", "--json", str(out)]) == 0
+    j = json.loads(out.read_text())
+    assert j["num_queries"] == 3 and j["frames"] == "every=2"
+    assert j["recall"]["0.25m,2deg"] == pytest.approx(2 / 3) and j["recall"]["0.01m,1deg"] == pytest.approx(1 / 3)
 
 
-def test_cli_evaluate_errors_are_one_line(tmp_path, capsys, fake_dataset):
+def test_cli_evaluate_errors_are_one_line(tmp_path, capsys, scene):
     from semcond_core.cli import main
 
+    spec, _ = scene
     res = tmp_path / "res.txt"
     res.write_text("q0 1 0 0 0 0 0\n")
-    assert main(["evaluate", str(res), "synthetic:x"]) == 2
+    assert main(["evaluate", str(res), spec]) == 2
     assert "res.txt:1" in capsys.readouterr().err
     res.write_text("other/name.png 1 0 0 0 0 0 0\n")
-    assert main(["evaluate", str(res), "synthetic:x"]) == 2
+    assert main(["evaluate", str(res), spec]) == 2
     assert "none of the 1 names" in capsys.readouterr().err
 
 
@@ -316,24 +328,25 @@ def test_nees_degenerate_and_absent_covariances():
     assert json.loads(json.dumps(m.to_json()))["within_3sigma_fraction"] is None
 
 
-def test_cli_evaluate_reads_covariance_sidecar(tmp_path, capsys, fake_dataset):
+def test_cli_evaluate_reads_covariance_sidecar(tmp_path, capsys, scene):
     from semcond_core.cli import main
     from semcond_core.results_io import covariance_path, failures_path, write_covariances, write_failures
 
+    spec, names = scene
     est, _, covs = honesty_case()
     res = tmp_path / "res.txt"
-    write_results(res, est)
+    write_results(res, renamed(est, names))
     full = {n: (c if c.shape == (6, 6) else np.pad(c, ((0, 3), (0, 3))) + np.diag([0, 0, 0, 1, 1, 1]))
             for n, c in covs.items()}
-    write_covariances(covariance_path(res), full)
-    write_failures(failures_path(res), {"q4": "ambiguous: tie"})
+    write_covariances(covariance_path(res), renamed(full, names))
+    write_failures(failures_path(res), renamed({"q4": "ambiguous: tie"}, names))
     out = tmp_path / "m.json"
-    assert main(["evaluate", str(res), "synthetic:x", "--json", str(out)]) == 0
+    assert main(["evaluate", str(res), spec, "--json", str(out)]) == 0
     j = json.loads(out.read_text())
     assert j["wrong_count"] == 2 and j["within_3sigma_fraction"] == pytest.approx(0.75)
-    assert {d["name"]: d for d in j["per_query"]}["q4"]["reason"] == "ambiguous: tie"
+    assert {d["name"]: d for d in j["per_query"]}[names["q4"]]["reason"] == "ambiguous: tie"
     assert "within 3 sigma" in capsys.readouterr().out
     (tmp_path / "bad.cov").write_text("q0 1 2 3\n")
-    assert main(["evaluate", str(res), "synthetic:x", "--covariance", str(tmp_path / "bad.cov")]) == 2
+    assert main(["evaluate", str(res), spec, "--covariance", str(tmp_path / "bad.cov")]) == 2
     assert "bad.cov:1" in capsys.readouterr().err
-    assert main(["evaluate", str(res), "synthetic:x", "--covariance", str(tmp_path / "none.cov")]) == 2
+    assert main(["evaluate", str(res), spec, "--covariance", str(tmp_path / "none.cov")]) == 2
