@@ -336,16 +336,17 @@ def test_missing_image_names_the_file(scene):
 
 
 def test_cli_pairs_writes_json(scene, tmp_path, monkeypatch, capsys):
-    """CLI wiring; semcond_core.methods (another module) is replaced by the test method."""
+    """CLI wiring: the options reach semcond_core.methods.build_method (recorded), whose real method runs."""
     import semcond_core.methods as methods
     from semcond_core.cli import main
 
     root, specs = scene
     seen = {}
+    real_build = methods.build_method
 
     def build_method(name, **kw):
         seen.update(kw, name=name)
-        return SiftMNN(kw["max_keypoints"])
+        return real_build(name, **kw)
 
     monkeypatch.setattr(methods, "build_method", build_method, raising=False)
     pf = tmp_path / "pairs.txt"
