@@ -43,7 +43,10 @@ def test_writer_batches_and_writes_everything_on_close(tmp_path, threaded):
 def test_writer_error_reaches_the_caller(tmp_path):
     store = FeatureStore(tmp_path / "f.h5", "a")
     store.close()                                  # writing to a closed file fails inside the thread
+    with pytest.raises(Exception) as direct:       # (h5py's error, as the caller's own write would get it)
+        store.put_many([("a.png", _f(3))])
     w = FeatureWriter(store, batch=1, interval_s=3600.0, threaded=True)
     w.put("a.png", _f(3))
-    with pytest.raises(Exception):
+    with pytest.raises(direct.type) as raised:
         w.close()
+    assert str(raised.value) == str(direct.value)

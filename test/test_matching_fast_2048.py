@@ -12,6 +12,7 @@ import torch
 
 import semcond_core.match_kernels as mk
 import semcond_core.matching as mm
+from semcond_core.errors import InputError
 from semcond_core.matching import MatcherConfig, mnn_match, mnn_reference
 from semcond_core.types import Matches
 
@@ -106,7 +107,7 @@ def test_default_blocks_hold_the_whole_2048_pair_and_bigger_ones_split():
     assert mm._fast_chunk(None, 4096) == 1024
     assert mm._fast_chunk(None, 20480) == 1024                # one-vs-many: at least 1024 rows
     assert mm._fast_chunk(700, 2048) == 700
-    with pytest.raises(Exception):
+    with pytest.raises(InputError, match="chunk_size must be >= 1"):
         MatcherConfig(chunk_size=0)
 
 
