@@ -57,12 +57,12 @@ map does not clearly contradict.
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
 
+from .evaluation import pose_error
 from .guided import GuidedConfig, GuidedScore
 from .pair_evidence import inlier_coverage
 from .solve_pool import Pending, SolvePool
@@ -258,10 +258,9 @@ def filter_distinctive(groups: Sequence[ImageMatches], max_ratio: float | None) 
 
 
 def pose_distance(a: Pose, b: Pose) -> tuple[float, float]:
-    """(camera-centre distance m, rotation angle deg) between two cam_from_world poses."""
-    R = a.R @ b.R.T
-    s = np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    return float(np.linalg.norm(a.center - b.center)), math.degrees(math.atan2(s, np.trace(R) - 1.0))
+    """(camera-centre distance m, rotation angle deg) between two cam_from_world poses: the evaluation's
+    :func:`~semcond_core.evaluation.pose_error`, the same numbers to the bit."""
+    return pose_error(a, b)
 
 
 def reprojection_errors(pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Camera) -> np.ndarray:
