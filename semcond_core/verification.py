@@ -62,6 +62,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from .correspondence import best_per_query
 from .evaluation import pose_error
 from .guided import GuidedConfig, GuidedScore
 from .pair_evidence import inlier_coverage
@@ -236,11 +237,9 @@ def merge_best(groups: Sequence[ImageMatches]) -> tuple[np.ndarray, np.ndarray, 
 
 
 def _merge_best_sorted(q: np.ndarray, p: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`merge_best` by a stable sort (by query keypoint, best score first): the reference."""
-    order = np.lexsort((-s, q))
-    q, p, s = q[order], p[order], s[order]
-    first = np.r_[True, q[1:] != q[:-1]]
-    return q[first], p[first], s[first]
+    """:func:`merge_best` by a stable sort (by query keypoint, best score first): the reference, which is
+    :func:`~semcond_core.correspondence.best_per_query`."""
+    return best_per_query(q, p, s)
 
 
 def filter_distinctive(groups: Sequence[ImageMatches], max_ratio: float | None) -> list[ImageMatches]:
