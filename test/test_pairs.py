@@ -210,6 +210,9 @@ def test_read_pairs_superglue_line_and_errors(tmp_path):
         p.write_text(f"#\nok ok 0 0 {Kv} {Kv} {Tv}\n{bad}\n")
         with pytest.raises(DatasetError, match=r"pairs.txt:3"):
             pr.read_pairs(p)
+    p.write_bytes(b"\xff\xd8\xff\xe0 a JPEG, not a pairs file\n")
+    with pytest.raises(DatasetError, match="pairs.txt is not a text file"):
+        pr.read_pairs(p)
 
 
 def test_make_pairs_from_dataset_relative_transform():
@@ -333,16 +336,17 @@ def test_missing_image_names_the_file(scene):
 
 
 def test_cli_pairs_writes_json(scene, tmp_path, monkeypatch, capsys):
-    """CLI wiring; semcond_core.methods (another module) is replaced by the test method."""
+    """CLI wiring: the options reach semcond_core.methods.build_method (recorded), whose real method runs."""
     import semcond_core.methods as methods
     from semcond_core.cli import main
 
     root, specs = scene
     seen = {}
+    real_build = methods.build_method
 
     def build_method(name, **kw):
         seen.update(kw, name=name)
-        return SiftMNN(kw["max_keypoints"])
+        return real_build(name, **kw)
 
     monkeypatch.setattr(methods, "build_method", build_method, raising=False)
     pf = tmp_path / "pairs.txt"
