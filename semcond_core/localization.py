@@ -395,6 +395,9 @@ class Localizer:
             else:
                 cov = self._covariance(pose, p2d[inl], p3d[inl], camera)
             cov = cov * factor
+            if not np.all(np.isfinite(cov)):   # degenerate geometry: no certainty to claim, so no pose
+                timings["pnp"] += (time.perf_counter() - t) * 1e3
+                return self._fail("degenerate: the pose's covariance is not finite", n, n_inl, timings, t0, names)
         timings["pnp"] += (time.perf_counter() - t) * 1e3
         timings["total"] = (time.perf_counter() - t0) * 1e3
         return LocalizationResult(True, pose, n_inl, n, cov, dict(timings), names, "",

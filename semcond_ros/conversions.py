@@ -45,11 +45,8 @@ __all__ = [
     "ENCODINGS", "ConversionError", "image_to_numpy", "image_msg_to_bgr", "compressed_msg_to_bgr",
     "numpy_to_image_msg", "camera_from_info", "camera_to_info_fields", "camera_to_info_msg",
     "pose_from_ros", "pose_to_msg", "pose_stamped_msg", "pose_with_covariance_msg", "transform_msg",
-    "stamp_to_ns", "stamp_name", "ns_to_stamp_fields", "DEFAULT_COVARIANCE",
+    "stamp_to_ns", "stamp_name", "ns_to_stamp_fields",
 ]
-
-#: covariance written when the localizer gives none: (5 cm)² position, (2°)² rotation, ROS order
-DEFAULT_COVARIANCE = np.diag([0.05 ** 2] * 3 + [np.deg2rad(2.0) ** 2] * 3)
 
 
 @functools.lru_cache(maxsize=1)
@@ -198,14 +195,15 @@ def pose_stamped_msg(pose: Pose, frame_id: str, stamp: Any) -> Any:
     return PoseStamped(header=_header(None, frame_id, stamp), pose=pose_to_msg(pose))
 
 
-def pose_with_covariance_msg(pose: Pose, covariance: np.ndarray | None, frame_id: str, stamp: Any) -> Any:
+def pose_with_covariance_msg(pose: Pose, covariance: np.ndarray, frame_id: str, stamp: Any) -> Any:
     """``PoseWithCovarianceStamped``; ``covariance`` is 6×6 in ROS order (x y z rx ry rz) of
-    world_from_camera; :data:`DEFAULT_COVARIANCE` when None or not finite."""
+    world_from_camera. A missing or non-finite covariance is a ``ValueError``: no certainty is made up."""
     from geometry_msgs.msg import PoseWithCovariance, PoseWithCovarianceStamped
 
-    cov = DEFAULT_COVARIANCE if covariance is None else np.asarray(covariance, dtype=np.float64)
-    if cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
-        cov = DEFAULT_COVARIANCE
+    cov = None if covariance is None else np.asarray(covariance, dtype=np.float64)
+    if cov is None or cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
+        raise ValueError(f"a pose covariance must be a finite 6x6 matrix, got "
+                         f"{'None' if cov is None else f'shape {cov.shape}, finite={bool(np.all(np.isfinite(cov)))}'}")
     return PoseWithCovarianceStamped(header=_header(None, frame_id, stamp),
                                      pose=PoseWithCovariance(pose=pose_to_msg(pose),
                                                              covariance=cov.reshape(-1).tolist()))

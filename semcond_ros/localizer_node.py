@@ -601,8 +601,10 @@ def _make_node_class():
                 self.pub_pose.publish(conv.pose_stamped_msg(result.pose, frame_id, frame.stamp))
                 if clock is not None:
                     clock.mark("pose_published")
-                self.pub_pose_cov.publish(conv.pose_with_covariance_msg(result.pose, result.covariance,
-                                                                        frame_id, frame.stamp))
+                if result.covariance is not None:   # a localizer configured with covariance="none" has none:
+                    # pose_with_covariance then stays silent rather than claim a made-up certainty
+                    self.pub_pose_cov.publish(conv.pose_with_covariance_msg(result.pose, result.covariance,
+                                                                            frame_id, frame.stamp))
                 if clock is not None:
                     clock.mark("pose_cov_published")
                 if self.tf is not None:

@@ -255,8 +255,9 @@ def test_pose_roundtrip_random_and_stamped_messages():
     cov = np.diag(np.arange(1.0, 7.0))
     pc = conv.pose_with_covariance_msg(pose, cov, "map", stamp)
     np.testing.assert_allclose(np.array(pc.pose.covariance).reshape(6, 6), cov)
-    pc = conv.pose_with_covariance_msg(pose, None, "map", stamp)
-    np.testing.assert_allclose(np.array(pc.pose.covariance).reshape(6, 6), conv.DEFAULT_COVARIANCE)
+    for bad in (None, np.full((6, 6), np.nan), np.eye(3)):   # no certainty is made up
+        with pytest.raises(ValueError, match="finite 6x6"):
+            conv.pose_with_covariance_msg(pose, bad, "map", stamp)
     tf = conv.transform_msg(pose, "map", "camera", stamp)
     np.testing.assert_allclose([tf.transform.translation.x, tf.transform.translation.y, tf.transform.translation.z],
                                pose.center, atol=1e-9)

@@ -95,6 +95,18 @@ def test_localize_result_fields(smap, localizer, query):
     np.testing.assert_allclose(res2.pose.matrix, res.pose.matrix, atol=1e-9)
 
 
+def test_non_finite_covariance_is_a_failure_not_a_pose(localizer, query, monkeypatch):
+    """Degenerate geometry gives no finite covariance: the pose is refused, no certainty is made up
+    (the node then publishes nothing; ``conversions.pose_with_covariance_msg`` refuses one too)."""
+    im, _, feats = query
+    assert localizer.localize_features(feats, im.camera).success
+    real = localizer._covariance
+    monkeypatch.setattr(localizer, "_covariance", lambda *a, **k: real(*a, **k) * np.nan)
+    res = localizer.localize_features(feats, im.camera)
+    assert not res.success and res.pose is None and res.covariance is None
+    assert res.reason.startswith("degenerate") and "not finite" in res.reason
+
+
 def test_correspondences_one_per_query_keypoint(smap, localizer, query):
     from semcond_core.correspondence import CorrespondenceMatcher
 

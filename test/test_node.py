@@ -362,7 +362,10 @@ def test_flood_30hz_60s_bounded_memory_and_responsive(map_dir, client, test_fram
         d = io.wait_diag(lambda d: int(d["processed"]) > 0 and float(d["input_rate_hz"]) == 0.0, timeout=30)
         assert d is not None, (msgs_sent, io.last_diag())
         assert int(d["received"]) >= 0.9 * msgs_sent  # best effort on loopback loses (almost) nothing
-        assert int(d["dropped"]) > 0  # it cannot keep up with 30 Hz on this CPU, and says so
+        # what it could not keep up with is counted, not lost silently (queue_size 1, at most one frame in flight;
+        # on this CPU it cannot keep up with 30 Hz, so most frames are dropped)
+        unprocessed = int(d["received"]) - int(d["processed"]) - int(d["rate_skipped"])
+        assert int(d["dropped"]) >= unprocessed - 2, d
         assert int(d["processed"]) + int(d["dropped"]) + int(d["rate_skipped"]) <= int(d["received"])
         assert len(io.status) >= int(d["processed"]) - 1
         print(f"flood: sent {msgs_sent}, received {d['received']}, processed {d['processed']}, dropped "
