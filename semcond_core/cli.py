@@ -13,6 +13,7 @@ import sys
 from typing import Callable, Sequence
 
 from .errors import SemcondError
+from .output_paths import DIRECTORY, FILE, check_outputs
 
 log = logging.getLogger("semcond")
 
@@ -81,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "COLMAP cameras.txt line or a ROS CameraInfo YAML); default: the dataset's, else estimated")
     _add_extraction_args(p)
     add_executor_args(p)
-    p.set_defaults(func=_handler("semcond_core.mapping:cli_map_build"))
+    p.set_defaults(func=_handler("semcond_core.mapping:cli_map_build"), outputs=(("out", "--out", DIRECTORY),))
     p = p_map.add_parser("align", help="move an SfM map into the frame of known poses (similarity)")
     p.add_argument("map", help="map directory (rewritten in place)")
     p.add_argument("--to", required=True, help="KIND:PATH with poses of (some of) the map's images, same names")
@@ -112,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"))
     p.add_argument("--semantic-precision", default="auto", choices=("auto", "fp32", "bf16"),
                    help="semantic backbone on OpenVINO: auto = bf16 on CPUs with native bf16 (AMX/AVX512-BF16)")
-    p.set_defaults(func=_handler("semcond_core.localization:cli_localize"))
+    p.set_defaults(func=_handler("semcond_core.localization:cli_localize"), outputs=(("results", "--results", FILE),))
 
     p = sub.add_parser("evaluate", help="7Scenes-style table of an hloc results file against ground truth")
     p.add_argument("results", help="hloc results file")
@@ -121,7 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="write metrics JSON here")
     p.add_argument("--covariance", default=None,
                    help="published covariances (default: RESULTS.cov when `semcond localize` wrote one)")
-    p.set_defaults(func=_handler("semcond_core.evaluation:cli_evaluate"))
+    p.set_defaults(func=_handler("semcond_core.evaluation:cli_evaluate"), outputs=(("json", "--json", FILE),))
 
     p_bag = sub.add_parser("bag", help="ROS 2 bags").add_subparsers(dest="bag_command", required=True)
     p = p_bag.add_parser("write", help="write Image + CameraInfo + ground-truth PoseStamped to a bag")
@@ -129,7 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="bag path (.mcap default; a name ending in .db3 writes sqlite3)")
     p.add_argument("--frames", default="all", help=FRAMES_HELP)
     p.add_argument("--rate", type=float, default=10.0, help="frame rate of the stamps (Hz)")
-    p.set_defaults(func=_handler("semcond_ros.bag:cli_bag_write"))
+    p.set_defaults(func=_handler("semcond_ros.bag:cli_bag_write"), outputs=(("out", "--out", DIRECTORY),))
     p = p_bag.add_parser("eval", help="run the localizer node on a bag replay and score it")
     p.add_argument("bag", help="bag path")
     p.add_argument("--map", required=True, help="map directory")
@@ -140,7 +141,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-keypoints", type=int, default=None)
     p.add_argument("--no-gate", action="store_true",
                    help="node without the motion gate (frames of a bag that are not a continuous trajectory)")
-    p.set_defaults(func=_handler("semcond_ros.replay:cli_bag_eval"))
+    p.set_defaults(func=_handler("semcond_ros.replay:cli_bag_eval"),
+                   outputs=(("json", "--json", FILE), ("plot", "--plot", FILE)))
 
     p = sub.add_parser("pairs", help="relative pose AUC on image pairs (SuperGlue/LoFTR pairs format)")
     p.add_argument("pairs_file")
@@ -148,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resize", default=None, help="WxH, e.g. 640x480 (K is scaled accordingly)")
     p.add_argument("--json", default=None)
     _add_extraction_args(p)
-    p.set_defaults(func=_handler("semcond_core.pairs:cli_pairs"))
+    p.set_defaults(func=_handler("semcond_core.pairs:cli_pairs"), outputs=(("json", "--json", FILE),))
 
     p = sub.add_parser("train", help="train the reasoning module from a YAML config")
     p.add_argument("config")
@@ -159,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("checkpoint", help="a checkpoint written by `semcond train`, e.g. OUT/checkpoint_best.pt")
     p.add_argument("dst")
     p.add_argument("--fp32", action="store_true", help="keep float32 weights")
-    p.set_defaults(func=_handler("semcond_core.checkpoint:cli_export"))
+    p.set_defaults(func=_handler("semcond_core.checkpoint:cli_export"), outputs=(("dst", "DST", FILE),))
 
     p = sub.add_parser("bench", help="benchmarks (JSON + optional PNG)")
     p.add_argument("which", choices=("matching", "latency", "sfm", "pairs", "position-bias", "hostile",
@@ -178,12 +180,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--work", default=None, help="sfm-accuracy: folder for the maps (kept; a finished map is re-scored)")
     p.add_argument("--no-localize", dest="localize", action="store_false",
                    help="sfm-accuracy: skip the localization comparison")
-    p.set_defaults(func=_handler("benchmarks.cli:cli_bench"))
+    p.set_defaults(func=_handler("benchmarks.cli:cli_bench"),
+                   outputs=(("json", "--json", FILE), ("plot", "--plot", FILE), ("work", "--work", DIRECTORY)))
 
     p = sub.add_parser("demo", help="synthetic scene → map → localizer node → bag replay → error table")
     p.add_argument("--out", default="out/demo")
     p.add_argument("--scene", default="synthetic:demo", help="dataset for the demo (default synthetic:demo)")
-    p.set_defaults(func=_handler("semcond_ros.demo:cli_demo"))
+    p.set_defaults(func=_handler("semcond_ros.demo:cli_demo"), outputs=(("out", "--out", DIRECTORY),))
     return parser
 
 
@@ -196,6 +199,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     try:
+        check_outputs(args, getattr(args, "outputs", ()))  # before any work: a bad output path lost all of it
         return int(args.func(args) or 0)
     except SemcondError as err:
         one_line = "; ".join(line.strip() for line in str(err).splitlines() if line.strip())

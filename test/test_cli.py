@@ -36,3 +36,30 @@ def test_missing_inputs_exit_2_with_one_line(argv):
     proc = subprocess.run([sys.executable, "-m", "semcond_core.cli", *argv], capture_output=True, text=True)
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and proc.stderr.startswith("semcond: error:")
+
+
+@pytest.mark.parametrize("argv, flag, problem", [
+    (["localize", "{missing}", "synthetic:x", "--results", "{dir}"], "--results", "is a directory"),
+    (["localize", "{missing}", "synthetic:x", "--results", "{file}/r.txt"], "--results", "is a file, not a directory"),
+    (["evaluate", "{missing}", "synthetic:x", "--json", "{dir}"], "--json", "is a directory"),
+    (["bag", "eval", "{missing}", "--map", "{missing}", "--json", "{dir}"], "--json", "is a directory"),
+    (["bag", "eval", "{missing}", "--map", "{missing}", "--plot", "{file}/p.png"], "--plot", "is a file"),
+    (["map", "build", "synthetic:x", "--out", "{file}"], "--out", "is a file, not a directory"),
+    (["bag", "write", "synthetic:x", "--out", "{file}"], "--out", "is a file, not a directory"),
+    (["demo", "--out", "{file}"], "--out", "is a file, not a directory"),
+    (["export", "{missing}", "{dir}"], "DST", "is a directory"),
+])
+def test_unwritable_output_is_refused_before_any_work(argv, flag, problem, tmp_path):
+    """An output path that cannot be written is one line naming its flag, before the inputs are even read
+    (before, `localize --results DIR` localized every frame, then died with 'unexpected IsADirectoryError')."""
+    (tmp_path / "a_dir").mkdir()
+    (tmp_path / "a_file").write_text("keep me\n")
+    paths = {"dir": tmp_path / "a_dir", "file": tmp_path / "a_file", "missing": tmp_path / "missing"}
+    argv = [a.format(**paths) for a in argv]
+    proc = subprocess.run([sys.executable, "-m", "semcond_core.cli", *argv], capture_output=True, text=True)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"semcond: error: {flag} "), proc.stderr
+    assert problem in lines[0] and "unexpected" not in lines[0]
+    assert (tmp_path / "a_file").read_text() == "keep me\n" and not any((tmp_path / "a_dir").iterdir())
+    assert not (tmp_path / "missing").exists()

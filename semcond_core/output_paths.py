@@ -1,0 +1,44 @@
+"""Output paths of the ``semcond`` commands, checked before any work starts.
+
+A results file, JSON, plot or output directory that cannot be written was found only at the very end
+(after localizing every frame or replaying the whole bag), as an ``unexpected IsADirectoryError`` /
+``FileExistsError``: the work was lost and the line did not say which flag was wrong. The CLI checks every
+output a subcommand declares (``set_defaults(outputs=...)``) first and refuses a bad one with one line.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Iterable
+
+from .errors import InputError
+
+FILE = "file"
+DIRECTORY = "directory"
+
+
+def check_output(path: str | os.PathLike, flag: str, kind: str) -> None:
+    """Raise :class:`InputError` naming ``flag`` when ``path`` cannot be created as a ``kind`` (``FILE`` or
+    ``DIRECTORY``): it exists as the other kind, a parent is a file, or the nearest existing folder is not
+    writable. Missing parent folders are fine (the commands create them)."""
+    p = Path(path).expanduser()
+    if kind == FILE and p.is_dir():
+        raise InputError(f"{flag} {path} is a directory, not a file; give a file path (inside it, or elsewhere)")
+    if kind == DIRECTORY and p.exists() and not p.is_dir():
+        raise InputError(f"{flag} {path} is a file, not a directory; give a directory (it is created) or remove "
+                         "the file")
+    existing = p if kind == DIRECTORY and p.is_dir() else next((q for q in p.parents if q.exists()), None)
+    if existing is None:
+        return
+    if not existing.is_dir():
+        raise InputError(f"{flag} {path}: {existing} is a file, not a directory; choose another path")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise InputError(f"{flag} {path}: cannot write in {existing} (permission denied); choose another path")
+
+
+def check_outputs(args, outputs: Iterable[tuple[str, str, str]]) -> None:
+    """:func:`check_output` for each ``(attribute, flag, kind)`` whose value in ``args`` is set."""
+    for attr, flag, kind in outputs:
+        value = getattr(args, attr, None)
+        if value:
+            check_output(value, flag, kind)
