@@ -141,6 +141,28 @@ def as_rows(a, dtype, n: int) -> np.ndarray:
     return a.reshape(n, -1) if n else a.reshape(0, a.shape[-1] if a.ndim > 1 else 0)
 
 
+def discard_unreadable_cache(path: Path) -> bool:
+    """Remove ``path`` (a build's HDF5 cache: ``features.h5``, ``pairs.h5``) when HDF5 cannot open it; True if it did.
+
+    A build killed before the cache's first flush (during the first image's extraction or the first chunk of
+    pairs) leaves a file with a header and nothing else: it holds nothing to resume from, and every rerun failed on
+    it, told to rebuild the map, which is what it was doing. A file another process holds open (a second build into
+    the same ``--out``) is refused instead, never removed."""
+    if not path.is_file():
+        return False
+    try:
+        _h5py().File(path, "r").close()
+    except BlockingIOError:
+        raise MapError(f"{path} is open in another process (another `semcond map build` into the same --out?); "
+                       "wait for it or choose another --out") from None
+    except OSError as err:
+        log.warning("%s is unreadable (%s), what an interrupted build leaves: removed, computing it again", path,
+                    " ".join(str(err).split()))
+        path.unlink()
+        return True
+    return False
+
+
 class FeatureStore:
     """``features.h5``: one group ``images/<quoted name>`` per image.
 

@@ -27,10 +27,11 @@ from .feature_writer import FeatureWriter
 from .focal_estimation import FocalSearchConfig, focal_check, two_view_focal_estimates
 from .known_pose_triangulation import write_point3D_ids
 from .mapbundle import (DATABASE, FEATURES, FORMAT, MAP_YAML, SFM_DIR, VERSION, FeatureStore, MapBundle,
-                        MethodSettings, camera_to_pycolmap, file_records, identity_diff, identity_sha, pose_to_rigid3d,
-                        quiet_colmap, write_map_yaml)
+                        MethodSettings, camera_to_pycolmap, discard_unreadable_cache, file_records, identity_diff,
+                        identity_sha, pose_to_rigid3d, quiet_colmap, write_map_yaml)
 from .pair_chance import ChanceTestConfig, beats_chance
 from .pair_consistency import ConsistencyConfig, describe_consistency
+from .pairstore import PAIRS_FILE
 from .registration_check import WARN_REGISTERED_BELOW, RegistrationCheck, describe_registration
 from .retrieval import retrieve, tiny_image_descriptor, topk_neighbours
 from .sfm_cameras import (camera_ids_for, camera_summary, colmap_prior_cameras, describe_camera, focal_search_cameras,
@@ -469,6 +470,8 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
     if (out / MAP_YAML).exists():
         log.info("rebuilding the map in %s", out)
         (out / MAP_YAML).unlink()  # the directory is not a valid map until this build finishes
+    for cache_file in (FEATURES, PAIRS_FILE):  # an interrupted build's unreadable caches (mapbundle)
+        discard_unreadable_cache(out / cache_file)
     identity = method.identity()
 
     # ---- features (cached per image)

@@ -6,6 +6,7 @@ from the features cache, which is what the resume test checks.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
@@ -183,6 +184,59 @@ def test_feature_store_survives_sigkill(tmp_path):
             f = store.get(n)
             assert f.keypoints.shape == (500, 2) and f.desc_semantic.shape == (500, 32)
             assert f.global_descriptor.shape == (16,)
+
+
+@contextlib.contextmanager
+def _build_killed_at_its_start(out: Path):
+    """A process that opens ``out``'s features.h5 and pairs.h5 as a build does (header only, nothing put yet),
+    holds them during the ``with`` block and is then SIGKILLed: the state a build killed during its first image
+    (or its first chunk of pairs) leaves."""
+    script = textwrap.dedent(f"""
+        import time
+        from semcond_core.mapbundle import FeatureStore
+        from semcond_core.pairstore import PairStore
+        store = FeatureStore({str(out / FEATURES)!r}, "a")
+        store.set_identity({{"name": "killed"}})
+        pairs = PairStore({str(out / "pairs.h5")!r}, "context")
+        print("ready", flush=True)
+        time.sleep(120)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        yield
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
+def test_rerun_after_a_kill_before_the_first_flush_builds_the_map(smap, tmp_path):
+    """Before: the rerun that the 'build was interrupted' message asks for failed on the unreadable features.h5,
+    telling the user to rebuild the map, which is what they were doing. Now the rerun discards both caches (they
+    hold nothing to resume from) and builds the map."""
+    import h5py
+    from dataclasses import replace
+
+    out = tmp_path / "map"
+    out.mkdir()
+    with _build_killed_at_its_start(out):
+        pass
+    for name in (FEATURES, "pairs.h5"):
+        with pytest.raises(OSError):
+            h5py.File(out / name, "r").close()
+    ds = replace(smap.train, images=smap.train.images[:4])
+    report = build_map(ds, out, smap.method, MapBuildConfig(settings=smap.settings, progress=False))
+    assert report.num_extracted == 4 and report.num_cached == 0 and report.num_registered == 4
+    assert len(MapBundle.load(out).names) == 4
+
+
+def test_cache_held_by_another_process_is_refused_not_removed(tmp_path):
+    from semcond_core.mapbundle import discard_unreadable_cache
+
+    with _build_killed_at_its_start(tmp_path):
+        with pytest.raises(MapError, match="open in another process"):
+            discard_unreadable_cache(tmp_path / FEATURES)
+        assert (tmp_path / FEATURES).is_file()
 
 
 # ------------------------------------------------------------------------------------------ the built map
