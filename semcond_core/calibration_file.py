@@ -62,7 +62,7 @@ def read_calibration_file(path: str | Path) -> Calibration:
     if not lines:
         raise DatasetError(f"calibration file {p} is empty")
     first = lines[0][1].split()
-    if len(first) >= 4 and first[1] in CAMERA_MODELS:
+    if len(first) >= 4 and first[0].isdigit() and first[1].replace("_", "").isalpha():  # CAMERA_ID MODEL ...
         return Calibration(_read_colmap_cameras(p, lines), str(p.resolve()), FORMAT_COLMAP)
     if ":" in lines[0][1]:
         return Calibration(_read_camera_info_yaml(p), str(p.resolve()), FORMAT_CAMERA_INFO)
@@ -77,6 +77,9 @@ def _read_colmap_cameras(path: Path, lines: list[tuple[int, str]]) -> Camera:
     cams = []
     for line_no, line in lines:
         tok = line.split()
+        if len(tok) >= 4 and tok[1].replace("_", "").isalpha() and tok[1] not in CAMERA_MODELS:
+            raise DatasetError(f"{path}, line {line_no}: camera model {tok[1]} is not supported; use one of "
+                               f"{', '.join(CAMERA_MODELS)} (undistort images of other models first)")
         if len(tok) < 4 or tok[1] not in CAMERA_MODELS:
             raise DatasetError(f"{path}, line {line_no}: expected 'CAMERA_ID MODEL WIDTH HEIGHT PARAMS...' with "
                                f"MODEL one of {', '.join(CAMERA_MODELS)}, got {line.strip()!r}")

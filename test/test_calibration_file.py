@@ -57,6 +57,9 @@ def test_the_three_formats_give_the_same_camera(tmp_path):
     (CAMERA_INFO_YAML.format(k1=0.01, k3=0.002), "k3 = 0.002 is not supported"),
     ("image_width: 1024\nimage_height: 683\n", "not a CameraInfo calibration"),
     ("0 921.8 506.5 335.4 1024 683\n", "must be positive"),
+    # a COLMAP camera of a model semcond has no use for was read as intrinsics.txt: "expected numbers, got ..."
+    ("1 OPENCV_FISHEYE 640 480 700 700 320 240 0.1 0 0 0\n", "camera model OPENCV_FISHEYE is not supported; use one"),
+    ("# Camera list\n2 FULL_OPENCV 640 480 700 700 320 240 0 0 0 0 0 0 0 0\n", "camera model FULL_OPENCV is not"),
 ])
 def test_malformed_calibrations_are_one_line_errors(tmp_path, text, message):
     p = tmp_path / "calib.txt"
