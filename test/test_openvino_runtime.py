@@ -156,3 +156,21 @@ def test_layout_benchmark_runs_both_networks_at_once_with_equal_outputs(ov_cache
     assert row["outputs_equal"] and row["precisions"] == {"xfeat": "f32", "effnet": "bf16"}
     assert set(row["median_ms"]) == {"sequential", "concurrent_1_thread", "concurrent_1_thread_unpinned"}
     assert row["speedup_vs_sequential"]["sequential"] == 1.0
+
+
+def test_conversion_shows_no_tracer_warnings(image, ov_cache):
+    """Tracing fixes the Python-computed sizes for the one input shape a model is converted for: its
+    TracerWarnings were printed on every new image size (`semcond localize`, the node's log) and alarmed users."""
+    import warnings
+
+    torch.set_num_threads(2)
+    backbone = build_backbone("efficientnet_lite0", long_edge=320)
+    extractor = build_extractor("xfeat", top_k=256, detection_threshold=0.0)
+    assert enable(backbone, "fp32") and enable(extractor, "fp32")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        backbone(image)
+        extractor(image)
+    assert list((ov_cache / "openvino").glob("*.xml")), "nothing was converted"
+    tracer = [str(w.message) for w in caught if issubclass(w.category, torch.jit.TracerWarning)]
+    assert not tracer, tracer[:3]

@@ -20,6 +20,7 @@ import json
 import logging
 import os
 import threading
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -112,7 +113,10 @@ class OpenVinoModule:
             else:
                 log.info("converting %s to OpenVINO for input %s (once; cached in %s)", self.name, shape,
                          path.parent)
-                with torch.no_grad():
+                # tracing warns (TracerWarning) where a size is computed in Python: fixed per input shape, which is
+                # why there is one model per shape; the warnings only alarmed users on each new image size
+                with torch.no_grad(), warnings.catch_warnings():
+                    warnings.simplefilter("ignore", torch.jit.TracerWarning)
                     model = self._ov.convert_model(self.module.eval(), example_input=torch.zeros(shape))
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tmp = path.with_name(f".{path.stem}.{os.getpid()}.xml")
