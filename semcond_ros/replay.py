@@ -19,10 +19,12 @@ import json
 import logging
 import math
 import os
+import re
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -65,6 +67,30 @@ class ReplayConfig:
     warmup_frames: int = 2
     #: called as ``on_frame(index, process)`` after each image was sent (and, with ack, answered)
     on_frame: Callable[[int, Any], None] | None = field(default=None, compare=False, repr=False)
+
+
+#: added to the failure line when the motion gate held frames: what a user with a bag of unrelated views needs
+GATE_HINT = ("held = the motion gate refused poses that jump from the track; if the bag is not one continuous "
+             "trajectory, rerun with --no-gate")
+
+
+def reason_kind(reason: str) -> str:
+    """What groups failure reasons: the word before a ``:`` (``held``, ``ambiguous``, ``malformed``, ``error``), else
+    the reason with its numbers as ``N`` (``only N 2D-3D matches (< N)``)."""
+    head, sep, _ = reason.partition(":")
+    if sep and head.strip() and " " not in head.strip():
+        return head.strip()
+    return re.sub(r"(?<![\w.])[-+]?\d+(\.\d+)?(?![\w.])", "N", " ".join(reason.split()))[:80]
+
+
+def describe_failures(reasons: Mapping[int, str]) -> str | None:
+    """One line: how many answered frames were not localized and why (most frequent kind first); None when all were."""
+    if not reasons:
+        return None
+    kinds = Counter(reason_kind(r) for r in reasons.values())
+    line = f"not localized: {len(reasons)} answered frames — " + ", ".join(f"{n}× {k}"
+                                                                       for k, n in kinds.most_common())
+    return line + (f" ({GATE_HINT})" if "held" in kinds else "")
 
 
 @dataclass
@@ -151,6 +177,10 @@ class ReplayResult:
         lines += [
             f"frames sent {self.frames_sent}, answered {self.frames_answered}, localized {self.frames_localized}, "
             f"dropped {self.frames_dropped}" + (f" (timed out {self.frames_timed_out})" if self.frames_timed_out else ""),
+        ]
+        failures = describe_failures(self.reasons)   # before, only the JSON said why: 25 % localized, no clue
+        lines += [failures] if failures else []
+        lines += [
             f"latency image → answer: p50 {ms(self.latencies_ms, 50)}, p95 {ms(self.latencies_ms, 95)} "
             f"(in the node: p50 {ms(self.node_latencies_ms, 50)}, p95 {ms(self.node_latencies_ms, 95)}; "
             f"{self.warmup_frames} warm-up frames not counted)",

@@ -270,3 +270,16 @@ def test_replay_over_a_real_strecha_scene(shared_data, tmp_path):
     assert res.frames_sent == len(queries) and res.frames_answered == len(queries)
     assert res.metrics.localized_fraction == 1.0
     assert res.metrics.median_translation_m < 0.05 and res.metrics.median_rotation_deg < 1.0
+
+
+def test_failure_line_groups_the_reasons_and_points_at_no_gate():
+    from semcond_ros.replay import describe_failures
+
+    assert describe_failures({}) is None
+    line = describe_failures({
+        1: "held: inconsistent with the tracking prior, moved 2.15 m / 44.8 deg in 0.10 s (limit 0.35 m / 17.0 deg)",
+        2: "held: inconsistent with the tracking prior, moved 1.03 m / 16.7 deg in 0.20 s (limit 0.55 m / 29.0 deg)",
+        3: "only 23 2D-3D matches (< 30)", 4: "only 7 2D-3D matches (< 30)", 5: "only 12 2D-3D matches (< 30)"})
+    assert line.startswith("not localized: 5 answered frames — 3× only N 2D-3D matches (< N), 2× held"), line
+    assert "--no-gate" in line and "\n" not in line
+    assert "--no-gate" not in describe_failures({1: "ambiguous: two poses 3.1 m apart"})

@@ -90,4 +90,7 @@ def test_bag_replay_with_planted_frame_and_kidnap_has_no_wrong_pose(frames, map_
     assert localized == sorted(set(range(len(seq))) - PLANTED - KIDNAP_HELD)
     held = [r for r in res.reasons.values() if r.startswith("held:")]
     assert len(held) == 3
+    # the summary says why they were not localized (before: only the JSON did) and what to do about it
+    failures = next(ln for ln in res.format_summary().splitlines() if ln.startswith("not localized:"))
+    assert "3× held" in failures and "--no-gate" in failures, failures
     assert m.within_3sigma_fraction is not None and len(m.nees) == len(localized)
