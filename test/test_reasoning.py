@@ -286,12 +286,18 @@ def test_foreign_files_refused(tmp_path):
     p = tmp_path / "truncated.pt"
     p.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
     cases["truncated"] = p
+    p = tmp_path / "opcode.pt"                              # text whose first byte is a pickle opcode ('g')
+    p.write_text("garbage\n")
+    cases["opcode"] = p
     p = tmp_path / "pickle.pt"                              # arbitrary pickled object: weights_only refuses it
     p.write_bytes(pickle.dumps(zipfile.ZipInfo("x"), protocol=2))
     cases["pickle"] = p
     for name, path in cases.items():
-        with pytest.raises(CheckpointError, match=str(path.name)):
+        with pytest.raises(CheckpointError, match=str(path.name)) as err:
             load_checkpoint(path, IDENT)
+        # torch's advice to reload with weights_only=False ("can result in arbitrary code execution") was passed on
+        msg = str(err.value)
+        assert "weights_only" not in msg and "code execution" not in msg and "\x1b" not in msg, (name, msg)
     with pytest.raises(CheckpointError, match="does not exist"):
         load_checkpoint(tmp_path / "missing.pt", IDENT)
 
