@@ -92,6 +92,16 @@ def save_checkpoint(path: str | os.PathLike, module: ReasoningModule, identity: 
     return path
 
 
+def load_error_detail(err: BaseException) -> str:
+    """The first line of a ``torch.load(..., weights_only=True)`` error, for a one-line message. An unpickling
+    error is cut to its first sentence: torch goes on to advise reloading with ``weights_only=False`` ("can result
+    in arbitrary code execution"), with terminal escape codes - nothing to pass on about an untrusted file."""
+    detail = str(err).splitlines()[0] if str(err) else ""
+    if isinstance(err, pickle.UnpicklingError):
+        detail = detail.split(".")[0] + " (it holds Python objects other than tensors, or is no torch file)"
+    return detail
+
+
 def read_checkpoint(path: str | os.PathLike) -> dict:
     """Load and validate the raw checkpoint dict (no module built). Raises CheckpointError."""
     path = Path(path)
@@ -101,12 +111,9 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError,
             AttributeError, ImportError, KeyError, IndexError, TypeError, UnicodeDecodeError) as err:
-        detail = str(err).splitlines()[0] if str(err) else ""
-        if isinstance(err, pickle.UnpicklingError):  # torch goes on: reload it with weights_only=False (unsafe)
-            detail = detail.split(".")[0] + " (it holds Python objects other than tensors, or is no torch file)"
         raise CheckpointError(f"{path} is not a readable semcond reasoning checkpoint (a torch file saved by "
                               f"`semcond train`); it may be truncated or another kind of file: "
-                              f"{type(err).__name__}: {detail}") from err
+                              f"{type(err).__name__}: {load_error_detail(err)}") from err
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
         what = f"a dict with format={obj.get('format')!r}" if isinstance(obj, dict) else type(obj).__name__
         raise CheckpointError(f"{path} is not a semcond reasoning checkpoint (found {what}, expected "

@@ -122,10 +122,12 @@ def test_missing_weights_say_how_to_get_them(tmp_path):
         build_backbone("dinov2_vits14")
     with pytest.raises(CheckpointError, match="not found.*--semantic-weights"):
         build_backbone("dinov2_vits14", weights=str(tmp_path / "nope.pth"))
-    junk = tmp_path / "junk.pth"
-    junk.write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="not a readable torch checkpoint"):
-        build_backbone("dinov2_vits14", weights=str(junk))
+    for content in (b"not a checkpoint", b"garbage\n"):   # 'g' is a pickle opcode: torch's long unpickling advice
+        junk = tmp_path / "junk.pth"
+        junk.write_bytes(content)
+        with pytest.raises(CheckpointError, match="not a readable torch checkpoint") as err:
+            build_backbone("dinov2_vits14", weights=str(junk))
+        assert "weights_only" not in str(err.value) and "\n" not in str(err.value), str(err.value)
 
 
 def test_url_only_fetched_when_given(state, tmp_path, monkeypatch):

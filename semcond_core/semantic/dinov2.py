@@ -169,7 +169,9 @@ def load_dinov2_state_dict(weights: str | Path) -> dict[str, torch.Tensor]:
         try:
             state = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as err:  # unpickling errors come in many types
-            raise CheckpointError(f"{path} is not a readable torch checkpoint: {err}") from err
+            from ..checkpoint import load_error_detail
+
+            raise CheckpointError(f"{path} is not a readable torch checkpoint: {load_error_detail(err)}") from err
     if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise CheckpointError(f"{src} is not a DINOv2 state dict (expected a mapping name → tensor)")
     return dict(state)
