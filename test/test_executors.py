@@ -82,10 +82,11 @@ def test_executor_arguments():
         build_executor(ExecutorConfig(name="dask"))
 
 
-def test_cli_workers_without_ray_is_one_line(capsys):
+def test_cli_workers_without_ray_is_one_line(capsys, tmp_path):
     from semcond_core.cli import main
 
-    assert main(["map", "build", "synthetic:small", "--out", "/nonexistent/x", "--workers", "2"]) == 2
+    # a writable --out (as a user other than root, /nonexistent/x is refused first: `cannot write in /`)
+    assert main(["map", "build", "synthetic:small", "--out", str(tmp_path / "x"), "--workers", "2"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "need --executor ray" in err[0]
 

@@ -574,10 +574,11 @@ def test_camera_not_matching_images_refused(smap, tmp_path):
         build_map(ds, tmp_path / "map", smap.method, MapBuildConfig(settings=smap.settings, progress=False))
 
 
-def test_cli_map_build_bad_pairs(capsys):
+def test_cli_map_build_bad_pairs(capsys, tmp_path):
     from semcond_core.cli import main
 
-    assert main(["map", "build", "synthetic:small", "--out", "/nonexistent/x", "--pairs", "bogus=3"]) == 2
+    # a writable --out (as a user other than root, /nonexistent/x is refused first: `cannot write in /`)
+    assert main(["map", "build", "synthetic:small", "--out", str(tmp_path / "x"), "--pairs", "bogus=3"]) == 2
     assert "invalid --pairs" in capsys.readouterr().err
 
 
