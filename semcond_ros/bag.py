@@ -15,7 +15,9 @@ either spelling.
 from __future__ import annotations
 
 import logging
+import shutil
 import struct
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
@@ -120,7 +122,10 @@ def write_bag(dataset, out: str | Path, rate_hz: float = 10.0, progress: bool = 
               image_topic: str = DEFAULT_IMAGE_TOPIC, camera_info_topic: str = DEFAULT_CAMERA_INFO_TOPIC) -> Path:
     """Write ``dataset`` (a :class:`~semcond_core.datasets.Dataset`) to a bag; returns the bag directory.
 
-    Refuses to overwrite an existing bag. Frames keep the dataset's order.
+    Refuses to overwrite an existing bag. Frames keep the dataset's order. The bag is written in a hidden
+    staging folder next to it and moved in place only when complete: a write that fails (an unreadable frame)
+    or is interrupted leaves no bag behind (before, a valid-looking bag of the frames written so far, which
+    ``bag eval`` scored as if complete and which made the rerun refuse with "exists already").
     """
     from rosbags.rosbag2 import StoragePlugin, Writer
     from tqdm import tqdm
@@ -134,8 +139,9 @@ def write_bag(dataset, out: str | Path, rate_hz: float = 10.0, progress: bool = 
     m = _Msgs()
     plugin = StoragePlugin.SQLITE3 if storage == "sqlite3" else StoragePlugin.MCAP
     bag_dir.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{bag_dir.name}.partial-", dir=bag_dir.parent))
     n_gt = 0
-    writer = Writer(bag_dir, version=Writer.VERSION_LATEST, storage_plugin=plugin)
+    writer = Writer(staging / bag_dir.name, version=Writer.VERSION_LATEST, storage_plugin=plugin)
     writer.open()
     try:
         c_info = writer.add_connection(camera_info_topic, CAMERA_INFO_TYPE, typestore=m.store)
@@ -153,9 +159,14 @@ def write_bag(dataset, out: str | Path, rate_hz: float = 10.0, progress: bool = 
                 n_gt += 1
         writer.set_custom_data("semcond.rate_hz", f"{rate_hz:g}")
     except BaseException:
-        writer.close()
+        try:
+            writer.close()
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
         raise
     writer.close()
+    (staging / bag_dir.name).rename(bag_dir)
+    staging.rmdir()
     log.info("wrote %d frames (%d with ground truth) at %g Hz to %s (%s)", len(dataset), n_gt, rate_hz,
              bag_dir, storage)
     return bag_dir

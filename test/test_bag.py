@@ -283,3 +283,22 @@ def test_failure_line_groups_the_reasons_and_points_at_no_gate():
     assert line.startswith("not localized: 5 answered frames — 3× only N 2D-3D matches (< N), 2× held"), line
     assert "--no-gate" in line and "\n" not in line
     assert "--no-gate" not in describe_failures({1: "ambiguous: two poses 3.1 m apart"})
+
+
+def test_failed_write_leaves_no_bag_and_the_rerun_writes_it(frames, tmp_path):
+    """An unreadable frame in the middle: before, the bag of the frames written so far stayed at --out, valid
+    to every reader (bag eval scored it as if complete), and the rerun refused it ('exists already')."""
+    from dataclasses import replace
+
+    junk = tmp_path / "junk.png"
+    junk.write_bytes(b"\x89PNG not really")
+    broken = replace(frames, images=tuple(replace(im, image_path=junk) if k == 2 else im
+                                          for k, im in enumerate(frames.images)))
+    out = tmp_path / "bags" / "run.mcap"
+    with pytest.raises(DatasetError, match="junk.png"):
+        write_bag(broken, out, progress=False)
+    assert not (tmp_path / "bags" / "run").exists() and not any((tmp_path / "bags").iterdir())
+    bag = write_bag(frames, out, progress=False)
+    assert bag == tmp_path / "bags" / "run" and (bag / "run.mcap").is_file()
+    assert summarize_bag(bag).num_images == len(frames)
+    assert sorted(p.name for p in (tmp_path / "bags").iterdir()) == ["run"]
