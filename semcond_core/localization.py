@@ -28,7 +28,7 @@ import numpy as np
 from .correspondence import CorrespondenceMatcher
 from .distinct_hypothesis import SOURCE as DISTINCT_SOURCE
 from .distinct_hypothesis import DistinctPointsSource
-from .errors import DatasetError, InputError
+from .errors import CheckpointError, DatasetError, InputError
 from .guided import GuidedScore, MapPoints, guided_score
 from .keypoint_grid import KeypointGrid
 from .mapbundle import MapBundle, camera_to_pycolmap, pose_from_rigid3d
@@ -98,8 +98,16 @@ class Localizer:
         check_semantic_precision(config.semantic_precision)      # before the map is opened
         bundle = MapBundle.load(map_dir)
 
-        method = bundle.settings.build(device=config.device, precision=config.precision,
-                                       max_keypoints=config.max_keypoints)
+        try:
+            method = bundle.settings.build(device=config.device, precision=config.precision,
+                                           max_keypoints=config.max_keypoints)
+        except CheckpointError as err:  # its advice (pass --checkpoint, --no-reasoning) is for map build only
+            gone = bundle.settings.missing_files()
+            if not gone:
+                raise
+            flag, path = gone[0]
+            raise CheckpointError(f"map {map_dir} was built with {flag} {path}, which is not there any more: put the "
+                                  "file back at that path (map.yaml holds its hash) or rebuild the map") from err
         loc = cls(bundle, method, config)
         loc.runtime = accelerate(method, config.runtime, config.semantic_precision)
         return loc

@@ -98,6 +98,12 @@ class MethodSettings:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def missing_files(self) -> list[tuple[str, str]]:
+        """``(flag, path)`` of the weight files these settings name (``--checkpoint``, ``--semantic-weights``; a
+        URL aside) that do not exist here: a map moved to another machine, or its checkpoint moved."""
+        named = (("--checkpoint", self.checkpoint), ("--semantic-weights", self.semantic_weights))
+        return [(flag, str(p)) for flag, p in named if p and "://" not in str(p) and not Path(p).expanduser().is_file()]
+
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "MethodSettings":
         known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}

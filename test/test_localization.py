@@ -172,6 +172,38 @@ def test_from_map_builds_the_maps_method(smap):
         loc.bundle.close()
 
 
+def test_map_whose_checkpoint_moved_says_put_it_back(smap, tmp_path):
+    """A map records the reasoning checkpoint it was built with by path. Moved (or the map copied to a robot
+    without it), localize / bag eval / the node said 'pass an existing file to --checkpoint, or --no-reasoning':
+    flags none of them has. Now the line names the map, the path and what to do."""
+    import shutil
+    from dataclasses import replace
+    from pathlib import Path
+
+    from semcond_core.errors import CheckpointError
+    from semcond_core.mapbundle import MethodSettings
+    from semcond_core.mapping import MapBuildConfig, build_map
+
+    ckpt = tmp_path / "reasoning.pt"
+    shutil.copy(Path(__file__).resolve().parents[1] / "checkpoints" / "xfeat_efficientnet_lite0_v2_cpu_l2_step200.pt",
+                ckpt)
+    settings = MethodSettings(name="conditioned", max_keypoints=256, checkpoint=str(ckpt), reasoning=True)
+    ds = replace(smap.train, images=smap.train.images[:4])
+    build_map(ds, tmp_path / "map", settings.build(device="cpu"), MapBuildConfig(settings=settings, progress=False))
+    ckpt.rename(tmp_path / "elsewhere.pt")
+    with pytest.raises(CheckpointError) as err:
+        Localizer.from_map(tmp_path / "map", LocalizerConfig(device="cpu"))
+    msg = str(err.value)
+    assert f"was built with --checkpoint {ckpt}, which is not there any more" in msg and "put the file back" in msg
+    assert "--no-reasoning" not in msg
+    (tmp_path / "elsewhere.pt").rename(ckpt)
+    loc = Localizer.from_map(tmp_path / "map", LocalizerConfig(device="cpu"))
+    try:
+        assert loc.method.identity() == loc.bundle.identity
+    finally:
+        loc.bundle.close()
+
+
 # ------------------------------------------------------------------------------------------ retrieval
 
 def test_retrieve():
