@@ -1,7 +1,7 @@
 """Verification stages, measured: wrong poses, localized fraction, accuracy, NEES and latency per stage.
 
 ``python -m benchmarks.bench_verification --scene NAME=MAP_DATASET@MAP_FRAMES@QUERY_FRAMES ... --json OUT``
-builds each map once (``--work DIR``, reused), extracts every query once, then localizes the cached
+builds each map once (``--work DIR``, reused; ``QUERY_FRAMES`` ``rest`` = the frames the map leaves out), extracts every query once, then localizes the cached
 query features with each variant of :class:`~semcond_core.verification.VerificationConfig` in the same
 run (round-robin per query, so machine load hits all variants alike). ``today`` is verification off —
 the localizer before issue #11; ``support-only`` the verification before the whole-map scoring. Latency is the ``localize_features`` time (retrieval → matching →
@@ -183,11 +183,21 @@ def explain(loc, feats, camera, gt) -> list[dict]:
     return out
 
 
+def query_images(dataset: str, map_frames: str, query_dataset: str, query_frames: str) -> tuple:
+    """The queries of a scene spec: ``query_frames`` of ``query_dataset``, or with ``rest`` every frame of it that
+    ``map_frames`` leaves out of the map (``every=3`` → ``rest``: the other two thirds), in dataset order."""
+    from semcond_core.datasets import load_dataset
+
+    if query_frames != "rest":
+        return load_dataset(query_dataset, query_frames).images
+    mapped = {im.name for im in load_dataset(dataset, map_frames).images} if query_dataset == dataset else set()
+    return tuple(im for im in load_dataset(query_dataset, "all").images if im.name not in mapped)
+
+
 def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
               variants: dict[str, VerificationConfig],
               sequence: dict[str, tuple[GateConfig, bool, PriorSourceConfig | None]] | None = None,
               speed_fraction: float = 0.75) -> dict:
-    from semcond_core.datasets import load_dataset
     from semcond_core.evaluation import evaluate_localization
     from semcond_core.localization import Localizer, LocalizerConfig
 
@@ -198,7 +208,7 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
     _build_map(dataset, map_frames, map_dir, method, max_keypoints)
     base = Localizer.from_map(map_dir, LocalizerConfig())
     locs = {k: Localizer(base.bundle, base.method, replace(base.config, verification=v)) for k, v in variants.items()}
-    queries = load_dataset(query_dataset, query_frames).images
+    queries = query_images(dataset, map_frames, query_dataset, query_frames)
     gt = {im.name: im.cam_from_world for im in queries}
     est: dict[str, dict] = {k: {} for k in variants}
     cov: dict[str, dict] = {k: {} for k in variants}
@@ -281,7 +291,8 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scene", action="append", required=True,
-                   help="NAME=DATASET@MAP_FRAMES@QUERY_FRAMES[@QUERY_DATASET] (queries from DATASET by default)")
+                   help="NAME=DATASET@MAP_FRAMES@QUERY_FRAMES[@QUERY_DATASET] (queries from DATASET by default; "
+                        "QUERY_FRAMES 'rest' = the frames MAP_FRAMES leaves out, e.g. every=3@rest)")
     p.add_argument("--work", default="out/bench_verification", help="map cache directory")
     p.add_argument("--method", default="conditioned")
     p.add_argument("--max-keypoints", type=int, default=1024)
