@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from semcond_core.focal_check import FocalCheckConfig
 from semcond_core.gating import GateConfig
 from semcond_core.prior_hypothesis import PriorSourceConfig, helped
 from semcond_core.verification import VerificationConfig
@@ -55,7 +56,9 @@ VARIANTS: dict[str, VerificationConfig] = {
     "rival-rate": VerificationConfig(**BEFORE_S8, min_distinct=0),      # … + the contradicted-rival margin rule
     "no-distinct-pass": VerificationConfig(**BEFORE_S8),               # … + the distinct-evidence rule (session 7)
     "no-expansion": VerificationConfig(expand_images=0),               # … + the distinct-points second pass
-    "default": VerificationConfig(),                                   # … + a retry with 5 covisible images more
+    "no-focal-check": VerificationConfig(focal=FocalCheckConfig(max_deviation=None)),  # the default of session 11
+    "default": VerificationConfig(),                                   # … + a retry with 5 covisible images more,
+                                                                       # the camera-fit check (session 12)
     "expand10": VerificationConfig(expand_images=10),
     "refined": VerificationConfig(**BEFORE_S8, refine_hypotheses=True),
     "extra10": VerificationConfig(**BEFORE_S8, extra_images=10),

@@ -21,7 +21,7 @@ import math
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
@@ -37,6 +37,9 @@ from .query_reuse import QueryReuse
 from .retrieval import covisible_expansion, prior_candidates, retrieve, tiny_image_descriptor
 from .types import Camera, Features, LocalizationResult, Pose
 from .verification import Chooser, ImageMatches, VerificationConfig, Verifier, filter_distinctive, merge_best
+
+if TYPE_CHECKING:
+    from .datasets.base import PosedImage
 
 #: the tracking prior's 2D–3D matches for a query the verification refused (None: no recent prior), see
 #: :class:`semcond_core.prior_hypothesis.PriorHypothesisSource`
@@ -581,6 +584,21 @@ def colmap_covariance_to_ros(cov: np.ndarray, pose: Pose) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------------- CLI
 
+def map_camera_for_guess(image: PosedImage, map_cameras: Sequence[Camera]) -> PosedImage:
+    """``image`` with the map's camera when its own is only the no-information guess (no calibration, no EXIF:
+    ``f = 1.2·max(W, H)``, :data:`~semcond_core.camera_priors.SOURCE_DEFAULT`) and the map has exactly one camera
+    of its size — what the node uses when no CameraInfo arrives (a guessed focal length misplaces the pose). A
+    calibrated or EXIF-informed camera is kept, and so is the guess when the map has none or several of that size."""
+    from .camera_priors import SOURCE_DEFAULT
+
+    prior = image.camera_prior
+    if prior is None or prior.source != SOURCE_DEFAULT:
+        return image
+    size = (image.camera.width, image.camera.height)
+    same = {c for c in map_cameras if (c.width, c.height) == size}
+    return replace(image, camera=same.pop()) if len(same) == 1 else image
+
+
 def cli_localize(args) -> int:
     """``semcond localize MAPDIR DATASET [--frames SEL] --results FILE``."""
     import sys
@@ -597,6 +615,12 @@ def cli_localize(args) -> int:
                              semantic_precision=args.semantic_precision)
     loc = Localizer.from_map(args.map, config)
     dataset = load_dataset(args.dataset, args.frames)
+    images = tuple(map_camera_for_guess(im, loc.bundle.cameras) for im in dataset.images)
+    took = sum(a.camera is not b.camera for a, b in zip(images, dataset.images))
+    if took:
+        log.info("%d query images have neither a calibration nor an EXIF focal length: they use the map's camera of "
+                 "their size, as the node does without CameraInfo", took)
+    dataset = replace(dataset, images=images)
     poses: dict[str, Pose] = {}
     covs: dict[str, np.ndarray] = {}
     failed: list[tuple[str, str]] = []

@@ -34,6 +34,10 @@ the wrong one with many inliers. The stages here, each switchable in :class:`Ver
   4×4 grid of cells holding an inlier), median reprojection residual (``max_median_residual_px``),
   and viewing-direction consistency with the map images whose points are inliers
   (``max_view_angle_deg``).
+* **camera fit** of the winner — its inliers refined with the focal length free must put it within
+  ``focal.max_deviation`` of the camera's, unless they do not determine it (``focal.min_sigmas``); else
+  ``camera_mismatch`` (:mod:`semcond_core.focal_check`): a wrong CameraInfo focal length moves the pose, not
+  the inlier count.
 * **honest covariance** — the Jacobian covariance of the final refinement times ``covariance_scale``
   (calibrated on the dev scenes, README), further inflated by the runner-up's pull: when a
   disagreeing hypothesis has support ``s2`` against the winner's ``s1`` the covariance grows by
@@ -64,6 +68,7 @@ import numpy as np
 
 from .correspondence import best_per_query
 from .evaluation import pose_error
+from .focal_check import FocalCheckConfig, focal_mismatch
 from .guided import GuidedConfig, GuidedScore
 from .pair_evidence import inlier_coverage
 from .solve_pool import Pending, SolvePool
@@ -72,7 +77,8 @@ from .types import Camera, Pose
 log = logging.getLogger(__name__)
 
 #: the first word of every refusal reason (counted per kind in the node's diagnostics)
-REFUSAL_KINDS = ("ambiguous", "low_distinctiveness", "low_spread", "high_residual", "view_direction")
+REFUSAL_KINDS = ("ambiguous", "low_distinctiveness", "low_spread", "high_residual", "view_direction",
+                 "camera_mismatch")
 
 
 @dataclass(frozen=True)
@@ -115,6 +121,8 @@ class VerificationConfig:
     min_spread: float = 0.0               # share of 4×4 image cells holding an inlier; 0 = off
     max_median_residual_px: float | None = None
     max_view_angle_deg: float | None = None
+    focal: FocalCheckConfig = FocalCheckConfig()   # the inliers' own focal length must fit the camera's
+                                          # (camera_mismatch, semcond_core.focal_check; max_deviation=None: off)
     # covariance
     covariance_scale: float = 2.5         # measured: median correct-pose NEES 3.4 / 6.1 / 3.9 (rep / fern / beer) at 1
     ambiguity_inflation: float = 0.0
@@ -677,4 +685,4 @@ class Verifier:
             if med > cfg.max_view_angle_deg:
                 return (f"view_direction: median angle {med:.0f} deg to the viewing directions of the map images "
                         f"that saw the inliers (> {cfg.max_view_angle_deg:g})")
-        return ""
+        return focal_mismatch(pose, p2d, p3d, camera, cfg.focal)

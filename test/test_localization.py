@@ -73,6 +73,51 @@ def test_cli_localize_test_trajectory(smap, synthetic_cache, tmp_path, monkeypat
     assert m.median_translation_m <= 0.05 and m.median_rotation_deg <= 2.0, m.format_table()
 
 
+def test_cli_localize_folder_without_calibration_uses_the_maps_camera(smap, tmp_path, capsys):
+    """Query photos with no intrinsics.txt and no EXIF get the map's camera of their size (as the node does
+    without CameraInfo), not the guess f = 1.2·max(W, H) = 768 px, which puts them off (the truth: 525 px)."""
+    import cv2
+
+    from semcond_core.cli import main
+    from semcond_core.results_io import read_results
+
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    test = smap.test[:3]
+    for im in test:
+        assert cv2.imwrite(str(folder / f"{im.name.replace('/', '_')}.png"), im.load_image())
+    results = tmp_path / "results.txt"
+    assert main(["localize", str(smap.path), f"folder:{folder}", "--results", str(results), "--retrieval-k", "5",
+                 "--device", "cpu"]) == 0
+    est = read_results(results)
+    assert len(est) == len(test)
+    for im in test:
+        pose = est[f"{im.name.replace('/', '_')}.png"]
+        assert np.linalg.norm(pose.center - im.cam_from_world.center) < 0.05
+        assert _rot_err_deg(pose.R @ im.cam_from_world.R.T) < 2.0
+
+
+def test_map_camera_replaces_only_the_no_information_guess():
+    from dataclasses import replace
+
+    from semcond_core.camera_priors import SOURCE_DEFAULT, CameraPrior, default_camera
+    from semcond_core.datasets.base import PosedImage
+    from semcond_core.localization import map_camera_for_guess
+
+    guess = default_camera(640, 480)
+    mapcam = default_camera(640, 480, focal=500.0)
+    other = default_camera(1280, 960, focal=1000.0)
+    im = PosedImage("a.png", guess, None, None, camera_prior=CameraPrior(guess, SOURCE_DEFAULT, False))
+    assert map_camera_for_guess(im, [other, mapcam, mapcam]).camera == mapcam      # one camera of its size
+    assert map_camera_for_guess(im, [other]).camera == guess                       # none of its size
+    twin = default_camera(640, 480, focal=510.0)
+    assert map_camera_for_guess(im, [mapcam, twin]).camera == guess                # several: not guessed which
+    exif = replace(im, camera_prior=CameraPrior(guess, "exif", True))
+    assert map_camera_for_guess(exif, [mapcam]).camera == guess                    # EXIF-informed: kept
+    calibrated = replace(im, camera_prior=None)
+    assert map_camera_for_guess(calibrated, [mapcam]).camera == guess              # calibrated: kept
+
+
 def test_localize_result_fields(smap, localizer, query):
     im, img, feats = query
     res = localizer.localize(img, im.camera)
@@ -105,6 +150,19 @@ def test_non_finite_covariance_is_a_failure_not_a_pose(localizer, query, monkeyp
     res = localizer.localize_features(feats, im.camera)
     assert not res.success and res.pose is None and res.covariance is None
     assert res.reason.startswith("degenerate") and "not finite" in res.reason
+
+
+def test_a_camera_with_the_wrong_focal_length_is_refused_not_published(localizer, query):
+    """A CameraInfo 15 % off in focal length still gives PnP hundreds of inliers and a pose ~0.3 m off with a
+    millimetre covariance; the camera-fit check (semcond_core.focal_check) refuses it and names the fit."""
+    from semcond_core.focal_check import with_focal_scale
+
+    im, _, feats = query
+    assert localizer.localize_features(feats, im.camera).success
+    for scale in (0.85, 1.15):
+        res = localizer.localize_features(feats, with_focal_scale(im.camera, scale))
+        assert not res.success and res.pose is None, (scale, res.reason)
+        assert res.reason.startswith("camera_mismatch") and "the inliers put the focal length at 5" in res.reason
 
 
 def test_correspondences_one_per_query_keypoint(smap, localizer, query):
