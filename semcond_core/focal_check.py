@@ -59,16 +59,34 @@ def with_focal_scale(camera: Camera, scale: float) -> Camera:
     return Camera(camera.model, camera.width, camera.height, params)
 
 
+def project(camera: Camera, points_cam: np.ndarray) -> np.ndarray:
+    """``camera.project`` (OpenCV's k1 k2 p1 p2 model, which every supported model is) in numpy, without
+    cv2.projectPoints' per-call cost (6 ms for 7 × 400 points): the check projects seven poses per step."""
+    x = points_cam[..., 0] / points_cam[..., 2]
+    y = points_cam[..., 1] / points_cam[..., 2]
+    if camera.has_distortion:
+        k1, k2, p1, p2 = camera.dist
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + k2 * r2)
+        x, y = (x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
+                y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y)
+    K = camera.K
+    return np.stack([x * K[0, 0] + K[0, 2], y * K[1, 1] + K[1, 2]], axis=-1)
+
+
 def _principal_point(camera: Camera) -> np.ndarray:
     names = CAMERA_MODELS[camera.model]
     return np.array([camera.params[names.index("cx")], camera.params[names.index("cy")]])
 
 
 def _gauss_newton_focal(pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Camera, loss_scale: float,
-                        iterations: int = 6, eps: float = 1e-6) -> tuple[float, float] | None:
+                        settle: float = 0.0, iterations: int = 6,
+                        eps: float = 1e-6) -> tuple[float, float] | None:
     """(log f̂/f, its σ): pose (left rotation vector, translation) and log focal length refined together by
     Gauss–Newton with Cauchy IRLS weights. The focal length is applied last in every model (``u = f·d(x) + c``),
-    so its column is ``u − c``; the six pose columns are forward differences, all in one projection call."""
+    so its column is ``u − c``; the six pose columns are forward differences, all in one projection call.
+    A first step smaller than ``settle`` (in log f) ends it: from the pose PnP found with the camera's focal
+    length the first step is the fit to first order, and a fit that close needs no more digits."""
     from .localization import _rotvec_to_R
 
     c = _principal_point(camera)
@@ -82,7 +100,7 @@ def _gauss_newton_focal(pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Ca
         pc = p3d @ Rs.transpose(0, 2, 1) + ts[:, None, :]
         if np.any(pc[0, :, 2] <= 1e-9):
             return None
-        uv = (camera.project(pc.reshape(-1, 3)).reshape(7, n, 2) - c) * math.exp(log_s) + c
+        uv = (project(camera, pc) - c) * math.exp(log_s) + c
         r = (uv[0] - p2d).ravel()
         J = np.empty((2 * n, 7))
         J[:, :6] = ((uv[1:] - uv[0]) / eps).reshape(6, -1).T
@@ -94,7 +112,7 @@ def _gauss_newton_focal(pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Ca
         except np.linalg.LinAlgError:
             return None
         R, t, log_s = _rotvec_to_R(step[:3]) @ R, t + step[3:6], log_s + float(step[6])
-        if abs(step[6]) < 1e-4:   # the focal length to 0.01 %: all the rule needs
+        if abs(step[6]) < 1e-4 or abs(log_s) < settle:   # to 0.01 %, or clearly within the rule's bound
             break
     sigma2 = float(np.sum(w * r ** 2) / max(2 * n - 7, 1))
     var = float(np.linalg.pinv(H)[6, 6]) * sigma2
@@ -110,7 +128,8 @@ def fit_focal(pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Camera,
     p3d = np.asarray(p3d, np.float64).reshape(-1, 3)
     if len(p2d) < 8:
         return None
-    got = _gauss_newton_focal(pose, p2d, p3d, camera, config.loss_scale)
+    settle = 0.5 * math.log1p(config.max_deviation) if config.max_deviation else 0.0
+    got = _gauss_newton_focal(pose, p2d, p3d, camera, config.loss_scale, settle)
     if got is None:
         return None
     f0 = mean_focal(camera)

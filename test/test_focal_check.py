@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from semcond_core.focal_check import (FocalCheckConfig, FocalFit, fit_focal, focal_mismatch, mean_focal,
-                                      mismatch_reason, with_focal_scale)
+                                      mismatch_reason, project, with_focal_scale)
 from semcond_core.localization import _rotvec_to_R
 from semcond_core.types import Camera, Pose
 
@@ -49,6 +49,15 @@ def test_with_focal_scale_scales_only_the_focal_length():
         assert scaled.params[:n_focal] == pytest.approx([1.25 * p for p in cam.params[:n_focal]])
         assert scaled.params[n_focal:] == cam.params[n_focal:]    # principal point and distortion: unchanged
         assert (scaled.model, scaled.width, scaled.height) == (cam.model, cam.width, cam.height)
+
+
+def test_project_is_the_cameras_projection():
+    rng = np.random.default_rng(4)
+    pc = np.column_stack([rng.uniform(-1, 1, (200, 2)), rng.uniform(1, 4, 200)])
+    for cam in (CAMERA, Camera("SIMPLE_RADIAL", 640, 480, (500.0, 319.5, 239.5, -0.05)),
+                Camera("RADIAL", 640, 480, (500.0, 320.0, 240.0, 0.1, -0.01)),
+                Camera("OPENCV", 640, 480, (500.0, 510.0, 320.0, 240.0, 0.1, -0.01, 0.001, 0.002))):
+        np.testing.assert_allclose(project(cam, pc), cam.project(pc), atol=1e-9)
 
 
 def test_the_right_focal_length_fits_and_passes():
