@@ -281,3 +281,26 @@ def test_verify_cost_benchmark_tiny(tmp_path):
     # verification off: no verify stage, its own overhead is 0 and the others' is measured against it
     assert off["verify_ms_median"] == 0 and off["overhead_ms_median"] == 0 and off["identical"] is None
     assert all(v["overhead_ms_median"] is not None and v["ratio_total_vs_off"] > 0 for v in (ref, new))
+
+
+def test_camera_fit_benchmark_tiny(tmp_path):
+    """bench_camera_fit on the small 320×240 scene: the right focal length is localized with and without the check,
+    one 30 % long is refused by it (the inliers' fit near the true focal length) and published off without it."""
+    import argparse
+
+    import ros_utils
+
+    from benchmarks import bench_camera_fit
+
+    args = argparse.Namespace(map=str(ros_utils.map_dir()), dataset=f"7scenes:{ros_utils.scene_root()}",
+                              frames="test", queries=2, scales="1,1.3", json=str(tmp_path / "fit.json"))
+    out = bench_camera_fit.run(args)
+    right, wrong = out["by_scale"]["1"], out["by_scale"]["1.3"]
+    assert right["check"]["summary"]["localized"] == right["no_check"]["summary"]["localized"] == 2
+    assert wrong["check"]["summary"]["localized"] == 0 and wrong["check"]["summary"]["refusals"] == ["camera_mismatch"]
+    f_true = ros_utils.scene("test").images[0].camera.K[0, 0]
+    lo, hi = wrong["check"]["summary"]["fitted_focal_px_min_max"]
+    assert 0.95 * f_true <= lo <= hi <= 1.05 * f_true
+    published = wrong["no_check"]["per_query"]
+    assert all(r["localized"] for r in published) and min(r["error_m"] for r in published) > max(
+        r["error_m"] for r in right["no_check"]["per_query"])
