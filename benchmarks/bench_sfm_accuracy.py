@@ -232,14 +232,17 @@ def _localize_errors(map_dir: Path, queries, map_camera: bool = False) -> dict:
     if map_camera:
         with MapBundle.load(map_dir) as bundle:
             camera = bundle.cameras[0]
-    dts, drs = [], []
+    dts, drs, refused = [], [], []
     for im in queries.images:
         res = loc.localize(im.load_image(), camera if map_camera else im.camera)
         dt, dr = pose_error(res.pose, im.cam_from_world) if res.success else (float("inf"), float("inf"))
         dts.append(dt)
         drs.append(dr)
+        if not res.success:
+            refused.append(res.reason)
     return {"localized": int(np.isfinite(dts).sum()), "queries": len(dts), "centre_error_median": float(np.median(dts)),
-            "rotation_error_median_deg": float(np.median(drs)), "centre_errors": dts, "rotation_errors_deg": drs}
+            "rotation_error_median_deg": float(np.median(drs)), "centre_errors": dts, "rotation_errors_deg": drs,
+            "refused": refused}
 
 
 def ba_drift_from_ground_truth(map_dir: Path, gt) -> dict:

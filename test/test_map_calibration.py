@@ -58,11 +58,19 @@ def maps(scene, tmp_path_factory):
     return {"gt": root / "gt", "sfm": root / "sfm", "intrinsics": intr, "gt_errors": _errors(root / "gt", test)}
 
 
-def _errors(map_dir: Path, queries) -> tuple[float, float]:
-    """Median centre (m) / rotation (deg) error of the queries localized with their own true camera."""
+def _errors(map_dir: Path, queries, camera_mismatch_ok: bool = False) -> tuple[float, float]:
+    """Median centre (m) / rotation (deg) error of the queries localized with their own true camera. With
+    ``camera_mismatch_ok`` (a calibrated camera against a map that kept its SfM estimate) the camera-fit check may
+    refuse some as ``camera_mismatch`` — the camera does not fit the map — and the median is over the others."""
     from benchmarks.bench_sfm_accuracy import _localize_errors
 
     res = _localize_errors(map_dir, queries)
+    if camera_mismatch_ok:
+        assert all(r.startswith("camera_mismatch") for r in res["refused"]), res["refused"]
+        assert res["localized"] >= res["queries"] // 2, res
+        ok = np.isfinite(res["centre_errors"])
+        return (float(np.median(np.asarray(res["centre_errors"])[ok])),
+                float(np.median(np.asarray(res["rotation_errors_deg"])[ok])))
     assert res["localized"] == res["queries"], res
     return res["centre_error_median"], res["rotation_error_median_deg"]
 
@@ -104,7 +112,7 @@ def test_align_camera_gives_the_gt_pose_maps_accuracy(maps, camera_map, scene, t
     refined = tmp_path / "refined"
     shutil.copytree(maps["sfm"], refined)
     align_map(refined, train, source="ground truth", refine=True)
-    ref_c, ref_r = _errors(refined, test)
+    ref_c, ref_r = _errors(refined, test, camera_mismatch_ok=True)
     assert ref_c > 2 * TARGET * gt_c, (ref_c, gt_c)            # the scene shows the gap (measured 8x)
     cam_c, cam_r = _errors(camera_map[0], test)
     assert cam_c <= TARGET * gt_c and cam_r <= TARGET * gt_r, ((cam_c, gt_c), (cam_r, gt_r))
