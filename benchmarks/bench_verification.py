@@ -57,8 +57,12 @@ VARIANTS: dict[str, VerificationConfig] = {
     "no-distinct-pass": VerificationConfig(**BEFORE_S8),               # … + the distinct-evidence rule (session 7)
     "no-expansion": VerificationConfig(expand_images=0),               # … + the distinct-points second pass
     "no-focal-check": VerificationConfig(focal=FocalCheckConfig(max_deviation=None)),  # the default of session 11
+    "focal-exact-covariance": VerificationConfig(focal=FocalCheckConfig(prior_sigma=None)),  # session 12's default
     "default": VerificationConfig(),                                   # … + a retry with 5 covisible images more,
-                                                                       # the camera-fit check (session 12)
+                                                                       # the camera-fit check (session 12), the focal
+                                                                       # length's uncertainty in the covariance (13)
+    "focal-prior0.01": VerificationConfig(focal=FocalCheckConfig(prior_sigma=0.01)),
+    "focal-prior0.05": VerificationConfig(focal=FocalCheckConfig(prior_sigma=0.05)),
     "expand10": VerificationConfig(expand_images=10),
     "refined": VerificationConfig(**BEFORE_S8, refine_hypotheses=True),
     "extra10": VerificationConfig(**BEFORE_S8, extra_images=10),

@@ -29,6 +29,7 @@ from .correspondence import CorrespondenceMatcher
 from .distinct_hypothesis import SOURCE as DISTINCT_SOURCE
 from .distinct_hypothesis import DistinctPointsSource
 from .errors import CheckpointError, DatasetError, InputError
+from .focal_check import CameraFit
 from .guided import GuidedScore, MapPoints, guided_score
 from .keypoint_grid import KeypointGrid
 from .mapbundle import MapBundle, camera_to_pycolmap, pose_from_rigid3d
@@ -331,7 +332,7 @@ class Localizer:
         inl = np.asarray(ret["inlier_mask"], bool).ravel()
         n_inl = int(inl.sum())
         timings["pnp"] += (time.perf_counter() - t) * 1e3
-        factor = 1.0
+        factor, fit = 1.0, CameraFit()
         merged_cov: list[np.ndarray] = []     # the merged pose's covariance, computed while the verifier waits
         if vcfg.enabled:
             t = time.perf_counter()
@@ -380,8 +381,7 @@ class Localizer:
                 n_inl = len(q)
                 want_cov = False
             if verdict.accepted:
-                reason = self.verifier.sanity(pose, p2d[inl], p3d[inl], camera)
-                verdict_reason = reason
+                verdict_reason, fit = self.verifier.sanity(pose, p2d[inl], p3d[inl], camera)
             else:
                 verdict_reason = verdict.reason
             timings["verify"] = (time.perf_counter() - t) * 1e3 + pre_ms - idle_ms[0]
@@ -405,7 +405,7 @@ class Localizer:
                 cov = final_cov[id(pose)][1]
             else:
                 cov = self._covariance(pose, p2d[inl], p3d[inl], camera)
-            cov = cov * factor
+            cov = fit.inflate(cov, factor)    # + what the focal length's own uncertainty moves (focal_check)
             if not np.all(np.isfinite(cov)):   # degenerate geometry: no certainty to claim, so no pose
                 timings["pnp"] += (time.perf_counter() - t) * 1e3
                 return self._fail("degenerate: the pose's covariance is not finite", n, n_inl, timings, t0, names)

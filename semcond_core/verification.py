@@ -38,10 +38,12 @@ the wrong one with many inliers. The stages here, each switchable in :class:`Ver
   ``focal.max_deviation`` of the camera's, unless they do not determine it (``focal.min_sigmas``); else
   ``camera_mismatch`` (:mod:`semcond_core.focal_check`): a wrong CameraInfo focal length moves the pose, not
   the inlier count.
-* **honest covariance** — the Jacobian covariance of the final refinement times ``covariance_scale``
-  (calibrated on the dev scenes, README), further inflated by the runner-up's pull: when a
-  disagreeing hypothesis has support ``s2`` against the winner's ``s1`` the covariance grows by
-  ``1 + ambiguity_inflation · s2 / s1``.
+* **honest covariance** — the Jacobian covariance of the final refinement, plus the focal length's share
+  (``focal.prior_sigma``: the camera's focal length right to 2 %, :func:`semcond_core.focal_check.focal_uncertainty`),
+  times ``covariance_scale`` (calibrated on the dev scenes, README), further inflated by the runner-up's pull:
+  when a disagreeing hypothesis has support ``s2`` against the winner's ``s1`` the covariance grows by
+  ``1 + ambiguity_inflation · s2 / s1``; then ``shift shiftᵀ`` is added, the pose shift that the inliers with the
+  focal length free (and that prior) point to.
 
 **Cost**: the group PnPs need neither the merged pose nor each other, so the localizer submits them
 (:meth:`Verifier.prepare`) to the verifier's :class:`~semcond_core.solve_pool.SolvePool` (``threads``) before its
@@ -68,7 +70,7 @@ import numpy as np
 
 from .correspondence import best_per_query
 from .evaluation import pose_error
-from .focal_check import FocalCheckConfig, focal_mismatch
+from .focal_check import CameraFit, FocalCheckConfig, camera_fit, mismatch_reason
 from .guided import GuidedConfig, GuidedScore
 from .pair_evidence import inlier_coverage
 from .solve_pool import Pending, SolvePool
@@ -667,22 +669,25 @@ class Verifier:
         return small > 0 and len(a.rows & b.rows) >= self.config.agree_overlap * small
 
     def sanity(self, pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Camera,
-               map_dirs: np.ndarray | None = None) -> str:
-        """Geometric sanity of an accepted pose on its inliers; '' when fine, else a refusal reason."""
+               map_dirs: np.ndarray | None = None) -> tuple[str, CameraFit]:
+        """Geometric sanity of an accepted pose on its inliers: ('' when fine, else a refusal reason; the camera
+        fit, whose :meth:`~semcond_core.focal_check.CameraFit.inflate` gives the published covariance)."""
         cfg = self.config
         if cfg.min_spread > 0:
             sp = spread(p2d, camera)
             if sp < cfg.min_spread:
-                return f"low_spread: inliers cover {sp:.2f} of the image grid (< {cfg.min_spread:g})"
+                return f"low_spread: inliers cover {sp:.2f} of the image grid (< {cfg.min_spread:g})", CameraFit()
         if cfg.max_median_residual_px is not None:
             med = float(np.median(reprojection_errors(pose, p2d, p3d, camera)))
             if med > cfg.max_median_residual_px:
-                return f"high_residual: median reprojection error {med:.2f} px > {cfg.max_median_residual_px:g}"
+                return (f"high_residual: median reprojection error {med:.2f} px > {cfg.max_median_residual_px:g}",
+                        CameraFit())
         if cfg.max_view_angle_deg is not None and map_dirs is not None and len(map_dirs):
             d = pose.R[2]
             ang = np.degrees(np.arccos(np.clip(map_dirs @ d, -1, 1)))
             med = float(np.median(ang))
             if med > cfg.max_view_angle_deg:
                 return (f"view_direction: median angle {med:.0f} deg to the viewing directions of the map images "
-                        f"that saw the inliers (> {cfg.max_view_angle_deg:g})")
-        return focal_mismatch(pose, p2d, p3d, camera, cfg.focal)
+                        f"that saw the inliers (> {cfg.max_view_angle_deg:g})", CameraFit())
+        fit = camera_fit(pose, p2d, p3d, camera, cfg.focal)
+        return mismatch_reason(fit.fit, cfg.focal), fit

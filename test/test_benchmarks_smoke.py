@@ -285,7 +285,8 @@ def test_verify_cost_benchmark_tiny(tmp_path):
 
 def test_camera_fit_benchmark_tiny(tmp_path):
     """bench_camera_fit on the small 320×240 scene: the right focal length is localized with and without the check,
-    one 30 % long is refused by it (the inliers' fit near the true focal length) and published off without it."""
+    one 30 % long is refused by it (the inliers' fit near the true focal length) and published off without it; one
+    4 % long passes the check, and only the covariance with the focal length's uncertainty covers its error."""
     import argparse
 
     import ros_utils
@@ -293,7 +294,7 @@ def test_camera_fit_benchmark_tiny(tmp_path):
     from benchmarks import bench_camera_fit
 
     args = argparse.Namespace(map=str(ros_utils.map_dir()), dataset=f"7scenes:{ros_utils.scene_root()}",
-                              frames="test", queries=2, scales="1,1.3", json=str(tmp_path / "fit.json"))
+                              frames="test", queries=2, scales="1,1.04,1.3", json=str(tmp_path / "fit.json"))
     out = bench_camera_fit.run(args)
     right, wrong = out["by_scale"]["1"], out["by_scale"]["1.3"]
     assert right["check"]["summary"]["localized"] == right["no_check"]["summary"]["localized"] == 2
@@ -304,3 +305,6 @@ def test_camera_fit_benchmark_tiny(tmp_path):
     published = wrong["no_check"]["per_query"]
     assert all(r["localized"] for r in published) and min(r["error_m"] for r in published) > max(
         r["error_m"] for r in right["no_check"]["per_query"])
+    near = out["by_scale"]["1.04"]
+    assert near["check"]["summary"]["localized"] == near["check_exact_covariance"]["summary"]["localized"] == 2
+    assert near["check"]["summary"]["within_3sigma"] == 1.0 > near["check_exact_covariance"]["summary"]["within_3sigma"]

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from semcond_core.focal_check import (FocalCheckConfig, FocalFit, fit_focal, focal_mismatch, mean_focal,
-                                      mismatch_reason, project, with_focal_scale)
-from semcond_core.localization import _rotvec_to_R
+from semcond_core.focal_check import (CameraFit, FocalCheckConfig, FocalFit, camera_fit, fit_focal, focal_mismatch,
+                                      mean_focal, mismatch_reason, project, with_focal_scale)
+from semcond_core.localization import _rotvec_to_R, pose_covariance
 from semcond_core.types import Camera, Pose
 
 CAMERA = Camera("SIMPLE_RADIAL", 640, 480, (500.0, 319.5, 239.5, 0.0))
@@ -110,3 +110,96 @@ def test_off_and_too_few_points():
     assert fit_focal(published, p2d[:5], p3d[:5], wrong) is None
     assert focal_mismatch(published, p2d, p3d, wrong).startswith("camera_mismatch")
     assert math.isfinite(fit_focal(published, p2d, p3d, wrong).sigmas)
+
+
+def _nees(pose: Pose, truth: Pose, cov: np.ndarray) -> float:
+    e = pose.center - truth.center
+    return float(e @ np.linalg.solve(cov[:3, :3], e))
+
+
+def test_the_shift_points_from_the_published_pose_to_the_true_one():
+    """A focal length 3 % off (within the check's 8 %): the pose PnP gives is ~0.1 m off; the shift of
+    focal_uncertainty (ROS order: centre, then world-frame rotation vector) undoes most of it."""
+    pose, p2d, p3d = _problem(seed=5)
+    wrong = with_focal_scale(CAMERA, 1.03)
+    published = _pose_for(wrong, p2d, p3d)
+    fit = camera_fit(published, p2d, p3d, wrong)
+    assert fit.fit is not None and mismatch_reason(fit.fit) == ""          # published, not refused
+    off = np.linalg.norm(published.center - pose.center)
+    assert off > 0.05
+    assert np.linalg.norm(published.center + fit.shift[:3] - pose.center) < 0.2 * off
+
+
+def test_gauss_newton_steps_map_to_the_ros_perturbation_of_the_covariance():
+    """_gn_to_ros: a (ω, δt) step of cam_from_world (R' = Exp(ω)R, t' = t + δt) is, to first order, the ROS-order
+    perturbation (δc, δθ) of world_from_camera that localization.pose_covariance uses (_ros_perturbed)."""
+    from semcond_core.focal_check import _gn_to_ros
+    from semcond_core.localization import _ros_perturbed
+
+    rng = np.random.default_rng(7)
+    pose = Pose(_rotvec_to_R(rng.normal(size=3)), rng.normal(size=3))
+    step = rng.normal(size=6) * 1e-5
+    moved = Pose(_rotvec_to_R(step[:3]) @ pose.R, pose.t + step[3:])
+    ros = _ros_perturbed(pose, _gn_to_ros(pose) @ step)
+    np.testing.assert_allclose(ros.R, moved.R, atol=1e-9)
+    np.testing.assert_allclose(ros.t, moved.t, atol=1e-9)
+
+
+@pytest.mark.parametrize("scale", [0.95, 0.97, 1.03, 1.05])
+def test_the_inflated_covariance_covers_a_focal_length_the_check_lets_through(scale):
+    """Twelve views each: with the focal-exact covariance (× 2.5, as published) every error lies far outside
+    3σ; with the focal length's share and the shift added every one lies within it."""
+    before, after = [], []
+    for seed in range(12):
+        pose, p2d, p3d = _problem(seed=seed)
+        wrong = with_focal_scale(CAMERA, scale)
+        published = _pose_for(wrong, p2d, p3d)
+        fit = camera_fit(published, p2d, p3d, wrong)
+        assert mismatch_reason(fit.fit) == ""
+        cov = pose_covariance(published, p2d, p3d, wrong)
+        before.append(_nees(published, pose, 2.5 * cov))
+        after.append(_nees(published, pose, fit.inflate(cov, 2.5)))
+    assert min(before) > 14.16 and max(after) <= 14.16, (before, after)
+
+
+def test_a_right_camera_keeps_its_covariance_within_a_small_factor():
+    ratios = []
+    for seed in range(12):
+        pose, p2d, p3d = _problem(seed=seed)
+        published = _pose_for(CAMERA, p2d, p3d)
+        cov = pose_covariance(published, p2d, p3d, CAMERA)
+        inflated = camera_fit(published, p2d, p3d, CAMERA).inflate(cov, 2.5)
+        assert np.linalg.eigvalsh(inflated - 2.5 * cov).min() > -1e-12        # it only grows
+        ratios.append(math.sqrt(np.trace(inflated[:3, :3]) / np.trace(2.5 * cov[:3, :3])))
+    assert float(np.median(ratios)) < 2.0, ratios
+
+
+def test_a_view_that_does_not_determine_the_focal_length_gets_the_priors_depth_uncertainty():
+    """80 m away in a narrow view, focal length and distance trade off: the inliers cannot tell a 5 % wrong focal
+    length (no refusal), the pose is ~4 m off, and the covariance says so — along the view, about prior_sigma ×
+    the distance, not the decimetres it claims with the focal length exact."""
+    pose, p2d, p3d = _problem(seed=2, n=60, depth=(80.0, 80.5), noise=1.0)
+    wrong = with_focal_scale(CAMERA, 1.05)
+    published = _pose_for(wrong, p2d, p3d)
+    config = FocalCheckConfig(prior_sigma=0.05)
+    fit = camera_fit(published, p2d, p3d, wrong, config)
+    assert mismatch_reason(fit.fit, config) == ""
+    axis = published.R[2]                                      # the optical axis in the world frame
+    cov = pose_covariance(published, p2d, p3d, wrong)
+    along = math.sqrt(axis @ fit.inflate(cov, 2.5)[:3, :3] @ axis)
+    assert math.sqrt(axis @ (2.5 * cov[:3, :3]) @ axis) < 1.0 and 2.0 < along < 8.0       # 0.05 × 80 m = 4 m
+    assert _nees(published, pose, 2.5 * cov) > 14.16 >= _nees(published, pose, fit.inflate(cov, 2.5))
+
+
+def test_no_inflation_when_off():
+    pose, p2d, p3d = _problem(seed=6)
+    published = _pose_for(CAMERA, p2d, p3d)
+    cov = pose_covariance(published, p2d, p3d, CAMERA)
+    for config in (FocalCheckConfig(prior_sigma=None), FocalCheckConfig(max_deviation=None, prior_sigma=None)):
+        fit = camera_fit(published, p2d, p3d, CAMERA, config)
+        assert fit.shift is None and fit.covariance is None
+        np.testing.assert_array_equal(fit.inflate(cov, 2.5), cov * 2.5)
+    assert camera_fit(published, p2d[:5], p3d[:5], CAMERA) == CameraFit()
+    assert camera_fit(published, p2d, p3d, CAMERA, FocalCheckConfig(max_deviation=None)).fit is None
+    with pytest.raises(ValueError, match="prior_sigma"):
+        FocalCheckConfig(prior_sigma=0.0)

@@ -165,6 +165,34 @@ def test_a_camera_with_the_wrong_focal_length_is_refused_not_published(localizer
         assert res.reason.startswith("camera_mismatch") and "the inliers put the focal length at 5" in res.reason
 
 
+def _nees(res, truth: Pose) -> float:
+    e = res.pose.center - truth.center
+    return float(e @ np.linalg.solve(res.covariance[:3, :3], e))
+
+
+def test_a_focal_length_slightly_off_is_published_with_a_covariance_that_covers_it(smap, localizer, query):
+    """A CameraInfo 4 % off in focal length passes the camera-fit check (< 8 %) and moves the pose by centimetres;
+    the covariance that assumes the focal length exact claims far less (NEES in the hundreds). The published one
+    adds what the focal length's own uncertainty moves (focal_check.focal_uncertainty): the error lies within 3σ."""
+    from semcond_core.focal_check import FocalCheckConfig, with_focal_scale
+    from semcond_core.verification import VerificationConfig
+
+    im, _, feats = query
+    exact = Localizer(localizer.bundle, smap.method, LocalizerConfig(
+        retrieval_k=5, prior_k=5, verification=VerificationConfig(focal=FocalCheckConfig(prior_sigma=None))))
+    right = localizer.localize_features(feats, im.camera)
+    assert right.success and _nees(right, im.cam_from_world) <= 14.16
+    assert np.sqrt(np.trace(right.covariance[:3, :3])) < 0.05     # a right camera keeps a tight covariance
+    for scale in (0.96, 1.04):
+        cam = with_focal_scale(im.camera, scale)
+        res, before = localizer.localize_features(feats, cam), exact.localize_features(feats, cam)
+        assert res.success and before.success, (scale, res.reason, before.reason)
+        np.testing.assert_allclose(res.pose.matrix, before.pose.matrix, atol=1e-12)   # the same pose …
+        assert np.linalg.norm(res.pose.center - im.cam_from_world.center) > 0.03
+        assert _nees(before, im.cam_from_world) > 14.16, scale      # … its focal-exact covariance does not cover
+        assert _nees(res, im.cam_from_world) <= 14.16, scale        # … the published one does
+
+
 def test_correspondences_one_per_query_keypoint(smap, localizer, query):
     from semcond_core.correspondence import CorrespondenceMatcher
 
