@@ -13,7 +13,7 @@ import sys
 from typing import Callable, Sequence
 
 from .errors import SemcondError
-from .output_paths import DIRECTORY, FILE, check_outputs
+from .output_paths import BAG, DIRECTORY, FILE, check_outputs
 
 log = logging.getLogger("semcond")
 
@@ -130,7 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="bag path (.mcap default; a name ending in .db3 writes sqlite3)")
     p.add_argument("--frames", default="all", help=FRAMES_HELP)
     p.add_argument("--rate", type=float, default=10.0, help="frame rate of the stamps (Hz)")
-    p.set_defaults(func=_handler("semcond_ros.bag:cli_bag_write"), outputs=(("out", "--out", DIRECTORY),))
+    p.set_defaults(func=_handler("semcond_ros.bag:cli_bag_write"), outputs=(("out", "--out", BAG),))
     p = p_bag.add_parser("eval", help="run the localizer node on a bag replay and score it")
     p.add_argument("bag", help="bag path")
     p.add_argument("--map", required=True, help="map directory")

@@ -15,13 +15,21 @@ from .errors import InputError
 
 FILE = "file"
 DIRECTORY = "directory"
+BAG = "bag"   # a directory named as ``bag write --out`` takes it: ``NAME.mcap`` / ``NAME.db3`` is the directory NAME
 
 
 def check_output(path: str | os.PathLike, flag: str, kind: str) -> None:
-    """Raise :class:`InputError` naming ``flag`` when ``path`` cannot be created as a ``kind`` (``FILE`` or
-    ``DIRECTORY``): it exists as the other kind, a parent is a file, or the nearest existing folder is not
-    writable. Missing parent folders are fine (the commands create them)."""
+    """Raise :class:`InputError` naming ``flag`` when ``path`` cannot be created as a ``kind`` (``FILE``,
+    ``DIRECTORY`` or ``BAG``): it exists as the other kind, a parent is a file, or the nearest existing folder is
+    not writable. Missing parent folders are fine (the commands create them)."""
     p = Path(path).expanduser()
+    if kind == BAG:   # the directory the bag is written to, not the name given (a file NAME.mcap is no obstacle)
+        from .datasets.bag import bag_dir_and_storage
+
+        p, kind = bag_dir_and_storage(p)[0], DIRECTORY
+        if p.exists() and not p.is_dir():
+            raise InputError(f"{flag} {path}: {p}, the bag's directory, is a file, not a directory; choose "
+                             "another path or remove the file")
     if kind == FILE and p.is_dir():
         raise InputError(f"{flag} {path} is a directory, not a file; give a file path (inside it, or elsewhere)")
     if kind == DIRECTORY and p.exists() and not p.is_dir():

@@ -34,6 +34,7 @@ from semcond_core.datasets.bag import (
     IMAGE_TYPE,
     POSE_TYPE,
     BagTopics,
+    bag_dir_and_storage,
     find_topics,
     iter_messages,
     open_reader,
@@ -53,16 +54,6 @@ log = logging.getLogger(__name__)
 T0_NS = 1_700_000_000 * 1_000_000_000
 CAMERA_FRAME = "camera"
 MAP_FRAME = "map"
-
-
-def bag_dir_and_storage(out: str | Path) -> tuple[Path, str]:
-    """(rosbag2 directory, "mcap" | "sqlite3") for an ``--out`` argument."""
-    p = Path(out).expanduser()
-    if p.suffix == ".db3":
-        return p.with_suffix(""), "sqlite3"
-    if p.suffix == ".mcap":
-        return p.with_suffix(""), "mcap"
-    return p, "mcap"
 
 
 def frame_stamps(n: int, rate_hz: float, t0_ns: int = T0_NS) -> list[int]:

@@ -63,3 +63,23 @@ def test_unwritable_output_is_refused_before_any_work(argv, flag, problem, tmp_p
     assert problem in lines[0] and "unexpected" not in lines[0]
     assert (tmp_path / "a_file").read_text() == "keep me\n" and not any((tmp_path / "a_dir").iterdir())
     assert not (tmp_path / "missing").exists()
+
+
+def test_bag_write_checks_the_bag_directory_not_the_name_given(tmp_path):
+    """`bag write --out run.mcap` writes the directory `run/`: a file named run.mcap is no obstacle (it was
+    refused as 'is a file, not a directory'), a file named `run` is, and the line names both."""
+    (tmp_path / "run.mcap").write_text("an mcap file of another tool\n")
+    (tmp_path / "busy").write_text("keep me\n")
+
+    def bag_write(out: str) -> str:
+        proc = subprocess.run([sys.executable, "-m", "semcond_core.cli", "bag", "write",
+                               f"7scenes:{tmp_path / 'missing'}", "--out", out], capture_output=True, text=True)
+        assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+        return proc.stderr
+
+    err = bag_write(str(tmp_path / "run.mcap"))
+    assert "--out" not in err and "missing" in err, err          # past the output check, to the dataset
+    err = bag_write(str(tmp_path / "busy.db3"))
+    assert err.startswith(f"semcond: error: --out {tmp_path / 'busy.db3'}: {tmp_path / 'busy'}, the bag's directory, "
+                          "is a file"), err
+    assert (tmp_path / "run.mcap").read_text() == "an mcap file of another tool\n"

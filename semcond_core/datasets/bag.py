@@ -249,6 +249,17 @@ def pose_to_ros_fields(pose: Pose) -> tuple[tuple[float, float, float], tuple[fl
 
 # --------------------------------------------------------------------------------------- bag reading
 
+def bag_dir_and_storage(out: str | Path) -> tuple[Path, str]:
+    """(rosbag2 directory, "mcap" | "sqlite3") for a ``bag write --out`` argument: ``NAME.mcap`` / ``NAME.db3``
+    name the directory ``NAME`` (which holds ``NAME.mcap`` and ``metadata.yaml``)."""
+    p = Path(out).expanduser()
+    if p.suffix == ".db3":
+        return p.with_suffix(""), "sqlite3"
+    if p.suffix == ".mcap":
+        return p.with_suffix(""), "mcap"
+    return p, "mcap"
+
+
 def resolve_bag_path(path: str | Path) -> Path:
     """The bag as given, or — for ``NAME.mcap``/``NAME.db3`` as passed to ``semcond bag write`` — the
     rosbag2 directory ``NAME`` that holds it."""
