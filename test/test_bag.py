@@ -147,6 +147,23 @@ def test_bad_bags_give_clear_errors(tmp_path, bags):
         load_dataset(f"bag:{trunc}")
 
 
+def test_a_folder_without_metadata_is_named_not_a_bag(tmp_path, bags):
+    """rosbags said "Expected metadata file '<the folder>' does not exist" (the folder as a metadata file)."""
+    import shutil
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(DatasetError) as err:
+        load_dataset(f"bag:{empty}")
+    assert str(err.value).startswith(f"{empty} is not a rosbag2 bag: the folder has no metadata.yaml; pass the "
+                                     "folder"), str(err.value)
+    only = tmp_path / "only"                    # the storage file copied without its metadata.yaml
+    only.mkdir()
+    shutil.copy(bags["mcap"] / "bag_mcap.mcap", only)
+    with pytest.raises(DatasetError, match="no metadata.yaml [(]it holds bag_mcap.mcap: copy the bag's whole folder"):
+        summarize_bag(only)
+
+
 # --------------------------------------------------------------------------------------- replay
 
 @pytest.fixture(scope="module")

@@ -330,6 +330,11 @@ def open_reader(path: str | Path) -> Any:
     from rosbags.rosbag2 import Reader
 
     p = resolve_bag_path(path)
+    if p.is_dir() and not (p / "metadata.yaml").is_file():   # rosbags: "Expected metadata file '<dir>' does not exist"
+        found = sorted(q.name for q in p.iterdir() if q.suffix in (".mcap", ".db3"))
+        raise DatasetError(f"{p} is not a rosbag2 bag: the folder has no metadata.yaml"
+                           + (f" (it holds {', '.join(found[:3])}: copy the bag's whole folder)" if found else "")
+                           + "; pass the folder `ros2 bag record` or `semcond bag write` made")
     try:
         reader = Reader(p)
         reader.open()
