@@ -686,8 +686,10 @@ def cli_map_build(args) -> int:
     from .datasets import load_dataset
 
     from .executors import build_executor, executor_config_from_args
+    from .methods import check_conditioned_options
 
     parse_pairs_spec(args.pairs)  # fail before loading anything
+    check_conditioned_options(args.method, args.checkpoint, args.no_reasoning, args.min_score)
     exec_config = executor_config_from_args(args)
     calibration = None
     if getattr(args, "intrinsics", None):

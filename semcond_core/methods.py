@@ -366,6 +366,20 @@ METHODS: dict[str, Callable[..., Method]] = {
 }
 
 
+def check_conditioned_options(method: str, checkpoint: str | None, no_reasoning: bool,
+                              min_score: float | str | None) -> None:
+    """Refuse ``--checkpoint`` / ``--no-reasoning`` / ``--min-score`` given with a method other than
+    ``conditioned``: :func:`build_method` ignores them there, so ``--method sift --checkpoint X`` silently ran
+    plain SIFT (and a map recorded a checkpoint it never used)."""
+    if method == ConditionedMethod.name:
+        return
+    given = [flag for flag, on in (("--checkpoint", bool(checkpoint)), ("--no-reasoning", bool(no_reasoning)),
+                                   ("--min-score", min_score not in (None, "auto"))) if on]
+    if given:
+        raise InputError(f"{' and '.join(given)} only apply to --method conditioned; --method {method} has no "
+                         f"reasoning module: drop {'it' if len(given) == 1 else 'them'} or use --method conditioned")
+
+
 def build_method(name: str, max_keypoints: int = 2048, semantic: str = "efficientnet_lite0",
                  semantic_weights: str | None = None, checkpoint: str | None = None, reasoning: bool | None = None,
                  device: str = "auto", precision: str = "fp32", min_score: float | str | None = "auto") -> Method:

@@ -485,8 +485,9 @@ def cli_pairs(args) -> int:
     """``semcond pairs PAIRS_FILE IMAGES_DIR --method M [--resize WxH] [--json OUT]``."""
     import sys
 
-    from .methods import build_method
+    from .methods import build_method, check_conditioned_options
 
+    check_conditioned_options(args.method, args.checkpoint, args.no_reasoning, args.min_score)
     resize = parse_resize(args.resize)
     pairs = read_pairs(args.pairs_file)
     if not pairs:

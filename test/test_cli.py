@@ -83,3 +83,21 @@ def test_bag_write_checks_the_bag_directory_not_the_name_given(tmp_path):
     assert err.startswith(f"semcond: error: --out {tmp_path / 'busy.db3'}: {tmp_path / 'busy'}, the bag's directory, "
                           "is a file"), err
     assert (tmp_path / "run.mcap").read_text() == "an mcap file of another tool\n"
+
+
+@pytest.mark.parametrize("argv, flags", [
+    (["map", "build", "synthetic:x", "--out", "{dir}/m", "--method", "sift", "--checkpoint", "{dir}/r.pt"],
+     "--checkpoint only apply"),
+    (["map", "build", "synthetic:x", "--out", "{dir}/m", "--method", "xfeat-mnn", "--no-reasoning",
+      "--min-score", "0.3"], "--no-reasoning and --min-score only apply"),
+    (["pairs", "{dir}/pairs.txt", "{dir}", "--method", "lighterglue", "--checkpoint", "{dir}/r.pt"],
+     "--checkpoint only apply"),
+])
+def test_reasoning_options_with_another_method_are_refused(argv, flags, tmp_path):
+    """--checkpoint / --no-reasoning / --min-score concern the conditioned method only: with another one they
+    were ignored without a word (`--method sift --checkpoint X` ran plain SIFT). Refused before any input is read."""
+    argv = [a.format(dir=tmp_path) for a in argv]
+    proc = subprocess.run([sys.executable, "-m", "semcond_core.cli", *argv], capture_output=True, text=True)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert proc.stderr.startswith(f"semcond: error: {flags} to --method conditioned; --method "), proc.stderr
+    assert not (tmp_path / "m").exists()

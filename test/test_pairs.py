@@ -353,10 +353,10 @@ def test_cli_pairs_writes_json(scene, tmp_path, monkeypatch, capsys):
     pr.write_pairs(pf, specs[:2])
     out = tmp_path / "out" / "r.json"
     rc = main(["pairs", str(pf), str(root), "--method", "sift", "--max-keypoints", "600",
-               "--no-reasoning", "--device", "cpu", "--json", str(out)])
+               "--device", "cpu", "--json", str(out)])
     assert rc == 0
     assert seen == {"name": "sift", "max_keypoints": 600, "semantic": "efficientnet_lite0", "semantic_weights": None,
-                    "checkpoint": None, "reasoning": False, "device": "cpu", "precision": "fp32", "min_score": "auto"}
+                    "checkpoint": None, "reasoning": None, "device": "cpu", "precision": "fp32", "min_score": "auto"}
     j = json.loads(out.read_text())
     assert j["method"] == "sift" and j["num_pairs"] == 2 and j["auc_fixed"]["20"] > 85
     assert "AUC@5/10/20" in capsys.readouterr().out
