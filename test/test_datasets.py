@@ -339,6 +339,7 @@ def test_folder(tmp_path, caplog):
     # no intrinsics.txt: COLMAP's prior f = 1.2·max(W, H), SIMPLE_RADIAL, refined by SfM (issue #16)
     assert ds[0].camera.params == (48.0, 19.5, 14.5, 0.0) and ds[0].camera_prior is not None
     assert "refines by SfM" in caplog.text and "map's camera" in caplog.text
+    assert "`map build --intrinsics FILE`" in caplog.text      # the one command that takes it (localize does not)
     (tmp_path / "intrinsics.txt").write_text("# fx fy cx cy w h\n33 34 20 15 40 30\n")
     fixed = load_dataset(f"folder:{tmp_path}", "odd")[0]
     assert fixed.camera.params == (33.0, 34.0, 20.0, 15.0) and fixed.camera_prior is None

@@ -41,7 +41,7 @@ def load_folder(path: str | Path, frames: str = "all") -> Dataset:
     if sources:
         log.warning("folder %s has no intrinsics.txt: its cameras start from a prior (%s) that `map build` refines "
                     "by SfM and `localize` replaces by the map's camera of the image size; add 'fx fy cx cy width "
-                    "height' to %s (or pass --intrinsics) to fix them instead",
+                    "height' to %s (or pass `map build --intrinsics FILE`) to fix them instead",
                     root, ", ".join(f"{n} images: {s if s != SOURCE_DEFAULT else 'f = 1.2·max(W, H)'}"
                                     for s, n in sorted(sources.items())), intr)
     return Dataset("folder", root, tuple(images))
