@@ -1,4 +1,4 @@
-"""Image size from a compressed image's header (JPEG, PNG), read without decoding the pixels.
+"""Image size from a compressed image's header (JPEG, PNG), read without decoding the pixels; a JPEG cut short.
 
 Used to refuse a decompression bomb (a small message that decodes to gigapixels) before
 ``cv2.imdecode`` allocates it. Other formats return ``None`` (the size is then checked after decoding).
@@ -6,6 +6,7 @@ Used to refuse a decompression bomb (a small message that decodes to gigapixels)
 from __future__ import annotations
 
 import struct
+from typing import Iterator
 
 import numpy as np
 
@@ -23,14 +24,14 @@ def png_size(data: bytes) -> tuple[int, int] | None:
     return int(w), int(h)
 
 
-def jpeg_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) from a JPEG's start-of-frame segment, or None when it is not a readable JPEG header."""
-    if len(data) < 4 or data[:2] != b"\xff\xd8":
-        return None
-    i, end = 2, min(len(data), _MAX_SCAN)
+def _jpeg_segments(data: bytes, end: int) -> Iterator[tuple[int, int, int]]:
+    """(marker, offset, length) of a JPEG's segments from the one after SOI, read by their lengths up to ``end``;
+    stops at a byte that is not a marker (the entropy-coded data after an SOS, or a malformed file) or a length < 2
+    (yielded first)."""
+    i = 2
     while i + 4 <= end:
         if data[i] != 0xFF:
-            return None
+            return
         marker = data[i + 1]
         if marker == 0xFF:  # fill byte
             i += 1
@@ -39,6 +40,17 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
             i += 2
             continue
         length = struct.unpack(">H", data[i + 2:i + 4])[0]
+        yield marker, i, length
+        if length < 2:
+            return
+        i += 2 + length
+
+
+def jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's start-of-frame segment, or None when it is not a readable JPEG header."""
+    if len(data) < 4 or data[:2] != b"\xff\xd8":
+        return None
+    for marker, i, length in _jpeg_segments(data, min(len(data), _MAX_SCAN)):
         if marker in _SOF_MARKERS:
             if i + 9 > len(data):
                 return None
@@ -46,8 +58,21 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
             return (int(w), int(h)) if h > 0 else None  # height 0: defined later by a DNL marker
         if length < 2:
             return None
-        i += 2 + length
     return None
+
+
+def jpeg_cut_short(data: bytes) -> bool:
+    """True when a JPEG's data ends before its end-of-image marker (EOI): a file cut short by an interrupted copy
+    or download, which ``cv2`` decodes without an error, the missing rows grey. In the entropy-coded data after
+    the first scan header an 0xFF byte is always stuffed (FF 00) or a marker, so FF D9 there is the EOI; what
+    follows it (a motion photo's video) is not looked at, nor is an EXIF thumbnail's own EOI (inside its APP1
+    segment, skipped by length). False for other formats and for a header this cannot walk."""
+    if len(data) < 4 or data[:2] != b"\xff\xd8":
+        return False
+    for marker, i, length in _jpeg_segments(data, len(data)):
+        if marker == 0xDA:  # start of scan
+            return data.find(b"\xff\xd9", i + 2 + length) < 0
+    return False
 
 
 def compressed_image_size(buf: np.ndarray | bytes) -> tuple[int, int] | None:

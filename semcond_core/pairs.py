@@ -30,7 +30,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from .datasets.base import data_lines
+from .datasets.base import data_lines, read_color_image
 from .errors import DatasetError, InputError
 from .evaluation import pose_auc, relative_pose_error
 
@@ -272,9 +272,7 @@ def load_pair_image(images_dir: str | Path, name: str, K: np.ndarray, rot: int =
     path = Path(images_dir) / name
     if not path.is_file():
         raise DatasetError(f"pair image {path} not found (names in the pairs file are relative to the images folder)")
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise DatasetError(f"cannot read image {path}")
+    image = read_color_image(path)
     K = np.asarray(K, dtype=np.float64)
     h, w = image.shape[:2]
     if resize is not None:

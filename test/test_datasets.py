@@ -363,3 +363,45 @@ def test_load_dataset_errors(tmp_path):
             load_dataset("nomod:x")
     finally:
         del DATASETS["nomod"]
+
+
+# ----------------------------------------------------------------------------- JPEGs cut short
+
+def _with_thumbnail(jpeg: bytes, thumbnail: bytes) -> bytes:
+    """``jpeg`` with an APP1 segment holding a whole JPEG (its own SOS and EOI), as an EXIF thumbnail sits."""
+    import struct
+
+    body = b"Exif\0\0" + thumbnail
+    return jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(body) + 2) + body + jpeg[2:]
+
+
+def test_a_jpeg_cut_short_is_refused_not_decoded_half_grey(shared_data, tmp_path):
+    """cv2 decodes a truncated JPEG without an error (libjpeg only warns on stderr), the missing rows grey: a map
+    or a query silently lost part of an image. Every JPEG of the shared data is complete; cut, each is refused."""
+    from semcond_core.datasets.base import read_color_image
+    from semcond_core.image_header import jpeg_cut_short
+
+    files = sorted(p for p in shared_data.rglob("*") if p.suffix.lower() in (".jpg", ".jpeg"))
+    assert len(files) > 1000
+    for f in files:
+        data = f.read_bytes()
+        assert not jpeg_cut_short(data), f
+        assert jpeg_cut_short(data[: len(data) * 4 // 5]) and jpeg_cut_short(data[:-2]), f
+    real = cv2.imread(str(files[0]))
+    ok, prog = cv2.imencode(".jpg", real, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
+    ok, small = cv2.imencode(".jpg", real[:32, :32])
+    whole = _with_thumbnail(files[0].read_bytes(), small.tobytes())
+    for data in (prog.tobytes(), whole):
+        assert not jpeg_cut_short(data) and jpeg_cut_short(data[: len(data) // 2])
+    assert not jpeg_cut_short(whole + b"\0\0ftypmp42 a motion photo's video after the EOI")
+    ok, png = cv2.imencode(".png", real)
+    assert not jpeg_cut_short(png.tobytes()) and not jpeg_cut_short(b"")
+    cut = tmp_path / "cut.jpg"
+    cut.write_bytes(whole[: len(whole) * 2 // 3])
+    assert cv2.imread(str(cut)).shape == real.shape                       # what cv2 makes of it: no error
+    with pytest.raises(DatasetError, match=r"cut\.jpg is cut short .*copy it again or leave it out"):
+        PosedImage("cut.jpg", Camera("PINHOLE", real.shape[1], real.shape[0], (1, 1, 1, 1)), None, cut).load_image()
+    (tmp_path / "whole.jpg").write_bytes(whole)
+    np.testing.assert_array_equal(read_color_image(tmp_path / "whole.jpg"), cv2.imread(str(tmp_path / "whole.jpg")))
+    with pytest.raises(DatasetError, match="cannot read image .*missing"):
+        read_color_image(tmp_path / "missing.jpg")

@@ -41,12 +41,7 @@ class PosedImage:
         """BGR uint8 (H, W, 3)."""
         if self.image_path is None:
             raise DatasetError(f"frame {self.name!r} has no image file")
-        import cv2
-
-        img = cv2.imread(str(self.image_path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise DatasetError(f"cannot read image {self.image_path} (missing or not an image file)")
-        return img
+        return read_color_image(self.image_path)
 
     def load_depth(self) -> np.ndarray | None:
         """Float32 depth in metres, 0 where invalid; None when the frame has no depth map."""
@@ -218,6 +213,27 @@ def image_size(path: Path) -> tuple[int, int]:
     if img is None:
         raise DatasetError(f"cannot read image {path} (missing or not an image file)")
     return int(img.shape[1]), int(img.shape[0])
+
+
+def read_color_image(path: str | Path) -> np.ndarray:
+    """BGR uint8 (H, W, 3) of an image file (as ``cv2.imread``, EXIF orientation applied); a
+    :class:`DatasetError` when it cannot be read, or when it is a JPEG cut short, which cv2 decodes without an
+    error (only libjpeg's "Premature end of JPEG file" on stderr), the missing rows grey."""
+    import cv2
+
+    from ..image_header import jpeg_cut_short
+
+    try:
+        data = Path(path).read_bytes()
+    except OSError:
+        data = b""
+    if jpeg_cut_short(data):
+        raise DatasetError(f"image {path} is cut short (its JPEG data ends before the end-of-image marker: an "
+                           "interrupted copy or download?); copy it again or leave it out")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
+    if img is None:
+        raise DatasetError(f"cannot read image {path} (missing or not an image file)")
+    return img
 
 
 def require_dir(path: str | Path, kind: str, hint: str) -> Path:

@@ -34,6 +34,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 import torch
 
+from ..datasets.base import read_color_image
 from ..errors import DatasetError, InputError
 from . import groundtruth as gt
 from .view_pairs import select_view_pairs, subsample_frames
@@ -324,9 +325,7 @@ def _fill_homography(w: _Writer, cfg: TrainConfig, src: HomographySource, source
     files = [files[i] for i in subsample_frames(len(files), src.max_images)]
     bar = _progress(len(files) * src.pairs_per_image, f"homographies {Path(src.images).name}", progress)
     for fi, path in enumerate(files):
-        photo = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if photo is None:
-            raise DatasetError(f"cannot read image {path}")
+        photo = read_color_image(path)
         photo = resize_long_edge(photo, src.long_edge)
         h, wd = photo.shape[:2]
         group = f"{root.name}/{path.relative_to(root).as_posix()}"
