@@ -219,16 +219,19 @@ def per_image_errors(rec, gt) -> list[dict]:
     return out
 
 
-def mean_focal(ds) -> float:
-    """The ground truth's focal length: (fx + fy) / 2, averaged over the dataset's images."""
-    return float(np.mean([np.mean(np.diag(im.camera.K)[:2]) for im in ds.images]))
+def dataset_mean_focal(ds) -> float:
+    """The ground truth's focal length: each image camera's mean focal length (:func:`semcond_core.focal_check.
+    mean_focal`, (fx + fy) / 2), averaged over the dataset's images."""
+    from semcond_core.focal_check import mean_focal
+
+    return float(np.mean([mean_focal(im.camera) for im in ds.images]))
 
 
 def diagnose_scene(scene: Scene, root: Path, maps: Path, work: Path, variants=VARIANTS,
                    score_matches: bool = False, from_gt: bool = False, focal_prior: bool = False) -> dict:
     gt = scene_dataset(scene, root)
     db = maps / scene.name / "database.db"
-    gt_focal = mean_focal(gt)
+    gt_focal = dataset_mean_focal(gt)
     out = {"scene": scene.name, "frames": scene.frames, "pairs": scene.pairs, "gt_focal_mean": gt_focal,
            "two_view": two_view_check(db), "variants": []}
     if (maps / scene.name / "sfm").is_dir():

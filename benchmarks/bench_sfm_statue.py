@@ -185,12 +185,12 @@ def variant_specs(stats: list[dict], gt_focal: float) -> dict[str, dict]:
 
 def run_variants(map_dir: Path, frames: str, names: list[str], root: Path) -> dict:
     """:func:`sfm_variant` ``names`` on the database of ``map_dir`` (built for ``frames``)."""
-    from benchmarks.bench_sfm_diagnosis import mean_focal
+    from benchmarks.bench_sfm_diagnosis import dataset_mean_focal
 
     gt = scene_dataset(Scene("statue-of-liberty", SPEC, frames), root)
     stats = pair_stats(map_dir, gt)
     false = {tuple(x["pair"]) for x in stats if not x["real"]}
-    specs = variant_specs(stats, mean_focal(gt))
+    specs = variant_specs(stats, dataset_mean_focal(gt))
     out = {}
     for name in names:
         r = sfm_variant(map_dir, gt, name, **specs[name])
