@@ -587,8 +587,9 @@ def colmap_covariance_to_ros(cov: np.ndarray, pose: Pose) -> np.ndarray:
 def map_camera_for_guess(image: PosedImage, map_cameras: Sequence[Camera]) -> PosedImage:
     """``image`` with the map's camera when its own is only the no-information guess (no calibration, no EXIF:
     ``f = 1.2·max(W, H)``, :data:`~semcond_core.camera_priors.SOURCE_DEFAULT`) and the map has exactly one camera
-    of its size — what the node uses when no CameraInfo arrives (a guessed focal length misplaces the pose). A
-    calibrated or EXIF-informed camera is kept, and so is the guess when the map has none or several of that size."""
+    of its size (a guessed focal length misplaces the pose). A calibrated or EXIF-informed camera is kept, and so
+    is the guess when the map has none or several of that size. (The node without CameraInfo is not the same
+    rule: it takes the map's first camera, scaled to the image when the aspect allows.)"""
     from .camera_priors import SOURCE_DEFAULT
 
     prior = image.camera_prior
@@ -619,7 +620,7 @@ def cli_localize(args) -> int:
     took = sum(a.camera is not b.camera for a, b in zip(images, dataset.images))
     if took:
         log.info("%d query images have neither a calibration nor an EXIF focal length: they use the map's camera of "
-                 "their size, as the node does without CameraInfo", took)
+                 "their size", took)
     dataset = replace(dataset, images=images)
     poses: dict[str, Pose] = {}
     covs: dict[str, np.ndarray] = {}
