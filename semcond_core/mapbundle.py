@@ -152,8 +152,10 @@ def discard_unreadable_cache(path: Path) -> bool:
 
     A build killed before the cache's first flush (during the first image's extraction or the first chunk of
     pairs) leaves a file with a header and nothing else: it holds nothing to resume from, and every rerun failed on
-    it, told to rebuild the map, which is what it was doing. A file another process holds open (a second build into
-    the same ``--out``) is refused instead, never removed."""
+    it, told to rebuild the map, which is what it was doing (any other unreadable cache is removed too: it holds
+    nothing to resume from either). A file another process holds open (a second build into the same ``--out``) is
+    refused instead, never removed — while HDF5 file locking is on: ``HDF5_USE_FILE_LOCKING=FALSE`` (common on NFS)
+    turns it off, and such a file is then removed like any unreadable one."""
     if not path.is_file():
         return False
     try:
