@@ -249,6 +249,17 @@ def pose_to_ros_fields(pose: Pose) -> tuple[tuple[float, float, float], tuple[fl
 
 # --------------------------------------------------------------------------------------- bag reading
 
+def bag_dir_and_storage(out: str | Path) -> tuple[Path, str]:
+    """(rosbag2 directory, "mcap" | "sqlite3") for a ``bag write --out`` argument: ``NAME.mcap`` / ``NAME.db3``
+    name the directory ``NAME`` (which holds ``NAME.mcap`` and ``metadata.yaml``)."""
+    p = Path(out).expanduser()
+    if p.suffix == ".db3":
+        return p.with_suffix(""), "sqlite3"
+    if p.suffix == ".mcap":
+        return p.with_suffix(""), "mcap"
+    return p, "mcap"
+
+
 def resolve_bag_path(path: str | Path) -> Path:
     """The bag as given, or — for ``NAME.mcap``/``NAME.db3`` as passed to ``semcond bag write`` — the
     rosbag2 directory ``NAME`` that holds it."""
@@ -319,6 +330,11 @@ def open_reader(path: str | Path) -> Any:
     from rosbags.rosbag2 import Reader
 
     p = resolve_bag_path(path)
+    if p.is_dir() and not (p / "metadata.yaml").is_file():   # rosbags: "Expected metadata file '<dir>' does not exist"
+        found = sorted(q.name for q in p.iterdir() if q.suffix in (".mcap", ".db3"))
+        raise DatasetError(f"{p} is not a rosbag2 bag: the folder has no metadata.yaml"
+                           + (f" (it holds {', '.join(found[:3])}: copy the bag's whole folder)" if found else "")
+                           + "; pass the folder `ros2 bag record` or `semcond bag write` made")
     try:
         reader = Reader(p)
         reader.open()
