@@ -7,7 +7,8 @@ right — claims millimetres. Measured on the synthetic room (f = 525 px): a foc
 every pose ~0.3 m off at NEES ~2·10⁴, 46 % too long (the 1.2·max guess) ~0.95 m.
 
 The inliers say so themselves: refined with the focal length free (Gauss–Newton, Cauchy loss, from the
-accepted pose; ~1–2 ms), they put it at ``f̂``. When ``f̂`` differs from the camera's ``f`` by more than ``max_deviation``
+accepted pose; ~1 ms at 400–800 inliers when the camera fits, 3–4 ms when it is 15 % off and more steps are
+needed), they put it at ``f̂``. When ``f̂`` differs from the camera's ``f`` by more than ``max_deviation``
 *and* by more than ``min_sigmas`` standard deviations of its estimate (so a view that does not determine
 the focal length — narrow field of view, few or planar points — is never refused for it), the pose is
 refused as ``camera_mismatch``: the camera does not fit the image. A pose we publish must be right.
@@ -26,9 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .types import CAMERA_MODELS, Camera, Pose
+from .types import CAMERA_MODELS, Camera, Pose, rotvec_to_R
 
-#: parameters that scale with the focal length, per camera model (CAMERA_MODELS names)
+#: the parameter names (CAMERA_MODELS) that scale with the focal length, in any model
 _FOCAL_NAMES = ("f", "fx", "fy")
 
 
@@ -89,42 +90,20 @@ def with_focal_scale(camera: Camera, scale: float) -> Camera:
     return Camera(camera.model, camera.width, camera.height, params)
 
 
-def project(camera: Camera, points_cam: np.ndarray) -> np.ndarray:
-    """``camera.project`` (OpenCV's k1 k2 p1 p2 model, which every supported model is) in numpy, without
-    cv2.projectPoints' per-call cost (6 ms for 7 × 400 points): the check projects seven poses per step."""
-    x = points_cam[..., 0] / points_cam[..., 2]
-    y = points_cam[..., 1] / points_cam[..., 2]
-    if camera.has_distortion:
-        k1, k2, p1, p2 = camera.dist
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + k2 * r2)
-        x, y = (x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
-                y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y)
-    K = camera.K
-    return np.stack([x * K[0, 0] + K[0, 2], y * K[1, 1] + K[1, 2]], axis=-1)
-
-
-def _principal_point(camera: Camera) -> np.ndarray:
-    names = CAMERA_MODELS[camera.model]
-    return np.array([camera.params[names.index("cx")], camera.params[names.index("cy")]])
-
-
 def _linearize(camera: Camera, R: np.ndarray, t: np.ndarray, log_s: float, p2d: np.ndarray, p3d: np.ndarray,
                loss_scale: float, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """(J, r, w) of the reprojection residuals at (R, t, log f̂/f): the 2n × 7 Jacobian in (left rotation vector of
     R, translation, log focal length), the residuals and their Cauchy IRLS weights; None when a point is behind
     the camera. The focal length is applied last in every model (``u = f·d(x) + c``), so its column is ``u − c``;
     the six pose columns are forward differences, all in one projection call."""
-    from .localization import _rotvec_to_R
-
-    c = _principal_point(camera)
-    basis = [_rotvec_to_R(np.eye(3)[k] * eps) for k in range(3)]
+    c = camera.K[:2, 2]
+    basis = [rotvec_to_R(np.eye(3)[k] * eps) for k in range(3)]
     Rs = np.stack([R] + [B @ R for B in basis] + [R] * 3)
     ts = np.stack([t] * 4 + [t + np.eye(3)[k] * eps for k in range(3)])
     pc = p3d @ Rs.transpose(0, 2, 1) + ts[:, None, :]
     if np.any(pc[0, :, 2] <= 1e-9):
         return None
-    uv = (project(camera, pc) - c) * math.exp(log_s) + c
+    uv = (camera.project(pc) - c) * math.exp(log_s) + c
     n = len(p2d)
     r = (uv[0] - p2d).ravel()
     J = np.empty((2 * n, 7))
@@ -143,10 +122,9 @@ def _gauss_newton_focal(pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Ca
                         first: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> tuple[float, float] | None:
     """(log f̂/f, its σ): pose (left rotation vector, translation) and log focal length refined together by
     Gauss–Newton with Cauchy IRLS weights (:func:`_linearize`; ``first``: its result at ``pose``, already computed).
-    A first step smaller than ``settle`` (in log f) ends it: from the pose PnP found with the camera's focal
-    length the first step is the fit to first order, and a fit that close needs no more digits."""
-    from .localization import _rotvec_to_R
-
+    It ends when a step moves log f by less than 10⁻⁴ or the estimate is within ``settle`` (in log f) of the
+    camera's: from the pose PnP found with the camera's focal length the first step is the fit to first order, and a
+    fit that clearly passes the rule needs no more digits."""
     R, t, log_s = pose.R.copy(), pose.t.copy(), 0.0
     for k in range(iterations):
         lin = first if k == 0 and first is not None else _linearize(camera, R, t, log_s, p2d, p3d, loss_scale)
@@ -158,7 +136,7 @@ def _gauss_newton_focal(pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Ca
             step = -np.linalg.solve(H, J.T @ (w * r))
         except np.linalg.LinAlgError:
             return None
-        R, t, log_s = _rotvec_to_R(step[:3]) @ R, t + step[3:6], log_s + float(step[6])
+        R, t, log_s = rotvec_to_R(step[:3]) @ R, t + step[3:6], log_s + float(step[6])
         if abs(step[6]) < 1e-4 or abs(log_s) < settle:   # to 0.01 %, or clearly within the rule's bound
             break
     var = float(np.linalg.pinv(H)[6, 6]) * _residual_sigma2(r, w)

@@ -36,7 +36,7 @@ from .mapbundle import MapBundle, camera_to_pycolmap, pose_from_rigid3d
 from .prior_hypothesis import NOTE as PRIOR_NOTE
 from .query_reuse import QueryReuse
 from .retrieval import covisible_expansion, prior_candidates, retrieve, tiny_image_descriptor
-from .types import Camera, Features, LocalizationResult, Pose
+from .types import Camera, Features, LocalizationResult, Pose, rotvec_to_R
 from .verification import Chooser, ImageMatches, VerificationConfig, Verifier, filter_distinctive, merge_best
 
 if TYPE_CHECKING:
@@ -492,14 +492,6 @@ class Localizer:
 
 # ------------------------------------------------------------------------------------------- covariance
 
-def _rotvec_to_R(w: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(w))
-    K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]], dtype=np.float64)
-    if th < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + math.sin(th) / th * K + (1 - math.cos(th)) / th ** 2 * (K @ K)
-
-
 def _residuals(pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Camera) -> np.ndarray:
     return (camera.project(pose.transform(p3d)) - p2d).ravel()
 
@@ -512,7 +504,7 @@ def residual_variance(pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Came
 
 def _ros_perturbed(pose: Pose, d: np.ndarray) -> Pose:
     """cam_from_world after perturbing world_from_camera by (δc, δθ) in ROS order."""
-    R_wc = _rotvec_to_R(d[3:]) @ pose.R.T
+    R_wc = rotvec_to_R(d[3:]) @ pose.R.T
     c = pose.center + d[:3]
     return Pose(R_wc.T, -R_wc.T @ c)
 

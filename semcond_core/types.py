@@ -8,6 +8,7 @@ Conventions:
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Mapping
 
@@ -95,15 +96,20 @@ class Camera:
                              self.dist if self.has_distortion else None)
 
     def project(self, points_cam: np.ndarray) -> np.ndarray:
-        """Project N×3 camera-frame points to N×2 pixels (distortion ignored for pinhole models)."""
+        """Project (…, 3) camera-frame points to (…, 2) pixels: OpenCV's k1 k2 p1 p2 model, which every supported
+        model is (``dist``; none for the pinhole ones). numpy, not ``cv2.projectPoints`` (its per-call cost was
+        most of the time of the covariance's and the camera-fit check's many small projections)."""
         p = np.asarray(points_cam, dtype=np.float64)
-        uv = p[:, :2] / p[:, 2:3]
+        x = p[..., 0] / p[..., 2]
+        y = p[..., 1] / p[..., 2]
         if self.has_distortion:
-            import cv2
-            out, _ = cv2.projectPoints(p.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.dist)
-            return out.reshape(-1, 2)
+            k1, k2, p1, p2 = self.dist
+            r2 = x * x + y * y
+            radial = 1.0 + r2 * (k1 + k2 * r2)
+            x, y = (x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
+                    y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y)
         K = self.K
-        return np.stack([uv[:, 0] * K[0, 0] + K[0, 2], uv[:, 1] * K[1, 1] + K[1, 2]], axis=1)
+        return np.stack([x * K[0, 0] + K[0, 2], y * K[1, 1] + K[1, 2]], axis=-1)
 
     def unproject(self, pixels: np.ndarray) -> np.ndarray:
         """N×2 pixels → N×2 normalised camera coordinates (undistorted)."""
@@ -120,6 +126,15 @@ class Camera:
     @classmethod
     def from_dict(cls, d: Mapping) -> "Camera":
         return cls(str(d["model"]), int(d["width"]), int(d["height"]), tuple(d["params"]))
+
+
+def rotvec_to_R(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a rotation vector (Rodrigues)."""
+    th = float(np.linalg.norm(w))
+    K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]], dtype=np.float64)
+    if th < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + math.sin(th) / th * K + (1 - math.cos(th)) / th ** 2 * (K @ K)
 
 
 def _quat_to_R(q: np.ndarray) -> np.ndarray:

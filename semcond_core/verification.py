@@ -80,7 +80,7 @@ log = logging.getLogger(__name__)
 
 #: the first word of every refusal reason (counted per kind in the node's diagnostics)
 REFUSAL_KINDS = ("ambiguous", "low_distinctiveness", "low_spread", "high_residual", "view_direction",
-                 "camera_mismatch")
+                 "camera_mismatch", "degenerate")
 
 
 @dataclass(frozen=True)

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from semcond_core.focal_check import (CameraFit, FocalCheckConfig, FocalFit, camera_fit, fit_focal, focal_mismatch,
-                                      mean_focal, mismatch_reason, project, with_focal_scale)
-from semcond_core.localization import _rotvec_to_R, pose_covariance
-from semcond_core.types import Camera, Pose
+                                      mean_focal, mismatch_reason, with_focal_scale)
+from semcond_core.localization import pose_covariance
+from semcond_core.types import Camera, Pose, rotvec_to_R
 
 CAMERA = Camera("SIMPLE_RADIAL", 640, 480, (500.0, 319.5, 239.5, 0.0))
 
@@ -18,7 +18,7 @@ CAMERA = Camera("SIMPLE_RADIAL", 640, 480, (500.0, 319.5, 239.5, 0.0))
 def _problem(seed: int = 0, n: int = 300, depth=(2.0, 6.0), spread: float = 1.0, noise: float = 0.5):
     """Points seen by CAMERA at a known pose, their pixels with ``noise`` px of Gaussian noise."""
     rng = np.random.default_rng(seed)
-    pose = Pose(_rotvec_to_R(rng.normal(scale=0.2, size=3)), rng.normal(scale=0.5, size=3))
+    pose = Pose(rotvec_to_R(rng.normal(scale=0.2, size=3)), rng.normal(scale=0.5, size=3))
     z = rng.uniform(*depth, size=n)
     uv = np.stack([rng.uniform(20, 620, n), rng.uniform(20, 460, n)], axis=1)
     xy = (uv - [319.5, 239.5]) / 500.0 * spread
@@ -51,13 +51,19 @@ def test_with_focal_scale_scales_only_the_focal_length():
         assert (scaled.model, scaled.width, scaled.height) == (cam.model, cam.width, cam.height)
 
 
-def test_project_is_the_cameras_projection():
+def test_camera_project_is_opencvs_projection():
+    """Camera.project (numpy, any leading shape: the check projects seven poses at once) is cv2.projectPoints."""
+    import cv2
+
     rng = np.random.default_rng(4)
     pc = np.column_stack([rng.uniform(-1, 1, (200, 2)), rng.uniform(1, 4, 200)])
     for cam in (CAMERA, Camera("SIMPLE_RADIAL", 640, 480, (500.0, 319.5, 239.5, -0.05)),
+                Camera("PINHOLE", 640, 480, (500.0, 510.0, 320.0, 240.0)),
                 Camera("RADIAL", 640, 480, (500.0, 320.0, 240.0, 0.1, -0.01)),
                 Camera("OPENCV", 640, 480, (500.0, 510.0, 320.0, 240.0, 0.1, -0.01, 0.001, 0.002))):
-        np.testing.assert_allclose(project(cam, pc), cam.project(pc), atol=1e-9)
+        ref, _ = cv2.projectPoints(pc.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), cam.K, cam.dist)
+        np.testing.assert_allclose(cam.project(pc), ref.reshape(-1, 2), atol=1e-9)
+        np.testing.assert_allclose(cam.project(np.stack([pc, 2 * pc])), np.stack([ref.reshape(-1, 2)] * 2), atol=1e-9)
 
 
 def test_the_right_focal_length_fits_and_passes():
@@ -137,9 +143,9 @@ def test_gauss_newton_steps_map_to_the_ros_perturbation_of_the_covariance():
     from semcond_core.localization import _ros_perturbed
 
     rng = np.random.default_rng(7)
-    pose = Pose(_rotvec_to_R(rng.normal(size=3)), rng.normal(size=3))
+    pose = Pose(rotvec_to_R(rng.normal(size=3)), rng.normal(size=3))
     step = rng.normal(size=6) * 1e-5
-    moved = Pose(_rotvec_to_R(step[:3]) @ pose.R, pose.t + step[3:])
+    moved = Pose(rotvec_to_R(step[:3]) @ pose.R, pose.t + step[3:])
     ros = _ros_perturbed(pose, _gn_to_ros(pose) @ step)
     np.testing.assert_allclose(ros.R, moved.R, atol=1e-9)
     np.testing.assert_allclose(ros.t, moved.t, atol=1e-9)

@@ -11,11 +11,11 @@ import pytest
 
 from semcond_core.errors import InputError, MapError
 from semcond_core.evaluation import evaluate_localization
-from semcond_core.localization import (Localizer, LocalizerConfig, _rotvec_to_R, colmap_covariance_to_ros,
-                                       pose_covariance, residual_variance)
+from semcond_core.localization import (Localizer, LocalizerConfig, colmap_covariance_to_ros, pose_covariance,
+                                       residual_variance)
 from semcond_core.mapbundle import MapBundle, camera_to_pycolmap, pose_from_rigid3d
 from semcond_core.retrieval import nearest_by_pose, prior_candidates, retrieve
-from semcond_core.types import Camera, Pose
+from semcond_core.types import Camera, Pose, rotvec_to_R
 
 from test_mapping import small_map  # noqa: E402  (the session's map, built once)
 
@@ -150,6 +150,8 @@ def test_non_finite_covariance_is_a_failure_not_a_pose(localizer, query, monkeyp
     res = localizer.localize_features(feats, im.camera)
     assert not res.success and res.pose is None and res.covariance is None
     assert res.reason.startswith("degenerate") and "not finite" in res.reason
+    from semcond_core.verification import REFUSAL_KINDS
+    assert "degenerate" in REFUSAL_KINDS     # the node counts it per kind (refused_degenerate), as every refusal
 
 
 def test_a_camera_with_the_wrong_focal_length_is_refused_not_published(localizer, query):
@@ -229,7 +231,7 @@ def test_prior_localization_and_fallback(smap, localizer, query):
     expect = {smap.train.names[int(i)] for i in prior_candidates(localizer.bundle, near_prior, 5)}
     assert set(res.retrieved) == expect
     # a prior looking the opposite way: its neighbourhood does not see the query's view
-    flip = Pose(_rotvec_to_R(np.array([0.0, math.pi, 0.0])) @ gt.R, np.zeros(3))
+    flip = Pose(rotvec_to_R(np.array([0.0, math.pi, 0.0])) @ gt.R, np.zeros(3))
     wrong_prior = Pose(flip.R, -flip.R @ gt.center)
     strict = Localizer(localizer.bundle, localizer.method,
                        LocalizerConfig(retrieval_k=5, prior_k=5, fallback_to_retrieval=False))
@@ -330,7 +332,7 @@ def _pnp_problem(seed=0, n=150, camera=None):
     rng = np.random.default_rng(seed)
     cam = camera or Camera("PINHOLE", 640, 480, (525.0, 525.0, 319.5, 239.5))
     Xc = rng.uniform([-2, -1.5, 2], [2, 1.5, 5], (n, 3))
-    gt = Pose(_rotvec_to_R(np.array([0.1, -0.3, 0.2])), np.array([0.2, 0.1, -0.4]))
+    gt = Pose(rotvec_to_R(np.array([0.1, -0.3, 0.2])), np.array([0.2, 0.1, -0.4]))
     return cam, gt, gt.inverse().transform(Xc), cam.project(Xc), rng
 
 
