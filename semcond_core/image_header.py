@@ -61,17 +61,21 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
     return None
 
 
-def jpeg_cut_short(data: bytes) -> bool:
+def jpeg_cut_short(data: bytes | np.ndarray) -> bool:
     """True when a JPEG's data ends before its end-of-image marker (EOI): a file cut short by an interrupted copy
     or download, which ``cv2`` decodes without an error, the missing rows grey. In the entropy-coded data after
-    the first scan header an 0xFF byte is always stuffed (FF 00) or a marker, so FF D9 there is the EOI; what
-    follows it (a motion photo's video) is not looked at, nor is an EXIF thumbnail's own EOI (inside its APP1
-    segment, skipped by length). False for other formats and for a header this cannot walk."""
-    if len(data) < 4 or data[:2] != b"\xff\xd8":
+    the first scan header an 0xFF byte is always stuffed (FF 00) or a marker, so FF D9 there is the EOI; it is
+    searched from the end, where it lies (a whole JPEG: one step; the forward search stopped at every stuffed
+    0xFF, ~0.1 ms for 100 KB), and what follows it (a motion photo's video) changes nothing; an EXIF thumbnail's
+    own EOI (inside its APP1 segment, skipped by length) is not looked at. False for other formats and for a
+    header this cannot walk. ``data`` may be a uint8 array (a message's buffer): a JPEG's is copied to bytes."""
+    if len(data) < 4 or bytes(data[:2]) != b"\xff\xd8":
         return False
+    if not isinstance(data, bytes):
+        data = bytes(memoryview(data))
     for marker, i, length in _jpeg_segments(data, len(data)):
         if marker == 0xDA:  # start of scan
-            return data.find(b"\xff\xd9", i + 2 + length) < 0
+            return data.rfind(b"\xff\xd9", i + 2 + length) < 0
     return False
 
 

@@ -5,7 +5,8 @@ Images: the encodings in :data:`ENCODINGS` (mono8, mono16, bgr8, rgb8, bgra8, rg
 buffer), honouring ``step`` (row padding) and ``is_bigendian``. Other encodings go through
 ``cv_bridge`` when it is importable (a real ROS install), else they are refused. Every malformed
 message raises :class:`ConversionError` whose ``reason`` is a short key (``encoding``, ``step``,
-``data_length``, ``empty``, ``too_large``, ``decode``, ...), used by the node's counters.
+``data_length``, ``empty``, ``too_large``, ``decode``, ``truncated`` (a JPEG cut short), ...), used by the
+node's counters.
 
 Poses: a :class:`~semcond_core.types.Pose` is ``cam_from_world``; the ROS pose of the camera in the
 map frame is ``world_from_camera = pose.inverse()``.
@@ -87,7 +88,9 @@ def image_msg_to_bgr(msg: Any) -> np.ndarray:
 
 
 def compressed_msg_to_bgr(msg: Any) -> np.ndarray:
-    """``sensor_msgs/CompressedImage`` → uint8 BGR or grey (cv2.imdecode)."""
+    """``sensor_msgs/CompressedImage`` → uint8 BGR or grey (cv2.imdecode); a JPEG cut short (no end-of-image
+    marker after its scan, which cv2 decodes with the missing rows grey) is a :class:`ConversionError`
+    ``truncated``."""
     return compressed_to_bgr8(msg)
 
 

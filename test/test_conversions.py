@@ -168,6 +168,29 @@ def test_malformed_compressed(data, reason):
     assert exc.value.reason == reason
 
 
+def test_a_jpeg_cut_short_is_refused_not_decoded_half_grey():
+    """A JPEG that ends before its end-of-image marker is refused with its own reason, ``truncated`` (cut in transit
+    or by the recorder), also on the node's path that decodes a large JPEG reduced. ``cv2.imread`` decodes such a
+    file with the missing rows grey; this ``cv2.imdecode`` (5.0) mostly returns None (reason ``decode``, which told
+    a cut message from garbage no better), but decodes one that lacks only the marker."""
+    from types import SimpleNamespace
+
+    from semcond_core import frame_policy
+
+    img = cv2.GaussianBlur(RNG.integers(0, 256, (480, 640, 3)).astype(np.uint8), (7, 7), 0)
+    ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    whole = jpg.tobytes()
+    assert conv.compressed_msg_to_bgr(_compressed(whole, "jpeg")).shape == (480, 640, 3)
+    for cut in (whole[: len(whole) * 4 // 5], whole[:-2]):
+        with pytest.raises(ConversionError) as exc:
+            conv.compressed_msg_to_bgr(_compressed(cut, "jpeg"))
+        assert exc.value.reason == "truncated" and "cut short" in str(exc.value)
+        with pytest.raises(ConversionError) as exc:   # decoded at 1/2 of its size for a 320 px processing side
+            frame_policy.prepare_compressed(SimpleNamespace(format="jpeg", data=np.frombuffer(cut, np.uint8)), 320)
+        assert exc.value.reason == "truncated"
+    assert frame_policy.prepare_compressed(_compressed(whole, "jpeg"), 320).used_size is not None
+
+
 # --------------------------------------------------------------------------------------- camera info
 
 def _info(k=(500.0, 0, 320, 0, 510.0, 240, 0, 0, 1), d=(), model="plumb_bob", w=640, h=480) -> CameraInfo:

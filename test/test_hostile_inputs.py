@@ -185,6 +185,7 @@ def test_every_malformed_kind_is_counted_and_logged(io, test_frames):
     h, w = image.shape[:2]
     good = image.tobytes()
     ok, png = cv2.imencode(".png", image)
+    ok, jpg = cv2.imencode(".jpg", image)
     bomb = bytearray(png.tobytes())
     bomb[16:24] = (20000).to_bytes(4, "big") * 2
     nan_k = conv.camera_to_info_msg(frame.camera)
@@ -203,6 +204,8 @@ def test_every_malformed_kind_is_counted_and_logged(io, test_frames):
         ("image", "encoding", "yuv422"): (io.pub_image, _raw_image(good, "yuv422", w, h, w * 2)),
         ("compressed image", "decode"): (io.pub_compressed, CompressedImage(format="jpeg", data=b"\xff\xd8\xff x")),
         ("compressed image", "too_large"): (io.pub_compressed, CompressedImage(format="png", data=bytes(bomb))),
+        ("compressed image", "truncated"): (io.pub_compressed,
+                                            CompressedImage(format="jpeg", data=jpg.tobytes()[: jpg.size * 4 // 5])),
         ("camera_info", "distortion_model"): (io.pub_info, fisheye),
         ("camera_info", "camera_info"): (io.pub_info, nan_k),
         ("camera_info", "uncalibrated"): (io.pub_info, uncalibrated),

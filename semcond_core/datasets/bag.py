@@ -142,7 +142,9 @@ def compressed_to_bgr8(msg: Any, reduce: int = 1) -> np.ndarray:
     """``sensor_msgs/CompressedImage`` (JPEG/PNG/...) → uint8 BGR ``(H, W, 3)`` or grey ``(H, W)``.
 
     ``reduce`` (2, 4 or 8) decodes at that fraction of the size (JPEG's scaled DCT: output pixel i
-    covers input pixels [i·f, (i+1)·f), ceil(W/f) wide; always BGR; EXIF orientation ignored, as at full size)."""
+    covers input pixels [i·f, (i+1)·f), ceil(W/f) wide; always BGR; EXIF orientation ignored, as at full size).
+    A JPEG cut short (:func:`~semcond_core.image_header.jpeg_cut_short`) is a :class:`ConversionError`
+    ``truncated``, never decoded."""
     import cv2
 
     data = msg.data
@@ -150,11 +152,15 @@ def compressed_to_bgr8(msg: Any, reduce: int = 1) -> np.ndarray:
     fmt = str(getattr(msg, "format", "")) or "unknown format"
     if buf.size == 0:
         raise ConversionError("empty", f"compressed image ({fmt}) has no data")
-    from ..image_header import compressed_image_size
+    from ..image_header import compressed_image_size, jpeg_cut_short
 
     declared = compressed_image_size(buf)  # JPEG/PNG header: refuse a huge image before decoding it
     if declared is not None:
         check_image_size(declared[0], declared[1], f"compressed image ({fmt})")
+    if jpeg_cut_short(buf):  # cv2 would decode it without an error, the missing rows grey
+        raise ConversionError("truncated", f"compressed image ({fmt}, {buf.size} bytes) is a JPEG cut short: its "
+                                           "data ends before the end-of-image marker (cut in transit or by the "
+                                           "recorder?); its missing rows would decode grey")
     flags = cv2.IMREAD_UNCHANGED if reduce == 1 else \
         {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[reduce] | \
         cv2.IMREAD_IGNORE_ORIENTATION
