@@ -132,9 +132,10 @@ def write_bag(dataset, out: str | Path, rate_hz: float = 10.0, progress: bool = 
     bag_dir.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{bag_dir.name}.partial-", dir=bag_dir.parent))
     n_gt = 0
-    writer = Writer(staging / bag_dir.name, version=Writer.VERSION_LATEST, storage_plugin=plugin)
-    writer.open()
-    try:
+    writer = None
+    try:   # a writer that cannot be made or opened (a path too long, a full disk) leaves no staging folder either
+        writer = Writer(staging / bag_dir.name, version=Writer.VERSION_LATEST, storage_plugin=plugin)
+        writer.open()
         c_info = writer.add_connection(camera_info_topic, CAMERA_INFO_TYPE, typestore=m.store)
         c_img = writer.add_connection(image_topic, IMAGE_TYPE, typestore=m.store)
         c_gt = writer.add_connection(GT_TOPIC, POSE_TYPE, typestore=m.store)
@@ -151,7 +152,8 @@ def write_bag(dataset, out: str | Path, rate_hz: float = 10.0, progress: bool = 
         writer.set_custom_data("semcond.rate_hz", f"{rate_hz:g}")
     except BaseException:
         try:
-            writer.close()
+            if writer is not None and writer.storage is not None:   # opened: close its files before removing them
+                writer.close()
         finally:
             shutil.rmtree(staging, ignore_errors=True)
         raise

@@ -319,3 +319,19 @@ def test_failed_write_leaves_no_bag_and_the_rerun_writes_it(frames, tmp_path):
     assert bag == tmp_path / "bags" / "run" and (bag / "run.mcap").is_file()
     assert summarize_bag(bag).num_images == len(frames)
     assert sorted(p.name for p in (tmp_path / "bags").iterdir()) == ["run"]
+
+
+def test_a_writer_that_cannot_open_leaves_no_staging_folder(frames, tmp_path):
+    """``writer.open()`` inside the cleanup: a bag path whose staging folder and the writer's folder in it fit in
+    PATH_MAX (4096 bytes) but not the storage file in that (``open`` makes the folder, then fails on the file) —
+    before, the staging folder `.NAME.partial-*` stayed behind."""
+    parent = tmp_path   # 3470..3569 bytes: parent + "/.NAME.partial-XXXXXXXX/NAME" < 4096 <= that + "/NAME.mcap"
+    while len(str(parent)) < 3470:
+        parent = parent / ("d" * min(200, 3570 - len(str(parent)) - 1))
+    parent.mkdir(parents=True)
+    name = "b" * 200
+    inner = parent / f".{name}.partial-12345678" / name
+    assert len(str(inner)) < 4095 < len(str(inner / f"{name}.mcap"))
+    with pytest.raises(OSError, match="too long"):
+        write_bag(frames, parent / f"{name}.mcap", progress=False)
+    assert not any(parent.iterdir()), sorted(p.name[-20:] for p in parent.iterdir())
