@@ -224,6 +224,24 @@ def _map_frame(localizer: Any) -> str:
     return "unknown"
 
 
+def publish_pose(pub_pose: Any, pub_pose_cov: Any, result: Any, frame_id: str, stamp: Any, clock: Any = None) -> bool:
+    """Publish a localized ``result`` on ``pose`` and, when it has a covariance, on ``pose_with_covariance``;
+    True when the latter went out. A localizer configured with ``covariance="none"`` has none: the topic then
+    stays silent rather than claim a made-up certainty, and the profile ``clock`` (``~/frame_status``
+    ``prof_*``) gets ``pose_cov_published`` only for a message that was sent (before, for every pose)."""
+    from . import conversions as conv
+
+    pub_pose.publish(conv.pose_stamped_msg(result.pose, frame_id, stamp))
+    if clock is not None:
+        clock.mark("pose_published")
+    if result.covariance is None:
+        return False
+    pub_pose_cov.publish(conv.pose_with_covariance_msg(result.pose, result.covariance, frame_id, stamp))
+    if clock is not None:
+        clock.mark("pose_cov_published")
+    return True
+
+
 def _make_node_class():
     """Build the Node subclass (imports rclpy only when the node is actually run)."""
     from builtin_interfaces.msg import Time
@@ -598,15 +616,7 @@ def _make_node_class():
                 timings.setdefault(k, float(v))
             if result.success and result.pose is not None:
                 frame_id = self.params["map_frame"]
-                self.pub_pose.publish(conv.pose_stamped_msg(result.pose, frame_id, frame.stamp))
-                if clock is not None:
-                    clock.mark("pose_published")
-                if result.covariance is not None:   # a localizer configured with covariance="none" has none:
-                    # pose_with_covariance then stays silent rather than claim a made-up certainty
-                    self.pub_pose_cov.publish(conv.pose_with_covariance_msg(result.pose, result.covariance,
-                                                                            frame_id, frame.stamp))
-                if clock is not None:
-                    clock.mark("pose_cov_published")
+                publish_pose(self.pub_pose, self.pub_pose_cov, result, frame_id, frame.stamp, clock)
                 if self.tf is not None:
                     child = self.params["camera_frame"] or frame.frame_id or "camera"
                     self.tf.sendTransform(conv.transform_msg(result.pose, frame_id, child, frame.stamp))

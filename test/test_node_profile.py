@@ -85,3 +85,36 @@ def test_raw_and_deserialized_images_give_identical_poses_and_profile_marks(clie
         assert float(vals["prof_before_receipt_to_callback_ms"]) >= 0.0
         assert float(vals["prof_gc_ms"]) >= 0.0 and int(vals["prof_gc_collections"]) >= 0
     assert not any(k.startswith("prof_") for vals in plain_vals for k in vals)
+
+
+def test_pose_cov_published_marks_only_a_message_that_went_out(client):
+    """A result without a covariance (a localizer configured with ``covariance="none"``) publishes ``pose`` and no
+    ``pose_with_covariance``: the profile gets ``pose_published`` and no ``pose_cov_published`` (before, both).
+    Real rclpy publishers and subscriptions; the second result, with a covariance, arrives after the first would
+    have (reliable, one publisher per topic: in order), so the first's absence is seen without waiting for it."""
+    from builtin_interfaces.msg import Time
+    from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from semcond_core.types import LocalizationResult, Pose
+    from semcond_ros.frame_clock import FrameClock
+    from semcond_ros.localizer_node import publish_pose
+
+    node, qos = client.node, QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    got: dict[str, list[int]] = {"pose": [], "cov": []}
+    sec = lambda m: int(m.header.stamp.sec)  # noqa: E731
+    node.create_subscription(PoseStamped, "/publish_pose_test/pose", lambda m: got["pose"].append(sec(m)), qos)
+    node.create_subscription(PoseWithCovarianceStamped, "/publish_pose_test/pose_cov",
+                             lambda m: got["cov"].append(sec(m)), qos)
+    pub = node.create_publisher(PoseStamped, "/publish_pose_test/pose", qos)
+    pub_cov = node.create_publisher(PoseWithCovarianceStamped, "/publish_pose_test/pose_cov", qos)
+    assert client.wait_for(lambda: pub.get_subscription_count() and pub_cov.get_subscription_count(), 30)
+    pose = Pose(np.eye(3), np.array([0.1, -0.2, 0.3]))
+    clocks = []
+    for sec_, cov in ((1, None), (2, np.eye(6) * 1e-4)):
+        clock = FrameClock()
+        sent = publish_pose(pub, pub_cov, LocalizationResult(True, pose, 100, 200, cov), "map", Time(sec=sec_), clock)
+        assert sent == (cov is not None)
+        clocks.append([name for name, _ in clock.marks])
+    assert client.wait_for(lambda: got["pose"] == [1, 2] and got["cov"] == [2], 30), got
+    assert clocks == [["pose_published"], ["pose_published", "pose_cov_published"]]
