@@ -592,6 +592,32 @@ def map_camera_for_guess(image: PosedImage, map_cameras: Sequence[Camera]) -> Po
     return replace(image, camera=same.pop()) if len(same) == 1 else image
 
 
+def report_camera_guesses(before: Sequence[PosedImage], after: Sequence[PosedImage],
+                          map_cameras: Sequence[Camera]) -> int:
+    """Log what :func:`map_camera_for_guess` did to the queries (``before`` → ``after``): one info line for those
+    that took the map's camera, one warning for those that keep the guess 1.2·max(W, H) (the map has none or
+    several cameras of their size), which the camera-fit check will then often refuse (``camera_mismatch``).
+    Returns how many keep the guess."""
+    from .camera_priors import SOURCE_DEFAULT
+
+    took = sum(a.camera is not b.camera for a, b in zip(after, before))
+    if took:
+        log.info("%d query images have neither a calibration nor an EXIF focal length: they use the map's camera of "
+                 "their size", took)
+    kept = [a for a, b in zip(after, before) if a.camera is b.camera and a.camera_prior is not None
+            and a.camera_prior.source == SOURCE_DEFAULT]
+    if kept:
+        sizes = {(im.camera.width, im.camera.height) for im in kept}
+        counts = [sum((c.width, c.height) == wh for c in set(map_cameras)) for wh in sizes]
+        why = " or ".join(w for w, hit in (("no camera", 0 in counts), ("several cameras", max(counts) > 1)) if hit)
+        log.warning("%d of %d query images (%s) keep the guessed focal length 1.2·max(W, H): no calibration, no "
+                    "EXIF focal length and the map has %s of their size; the camera-fit check will refuse many of "
+                    "them (camera_mismatch). Give the queries their intrinsics ('fx fy cx cy width height' in "
+                    "intrinsics.txt in their folder, or a calibrated dataset)", len(kept), len(after),
+                    ", ".join(f"{w}x{h}" for w, h in sorted(sizes)), why)
+    return len(kept)
+
+
 def cli_localize(args) -> int:
     """``semcond localize MAPDIR DATASET [--frames SEL] --results FILE``."""
     import sys
@@ -609,10 +635,7 @@ def cli_localize(args) -> int:
     loc = Localizer.from_map(args.map, config)
     dataset = load_dataset(args.dataset, args.frames)
     images = tuple(map_camera_for_guess(im, loc.bundle.cameras) for im in dataset.images)
-    took = sum(a.camera is not b.camera for a, b in zip(images, dataset.images))
-    if took:
-        log.info("%d query images have neither a calibration nor an EXIF focal length: they use the map's camera of "
-                 "their size", took)
+    report_camera_guesses(dataset.images, images, loc.bundle.cameras)
     dataset = replace(dataset, images=images)
     poses: dict[str, Pose] = {}
     covs: dict[str, np.ndarray] = {}

@@ -118,6 +118,38 @@ def test_map_camera_replaces_only_the_no_information_guess():
     assert map_camera_for_guess(calibrated, [mapcam]).camera == guess              # calibrated: kept
 
 
+def test_queries_that_keep_the_guess_get_one_warning(caplog):
+    """`semcond localize`'s log: queries that keep 1.2·max(W, H) (the map has none or several cameras of their size)
+    are one warning naming how many and what to do; before, nothing was said and many were refused
+    (camera_mismatch) without a hint. Calibrated, EXIF-informed or map-camera queries are not counted."""
+    import logging
+    from dataclasses import replace
+
+    from semcond_core.camera_priors import SOURCE_DEFAULT, CameraPrior, default_camera
+    from semcond_core.datasets.base import PosedImage
+    from semcond_core.localization import map_camera_for_guess, report_camera_guesses
+
+    def guessed(name, w, h):
+        cam = default_camera(w, h)
+        return PosedImage(name, cam, None, None, camera_prior=CameraPrior(cam, SOURCE_DEFAULT, False))
+
+    small, big = default_camera(640, 480, focal=500.0), default_camera(1280, 960, focal=1000.0)
+    big_twin = default_camera(1280, 960, focal=1010.0)
+    before = [guessed("a.jpg", 640, 480), guessed("b.jpg", 1280, 960), guessed("c.jpg", 1024, 768),
+              guessed("d.jpg", 1024, 768), replace(guessed("e.jpg", 1024, 768), camera_prior=None)]
+    for cams, n, why in (([small, big], 2, "no camera of"), ([small, big, big_twin], 3, "no camera or several cameras"),
+                         ([small, big, default_camera(1024, 768, focal=800.0)], 0, "")):
+        after = [map_camera_for_guess(im, cams) for im in before]
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="semcond_core.localization"):
+            assert report_camera_guesses(before, after, cams) == n
+        warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+        assert len(warnings) == (1 if n else 0), warnings
+        if n:
+            assert warnings[0].startswith(f"{n} of 5 query images") and why in warnings[0], warnings[0]
+            assert "camera_mismatch" in warnings[0] and "intrinsics.txt" in warnings[0]
+
+
 def test_localize_result_fields(smap, localizer, query):
     im, img, feats = query
     res = localizer.localize(img, im.camera)

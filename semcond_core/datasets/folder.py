@@ -40,8 +40,8 @@ def load_folder(path: str | Path, frames: str = "all") -> Dataset:
             images.append(PosedImage(im.name, prior.camera, None, im.image_path, camera_prior=prior))
     if sources:
         log.warning("folder %s has no intrinsics.txt: its cameras start from a prior (%s) that `map build` refines "
-                    "by SfM and `localize` replaces by the map's camera of the image size; add 'fx fy cx cy width "
-                    "height' to %s (or pass `map build --intrinsics FILE`) to fix them instead",
+                    "by SfM and `localize` replaces by the map's camera of the image size (if it has exactly one); "
+                    "add 'fx fy cx cy width height' to %s (or pass `map build --intrinsics FILE`) to fix them instead",
                     root, ", ".join(f"{n} images: {s if s != SOURCE_DEFAULT else 'f = 1.2·max(W, H)'}"
                                     for s, n in sorted(sources.items())), intr)
     return Dataset("folder", root, tuple(images))
