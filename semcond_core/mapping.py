@@ -32,7 +32,8 @@ from .mapbundle import (DATABASE, FEATURES, FORMAT, MAP_YAML, SFM_DIR, VERSION, 
 from .pair_chance import ChanceTestConfig, beats_chance
 from .pair_consistency import ConsistencyConfig, describe_consistency
 from .pairstore import PAIRS_FILE
-from .registration_check import WARN_REGISTERED_BELOW, RegistrationCheck, describe_registration
+from .registration_check import (WARN_POINTS_PER_IMAGE, WARN_REGISTERED_BELOW, RegistrationCheck, describe_registration,
+                                 sparse_map_warning)
 from .retrieval import retrieve, tiny_image_descriptor, topk_neighbours
 from .sfm_cameras import (camera_ids_for, camera_summary, colmap_prior_cameras, describe_camera, focal_search_cameras,
                           refined_cameras)
@@ -83,6 +84,7 @@ class MapBuildConfig:
     focal_search: FocalSearchConfig = field(default_factory=FocalSearchConfig)  # two-view check of guessed focals
     consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)  # SfM vs its pairs (pair_consistency.py)
     warn_registered_below: float = WARN_REGISTERED_BELOW  # SfM: warn when fewer images register (registration_check.py)
+    warn_points_per_image: int = WARN_POINTS_PER_IMAGE    # warn when the map has fewer 3D points per image
     ransac_seed: int = 0                 # two-view RANSAC seed (COLMAP's -1 draws one per call: pairs vary run to run)
     sfm_seed: int = 0                    # COLMAP mapper seed (-1: per-thread streams that carry over between builds
                                          # of one process: the synthetic loop's focal alternated 531 / 536 px)
@@ -112,6 +114,7 @@ class MapBuildReport:
     num_pairs_cached: int = 0       # pairs whose matches + verification came from pairs.h5
     consistency: dict | None = None  # SfM: verified pairs the reconstruction contradicts (pair_consistency.py)
     registration: dict | None = None  # SfM: how many of the images it placed (registration_check.py)
+    sparse: str | None = None         # the warning when it has too few 3D points per image (registration_check.py)
 
     def to_dict(self) -> dict:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -628,7 +631,10 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
         num_pairs=len(pairs), num_verified_pairs=len(verified), num_verified_matches=n_inl,
         num_extracted=n_extracted, num_cached=n_cached, timings_s=timings, cameras=summaries,
         frame=frame["kind"], num_pairs_cached=n_pairs_cached, consistency=consistency,
-        registration=registration)
+        registration=registration,
+        sparse=sparse_map_warning(int(rec.num_points3D()), num_reg, config.warn_points_per_image))
+    if report.sparse:
+        log.warning("%s", report.sparse)
     timings["total"] = time.perf_counter() - t_start
     meta = {
         "format": FORMAT,
@@ -724,6 +730,8 @@ def cli_map_build(args) -> int:
         sys.stdout.write(f"camera {describe_camera(cam)}\n")
     if report.registration is not None:
         sys.stdout.write(f"{describe_registration(report.registration)}\n")
+    if report.sparse:
+        sys.stdout.write(f"{report.sparse}\n")
     if report.consistency is not None:
         sys.stdout.write(f"{describe_consistency(report.consistency)}\n")
     if report.frame == FRAME_UP_TO_SCALE:

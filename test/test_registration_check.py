@@ -13,7 +13,8 @@ import pytest
 
 from semcond_core.cli import main as cli_main
 from semcond_core.mapbundle import read_map_yaml
-from semcond_core.registration_check import WARN_REGISTERED_BELOW, RegistrationCheck, describe_registration
+from semcond_core.registration_check import (WARN_REGISTERED_BELOW, RegistrationCheck, describe_registration,
+                                             sparse_map_warning)
 
 
 def test_check_by_hand():
@@ -70,6 +71,35 @@ def test_partial_sfm_map_warns_records_and_prints(folder, tmp_path, capsys, capl
     reg2 = read_map_yaml(out2)["registration"]
     assert reg2 == {"registered": 10, "images": 10, "fraction": 1.0, "warn_below": WARN_REGISTERED_BELOW,
                     "agrees": True}
-    assert "COVERS ONLY PART" not in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "COVERS ONLY PART" not in printed and "SPARSE MAP" not in printed
     assert "PARTIAL" not in describe_frame(read_map_yaml(out2))
     assert not any("SfM registered only" in r.getMessage() for r in caplog.records)
+
+
+def test_sparse_map_warning_by_hand():
+    line = sparse_map_warning(3, 6)          # the 7-Scenes stairs sample's map: 3 points, 6 images
+    assert line.startswith("SPARSE MAP: 3 3D points for 6 images (0.5 an image, warning below 20)")
+    assert sparse_map_warning(6450, 45) is None and sparse_map_warning(119, 6) is not None     # the bound: 20 × 6
+    assert sparse_map_warning(120, 6) is None and sparse_map_warning(0, 0) is None
+
+
+def test_a_sparse_map_warns_in_the_build_report_and_log(caplog, tmp_path):
+    """A real build (known poses, the tests' 320×240 scene): its map has ~100–400 points an image, so it warns
+    only when asked for more than it has; the report carries the line that ``map build`` prints."""
+    import ros_utils
+
+    from semcond_core.mapbundle import MethodSettings
+    from semcond_core.mapping import MapBuildConfig, build_map
+
+    settings = MethodSettings(name="conditioned", max_keypoints=256, reasoning=False)
+    method = settings.build(device="cpu")
+    train = ros_utils.scene("train")
+    report = build_map(train, tmp_path / "ok", method, MapBuildConfig(settings=settings, progress=False))
+    assert report.sparse is None and report.num_points >= 20 * report.num_registered
+    demanding = report.num_points // report.num_registered + 1
+    with caplog.at_level(logging.WARNING, logger="semcond_core.mapping"):
+        sparse = build_map(train, tmp_path / "sparse", method,
+                           MapBuildConfig(settings=settings, progress=False, warn_points_per_image=demanding))
+    assert sparse.sparse is not None and sparse.sparse.startswith(f"SPARSE MAP: {sparse.num_points} 3D points for ")
+    assert any("SPARSE MAP" in r.getMessage() for r in caplog.records)
