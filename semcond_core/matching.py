@@ -57,7 +57,8 @@ spin-waiting, see :func:`match_kernels.passive_wait`); NaN/inf rows or a float32
 problems of at most ``TINY_EXACT_MAX_ENTRIES`` similarities run the exact float64 path; ``screen_f32``
 (:func:`_screen_core`) is kept for explicit use; problems of at most ``SMALL_EXACT_MAX_ENTRIES`` run the
 exact float64 path (below that the fast path's fixed bookkeeping costs more than it saves); larger ones the
-fast path with a bf16 first stage on CPUs with AMX (bf16 GEMMs beat int8 VNNI there) and int8 elsewhere;
+fast path with a bf16 first stage on CPUs with AMX (bf16 GEMMs beat int8 VNNI there), int8 on CPUs with VNNI
+and fp32 on the others (int8 GEMMs without VNNI were 20× slower than fp32, :func:`cpu_first_stage`);
 CUDA uses fp32. The crossover ``small_f32`` → fast path at 1024² entries is measured (the constant's
 comment); ``bench matching``'s ``size_sweep`` times the default against the naive fp32 GEMM at 64–4096
 keypoints, square and unequal, on both descriptor sizes.
@@ -538,13 +539,24 @@ def auto_path(n0: int, n1: int, segments: int, device: torch.device | str = "cpu
     return f"fast_{_resolve_approx('auto', dev)}"
 
 
+def cpu_first_stage(flags: frozenset[str]) -> str:
+    """The fast path's first stage for a CPU with these ``/proc/cpuinfo`` flags: bf16 with AMX (its bf16 GEMMs beat
+    int8 VNNI there, measured), int8 with VNNI (AVX-512 or AVX), else fp32. Without VNNI int8 GEMMs are emulated:
+    measured on a 2-core AMD EPYC Zen 3 (AVX2 only, session 13), 1024 × 5000 keypoints, int8 1242 ms, bf16 385 ms,
+    fp32 62 ms (the node answered in 915 ms instead of ~130)."""
+    if "amx_bf16" in flags:
+        return "bf16"
+    if "avx512_vnni" in flags or "avx_vnni" in flags:
+        return "int8"
+    return "fp32"
+
+
 def _resolve_approx(approx: str, dev: torch.device) -> str:
-    """"auto": bf16 first stage on CPUs with AMX (its bf16 GEMMs beat int8 VNNI there, measured), int8
-    elsewhere on CPU, fp32 on CUDA."""
+    """"auto": :func:`cpu_first_stage` on CPU, fp32 on CUDA."""
     if approx == "auto" or dev.type != "cpu":
         if dev.type != "cpu":
             return "fp32"
-        return "bf16" if "amx_bf16" in _cpu_flags() else "int8"
+        return cpu_first_stage(_cpu_flags())
     return approx
 
 

@@ -339,7 +339,7 @@ def test_huge_finite_values_are_not_mistaken_for_nan():
 def test_auto_path_by_size_and_cpu(monkeypatch):
     """"auto" on CPU: small problems go to the exact path (or, with numba, single pairs up to 1536² to the
     float32 screen), larger ones to the fast path with the first stage this CPU does best (bf16 with AMX,
-    else int8); results equal the definition either way."""
+    int8 with VNNI, else fp32); results equal the definition either way."""
     import semcond_core.matching as mm
 
     rng = np.random.default_rng(11)
@@ -356,10 +356,22 @@ def test_auto_path_by_size_and_cpu(monkeypatch):
     assert_same(mnn_match(*small), mnn_reference(*small))
     assert used == []                                     # 200 × 180: exact (or the float32 screen)
     assert_same(mnn_match(*big), mnn_reference(*big))
-    want = "bf16" if "amx_bf16" in mm._cpu_flags() else "int8"
+    want = mm.cpu_first_stage(mm._cpu_flags())
     assert used == [want]
     assert_same(mnn_match(*small, config=MatcherConfig(approx="fp32")), mnn_reference(*small))
     assert used == [want, "fp32"]                         # an explicit first stage is always honoured
+
+
+def test_cpu_first_stage_by_flags():
+    """int8 GEMMs only where VNNI makes them fast: without it (AVX2 only, e.g. AMD Zen 3) they were 20× slower
+    than fp32, so such a CPU gets fp32."""
+    import semcond_core.matching as mm
+
+    assert mm.cpu_first_stage(frozenset({"avx2", "avx512f", "avx512_vnni", "amx_bf16", "amx_tile"})) == "bf16"
+    assert mm.cpu_first_stage(frozenset({"avx2", "avx512f", "avx512_vnni", "avx512_bf16"})) == "int8"   # Zen 4
+    assert mm.cpu_first_stage(frozenset({"avx2", "avx_vnni"})) == "int8"                                # Alder Lake
+    assert mm.cpu_first_stage(frozenset({"avx2", "fma", "f16c"})) == "fp32"                              # Zen 3
+    assert mm.cpu_first_stage(frozenset()) == "fp32"
 
 
 def test_config_device_moves_numpy_inputs():
