@@ -140,7 +140,7 @@ def test_small_path_is_exact_and_chosen_by_size(monkeypatch, n0, n1, path):
     assert calls == [1]
     assert_same(mnn_match(t0, t1, s0, s1, MatcherConfig(mode="texture")), mnn_reference(t0, t1, mode="texture"))
     monkeypatch.setattr(mk, "available", lambda: False)
-    assert mm.auto_path(n0, n1, 1) in ("exact", "fast_bf16", "fast_int8")
+    assert mm.auto_path(n0, n1, 1) in ("exact", "fast_bf16", "fast_int8", "fast_fp32")
     assert_same(mnn_match(t0, t1, s0, s1), mnn_reference(t0, t1, s0, s1))
     assert calls == [1, 1]                                    # (the texture-only call above)
 
