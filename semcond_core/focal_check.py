@@ -7,8 +7,8 @@ right — claims millimetres. Measured on the synthetic room (f = 525 px): a foc
 every pose ~0.3 m off at NEES ~2·10⁴, 46 % too long (the 1.2·max guess) ~0.95 m.
 
 The inliers say so themselves: refined with the focal length free (Gauss–Newton, Cauchy loss, from the
-accepted pose; ~1 ms at 400–800 inliers when the camera fits, 3–4 ms when it is 15 % off and more steps are
-needed), they put it at ``f̂``. When ``f̂`` differs from the camera's ``f`` by more than ``max_deviation``
+accepted pose; timed on the tests' synthetic problems: ~1 ms at 400–800 inliers when the camera fits, 3–4 ms
+when it is 15 % off and more steps are needed), they put it at ``f̂``. When ``f̂`` differs from the camera's ``f`` by more than ``max_deviation``
 *and* by more than ``min_sigmas`` standard deviations of its estimate (so a view that does not determine
 the focal length — narrow field of view, few or planar points — is never refused for it), the pose is
 refused as ``camera_mismatch``: the camera does not fit the image. A pose we publish must be right.
@@ -18,7 +18,7 @@ focal-exact covariance), and where the view does not determine the focal length 
 published covariance does not take the focal length as exact: :func:`focal_uncertainty` takes it to be right to
 ``prior_sigma`` (2 % by default) and adds what the inliers and that prior together move the pose (the ``shift``,
 as ``shift shiftᵀ``) and what the focal length's remaining uncertainty adds to the pose covariance
-(:meth:`CameraFit.inflate`). Both come from the check's own first linearization (~0.2 ms more).
+(:meth:`CameraFit.inflate`). Both come from the check's own first linearization (two 7 × 7 solves more).
 """
 from __future__ import annotations
 

@@ -542,8 +542,8 @@ def auto_path(n0: int, n1: int, segments: int, device: torch.device | str = "cpu
 def cpu_first_stage(flags: frozenset[str]) -> str:
     """The fast path's first stage for a CPU with these ``/proc/cpuinfo`` flags: bf16 with AMX (its bf16 GEMMs beat
     int8 VNNI there, measured), int8 with VNNI (AVX-512 or AVX), else fp32. Without VNNI int8 GEMMs are emulated:
-    measured on a 2-core AMD EPYC Zen 3 (AVX2 only, session 13), 1024 × 5000 keypoints, int8 1242 ms, bf16 385 ms,
-    fp32 62 ms (the node answered in 915 ms instead of ~130)."""
+    on a 2-core AMD EPYC Zen 3 (AVX2 only; ``bench matching --quick``, README) the fast path at 2048 keypoints took
+    int8 360 ms, bf16 250 ms, fp32 31 ms, and the node answered in 915 ms instead of ~110."""
     if "amx_bf16" in flags:
         return "bf16"
     if "avx512_vnni" in flags or "avx_vnni" in flags:
