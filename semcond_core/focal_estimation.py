@@ -99,7 +99,7 @@ def two_view_focal_estimates(geometries: Mapping[tuple[int, int], object], camer
     return out
 
 
-def focal_check(sfm_focal: float, estimate: FocalEstimate, tolerance: float) -> dict:
+def two_view_focal_agreement(sfm_focal: float, estimate: FocalEstimate, tolerance: float) -> dict:
     """The ``map.yaml`` record comparing SfM's focal length with the two-view estimate."""
     rel = float(sfm_focal) / estimate.focal - 1.0
     return {**estimate.to_dict(), "sfm_vs_two_view": round(rel, 4),

@@ -24,7 +24,7 @@ import numpy as np
 from .alignment import FRAME_ALIGNED, FRAME_DATASET, FRAME_UP_TO_SCALE, frame_record, umeyama  # noqa: F401
 from .errors import DatasetError, InputError, MapError
 from .feature_writer import FeatureWriter
-from .focal_estimation import FocalSearchConfig, focal_check, two_view_focal_estimates
+from .focal_estimation import FocalSearchConfig, two_view_focal_agreement, two_view_focal_estimates
 from .known_pose_triangulation import write_point3D_ids
 from .mapbundle import (DATABASE, FEATURES, FORMAT, MAP_YAML, SFM_DIR, VERSION, FeatureStore, MapBundle,
                         MethodSettings, camera_to_pycolmap, discard_unreadable_cache, file_records, identity_diff,
@@ -601,7 +601,7 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
     else:
         frame = frame_record(FRAME_ALIGNED, fit, f"{dataset.kind}:{dataset.root}") if fit is not None \
             else frame_record(FRAME_UP_TO_SCALE)
-    checks = {cid: focal_check(c.K[0, 0], two_view[cid], config.focal_search.check_tolerance)
+    checks = {cid: two_view_focal_agreement(c.K[0, 0], two_view[cid], config.focal_search.check_tolerance)
               for cid, c in map_cams.items() if cid in two_view and mode == "sfm"}
     for cid, chk in checks.items():
         if not chk["agrees"]:

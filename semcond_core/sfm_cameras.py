@@ -80,8 +80,9 @@ def refined_cameras(rec, cams: Sequence[BuildCamera]) -> dict[int, Camera]:
 def camera_summary(cid: int, camera: Camera, build: BuildCamera, two_view: dict | None = None,
                    calibration: dict | None = None) -> dict:
     """The ``map.yaml`` camera entry: id, model, size, params (+ how it was obtained: for an estimated camera
-    its prior and the two-view focal-length check of :func:`~semcond_core.focal_estimation.focal_check`, for a
-    calibrated one where the ``calibration`` came from)."""
+    its prior and the two-view focal-length check of
+    :func:`~semcond_core.focal_estimation.two_view_focal_agreement`, for a calibrated one where the
+    ``calibration`` came from)."""
     d = {"id": int(cid), **camera.to_dict(), "intrinsics": ESTIMATED if build.estimated else FIXED}
     if build.prior is not None:
         d["prior"] = {"source": build.prior.source, "params": list(build.camera.params)}

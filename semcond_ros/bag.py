@@ -14,8 +14,11 @@ either spelling.
 """
 from __future__ import annotations
 
+import glob
 import logging
+import os
 import shutil
+import socket
 import struct
 import tempfile
 from dataclasses import dataclass, field
@@ -109,6 +112,39 @@ class _Msgs:
         return bytes(self.store.serialize_cdr(msg, msg.__msgtype__))
 
 
+def staging_prefix(name: str, pid: int | None = None, host: str | None = None) -> str:
+    """The name of a bag's staging folder before ``mkdtemp``'s random part: ``.NAME.partial-PID@HOST.`` — the
+    writing process and its host, so that a later write can tell a folder left by a killed write from a live one."""
+    return f".{name}.partial-{os.getpid() if pid is None else pid}@{host or socket.gethostname()}."
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:      # another user's process
+        return True
+    return True
+
+
+def remove_stale_staging(bag_dir: Path) -> list[Path]:
+    """Remove the staging folders of ``bag_dir`` that a write on this host left when it was killed (SIGKILL, power
+    loss: no cleanup ran) and whose process is gone; a live write's folder, another host's (a shared disk) and a
+    folder of the older, pid-less name are left alone. Returns what was removed."""
+    head, host = f".{bag_dir.name}.partial-", socket.gethostname()
+    removed = []
+    for p in bag_dir.parent.glob(f"{glob.escape(head)}*@*"):
+        pid, _, rest = p.name[len(head):].partition("@")
+        if not (pid.isdigit() and p.is_dir() and rest.rpartition(".")[0] == host) or _alive(int(pid)):
+            continue
+        shutil.rmtree(p, ignore_errors=True)
+        log.warning("removed %s: the staging folder of a bag write (pid %s) that was killed before it finished",
+                    p, pid)
+        removed.append(p)
+    return removed
+
+
 def write_bag(dataset, out: str | Path, rate_hz: float = 10.0, progress: bool = True,
               image_topic: str = DEFAULT_IMAGE_TOPIC, camera_info_topic: str = DEFAULT_CAMERA_INFO_TOPIC) -> Path:
     """Write ``dataset`` (a :class:`~semcond_core.datasets.Dataset`) to a bag; returns the bag directory.
@@ -116,7 +152,9 @@ def write_bag(dataset, out: str | Path, rate_hz: float = 10.0, progress: bool = 
     Refuses to overwrite an existing bag. Frames keep the dataset's order. The bag is written in a hidden
     staging folder next to it and moved in place only when complete: a write that fails (an unreadable frame)
     or is interrupted leaves no bag behind (before, a valid-looking bag of the frames written so far, which
-    ``bag eval`` scored as if complete and which made the rerun refuse with "exists already").
+    ``bag eval`` scored as if complete and which made the rerun refuse with "exists already"). A staging folder
+    left by a killed write (no cleanup runs on SIGKILL) is removed by the next write of the same bag
+    (:func:`remove_stale_staging`).
     """
     from rosbags.rosbag2 import StoragePlugin, Writer
     from tqdm import tqdm
@@ -130,7 +168,8 @@ def write_bag(dataset, out: str | Path, rate_hz: float = 10.0, progress: bool = 
     m = _Msgs()
     plugin = StoragePlugin.SQLITE3 if storage == "sqlite3" else StoragePlugin.MCAP
     bag_dir.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{bag_dir.name}.partial-", dir=bag_dir.parent))
+    remove_stale_staging(bag_dir)
+    staging = Path(tempfile.mkdtemp(prefix=staging_prefix(bag_dir.name), dir=bag_dir.parent))
     n_gt = 0
     writer = None
     try:   # a writer that cannot be made or opened (a path too long, a full disk) leaves no staging folder either

@@ -18,7 +18,7 @@ from semcond_core.datasets import load_dataset  # noqa: E402
 from semcond_core.datasets.bag import (GT_TOPIC, camera_from_info, image_to_bgr8, pose_from_ros,  # noqa: E402
                                        resolve_bag_path, stamp_name, stamp_to_ns)
 from semcond_core.errors import DatasetError, InputError, MapError  # noqa: E402
-from semcond_ros.bag import T0_NS, read_bag_messages, summarize_bag, write_bag  # noqa: E402
+from semcond_ros.bag import T0_NS, read_bag_messages, staging_prefix, summarize_bag, write_bag  # noqa: E402
 
 IMAGE_TOPIC, INFO_TOPIC = "/camera/image_raw", "/camera/camera_info"
 
@@ -325,13 +325,43 @@ def test_a_writer_that_cannot_open_leaves_no_staging_folder(frames, tmp_path):
     """``writer.open()`` inside the cleanup: a bag path whose staging folder and the writer's folder in it fit in
     PATH_MAX (4096 bytes) but not the storage file in that (``open`` makes the folder, then fails on the file) —
     before, the staging folder `.NAME.partial-*` stayed behind."""
-    parent = tmp_path   # 3470..3569 bytes: parent + "/.NAME.partial-XXXXXXXX/NAME" < 4096 <= that + "/NAME.mcap"
-    while len(str(parent)) < 3470:
-        parent = parent / ("d" * min(200, 3570 - len(str(parent)) - 1))
-    parent.mkdir(parents=True)
     name = "b" * 200
-    inner = parent / f".{name}.partial-12345678" / name
+    staging = staging_prefix(name) + "12345678"      # mkdtemp's random part: 8 characters
+    low = 4095 - len(f"/{staging}/{name}")           # parent + "/STAGING/NAME" < 4096 <= that + "/NAME.mcap"
+    parent = tmp_path
+    while len(str(parent)) < low - 99:
+        parent = parent / ("d" * min(200, low - len(str(parent)) - 2))
+    parent.mkdir(parents=True)
+    inner = parent / staging / name
     assert len(str(inner)) < 4095 < len(str(inner / f"{name}.mcap"))
     with pytest.raises(OSError, match="too long"):
         write_bag(frames, parent / f"{name}.mcap", progress=False)
     assert not any(parent.iterdir()), sorted(p.name[-20:] for p in parent.iterdir())
+
+
+def test_the_next_write_removes_the_staging_folder_of_a_killed_write(frames, tmp_path):
+    """SIGKILL runs no cleanup, so a killed write left `.NAME.partial-*` next to the bag for good (before: remove it
+    by hand). Now the folder names the writer's pid and host, and the next write of that bag removes it when that
+    process is gone — not a live write's folder, not another host's (a shared disk), not an older pid-less one."""
+    import socket
+    import subprocess
+    import sys
+
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    out = tmp_path / "bags" / "run.mcap"
+    (tmp_path / "bags").mkdir()
+    host = socket.gethostname()
+    left = {k: tmp_path / "bags" / (staging_prefix("run", pid, h) + "abcd1234")
+            for k, pid, h in (("killed", gone.pid, host), ("live", os.getpid(), host), ("other_host", gone.pid,
+                              host + "-elsewhere"))}
+    left["old_name"] = tmp_path / "bags" / ".run.partial-abcd1234"
+    for p in left.values():
+        (p / "run").mkdir(parents=True)
+        (p / "run" / "run.mcap").write_bytes(b"half a bag")
+    bag = write_bag(frames, out, progress=False)
+    assert summarize_bag(bag).num_images == len(frames)
+    assert not left["killed"].exists()
+    assert all(left[k].is_dir() for k in ("live", "other_host", "old_name"))
+    assert sorted(p.name for p in (tmp_path / "bags").iterdir()) == sorted([p.name for k, p in left.items()
+                                                                           if k != "killed"] + ["run"])

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from semcond_core.camera_priors import CameraPrior, default_camera
-from semcond_core.focal_estimation import (FocalSearchConfig, essential_costs, estimate_shared_focal, focal_check,
-                                           two_view_focal_estimates)
+from semcond_core.focal_estimation import (FocalSearchConfig, essential_costs, estimate_shared_focal,
+                                           two_view_focal_agreement, two_view_focal_estimates)
 from semcond_core.sfm_cameras import BuildCamera, camera_summary, describe_camera, focal_search_cameras
 
 W, H, F_TRUE = 640, 480, 700.0
@@ -101,8 +101,8 @@ def test_only_pairs_of_one_guessed_camera_count():
 
 def test_focal_check_and_camera_line():
     est = estimate_shared_focal(_exact_fundamentals(6), W, H, PP)
-    good = focal_check(F_TRUE * 1.05, est, 0.15)
-    bad = focal_check(F_TRUE * 1.6, est, 0.15)
+    good = two_view_focal_agreement(F_TRUE * 1.05, est, 0.15)
+    bad = two_view_focal_agreement(F_TRUE * 1.6, est, 0.15)
     assert good["agrees"] and not bad["agrees"] and bad["sfm_vs_two_view"] == pytest.approx(0.6, abs=0.01)
     prior = CameraPrior(default_camera(W, H), "default", False)
     build = BuildCamera(default_camera(W, H), prior)
