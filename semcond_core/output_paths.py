@@ -20,8 +20,8 @@ BAG = "bag"   # a directory named as ``bag write --out`` takes it: ``NAME.mcap``
 
 def check_output(path: str | os.PathLike, flag: str, kind: str) -> None:
     """Raise :class:`InputError` naming ``flag`` when ``path`` cannot be created as a ``kind`` (``FILE``,
-    ``DIRECTORY`` or ``BAG``): it exists as the other kind, a parent is a file, or the nearest existing folder is
-    not writable. Missing parent folders are fine (the commands create them)."""
+    ``DIRECTORY`` or ``BAG``): it exists as the other kind, an existing file is read-only, a parent is a file, or the
+    nearest existing folder is not writable. Missing parent folders are fine (the commands create them)."""
     p = Path(path).expanduser()
     if kind == BAG:   # the directory the bag is written to, not the name given (a file NAME.mcap is no obstacle)
         from .datasets.bag import bag_dir_and_storage
@@ -32,6 +32,9 @@ def check_output(path: str | os.PathLike, flag: str, kind: str) -> None:
                              "another path or remove the file")
     if kind == FILE and p.is_dir():
         raise InputError(f"{flag} {path} is a directory, not a file; give a file path (inside it, or elsewhere)")
+    if kind == FILE and p.is_file() and not os.access(p, os.W_OK):
+        raise InputError(f"{flag} {path} exists and is read-only (permission denied); choose another path or make "
+                         "it writable")
     if kind == DIRECTORY and p.exists() and not p.is_dir():
         raise InputError(f"{flag} {path} is a file, not a directory; give a directory (it is created) or remove "
                          "the file")

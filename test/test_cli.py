@@ -1,6 +1,8 @@
 """The `semcond` command: every subcommand is listed, and errors are one line with exit status 2."""
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -101,3 +103,20 @@ def test_reasoning_options_with_another_method_are_refused(argv, flags, tmp_path
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert proc.stderr.startswith(f"semcond: error: {flags} to --method conditioned; --method "), proc.stderr
     assert not (tmp_path / "m").exists()
+
+
+def test_a_read_only_results_file_is_refused_before_any_work(tmp_path, monkeypatch):
+    """An existing results file the user cannot write (``os.access`` says so: as root every file is writable, so the
+    check is exercised with the answer it gets for another user) was found only after every frame was localized."""
+    from semcond_core import output_paths
+    from semcond_core.errors import InputError
+
+    ro = tmp_path / "results.txt"
+    ro.write_text("old results\n")
+    real = os.access
+    monkeypatch.setattr(output_paths.os, "access",
+                        lambda p, mode: False if Path(p) == ro and mode & os.W_OK else real(p, mode))
+    with pytest.raises(InputError, match=r"^--results .*results.txt exists and is read-only"):
+        output_paths.check_output(ro, "--results", output_paths.FILE)
+    output_paths.check_output(tmp_path / "new.txt", "--results", output_paths.FILE)   # a new file in the folder: fine
+    assert ro.read_text() == "old results\n"
