@@ -58,9 +58,11 @@ VARIANTS: dict[str, VerificationConfig] = {
     "no-expansion": VerificationConfig(expand_images=0),               # … + the distinct-points second pass
     "no-focal-check": VerificationConfig(focal=FocalCheckConfig(max_deviation=None)),  # the default of session 11
     "focal-exact-covariance": VerificationConfig(focal=FocalCheckConfig(prior_sigma=None)),  # session 12's default
+    "no-parallax": VerificationConfig(min_parallax_deg=None),          # session 13's default
     "default": VerificationConfig(),                                   # … + a retry with 5 covisible images more,
                                                                        # the camera-fit check (session 12), the focal
-                                                                       # length's uncertainty in the covariance (13)
+                                                                       # length's uncertainty in the covariance (13),
+                                                                       # the inliers' parallax (14)
     "focal-prior0.01": VerificationConfig(focal=FocalCheckConfig(prior_sigma=0.01)),
     "focal-prior0.05": VerificationConfig(focal=FocalCheckConfig(prior_sigma=0.05)),
     "expand10": VerificationConfig(expand_images=10),

@@ -375,13 +375,14 @@ class Localizer:
                     timings["prior_source"] = (time.perf_counter() - t_prior) * 1e3
             if verdict.accepted and verdict.q is not None:   # another hypothesis won: its own solution
                 merged_cov.clear()
-                pose, q = verdict.pose, verdict.q
-                p2d, p3d = features.keypoints[q].astype(np.float64), self.bundle.points_xyz(verdict.pids)
+                pose, q, pids = verdict.pose, verdict.q, verdict.pids
+                p2d, p3d = features.keypoints[q].astype(np.float64), self.bundle.points_xyz(pids)
                 inl = np.ones(len(q), bool)
                 n_inl = len(q)
                 want_cov = False
             if verdict.accepted:
-                verdict_reason, fit = self.verifier.sanity(pose, p2d[inl], p3d[inl], camera)
+                parallax = self.bundle.parallax_deg(pids[inl]) if vcfg.min_parallax_deg is not None else None
+                verdict_reason, fit = self.verifier.sanity(pose, p2d[inl], p3d[inl], camera, parallax=parallax)
             else:
                 verdict_reason = verdict.reason
             timings["verify"] = (time.perf_counter() - t) * 1e3 + pre_ms - idle_ms[0]

@@ -420,6 +420,7 @@ class MapBundle:
         self._point_ids = pids
         self._point_xyz = (np.array([rec.points3D[int(p)].xyz for p in pids], dtype=np.float64).reshape(-1, 3))
         self._covis: list[list[tuple[int, int]]] | None = None
+        self._parallax: np.ndarray | None = None    # per 3D point (``_point_ids`` order), degrees
         self._global: np.ndarray | None = None
 
     # ---- loading
@@ -544,13 +545,29 @@ class MapBundle:
 
     def points_xyz(self, point_ids: np.ndarray) -> np.ndarray:
         """(M, 3) world coordinates of 3D point ids (NaN for −1 or unknown ids)."""
-        ids = np.asarray(point_ids, np.int64).ravel()
-        out = np.full((len(ids), 3), np.nan)
-        if len(self._point_ids) == 0 or len(ids) == 0:
-            return out
-        pos = np.clip(np.searchsorted(self._point_ids, ids), 0, len(self._point_ids) - 1)
-        ok = (ids >= 0) & (self._point_ids[pos] == ids)
+        pos, ok = self._point_rows(point_ids)
+        out = np.full((len(ok), 3), np.nan)
         out[ok] = self._point_xyz[pos[ok]]
+        return out
+
+    def _point_rows(self, point_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(row in ``_point_ids``, known) per 3D point id (row 0 where unknown)."""
+        ids = np.asarray(point_ids, np.int64).ravel()
+        if len(self._point_ids) == 0:
+            return np.zeros(len(ids), np.int64), np.zeros(len(ids), bool)
+        pos = np.clip(np.searchsorted(self._point_ids, ids), 0, len(self._point_ids) - 1)
+        return pos, (ids >= 0) & (self._point_ids[pos] == ids)
+
+    def parallax_deg(self, point_ids: np.ndarray) -> np.ndarray:
+        """(M,) parallax in degrees of 3D point ids — the angle between the rays of the map images that observe the
+        point (:mod:`semcond_core.parallax`; NaN for −1 or unknown ids). Computed for the whole map on first use."""
+        if self._parallax is None:
+            from .parallax import track_parallax
+
+            self._parallax = track_parallax(self.reconstruction, self.image_ids)[1]
+        pos, ok = self._point_rows(point_ids)
+        out = np.full(len(ok), np.nan)
+        out[ok] = self._parallax[pos[ok]]
         return out
 
     def points3D(self, i: int) -> np.ndarray:

@@ -32,8 +32,9 @@ the wrong one with many inliers. The stages here, each switchable in :class:`Ver
   images, the covisible neighbours of the best retrieved (:func:`semcond_core.retrieval.covisible_expansion`).
 * **geometric sanity** of the winner — inlier spread over the image (``min_spread``, share of a
   4×4 grid of cells holding an inlier), median reprojection residual (``max_median_residual_px``),
-  and viewing-direction consistency with the map images whose points are inliers
-  (``max_view_angle_deg``).
+  viewing-direction consistency with the map images whose points are inliers
+  (``max_view_angle_deg``), and the parallax of the inliers' map points (``min_parallax_deg``, on by default:
+  points seen from nearly one direction do not fix their depths, so neither the pose; :mod:`semcond_core.parallax`).
 * **camera fit** of the winner — its inliers refined with the focal length free must put it within
   ``focal.max_deviation`` of the camera's, unless they do not determine it (``focal.min_sigmas``); else
   ``camera_mismatch`` (:mod:`semcond_core.focal_check`): a wrong CameraInfo focal length moves the pose, not
@@ -80,7 +81,7 @@ log = logging.getLogger(__name__)
 
 #: the first word of every refusal reason (counted per kind in the node's diagnostics)
 REFUSAL_KINDS = ("ambiguous", "low_distinctiveness", "low_spread", "high_residual", "view_direction",
-                 "camera_mismatch", "degenerate")
+                 "low_parallax", "camera_mismatch", "degenerate")
 
 
 @dataclass(frozen=True)
@@ -123,6 +124,8 @@ class VerificationConfig:
     min_spread: float = 0.0               # share of 4×4 image cells holding an inlier; 0 = off
     max_median_residual_px: float | None = None
     max_view_angle_deg: float | None = None
+    min_parallax_deg: float | None = 5.0  # the median parallax of the inliers' map points (semcond_core.parallax)
+                                          # must reach this: below, their depths do not determine the pose (None: off)
     focal: FocalCheckConfig = FocalCheckConfig()   # the inliers' own focal length must fit the camera's
                                           # (camera_mismatch, semcond_core.focal_check; max_deviation=None: off)
     # covariance
@@ -669,10 +672,17 @@ class Verifier:
         return small > 0 and len(a.rows & b.rows) >= self.config.agree_overlap * small
 
     def sanity(self, pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Camera,
-               map_dirs: np.ndarray | None = None) -> tuple[str, CameraFit]:
+               map_dirs: np.ndarray | None = None, parallax: np.ndarray | None = None) -> tuple[str, CameraFit]:
         """Geometric sanity of an accepted pose on its inliers: ('' when fine, else a refusal reason; the camera
-        fit, whose :meth:`~semcond_core.focal_check.CameraFit.inflate` gives the published covariance)."""
+        fit, whose :meth:`~semcond_core.focal_check.CameraFit.inflate` gives the published covariance).
+        ``parallax``: per inlier, the parallax (degrees) of its map point (:meth:`MapBundle.parallax_deg`)."""
         cfg = self.config
+        if cfg.min_parallax_deg is not None and parallax is not None and len(parallax):
+            med = float(np.nanmedian(parallax)) if np.any(np.isfinite(parallax)) else 0.0
+            if med < cfg.min_parallax_deg:
+                return (f"low_parallax: the inliers' map points were each seen from nearly one direction (median "
+                        f"{med:.1f} deg between their map views, < {cfg.min_parallax_deg:g}): their depths, and the "
+                        "pose, are not determined; map this place from more viewpoints", CameraFit())
         if cfg.min_spread > 0:
             sp = spread(p2d, camera)
             if sp < cfg.min_spread:

@@ -400,6 +400,8 @@ def _make_node_class():
                     self.localizer.prepare_matching(WARMUP_PRELOAD_MAX)  # the matcher's per-image state
                 if self.params["verify"] and hasattr(self.localizer, "map_points"):
                     self.localizer.map_points()  # the whole-map index of the verification, once
+                if self.params["verify"] and hasattr(bundle, "parallax_deg"):
+                    bundle.parallax_deg(np.zeros(0, np.int64))  # the map points' parallax (low_parallax), once
                 if cam is not None and hasattr(self.localizer, "localize_features"):
                     self.localizer.localize_features(feats, cam)  # first-call costs of matching and PnP
             except Exception as err:  # a warm-up failure is not fatal; real frames will report it

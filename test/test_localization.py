@@ -415,3 +415,37 @@ def test_pnp_with_opencv_distortion():
     p = pose_from_rigid3d(ret["cam_from_world"])
     assert ret["num_inliers"] == len(uv)
     assert np.linalg.norm(p.center - gt.center) < 1e-6 and _rot_err_deg(p.R @ gt.R.T) < 1e-5
+
+
+def test_map_parallax_is_the_tracks_own(smap, localizer):
+    """``MapBundle.parallax_deg`` against the brute-force largest angle between the observing cameras' rays of
+    every point of the session's map; NaN for an unknown id."""
+    b = localizer.bundle
+    rec = b.reconstruction
+    ids = np.array(sorted(rec.points3D.keys()), np.int64)
+    got = b.parallax_deg(np.r_[ids, -1, ids.max() + 1])
+    assert np.isnan(got[-2:]).all()
+    exact = []
+    for pid in ids:
+        pt = rec.points3D[int(pid)]
+        c = np.array([rec.images[el.image_id].projection_center() for el in pt.track.elements]) - pt.xyz
+        c /= np.linalg.norm(c, axis=1, keepdims=True)
+        exact.append(math.degrees(math.acos(np.clip((c @ c.T).min(), -1, 1))))
+    exact = np.array(exact)
+    assert got[:-2] == pytest.approx(exact, abs=1e-6)
+    assert np.median(exact) > 5.0      # the synthetic room is mapped from many viewpoints
+
+
+def test_a_pose_on_points_seen_from_one_direction_is_refused(localizer, query):
+    """Through the localizer, on the real map: a query whose inliers' median parallax is below the bound is refused
+    as ``low_parallax`` (with the bound above this map's values) and published with the default bound."""
+    from dataclasses import replace
+
+    from semcond_core.verification import VerificationConfig
+
+    im, _, feats = query
+    assert localizer.localize_features(feats, im.camera).success
+    strict = Localizer(localizer.bundle, localizer.method,
+                       replace(localizer.config, verification=VerificationConfig(min_parallax_deg=90.0)))
+    res = strict.localize_features(feats, im.camera)
+    assert not res.success and res.pose is None and res.reason.startswith("low_parallax"), res.reason
