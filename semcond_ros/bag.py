@@ -121,7 +121,7 @@ def staging_prefix(name: str, pid: int | None = None, host: str | None = None) -
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
-    except ProcessLookupError:
+    except (ProcessLookupError, OverflowError):   # gone, or a number no process can have
         return False
     except PermissionError:      # another user's process
         return True
@@ -136,9 +136,16 @@ def remove_stale_staging(bag_dir: Path) -> list[Path]:
     removed = []
     for p in bag_dir.parent.glob(f"{glob.escape(head)}*@*"):
         pid, _, rest = p.name[len(head):].partition("@")
-        if not (pid.isdigit() and p.is_dir() and rest.rpartition(".")[0] == host) or _alive(int(pid)):
+        if not (pid.isascii() and pid.isdecimal() and p.is_dir() and rest.rpartition(".")[0] == host) \
+                or _alive(int(pid)):
             continue
-        shutil.rmtree(p, ignore_errors=True)
+        try:
+            shutil.rmtree(p)
+        except OSError as err:   # another user's folder, an immutable file: say so, do not claim it was removed
+            if os.path.lexists(p):   # (gone anyway: a concurrent write removed it first)
+                log.warning("could not remove %s, the staging folder of a bag write (pid %s) that was killed before "
+                            "it finished (%s): remove it by hand", p, pid, err)
+            continue
         log.warning("removed %s: the staging folder of a bag write (pid %s) that was killed before it finished",
                     p, pid)
         removed.append(p)

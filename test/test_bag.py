@@ -365,3 +365,36 @@ def test_the_next_write_removes_the_staging_folder_of_a_killed_write(frames, tmp
     assert all(left[k].is_dir() for k in ("live", "other_host", "old_name"))
     assert sorted(p.name for p in (tmp_path / "bags").iterdir()) == sorted([p.name for k, p in left.items()
                                                                            if k != "killed"] + ["run"])
+
+
+def test_a_stale_staging_folder_that_cannot_be_removed_is_said_so(frames, tmp_path, caplog):
+    """A killed write's folder that cannot be removed (another user's, an immutable file: here `chattr +i`, which
+    stops root too) was removed with ``ignore_errors`` and reported "removed" on every write while it stayed; now
+    the warning says it could not be and to remove it by hand, and the write goes on. A staging name whose pid no
+    process can have (hand-made) is stale, not an OverflowError out of ``bag write``."""
+    import logging
+    import shutil
+    import subprocess
+    import sys
+
+    if shutil.which("chattr") is None:
+        pytest.skip("no chattr to make a folder unremovable")
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    bags = tmp_path / "bags"
+    stuck = bags / (staging_prefix("run", gone.pid) + "abcd1234")
+    (stuck / "run").mkdir(parents=True)
+    (stuck / "run" / "run.mcap").write_bytes(b"half a bag")
+    huge = bags / (staging_prefix("run", 10 ** 20) + "abcd1234")
+    huge.mkdir()
+    if subprocess.run(["chattr", "+i", str(stuck / "run")], capture_output=True).returncode != 0:
+        pytest.skip("chattr +i is not permitted here (needs CAP_LINUX_IMMUTABLE and a filesystem that has it)")
+    try:
+        with caplog.at_level(logging.WARNING):
+            bag = write_bag(frames, bags / "run.mcap", progress=False)
+        assert summarize_bag(bag).num_images == len(frames)
+        assert (stuck / "run" / "run.mcap").exists() and not huge.exists()
+        said = [r.getMessage() for r in caplog.records if str(stuck) in r.getMessage()]
+        assert len(said) == 1 and said[0].startswith(f"could not remove {stuck}") and "by hand" in said[0], said
+    finally:
+        subprocess.run(["chattr", "-i", str(stuck / "run")], capture_output=True)
