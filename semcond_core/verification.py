@@ -64,6 +64,7 @@ map does not clearly contradict.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -679,10 +680,11 @@ class Verifier:
         cfg = self.config
         if cfg.min_parallax_deg is not None and parallax is not None and len(parallax):
             med = float(np.nanmedian(parallax)) if np.any(np.isfinite(parallax)) else 0.0
-            if med < cfg.min_parallax_deg:
-                return (f"low_parallax: the inliers' map points were each seen from nearly one direction (median "
-                        f"{med:.1f} deg between their map views, < {cfg.min_parallax_deg:g}): their depths, and the "
-                        "pose, are not determined; map this place from more viewpoints", CameraFit())
+            if med < cfg.min_parallax_deg:   # (rounded down: 4.96 is not "5.0 deg, < 5")
+                return (f"low_parallax: the inliers' map points were seen from nearly one direction (median "
+                        f"{math.floor(med * 10) / 10:.1f} deg between their map views, < {cfg.min_parallax_deg:g}): "
+                        "their depths, and the pose, are not determined; map this place from more viewpoints",
+                        CameraFit())
         if cfg.min_spread > 0:
             sp = spread(p2d, camera)
             if sp < cfg.min_spread:

@@ -71,3 +71,12 @@ def test_sanity_refuses_a_winner_on_points_seen_from_one_direction():
         assert reason == "" and fit.shift is not None
     reason, _ = v.sanity(pose, p2d, xyz, cam, parallax=np.full(60, np.nan))   # no known point: nothing fixes depth
     assert reason.startswith("low_parallax")
+    assert v.sanity(pose, p2d, xyz, cam, parallax=np.r_[np.full(30, 4.0), np.full(30, 6.0)])[0] == ""   # median 5.0
+
+
+def test_a_median_just_below_the_bound_is_not_written_as_the_bound():
+    """A median of 4.96° was written "median 5.0 deg …, < 5" (``:.1f`` rounds up), a line that contradicts itself;
+    it is rounded down. The line says what the median says, not that each point was seen from one direction."""
+    cam, pose, p2d, xyz = _views()
+    reason, _ = Verifier(VerificationConfig()).sanity(pose, p2d, xyz, cam, parallax=np.full(60, 4.96))
+    assert "median 4.9 deg" in reason and "< 5)" in reason and " each " not in reason, reason
