@@ -13,7 +13,7 @@ import sys
 from typing import Callable, Sequence
 
 from .errors import SemcondError
-from .output_paths import BAG, DIRECTORY, FILE, check_outputs
+from .output_paths import BAG, DIRECTORY, FILE, RESULTS, check_outputs
 
 log = logging.getLogger("semcond")
 
@@ -113,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"))
     p.add_argument("--semantic-precision", default="auto", choices=("auto", "fp32", "bf16"),
                    help="semantic backbone on OpenVINO: auto = bf16 on CPUs with native bf16 (AMX/AVX512-BF16)")
-    p.set_defaults(func=_handler("semcond_core.localization:cli_localize"), outputs=(("results", "--results", FILE),))
+    p.set_defaults(func=_handler("semcond_core.localization:cli_localize"), outputs=(("results", "--results", RESULTS),))
 
     p = sub.add_parser("evaluate", help="7Scenes-style table of an hloc results file against ground truth")
     p.add_argument("results", help="hloc results file")

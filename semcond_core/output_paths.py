@@ -16,12 +16,14 @@ from .errors import InputError
 FILE = "file"
 DIRECTORY = "directory"
 BAG = "bag"   # a directory named as ``bag write --out`` takes it: ``NAME.mcap`` / ``NAME.db3`` is the directory NAME
+RESULTS = "results"   # ``localize --results FILE``: a FILE, and the FILE.cov and FILE.failures written next to it
 
 
 def check_output(path: str | os.PathLike, flag: str, kind: str) -> None:
     """Raise :class:`InputError` naming ``flag`` when ``path`` cannot be created as a ``kind`` (``FILE``,
-    ``DIRECTORY`` or ``BAG``): it exists as the other kind, an existing file is read-only, a parent is a file, or the
-    nearest existing folder is not writable. Missing parent folders are fine (the commands create them)."""
+    ``DIRECTORY``, ``BAG``, or ``RESULTS``: the file and its companions): it exists as the other kind, an existing
+    file is read-only, a parent is a file, or the nearest existing folder is not writable. Missing parent folders
+    are fine (the commands create them)."""
     p = Path(path).expanduser()
     if kind == BAG:   # the directory the bag is written to, not the name given (a file NAME.mcap is no obstacle)
         from .datasets.bag import bag_dir_and_storage
@@ -30,6 +32,13 @@ def check_output(path: str | os.PathLike, flag: str, kind: str) -> None:
         if p.exists() and not p.is_dir():
             raise InputError(f"{flag} {path}: {p}, the bag's directory, is a file, not a directory; choose "
                              "another path or remove the file")
+    if kind == RESULTS:   # the companions are written after every frame too: a bad one lost all of that work
+        from .results_io import covariance_path, failures_path
+
+        check_output(path, flag, FILE)
+        for companion in (covariance_path(p), failures_path(p)):
+            check_output(companion, f"{flag} {path}: its companion", FILE)
+        return
     if kind == FILE and p.is_dir():
         raise InputError(f"{flag} {path} is a directory, not a file; give a file path (inside it, or elsewhere)")
     if kind == FILE and p.is_file() and not os.access(p, os.W_OK):

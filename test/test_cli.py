@@ -120,3 +120,27 @@ def test_a_read_only_results_file_is_refused_before_any_work(tmp_path, monkeypat
         output_paths.check_output(ro, "--results", output_paths.FILE)
     output_paths.check_output(tmp_path / "new.txt", "--results", output_paths.FILE)   # a new file in the folder: fine
     assert ro.read_text() == "old results\n"
+
+
+def test_the_results_files_companions_are_checked_too(tmp_path, monkeypatch):
+    """`localize --results r.txt` also writes r.txt.cov and r.txt.failures after the last frame: a directory or a
+    read-only file under one of those names was found only then (the results file alone was checked)."""
+    from semcond_core import output_paths
+    from semcond_core.errors import InputError
+
+    res = tmp_path / "r.txt"
+    (tmp_path / "r.txt.cov").mkdir()
+    proc = subprocess.run([sys.executable, "-m", "semcond_core.cli", "localize", str(tmp_path / "missing"),
+                           "synthetic:x", "--results", str(res)], capture_output=True, text=True)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert proc.stderr.startswith(f"semcond: error: --results {res}: its companion {res}.cov is a directory"), \
+        proc.stderr
+    (tmp_path / "r.txt.cov").rmdir()
+    ro = tmp_path / "r.txt.failures"
+    ro.write_text("old failures\n")
+    real = os.access      # as root every file is writable: the answer another user gets (as above)
+    monkeypatch.setattr(output_paths.os, "access",
+                        lambda p, mode: False if Path(p) == ro and mode & os.W_OK else real(p, mode))
+    with pytest.raises(InputError, match=r"^--results .*r.txt: its companion .*r.txt.failures exists and is read-only"):
+        output_paths.check_output(res, "--results", output_paths.RESULTS)
+    assert not res.exists() and ro.read_text() == "old failures\n"
