@@ -559,8 +559,9 @@ class MapBundle:
         return pos, (ids >= 0) & (self._point_ids[pos] == ids)
 
     def parallax_deg(self, point_ids: np.ndarray) -> np.ndarray:
-        """(M,) parallax in degrees of 3D point ids — the angle between the rays of the map images that observe the
-        point (:mod:`semcond_core.parallax`; NaN for −1 or unknown ids). Computed for the whole map on first use."""
+        """(M,) parallax in degrees of 3D point ids — the largest angle between the rays of the map images that
+        observe the point (:mod:`semcond_core.parallax`; 0 for a point seen by fewer than two of the map's posed
+        images, NaN for −1 or unknown ids). Computed for the whole map on first use."""
         if self._parallax is None:
             from .parallax import track_parallax
 

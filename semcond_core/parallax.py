@@ -19,7 +19,7 @@ def ray_parallax(point_rows: np.ndarray, rays: np.ndarray, n_points: int, block:
     """Per point (``n_points``), the parallax in degrees of its ``rays`` (unit vectors, one per observation;
     ``point_rows`` names each one's point): the largest angle between two of them, 0 for fewer than two. Exact:
     the points of one track length ``k`` are compared as a dense (points, k, k) block, at most ``block`` entries
-    at a time."""
+    at a time (one point's whole k × k where that alone is larger)."""
     rows = np.asarray(point_rows, np.int64)
     rays = np.asarray(rays, np.float64).reshape(-1, 3)
     out = np.zeros(int(n_points))
