@@ -112,10 +112,20 @@ class _Msgs:
         return bytes(self.store.serialize_cdr(msg, msg.__msgtype__))
 
 
+#: the bytes of a bag's name a staging folder keeps: a file name has at most 255, and the rest of the folder's name
+#: up to 91 ("." ".partial-", a pid of up to 7 digits, "@", a host name of up to 64, ".", mkdtemp's 8 characters)
+STAGING_NAME_BYTES = 255 - 91
+
+
+def _staging_head(name: str) -> str:
+    return f".{name.encode()[:STAGING_NAME_BYTES].decode(errors='ignore')}.partial-"
+
+
 def staging_prefix(name: str, pid: int | None = None, host: str | None = None) -> str:
     """The name of a bag's staging folder before ``mkdtemp``'s random part: ``.NAME.partial-PID@HOST.`` — the
-    writing process and its host, so that a later write can tell a folder left by a killed write from a live one."""
-    return f".{name}.partial-{os.getpid() if pid is None else pid}@{host or socket.gethostname()}."
+    writing process and its host, so that a later write can tell a folder left by a killed write from a live one
+    (NAME cut to :data:`STAGING_NAME_BYTES`, so that a long bag name with a long host name still fits a file name)."""
+    return f"{_staging_head(name)}{os.getpid() if pid is None else pid}@{host or socket.gethostname()}."
 
 
 def _alive(pid: int) -> bool:
@@ -132,7 +142,7 @@ def remove_stale_staging(bag_dir: Path) -> list[Path]:
     """Remove the staging folders of ``bag_dir`` that a write on this host left when it was killed (SIGKILL, power
     loss: no cleanup ran) and whose process is gone; a live write's folder, another host's (a shared disk) and a
     folder of the older, pid-less name are left alone. Returns what was removed."""
-    head, host = f".{bag_dir.name}.partial-", socket.gethostname()
+    head, host = _staging_head(bag_dir.name), socket.gethostname()
     removed = []
     for p in bag_dir.parent.glob(f"{glob.escape(head)}*@*"):
         pid, _, rest = p.name[len(head):].partition("@")

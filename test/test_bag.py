@@ -398,3 +398,22 @@ def test_a_stale_staging_folder_that_cannot_be_removed_is_said_so(frames, tmp_pa
         assert len(said) == 1 and said[0].startswith(f"could not remove {stuck}") and "by hand" in said[0], said
     finally:
         subprocess.run(["chattr", "-i", str(stuck / "run")], capture_output=True)
+
+
+def test_a_long_bag_name_still_has_a_staging_folder(frames, tmp_path):
+    """The staging folder's name is the bag's plus ~20 characters, plus the writer's pid and host since session 14:
+    a bag name a directory may have (here 240 bytes) gave a folder name over 255 bytes, and `bag write` died on
+    ``mkdtemp`` (File name too long) before any frame — for names of 165–233 bytes too on a host with a long
+    name. The name is cut in the folder's name; the stale-folder clean-up reads the same cut name."""
+    import subprocess
+    import sys
+
+    name = "r" * 240
+    assert len(staging_prefix(name, 4194304, "h" * 64) + "abcd1234") <= 255
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    stale = tmp_path / (staging_prefix(name, gone.pid) + "abcd1234")
+    stale.mkdir()
+    bag = write_bag(frames, tmp_path / f"{name}.mcap", progress=False)
+    assert bag.name == name and summarize_bag(bag).num_images == len(frames)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [name]
