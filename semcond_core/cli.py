@@ -13,7 +13,7 @@ import sys
 from typing import Callable, Sequence
 
 from .errors import SemcondError
-from .output_paths import BAG, DIRECTORY, FILE, RESULTS, check_outputs
+from .output_paths import BAG, DIRECTORY, FILE, REPLACED, RESULTS, check_outputs
 
 log = logging.getLogger("semcond")
 
@@ -161,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("checkpoint", help="a checkpoint written by `semcond train`, e.g. OUT/checkpoint_best.pt")
     p.add_argument("dst")
     p.add_argument("--fp32", action="store_true", help="keep float32 weights")
-    p.set_defaults(func=_handler("semcond_core.checkpoint:cli_export"), outputs=(("dst", "DST", FILE),))
+    p.set_defaults(func=_handler("semcond_core.checkpoint:cli_export"), outputs=(("dst", "DST", REPLACED),))
 
     p = sub.add_parser("bench", help="benchmarks (JSON + optional PNG)")
     p.add_argument("which", choices=("matching", "latency", "sfm", "pairs", "position-bias", "hostile",

@@ -17,13 +17,14 @@ FILE = "file"
 DIRECTORY = "directory"
 BAG = "bag"   # a directory named as ``bag write --out`` takes it: ``NAME.mcap`` / ``NAME.db3`` is the directory NAME
 RESULTS = "results"   # ``localize --results FILE``: a FILE, and the FILE.cov and FILE.failures written next to it
+REPLACED = "replaced"  # a FILE written elsewhere and renamed over the name (``export``): a read-only one is no obstacle
 
 
 def check_output(path: str | os.PathLike, flag: str, kind: str) -> None:
     """Raise :class:`InputError` naming ``flag`` when ``path`` cannot be created as a ``kind`` (``FILE``,
-    ``DIRECTORY``, ``BAG``, or ``RESULTS``: the file and its companions): it exists as the other kind, an existing
-    file is read-only, a parent is a file, or the nearest existing folder is not writable. Missing parent folders
-    are fine (the commands create them)."""
+    ``DIRECTORY``, ``BAG``, ``RESULTS``: the file and its companions, or ``REPLACED``): it exists as the other
+    kind, an existing file is read-only (not for ``REPLACED``: renamed over, not written), a parent is a file, or
+    the nearest existing folder is not writable. Missing parent folders are fine (the commands create them)."""
     p = Path(path).expanduser()
     if kind == BAG:   # the directory the bag is written to, not the name given (a file NAME.mcap is no obstacle)
         from .datasets.bag import bag_dir_and_storage
@@ -39,9 +40,11 @@ def check_output(path: str | os.PathLike, flag: str, kind: str) -> None:
         for companion in (covariance_path(p), failures_path(p)):
             check_output(companion, f"{flag} {path}: its companion", FILE)
         return
+    replaced = kind == REPLACED
+    kind = FILE if replaced else kind
     if kind == FILE and p.is_dir():
         raise InputError(f"{flag} {path} is a directory, not a file; give a file path (inside it, or elsewhere)")
-    if kind == FILE and p.is_file() and not os.access(p, os.W_OK):
+    if kind == FILE and not replaced and p.is_file() and not os.access(p, os.W_OK):
         raise InputError(f"{flag} {path} exists and is read-only (permission denied); choose another path or make "
                          "it writable")
     if kind == DIRECTORY and p.exists() and not p.is_dir():

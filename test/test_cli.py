@@ -119,6 +119,7 @@ def test_a_read_only_results_file_is_refused_before_any_work(tmp_path, monkeypat
     with pytest.raises(InputError, match=r"^--results .*results.txt exists and is read-only"):
         output_paths.check_output(ro, "--results", output_paths.FILE)
     output_paths.check_output(tmp_path / "new.txt", "--results", output_paths.FILE)   # a new file in the folder: fine
+    output_paths.check_output(ro, "DST", output_paths.REPLACED)   # export renames its file over the name: no obstacle
     assert ro.read_text() == "old results\n"
 
 
