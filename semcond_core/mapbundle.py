@@ -565,7 +565,7 @@ class MapBundle:
         if self._parallax is None:
             from .parallax import track_parallax
 
-            self._parallax = track_parallax(self.reconstruction, self.image_ids)[1]
+            self._parallax = track_parallax(self.reconstruction, self.image_ids, self._point_ids, self._point_xyz)
         pos, ok = self._point_rows(point_ids)
         out = np.full(len(ok), np.nan)
         out[ok] = self._parallax[pos[ok]]

@@ -40,24 +40,23 @@ def ray_parallax(point_rows: np.ndarray, rays: np.ndarray, n_points: int, block:
     return out
 
 
-def track_parallax(reconstruction, image_ids: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """(sorted point ids, parallax in degrees of each) of a pycolmap reconstruction's points, over the observations
+def track_parallax(reconstruction, image_ids: tuple[int, ...], point_ids: np.ndarray,
+                   xyz: np.ndarray) -> np.ndarray:
+    """Parallax in degrees of the reconstruction's points ``point_ids`` (at ``xyz``, (N, 3)), over the observations
     of the registered images ``image_ids``."""
     centres = {int(iid): np.asarray(reconstruction.images[int(iid)].projection_center(), np.float64)
                for iid in image_ids}
-    pids = np.array(sorted(reconstruction.points3D.keys()), dtype=np.int64)
     rows: list[int] = []
     cams: list[np.ndarray] = []
-    for r, pid in enumerate(pids):
+    for r, pid in enumerate(np.asarray(point_ids, np.int64)):
         for el in reconstruction.points3D[int(pid)].track.elements:
             c = centres.get(int(el.image_id))
             if c is not None:
                 rows.append(r)
                 cams.append(c)
     if not rows:
-        return pids, np.zeros(len(pids))
+        return np.zeros(len(point_ids))
     rows_a = np.asarray(rows, np.int64)
-    xyz = np.array([reconstruction.points3D[int(p)].xyz for p in pids], np.float64).reshape(-1, 3)
-    ray = np.asarray(cams) - xyz[rows_a]
+    ray = np.asarray(cams) - np.asarray(xyz, np.float64).reshape(-1, 3)[rows_a]
     ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-12)
-    return pids, ray_parallax(rows_a, ray, len(pids))
+    return ray_parallax(rows_a, ray, len(point_ids))
