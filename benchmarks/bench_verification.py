@@ -203,11 +203,9 @@ def query_images(dataset: str, map_frames: str, query_dataset: str, query_frames
     return tuple(im for im in load_dataset(query_dataset, "all").images if im.name not in mapped)
 
 
-def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
-              variants: dict[str, VerificationConfig],
-              sequence: dict[str, tuple[GateConfig, bool, PriorSourceConfig | None]] | None = None,
-              speed_fraction: float = 0.75) -> dict:
-    from semcond_core.evaluation import evaluate_localization
+def scene_map(spec: str, work: Path, method: str = "conditioned", max_keypoints: int = 1024):
+    """The map of a scene spec (``MAP_DATASET@MAP_FRAMES@QUERY_FRAMES[@QUERY_DATASET]``), built once into ``work``:
+    (a :class:`~semcond_core.localization.Localizer` on it, dataset, map frames, query frames, query dataset)."""
     from semcond_core.localization import Localizer, LocalizerConfig
 
     dataset, map_frames, query_frames, *other = spec.split("@")
@@ -215,7 +213,17 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
     slug = "".join(c if c.isalnum() else "_" for c in f"{dataset}@{map_frames}")[-60:]
     map_dir = work / f"{slug}-{method}-{max_keypoints}"
     _build_map(dataset, map_frames, map_dir, method, max_keypoints)
-    base = Localizer.from_map(map_dir, LocalizerConfig())
+    return Localizer.from_map(map_dir, LocalizerConfig()), dataset, map_frames, query_frames, query_dataset
+
+
+def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
+              variants: dict[str, VerificationConfig],
+              sequence: dict[str, tuple[GateConfig, bool, PriorSourceConfig | None]] | None = None,
+              speed_fraction: float = 0.75) -> dict:
+    from semcond_core.evaluation import evaluate_localization
+    from semcond_core.localization import Localizer
+
+    base, dataset, map_frames, query_frames, query_dataset = scene_map(spec, work, method, max_keypoints)
     locs = {k: Localizer(base.bundle, base.method, replace(base.config, verification=v)) for k, v in variants.items()}
     queries = query_images(dataset, map_frames, query_dataset, query_frames)
     gt = {im.name: im.cam_from_world for im in queries}

@@ -30,7 +30,7 @@ import numpy as np
 
 from semcond_core.verification import VerificationConfig
 
-from .bench_verification import _build_map
+from .bench_verification import scene_map
 from .common import load_average, peak_rss_mb
 
 log = logging.getLogger(__name__)
@@ -98,14 +98,9 @@ def _same(a, b) -> dict:
 def run_scene(name: str, spec: str, work: Path, max_keypoints: int, variants: dict[str, VerificationConfig],
               repeats: int, before: type | None = None) -> dict:
     from semcond_core.datasets import load_dataset
-    from semcond_core.localization import Localizer, LocalizerConfig
+    from semcond_core.localization import Localizer
 
-    dataset, map_frames, query_frames, *other = spec.split("@")
-    query_dataset = other[0] if other else dataset
-    slug = "".join(c if c.isalnum() else "_" for c in f"{dataset}@{map_frames}")[-60:]
-    map_dir = work / f"{slug}-conditioned-{max_keypoints}"
-    _build_map(dataset, map_frames, map_dir, "conditioned", max_keypoints)
-    base = Localizer.from_map(map_dir, LocalizerConfig())
+    base, dataset, map_frames, query_frames, query_dataset = scene_map(spec, work, "conditioned", max_keypoints)
     locs, configs = {}, {}
     if before is not None:       # first: the decisions are compared with its; "before-1": one thread (its CPU work)
         configs = {"before": VerificationConfig(), "before-1": VerificationConfig(threads=1)}

@@ -308,3 +308,22 @@ def test_camera_fit_benchmark_tiny(tmp_path):
     near = out["by_scale"]["1.04"]
     assert near["check"]["summary"]["localized"] == near["check_exact_covariance"]["summary"]["localized"] == 2
     assert near["check"]["summary"]["within_3sigma"] == 1.0 > near["check_exact_covariance"]["summary"]["within_3sigma"]
+
+
+def test_accepted_pose_features_tiny(tmp_path):
+    """accepted_pose_features on the small 320×240 scene: every published pose gets its error and the features the
+    verifier could use (the parallax computed though never refusing), and the summary spans the correct poses."""
+    import ros_utils
+
+    from benchmarks import accepted_pose_features as apf
+
+    spec = f"7scenes:{ros_utils.scene_root()}@train@test"
+    rows = apf.scene_features("tiny", spec, tmp_path, "no-parallax", max_keypoints=256)
+    published = [r for r in rows if r["localized"]]
+    assert len(rows) == 6 and published
+    for r in published:
+        assert math.isfinite(r["error_m"]) and r["inliers"] >= 30 and 0 < r["spread"] <= 1 and r["nees"] >= 0
+        assert r["parallax_median_deg"] > 0 and r["position_sigma"] > 0 and r["residual_median_px"] >= 0
+    summary = apf.summarize(rows)["parallax_median_deg"]
+    ok = [r["parallax_median_deg"] for r in published if not r["wrong"]]
+    assert summary["correct_min"] == min(ok) and summary["correct_max"] == max(ok)
