@@ -436,9 +436,10 @@ def test_map_parallax_is_the_tracks_own(smap, localizer):
     assert np.median(exact) > 5.0      # the synthetic room is mapped from many viewpoints
 
 
-def test_a_pose_on_points_seen_from_one_direction_is_refused(localizer, query):
-    """Through the localizer, on the real map: a query whose inliers' median parallax is below the bound is refused
-    as ``low_parallax`` (with the bound above this map's values) and published with the default bound."""
+def test_the_parallax_bound_is_applied_to_the_published_pose(localizer, query):
+    """The wiring, through the localizer on the real map (whose points are well triangulated): with the bound above
+    this map's parallax the query is refused as ``low_parallax``, with the default bound it is published. (Real
+    low-parallax poses, on statue-of-liberty: README, "Parallax of the inliers' map points".)"""
     from dataclasses import replace
 
     from semcond_core.verification import VerificationConfig
