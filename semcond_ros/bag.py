@@ -112,8 +112,6 @@ class _Msgs:
         return bytes(self.store.serialize_cdr(msg, msg.__msgtype__))
 
 
-#: the bytes of a bag's name a staging folder keeps: a file name has at most 255, and the rest of the folder's name
-#: up to 91 ("." ".partial-", a pid of up to 7 digits, "@", a host name of up to 64, ".", mkdtemp's 8 characters)
 #: bytes of the bag's name kept in its staging folder's name: NAME_MAX 255 less "." + ".partial-" + a pid (≤ 7 digits,
 #: Linux's pid_max ≤ 2²²) + "@" + a host name (≤ 64, HOST_NAME_MAX) + "." + mkdtemp's 8 characters = 91
 STAGING_NAME_BYTES = 255 - 91
