@@ -59,10 +59,12 @@ VARIANTS: dict[str, VerificationConfig] = {
     "no-focal-check": VerificationConfig(focal=FocalCheckConfig(max_deviation=None)),  # the default of session 11
     "focal-exact-covariance": VerificationConfig(focal=FocalCheckConfig(prior_sigma=None)),  # session 12's default
     "no-parallax": VerificationConfig(min_parallax_deg=None),          # session 13's default
+    "no-consistency-floor": VerificationConfig(consistency=None),      # session 14's default
     "default": VerificationConfig(),                                   # … + a retry with 5 covisible images more,
                                                                        # the camera-fit check (session 12), the focal
                                                                        # length's uncertainty in the covariance (13),
-                                                                       # the inliers' parallax (14)
+                                                                       # the inliers' parallax (14), the map's
+                                                                       # consistency floor (15)
     "focal-prior0.01": VerificationConfig(focal=FocalCheckConfig(prior_sigma=0.01)),
     "focal-prior0.05": VerificationConfig(focal=FocalCheckConfig(prior_sigma=0.05)),
     "expand10": VerificationConfig(expand_images=10),
@@ -234,6 +236,9 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
     stage: dict[str, list] = {k: [] for k in variants}
     second: dict[str, list] = {k: [] for k in variants}     # the distinct-points pass's ms, on the frames it ran
     retry: dict[str, list] = {k: [] for k in variants}      # the covisible retry's ms, on the frames it ran
+    t = time.perf_counter()     # the map's consistency floor, computed once (as the node's warm-up) before any query
+    consistency = {**base.bundle.consistency().summary(), "seconds": time.perf_counter() - t}
+    log.info("%s map consistency %s", name, consistency)
     extract_ms = []
     query_feats = []
     for im in queries:
@@ -256,7 +261,7 @@ def run_scene(name: str, spec: str, work: Path, method: str, max_keypoints: int,
     out = {"dataset": dataset, "map_frames": map_frames, "query_frames": query_frames, "query_dataset": query_dataset,
            "method": method,
            "max_keypoints": max_keypoints, "queries": len(queries),
-           "extract_ms_median": float(np.median(extract_ms)), "variants": {}}
+           "extract_ms_median": float(np.median(extract_ms)), "map_consistency": consistency, "variants": {}}
     e0 = float(np.median(extract_ms))
     base_total = float(np.median(np.asarray(ms["today"]) + np.asarray(extract_ms))) if "today" in ms else None
     for k in variants:

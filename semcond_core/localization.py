@@ -407,6 +407,8 @@ class Localizer:
             else:
                 cov = self._covariance(pose, p2d[inl], p3d[inl], camera)
             cov = fit.inflate(cov, factor)    # + what the focal length's own uncertainty moves (focal_check)
+            if vcfg.enabled and vcfg.consistency is not None:   # + the map's own images' disagreement, at this depth
+                cov = cov + self.bundle.consistency(vcfg.consistency).covariance(pose, inlier_depth(pose, p3d[inl]))
             if not np.all(np.isfinite(cov)):   # degenerate geometry: no certainty to claim, so no pose
                 timings["pnp"] += (time.perf_counter() - t) * 1e3
                 return self._fail("degenerate: the pose's covariance is not finite", n, n_inl, timings, t0, names)
@@ -495,6 +497,13 @@ class Localizer:
 
 def _residuals(pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Camera) -> np.ndarray:
     return (camera.project(pose.transform(p3d)) - p2d).ravel()
+
+
+def inlier_depth(pose: Pose, p3d: np.ndarray) -> float:
+    """Median depth of the points ``p3d`` in front of the camera at ``pose`` (0 when none is)."""
+    z = (np.asarray(p3d, np.float64).reshape(-1, 3) @ pose.R.T + pose.t)[:, 2]
+    z = z[z > 0]
+    return float(np.median(z)) if len(z) else 0.0
 
 
 def residual_variance(pose: Pose, p2d: np.ndarray, p3d: np.ndarray, camera: Camera) -> float:

@@ -421,6 +421,7 @@ class MapBundle:
         self._point_xyz = (np.array([rec.points3D[int(p)].xyz for p in pids], dtype=np.float64).reshape(-1, 3))
         self._covis: list[list[tuple[int, int]]] | None = None
         self._parallax: np.ndarray | None = None    # per 3D point (``_point_ids`` order), degrees
+        self._consistency: dict = {}                 # ConsistencyConfig → MapConsistency
         self._global: np.ndarray | None = None
 
     # ---- loading
@@ -570,6 +571,17 @@ class MapBundle:
         out = np.full(len(ok), np.nan)
         out[ok] = self._parallax[pos[ok]]
         return out
+
+    def consistency(self, config=None):
+        """How well the map's own images agree with its points (:func:`semcond_core.map_consistency.leave_one_out`,
+        ``config``: a :class:`~semcond_core.map_consistency.ConsistencyConfig`), computed on first use per config."""
+        from .map_consistency import ConsistencyConfig, leave_one_out
+
+        config = config or ConsistencyConfig()
+        if config not in self._consistency:
+            self._consistency[config] = leave_one_out(self.reconstruction, self.image_ids, self._point_ids,
+                                                      self._point_xyz, config)
+        return self._consistency[config]
 
     def points3D(self, i: int) -> np.ndarray:
         """(N, 3) world point per keypoint of image ``i`` (NaN rows where the keypoint has none)."""

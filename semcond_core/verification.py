@@ -44,7 +44,10 @@ the wrong one with many inliers. The stages here, each switchable in :class:`Ver
   times ``covariance_scale`` (calibrated on the dev scenes, README), further inflated by the runner-up's pull:
   when a disagreeing hypothesis has support ``s2`` against the winner's ``s1`` the covariance grows by
   ``1 + ambiguity_inflation · s2 / s1``; then ``shift shiftᵀ`` is added, the pose shift that the inliers with the
-  focal length free (and that prior) point to.
+  focal length free (and that prior) point to; and then the map's floor (``consistency``): what the map's own
+  images, left out one at a time, disagree with their poses beyond their own uncertainty
+  (:mod:`semcond_core.map_consistency`), at the pose's depth — no query is placed in the map's frame better than
+  the map's images are.
 
 **Cost**: the group PnPs need neither the merged pose nor each other, so the localizer submits them
 (:meth:`Verifier.prepare`) to the verifier's :class:`~semcond_core.solve_pool.SolvePool` (``threads``) before its
@@ -74,6 +77,7 @@ from .correspondence import best_per_query
 from .evaluation import pose_error
 from .focal_check import CameraFit, FocalCheckConfig, camera_fit, mismatch_reason
 from .guided import GuidedConfig, GuidedScore
+from .map_consistency import ConsistencyConfig
 from .pair_evidence import inlier_coverage
 from .solve_pool import Pending, SolvePool
 from .types import Camera, Pose
@@ -132,6 +136,8 @@ class VerificationConfig:
     # covariance
     covariance_scale: float = 2.5         # measured: median correct-pose NEES 3.4 / 6.1 / 3.9 (rep / fern / beer) at 1
     ambiguity_inflation: float = 0.0
+    consistency: ConsistencyConfig | None = ConsistencyConfig()   # + the map's own images' disagreement with their
+                                          # points beyond their own uncertainty (semcond_core.map_consistency; None: off)
 
     def __post_init__(self) -> None:
         if self.min_margin < 1.0:

@@ -402,6 +402,14 @@ def _make_node_class():
                     self.localizer.map_points()  # the whole-map index of the verification, once
                 if self.params["verify"] and hasattr(bundle, "parallax_deg"):
                     bundle.parallax_deg(np.zeros(0, np.int64))  # the map points' parallax (low_parallax), once
+                vcfg = getattr(getattr(self.localizer, "config", None), "verification", None)
+                if self.params["verify"] and hasattr(bundle, "consistency") and \
+                        getattr(vcfg, "consistency", None) is not None:
+                    summary = bundle.consistency(vcfg.consistency).summary()   # the covariance floor, once
+                    self.get_logger().info(f"map consistency: {summary['images_kept']} map images left out agree "
+                                           f"with their poses to {summary['rotation_deg_median'] or 0.0:.3f} deg "
+                                           f"(median); the published covariance includes what their own "
+                                           f"uncertainty does not explain")
                 if cam is not None and hasattr(self.localizer, "localize_features"):
                     self.localizer.localize_features(feats, cam)  # first-call costs of matching and PnP
             except Exception as err:  # a warm-up failure is not fatal; real frames will report it

@@ -450,3 +450,40 @@ def test_the_parallax_bound_is_applied_to_the_published_pose(localizer, query):
                        replace(localizer.config, verification=VerificationConfig(min_parallax_deg=90.0)))
     res = strict.localize_features(feats, im.camera)
     assert not res.success and res.pose is None and res.reason.startswith("low_parallax"), res.reason
+
+
+def test_the_maps_consistency_floor_is_added_to_the_published_covariance(localizer, query):
+    """The wiring: a known floor (``MapBundle.consistency`` for a config of this test's own) is added to the published
+    covariance at the pose, with the inliers' median depth; the pose is the same as without it. (What the floor is on
+    real maps — nerf-bird's map images 0.26° from their own poses — README, "The map's own consistency".)"""
+    from dataclasses import replace
+
+    from semcond_core.map_consistency import ConsistencyConfig, MapConsistency
+    from semcond_core.verification import VerificationConfig
+
+    im, _, feats = query
+    cfg = ConsistencyConfig(images=7)
+    known = MapConsistency(("x",), np.zeros((1, 6)), np.ones(1, bool), np.diag([1e-4, 4e-4, 9e-4, 1e-6, 4e-6, 9e-6]))
+    localizer.bundle._consistency[cfg] = known
+    on, off = (Localizer(localizer.bundle, localizer.method,
+                         replace(localizer.config, verification=VerificationConfig(consistency=c))) for c in (cfg, None))
+    a, b = on.localize_features(feats, im.camera), off.localize_features(feats, im.camera)
+    assert a.success and b.success
+    np.testing.assert_allclose(a.pose.matrix, b.pose.matrix, atol=1e-12)
+    diff = a.covariance - b.covariance
+    depth = math.sqrt(np.trace(diff[:3, :3]) / np.trace(known.covariance(a.pose, 1.0)[:3, :3]))
+    assert 0.5 < depth < 15.0                      # the synthetic room's depths
+    np.testing.assert_allclose(diff, known.covariance(a.pose, depth), atol=1e-12)
+
+
+def test_the_default_floor_is_the_maps_own_and_keeps_a_right_pose_covered(localizer, query):
+    """On the session's synthetic map (its poses exact), the left-out images' differences are about what their own
+    uncertainty explains: the floor is small, and the published pose of a right camera stays within 3σ."""
+    b = localizer.bundle
+    mc = b.consistency()
+    assert len(b.names) // 2 <= len(mc.names) <= 100 and mc.kept.sum() >= len(mc.names) - 2   # (images with < 20
+                                                   # points seen by 2 more images are not checked)
+    assert math.degrees(math.sqrt(np.trace(mc.floor[3:, 3:]))) < 0.5
+    im, _, feats = query
+    res = localizer.localize_features(feats, im.camera)
+    assert res.success and _nees(res, im.cam_from_world) <= 14.16

@@ -1,0 +1,228 @@
+"""How well a map's own images agree with its points: a floor under every published covariance.
+
+A pose is computed from the map's 3D points but published in the frame of the map's image poses (ground truth,
+motion capture, odometry, or SfM). Where those poses and the points disagree — noisy ground truth, a camera
+model the poses were fitted with that is not the images' (nerf-bird: one PINHOLE focal length *per image*,
+793–1037 px, principal point at the centre, no distortion) — no query can be placed in that frame better than
+the map's own images are, however many inliers it has: its Jacobian covariance shrinks with the inliers, its error
+does not. Measured (session 15, ``bench_verification``'s ``map_consistency``): left out one at a time and localized
+against their points re-triangulated without them, bird's map images are 0.24° (median) from their own poses,
+against 0.05–0.07° on beer, fern, fountain and Herz-Jesus — the size of bird's queries' error against their ground
+truth (0.28°), which their published rotation σ (0.24°, from ~770 inliers) did not cover: within 3σ 0.71.
+
+:func:`leave_one_out` measures it once per map: for up to ``images`` (100) map images spread over the map, the points
+they observe (tracks of ≥ 3 images) are re-triangulated from the *other* images (ray midpoint, weighted by inverse
+squared distance, one 3 × 3 solve per point), the image's pose is refined on them from its stored pose (pycolmap,
+as the localizer refines), and the difference is kept in the image's camera axes, the position divided by the
+image's median point depth. Part of each difference is the left-out image's own estimation noise, which its
+Jacobian covariance (:func:`~semcond_core.localization.pose_covariance`, in the same axes) predicts; the floor is
+what it does not: the mean outer product of the differences minus the mean of those covariances, its negative
+eigenvalues set to 0. On maps whose poses fit their points (SfM, synthetic) it is small or zero; on bird its
+rotation part is ~0.2°. :meth:`MapConsistency.covariance` places it at a query's pose and inlier depth, and the
+localizer adds it to the published covariance (``VerificationConfig.consistency``).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from .types import Pose
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ConsistencyConfig:
+    images: int = 100             # map images left out, spread evenly over the map's image ids (the floor is a
+                                  # 6 × 6 estimate from them: on nerf-bird 30 of its 46 gave within 3σ 0.88, all 0.93)
+    min_points: int = 20          # … with at least this many re-triangulated points
+    min_track: int = 3            # a point is used when it keeps ≥ min_track − 1 observations without the image
+    min_ray_spread: float = 1e-3  # and its remaining rays span this much: smallest eigenvalue / trace of their
+                                  # normal matrix (≈ sin² of 2° between two rays)
+    gross: float = 5.0            # a difference above this × the median one is the check failing, not the map
+
+    def __post_init__(self) -> None:
+        if self.images < 1 or self.min_points < 4 or self.min_track < 3 or self.gross <= 1:
+            raise ValueError(f"ConsistencyConfig needs images >= 1, min_points >= 4, min_track >= 3 and gross > 1, "
+                             f"got {self}")
+
+
+@dataclass(frozen=True)
+class MapConsistency:
+    """The left-out map images' differences from their own poses (:func:`leave_one_out`).
+
+    ``errors`` (m, 6): per checked image, camera axes, (position / median depth, rotation vector in radians);
+    ``kept``: the images the floor uses (gross failures of the check dropped); ``floor`` (6, 6, same axes): what
+    their own covariances do not explain of their errors."""
+
+    names: tuple[str, ...]
+    errors: np.ndarray
+    kept: np.ndarray
+    floor: np.ndarray
+
+    @property
+    def rotation_deg(self) -> np.ndarray:
+        return np.degrees(np.linalg.norm(self.errors[:, 3:], axis=1))
+
+    @property
+    def position_rel(self) -> np.ndarray:
+        """|δc| / median depth per checked image."""
+        return np.linalg.norm(self.errors[:, :3], axis=1)
+
+    def summary(self) -> dict:
+        rot, pos = self.rotation_deg, self.position_rel
+        return {"images_checked": len(self.names), "images_kept": int(self.kept.sum()),
+                "rotation_deg_median": float(np.median(rot)) if len(rot) else None,
+                "rotation_deg_max": float(rot.max()) if len(rot) else None,
+                "position_per_depth_median": float(np.median(pos)) if len(pos) else None,
+                "floor_rotation_deg": float(np.degrees(np.sqrt(np.trace(self.floor[3:, 3:])))),
+                "floor_position_per_depth": float(np.sqrt(np.trace(self.floor[:3, :3])))}
+
+    def covariance(self, pose: Pose, depth: float) -> np.ndarray:
+        """The floor for a query at ``pose`` (cam_from_world) whose inliers lie at median ``depth``: 6 × 6, ROS
+        order of world_from_camera (position, rotation), as :func:`semcond_core.localization.pose_covariance`."""
+        D = np.diag([depth] * 3 + [1.0] * 3)
+        T = np.zeros((6, 6))
+        T[:3, :3] = T[3:, 3:] = pose.R.T
+        A = T @ D
+        out = A @ self.floor @ A.T
+        return 0.5 * (out + out.T)
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    angle = float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s = np.sin(angle)
+    return axis * (0.5 if s < 1e-12 else angle / (2.0 * s))
+
+
+def camera_axes_error(est: Pose, ref: Pose, depth: float) -> np.ndarray:
+    """(6,) ``est`` − ``ref`` in ``ref``'s camera axes: position / ``depth``, then the rotation vector δθ with
+    world_from_camera(est) = Exp(δθ_world) world_from_camera(ref) (the ROS-order perturbation of the covariance)."""
+    dc = ref.R @ (est.center - ref.center) / depth
+    dtheta = ref.R @ _rotvec(est.R.T @ ref.R)
+    return np.r_[dc, dtheta]
+
+
+def _camera_axes(covariance: np.ndarray, ref: Pose, depth: float) -> np.ndarray:
+    """A ROS-order world covariance in ``ref``'s camera axes, position / ``depth`` (as :func:`camera_axes_error`)."""
+    B = np.zeros((6, 6))
+    B[:3, :3] = ref.R / depth
+    B[3:, 3:] = ref.R
+    return B @ covariance @ B.T
+
+
+def _sampled(rec, image_ids: tuple[int, ...], n: int) -> list[int]:
+    """Up to ``n`` of the registered ``image_ids`` that observe 3D points, evenly spread over them."""
+    ids = [int(i) for i in image_ids if rec.images[int(i)].num_points3D > 0]
+    if len(ids) <= n:
+        return ids
+    return [ids[int(k)] for k in np.linspace(0, len(ids) - 1, n).round().astype(int)]
+
+
+def _observations(rec, image_ids: tuple[int, ...], point_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(point row, image id, keypoint xy) of every observation of ``point_ids`` by the registered ``image_ids``
+    (through the points' tracks: the cost grows with the points asked for, not with the map)."""
+    posed = {int(i) for i in image_ids}
+    points2D: dict[int, object] = {}
+    rows, iids, xys = [], [], []
+    for r, pid in enumerate(np.asarray(point_ids, np.int64)):
+        for el in rec.points3D[int(pid)].track.elements:
+            iid = int(el.image_id)
+            if iid not in posed:
+                continue
+            if iid not in points2D:
+                points2D[iid] = rec.images[iid].points2D
+            rows.append(r)
+            iids.append(iid)
+            xys.append(points2D[iid][int(el.point2D_idx)].xy)
+    return np.asarray(rows, np.int64), np.asarray(iids, np.int64), np.asarray(xys, np.float64).reshape(-1, 2)
+
+
+def _pose(rec, iid: int) -> Pose:
+    from .colmap_glue import pose_from_rigid3d
+
+    im = rec.images[int(iid)]
+    return pose_from_rigid3d(im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world)
+
+
+def _ray_terms(rec, iids: np.ndarray, xy: np.ndarray, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per observation (image ``iids``, keypoint ``xy``, its point at ``xyz``) its term of the ray-midpoint normal
+    equations ``A X = b``: ``M = w (I − d dᵀ)`` and ``M c`` (ray direction ``d`` from camera centre ``c``, weight
+    ``w`` = 1 / squared distance, so that the residual is an angle)."""
+    M = np.empty((len(iids), 3, 3))
+    Mc = np.empty((len(iids), 3))
+    for iid in np.unique(iids):
+        sel = iids == iid
+        pose = _pose(rec, int(iid))
+        n = np.asarray(rec.cameras[rec.images[int(iid)].camera_id].cam_from_img(xy[sel]), np.float64)
+        d = np.c_[n, np.ones(len(n))] @ pose.R
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        c = pose.center
+        w = 1.0 / np.maximum(np.sum((xyz[sel] - c) ** 2, axis=1), 1e-24)
+        M[sel] = w[:, None, None] * (np.eye(3)[None] - d[:, :, None] * d[:, None, :])
+        Mc[sel] = M[sel] @ c
+    return M, Mc
+
+
+def leave_one_out(rec, image_ids: tuple[int, ...], point_ids: np.ndarray, xyz: np.ndarray,
+                  config: ConsistencyConfig = ConsistencyConfig()) -> MapConsistency:
+    """Each of up to ``config.images`` registered images (``image_ids``, evenly spread) localized against its points
+    re-triangulated without it (module docstring); ``point_ids`` / ``xyz``: the map's points."""
+    import pycolmap
+
+    from .colmap_glue import camera_from_pycolmap, pose_from_rigid3d, pose_to_rigid3d
+    from .localization import pose_covariance
+
+    ids = _sampled(rec, image_ids, config.images)
+    row_of = {int(p): i for i, p in enumerate(np.asarray(point_ids, np.int64))}
+    seen = sorted({int(p.point3D_id) for iid in ids for p in rec.images[iid].points2D
+                   if p.has_point3D() and int(p.point3D_id) in row_of})
+    X0 = np.asarray(xyz, np.float64).reshape(-1, 3)[[row_of[p] for p in seen]]
+    rows, iids, xy = _observations(rec, image_ids, np.asarray(seen, np.int64))
+    M, Mc = _ray_terms(rec, iids, xy, X0[rows])
+    A = np.zeros((len(seen), 3, 3))
+    b = np.zeros((len(seen), 3))
+    count = np.bincount(rows, minlength=len(seen))
+    np.add.at(A, rows, M)
+    np.add.at(b, rows, Mc)
+    opts = pycolmap.AbsolutePoseRefinementOptions()
+    names, errors, owns = [], [], []
+    for iid in ids:
+        own = np.flatnonzero((iids == iid) & (count[rows] >= config.min_track))
+        r = rows[own]
+        Al, bl = A[r] - M[own], b[r] - Mc[own]
+        trace = np.trace(Al, axis1=1, axis2=2)
+        good = np.linalg.eigvalsh(Al)[:, 0] / np.maximum(trace, 1e-300) > config.min_ray_spread
+        if good.sum() < config.min_points:
+            continue
+        X = np.linalg.solve(Al[good], bl[good][..., None])[..., 0]
+        p2d = xy[own][good]
+        pose = _pose(rec, iid)
+        depth = float(np.median((X @ pose.R.T + pose.t)[:, 2]))
+        if depth <= 0:
+            continue
+        cam = rec.cameras[rec.images[iid].camera_id]
+        ret = pycolmap.refine_absolute_pose(pose_to_rigid3d(pose), p2d, X, np.ones(len(p2d), bool), cam, opts)
+        if ret is None:
+            continue
+        est = pose_from_rigid3d(ret["cam_from_world"])
+        e = camera_axes_error(est, pose, depth)
+        cov = _camera_axes(pose_covariance(est, p2d - 0.5, X, camera_from_pycolmap(cam), opts.loss_function_scale),
+                           pose, depth)
+        if np.all(np.isfinite(e)) and np.all(np.isfinite(cov)):
+            names.append(rec.images[iid].name)
+            errors.append(e)
+            owns.append(cov)
+    E = np.asarray(errors, np.float64).reshape(-1, 6)
+    size = np.linalg.norm(E, axis=1)
+    kept = size <= config.gross * np.median(size) + 1e-12 if len(size) else np.zeros(0, bool)
+    m = max(int(kept.sum()), 1)
+    excess = E[kept].T @ E[kept] / m - np.asarray(owns, np.float64).reshape(-1, 6, 6)[kept].sum(axis=0) / m
+    vals, vecs = np.linalg.eigh(0.5 * (excess + excess.T))
+    floor = (vecs * np.clip(vals, 0.0, None)) @ vecs.T       # what the images' own uncertainty does not explain
+    out = MapConsistency(tuple(names), E, kept, 0.5 * (floor + floor.T))
+    log.debug("map consistency: %s", out.summary())
+    return out

@@ -1,0 +1,124 @@
+"""The map's own images against their points (semcond_core.map_consistency), on hand-built COLMAP reconstructions."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from semcond_core.localization import _ros_perturbed
+from semcond_core.map_consistency import (ConsistencyConfig, MapConsistency, _camera_axes, camera_axes_error,
+                                          leave_one_out)
+from semcond_core.types import Pose, rotvec_to_R
+
+pycolmap = pytest.importorskip("pycolmap")
+
+W, H, F = 640, 480, 500.0
+
+
+def _look_at(c: np.ndarray, target: np.ndarray) -> Pose:
+    z = target - c
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, -1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    return Pose(R, -R @ c)
+
+
+def _rigid(pose: Pose):
+    q = pose.qvec  # w x y z
+    return pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([q[1], q[2], q[3], q[0]])), pose.t)
+
+
+def _reconstruction(n_images: int = 16, n_points: int = 400, pixel_noise: float = 0.0,
+                    stored_rotation_deg: float = 0.0, seed: int = 0):
+    """Cameras on an arc looking at a box of points; observations are the exact projections (+ ``pixel_noise`` px)
+    at the true poses, the stored poses are those turned by a random rotation of ``stored_rotation_deg``."""
+    rng = np.random.default_rng(seed)
+    X = rng.uniform([-1.5, -1.0, -1.0], [1.5, 1.0, 1.0], (n_points, 3))
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=W, height=H,
+                                                    params=[F, F, W / 2, H / 2], camera_id=1))
+    obs = {}
+    for i in range(n_images):
+        a = math.radians(-50 + 100 * i / (n_images - 1))
+        truth = _look_at(np.array([6 * math.sin(a), 0.3 * math.cos(3 * a), -6 * math.cos(a)]), np.zeros(3))
+        pc = X @ truth.R.T + truth.t
+        uv = F * pc[:, :2] / pc[:, 2:] + [W / 2, H / 2] + rng.normal(0, pixel_noise, (n_points, 2))
+        seen = np.flatnonzero((uv[:, 0] > 0) & (uv[:, 0] < W) & (uv[:, 1] > 0) & (uv[:, 1] < H))
+        turn = rng.normal(size=3)
+        turn *= math.radians(stored_rotation_deg) / np.linalg.norm(turn)
+        stored = Pose(rotvec_to_R(turn) @ truth.R, rotvec_to_R(turn) @ truth.t)   # turned about its own centre
+        image = pycolmap.Image(name=f"im{i:02d}.png", camera_id=1, image_id=i + 1,
+                               points2D=pycolmap.Point2DList([pycolmap.Point2D(uv[j]) for j in seen]))
+        rec.add_image_with_trivial_frame(image, _rigid(stored))
+        obs[i + 1] = seen
+    pids = [rec.add_point3D(X[j], pycolmap.Track()) for j in range(n_points)]
+    for iid, seen in obs.items():
+        for k, j in enumerate(seen):
+            rec.add_observation(pids[j], pycolmap.TrackElement(iid, k))
+    return rec
+
+
+def _check(rec, config: ConsistencyConfig = ConsistencyConfig()) -> MapConsistency:
+    ids = tuple(sorted(rec.images))
+    pids = np.array(sorted(rec.points3D), np.int64)
+    return leave_one_out(rec, ids, pids, np.array([rec.points3D[int(p)].xyz for p in pids]), config)
+
+
+def _floor_rotation_deg(mc: MapConsistency) -> float:
+    return math.degrees(math.sqrt(np.trace(mc.floor[3:, 3:])))
+
+
+def test_exact_poses_and_observations_have_no_floor():
+    mc = _check(_reconstruction())
+    assert len(mc.names) == 16 and mc.kept.all()
+    assert np.abs(mc.errors).max() < 1e-6
+    assert np.abs(mc.floor).max() < 1e-10
+
+
+def test_poses_that_disagree_with_the_points_give_their_disagreement_as_the_floor():
+    """Stored poses turned by 0.3° from the poses the observations were taken at: the left-out images are that far
+    from their poses, and the floor's rotation is of that size. With the poses right and 0.5 px noise, the images'
+    own uncertainty explains their differences and the floor is far smaller."""
+    turned = _check(_reconstruction(pixel_noise=0.5, stored_rotation_deg=0.3))
+    assert 0.15 < float(np.median(turned.rotation_deg)) < 0.6
+    assert 0.15 < _floor_rotation_deg(turned) < 0.6
+    right = _check(_reconstruction(pixel_noise=0.5))
+    assert float(np.median(right.rotation_deg)) < 0.05
+    assert _floor_rotation_deg(right) < 0.2 * _floor_rotation_deg(turned)
+    assert np.all(np.linalg.eigvalsh(turned.floor) >= -1e-15)       # a covariance
+
+
+def test_config_limits_the_images_checked_and_rejects_nonsense():
+    mc = _check(_reconstruction(), ConsistencyConfig(images=5))
+    assert len(mc.names) == 5 and mc.names[0] == "im00.png" and mc.names[-1] == "im15.png"
+    with pytest.raises(ValueError):
+        ConsistencyConfig(min_track=2)
+
+
+def test_camera_axes_error_is_the_covariances_perturbation():
+    """``camera_axes_error`` of a pose perturbed by δ in the ROS order of the published covariance (the one
+    ``pose_covariance`` differentiates) is δ in the reference's camera axes (position / depth)."""
+    rng = np.random.default_rng(1)
+    ref = _look_at(np.array([1.0, 2.0, -5.0]), np.zeros(3))
+    d = np.r_[rng.normal(0, 1e-3, 3), rng.normal(0, 1e-4, 3)]
+    got = camera_axes_error(_ros_perturbed(ref, d), ref, depth=4.0)
+    want = np.r_[ref.R @ d[:3] / 4.0, ref.R @ d[3:]]
+    np.testing.assert_allclose(got, want, atol=1e-9)
+    cov = np.diag(rng.uniform(1, 2, 6))
+    back = MapConsistency((), np.zeros((0, 6)), np.zeros(0, bool), _camera_axes(cov, ref, 4.0))
+    np.testing.assert_allclose(back.covariance(ref, 4.0), cov, atol=1e-12)      # the inverse of _camera_axes
+
+
+def test_floor_covariance_follows_the_querys_axes_and_depth():
+    floor = np.zeros((6, 6))
+    floor[0, 0] = 1e-4          # position along the camera's x axis, per unit depth
+    floor[4, 4] = 4e-6          # rotation about the camera's y axis
+    mc = MapConsistency(("a",), np.zeros((1, 6)), np.ones(1, bool), floor)
+    pose = _look_at(np.array([3.0, 0.0, 0.0]), np.zeros(3))
+    cov = mc.covariance(pose, depth=2.0)
+    x_w, y_w = pose.R[0], pose.R[1]          # the camera's axes in the world
+    np.testing.assert_allclose(cov[:3, :3], 4.0 * 1e-4 * np.outer(x_w, x_w), atol=1e-15)
+    np.testing.assert_allclose(cov[3:, 3:], 4e-6 * np.outer(y_w, y_w), atol=1e-15)
+    assert np.abs(cov[:3, 3:]).max() < 1e-15
