@@ -62,6 +62,11 @@ class MapConsistency:
     kept: np.ndarray
     floor: np.ndarray
 
+    @classmethod
+    def none(cls) -> "MapConsistency":
+        """No image checked: a zero floor."""
+        return cls((), np.zeros((0, 6)), np.zeros(0, bool), np.zeros((6, 6)))
+
     @property
     def rotation_deg(self) -> np.ndarray:
         return np.degrees(np.linalg.norm(self.errors[:, 3:], axis=1))

@@ -575,12 +575,17 @@ class MapBundle:
     def consistency(self, config=None):
         """How well the map's own images agree with its points (:func:`semcond_core.map_consistency.leave_one_out`,
         ``config``: a :class:`~semcond_core.map_consistency.ConsistencyConfig`), computed on first use per config."""
-        from .map_consistency import ConsistencyConfig, leave_one_out
+        from . import map_consistency as mc
 
-        config = config or ConsistencyConfig()
+        config = config or mc.ConsistencyConfig()
         if config not in self._consistency:
-            self._consistency[config] = leave_one_out(self.reconstruction, self.image_ids, self._point_ids,
-                                                      self._point_xyz, config)
+            try:
+                self._consistency[config] = mc.leave_one_out(self.reconstruction, self.image_ids, self._point_ids,
+                                                             self._point_xyz, config)
+            except Exception as err:   # a floor the map cannot give is no reason to stop localizing against it
+                log.warning("map %s: its own images could not be checked against its points (%s: %s); the published "
+                            "covariances have no map floor", self.path, type(err).__name__, err)
+                self._consistency[config] = mc.MapConsistency.none()
         return self._consistency[config]
 
     def points3D(self, i: int) -> np.ndarray:

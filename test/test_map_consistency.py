@@ -95,6 +95,8 @@ def test_config_limits_the_images_checked_and_rejects_nonsense():
     assert len(mc.names) == 5 and mc.names[0] == "im00.png" and mc.names[-1] == "im15.png"
     with pytest.raises(ValueError):
         ConsistencyConfig(min_track=2)
+    empty = _check(_reconstruction(n_points=0))          # no points: nothing to check, no floor
+    assert empty.names == () and np.all(empty.floor == 0)
 
 
 def test_camera_axes_error_is_the_covariances_perturbation():
@@ -122,3 +124,28 @@ def test_floor_covariance_follows_the_querys_axes_and_depth():
     np.testing.assert_allclose(cov[:3, :3], 4.0 * 1e-4 * np.outer(x_w, x_w), atol=1e-15)
     np.testing.assert_allclose(cov[3:, 3:], 4e-6 * np.outer(y_w, y_w), atol=1e-15)
     assert np.abs(cov[:3, 3:]).max() < 1e-15
+
+
+def test_a_map_whose_images_cannot_be_checked_keeps_localizing_without_a_floor(monkeypatch, caplog):
+    """``MapBundle.consistency`` when the check itself fails: one warning naming it, a zero floor, no exception."""
+    import logging
+
+    from semcond_core import map_consistency
+    from semcond_core.mapbundle import MapBundle
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no rays")
+
+    monkeypatch.setattr(map_consistency, "leave_one_out", broken)
+    bundle = MapBundle.__new__(MapBundle)      # only what ``consistency`` reads
+    bundle.path, bundle.reconstruction, bundle.image_ids = "M", None, ()
+    bundle._point_ids, bundle._point_xyz, bundle._consistency = np.zeros(0, np.int64), np.zeros((0, 3)), {}
+    with caplog.at_level(logging.WARNING):
+        got = bundle.consistency()
+        assert bundle.consistency() is got               # computed (and warned) once
+    assert np.all(got.floor == 0) and got.summary()["images_checked"] == 0
+    assert [r.getMessage() for r in caplog.records if "could not be checked" in r.getMessage()] == [
+        "map M: its own images could not be checked against its points (RuntimeError: no rays); the published "
+        "covariances have no map floor"]
+    pose = Pose(np.eye(3), np.zeros(3))
+    assert np.all(got.covariance(pose, 3.0) == 0)
