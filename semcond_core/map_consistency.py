@@ -6,20 +6,22 @@ model the poses were fitted with that is not the images' (nerf-bird: one PINHOLE
 793–1037 px, principal point at the centre, no distortion) — no query can be placed in that frame better than
 the map's own images are, however many inliers it has: its Jacobian covariance shrinks with the inliers, its error
 does not. Measured (session 15, ``bench_verification``'s ``map_consistency``): left out one at a time and localized
-against their points re-triangulated without them, bird's map images are 0.24° (median) from their own poses,
-against 0.05–0.07° on beer, fern, fountain and Herz-Jesus — the size of bird's queries' error against their ground
-truth (0.28°), which their published rotation σ (0.24°, from ~770 inliers) did not cover: within 3σ 0.71.
+against their points re-triangulated without them, bird's map images differ from their own poses by 0.245° (rotation)
+beyond what their own uncertainty explains, against 0.007–0.089° on beer, fern, fountain, Herz-Jesus and the
+synthetic maps — the size of bird's queries' error against their ground truth (0.28° median), which their published
+rotation σ (0.24°, from ~770 inliers) did not cover: within 3σ 0.71 (0.96 with the floor).
 
-:func:`leave_one_out` measures it once per map: for up to ``images`` (100) map images spread over the map, the points
-they observe (tracks of ≥ 3 images) are re-triangulated from the *other* images (ray midpoint, weighted by inverse
-squared distance, one 3 × 3 solve per point), the image's pose is refined on them from its stored pose (pycolmap,
-as the localizer refines), and the difference is kept in the image's camera axes, the position divided by the
-image's median point depth. Part of each difference is the left-out image's own estimation noise, which its
-Jacobian covariance (:func:`~semcond_core.localization.pose_covariance`, in the same axes) predicts; the floor is
-what it does not: the mean outer product of the differences minus the mean of those covariances, its negative
-eigenvalues set to 0. On maps whose poses fit their points (SfM, synthetic) it is small or zero; on bird its
-rotation part is ~0.2°. :meth:`MapConsistency.covariance` places it at a query's pose and inlier depth, and the
-localizer adds it to the published covariance (``VerificationConfig.consistency``).
+:func:`leave_one_out` measures it once per map. For up to ``images`` (100) map images spread over the map, the
+points they observe that ≥ 3 other images see too (≥ 50 of them) are re-triangulated from those other images (ray
+midpoint, weighted by inverse squared distance, one 3 × 3 solve per point); the image's pose is refined on them
+from its stored pose (pycolmap, as the localizer refines); the difference is kept in the image's camera axes, the
+position divided by the image's median point depth. Part of each difference is the left-out image's own estimation
+noise, which its Jacobian covariance (:func:`~semcond_core.localization.pose_covariance`, in the same axes)
+predicts; the floor is what it does not: the mean outer product of the differences minus the mean of those
+covariances, its negative eigenvalues set to 0. Where the poses fit the points it is small (rotation: the synthetic
+maps 0.03–0.04°; SfM maps of fountain, fern and Herz-Jesus 0–0.11°, by hand); on bird it is 0.245°.
+:meth:`MapConsistency.covariance` places it at a query's pose and inlier depth, and the localizer adds it to the
+published covariance (``VerificationConfig.consistency``).
 """
 from __future__ import annotations
 
@@ -36,17 +38,21 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class ConsistencyConfig:
     images: int = 100             # map images left out, spread evenly over the map's image ids (the floor is a
-                                  # 6 × 6 estimate from them: on nerf-bird 30 of its 46 gave within 3σ 0.88, all 0.93)
-    min_points: int = 20          # … with at least this many re-triangulated points
-    min_track: int = 3            # a point is used when it keeps ≥ min_track − 1 observations without the image
+                                  # 6 × 6 estimate from them: on nerf-bird 30 of its 46 gave within 3σ 0.90, all 0.96)
+    min_points: int = 50          # … with at least this many re-triangulated points (with 20, images whose
+                                  # own pose those points hardly fix counted as the map's: statue 0.50° → 0.25°)
+    min_track: int = 4            # a point is used when it keeps ≥ min_track − 1 observations without the image:
+                                  # re-triangulated from two, its own error counts as the map's (repeated-small,
+                                  # exact synthetic poses: a floor of 0.155° with 3 and 20 points, 0.043° now)
     min_ray_spread: float = 1e-3  # and its remaining rays span this much: smallest eigenvalue / trace of their
-                                  # normal matrix (≈ sin² of 2° between two rays)
+                                  # normal matrix (≈ θ²/8 for two rays θ apart: 1e-3 ↔ 5°)
+    min_images: int = 5           # fewer images checked: no floor (a 6 × 6 covariance is not estimated from fewer)
     gross: float = 5.0            # a difference above this × the median one is the check failing, not the map
 
     def __post_init__(self) -> None:
-        if self.images < 1 or self.min_points < 4 or self.min_track < 3 or self.gross <= 1:
-            raise ValueError(f"ConsistencyConfig needs images >= 1, min_points >= 4, min_track >= 3 and gross > 1, "
-                             f"got {self}")
+        if self.images < 1 or self.min_points < 4 or self.min_track < 3 or self.gross <= 1 or self.min_images < 1:
+            raise ValueError(f"ConsistencyConfig needs images >= 1, min_points >= 4, min_track >= 3, gross > 1 and "
+                             f"min_images >= 1, got {self}")
 
 
 @dataclass(frozen=True)
@@ -224,6 +230,8 @@ def leave_one_out(rec, image_ids: tuple[int, ...], point_ids: np.ndarray, xyz: n
     E = np.asarray(errors, np.float64).reshape(-1, 6)
     size = np.linalg.norm(E, axis=1)
     kept = size <= config.gross * np.median(size) + 1e-12 if len(size) else np.zeros(0, bool)
+    if kept.sum() < config.min_images:
+        kept = np.zeros(len(size), bool)
     m = max(int(kept.sum()), 1)
     excess = E[kept].T @ E[kept] / m - np.asarray(owns, np.float64).reshape(-1, 6, 6)[kept].sum(axis=0) / m
     vals, vecs = np.linalg.eigh(0.5 * (excess + excess.T))

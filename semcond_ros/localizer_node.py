@@ -213,6 +213,20 @@ def _map_camera(localizer: Any):
     return cam
 
 
+def _map_consistency(localizer: Any) -> dict:
+    """The map's own consistency (:meth:`semcond_core.mapbundle.MapBundle.consistency`), computed now when the
+    localizer's verification adds it to the covariance: ``{}`` otherwise, else what the diagnostics report."""
+    vcfg = getattr(getattr(localizer, "config", None), "verification", None)
+    bundle = _bundle(localizer)
+    if not getattr(vcfg, "enabled", False) or getattr(vcfg, "consistency", None) is None or \
+            not hasattr(bundle, "consistency"):
+        return {}
+    s = bundle.consistency(vcfg.consistency).summary()
+    median = s["rotation_deg_median"]
+    return {"images_kept": s["images_kept"], "map_consistency_deg": "n/a" if median is None else f"{median:.3f}",
+            "covariance_floor_deg": f"{s['floor_rotation_deg']:.3f}"}
+
+
 def _map_frame(localizer: Any) -> str:
     """What frame/units the map's poses are in (``up to scale ...`` for an SfM map that was not aligned)."""
     from semcond_core.alignment import describe_frame
@@ -318,6 +332,13 @@ def _make_node_class():
             self.map_frame = _map_frame(self.localizer)
             if self.map_frame.startswith("up to scale"):
                 self.get_logger().warning(f"map {p['map']} is {self.map_frame}; `semcond map align` gives it a frame")
+            self.map_consistency = _map_consistency(self.localizer)     # the covariance floor, before any frame
+            if self.map_consistency:
+                self.get_logger().info(
+                    f"map consistency: {self.map_consistency['images_kept']} map images left out agree with their "
+                    f"poses to {self.map_consistency['map_consistency_deg']} deg (median); the published covariance "
+                    f"has a floor of {self.map_consistency['covariance_floor_deg']} deg (what their own uncertainty "
+                    f"does not explain)")
             self.stats = Stats()
             self.queue: deque[Frame] = deque(maxlen=int(p["queue_size"]))
             self.cond = threading.Condition()
@@ -402,14 +423,6 @@ def _make_node_class():
                     self.localizer.map_points()  # the whole-map index of the verification, once
                 if self.params["verify"] and hasattr(bundle, "parallax_deg"):
                     bundle.parallax_deg(np.zeros(0, np.int64))  # the map points' parallax (low_parallax), once
-                vcfg = getattr(getattr(self.localizer, "config", None), "verification", None)
-                if self.params["verify"] and hasattr(bundle, "consistency") and \
-                        getattr(vcfg, "consistency", None) is not None:
-                    summary = bundle.consistency(vcfg.consistency).summary()   # the covariance floor, once
-                    self.get_logger().info(f"map consistency: {summary['images_kept']} map images left out agree "
-                                           f"with their poses to {summary['rotation_deg_median'] or 0.0:.3f} deg "
-                                           f"(median); the published covariance includes what their own "
-                                           f"uncertainty does not explain")
                 if cam is not None and hasattr(self.localizer, "localize_features"):
                     self.localizer.localize_features(feats, cam)  # first-call costs of matching and PnP
             except Exception as err:  # a warm-up failure is not fatal; real frames will report it
@@ -721,6 +734,8 @@ def _make_node_class():
                     "inliers_mean": f"{np.mean(s.inliers):.1f}" if s.inliers else "nan",
                     "feature_cache": len(self.features),
                     "map_frame": self.map_frame,
+                    "map_consistency_deg": self.map_consistency.get("map_consistency_deg", "n/a"),
+                    "covariance_floor_deg": self.map_consistency.get("covariance_floor_deg", "n/a"),
                 }
                 vals.update({f"malformed_{k}": v for k, v in sorted(s.malformed_by_reason.items())})
                 vals.update({"gate_held": s.gate_held, "gate_relocated": s.gate_relocated,

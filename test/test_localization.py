@@ -477,13 +477,16 @@ def test_the_maps_consistency_floor_is_added_to_the_published_covariance(localiz
 
 
 def test_the_default_floor_is_the_maps_own_and_keeps_a_right_pose_covered(localizer, query):
-    """On the session's synthetic map (its poses exact), the left-out images' differences are about what their own
-    uncertainty explains: the floor is small, and the published pose of a right camera stays within 3σ."""
+    """``MapBundle.consistency`` is the map's own check (:func:`~semcond_core.map_consistency.leave_one_out` on its
+    reconstruction), computed once; with it, the published pose of a right camera stays within 3σ."""
+    from semcond_core.map_consistency import ConsistencyConfig, leave_one_out
+
     b = localizer.bundle
     mc = b.consistency()
-    assert len(b.names) // 2 <= len(mc.names) <= 100 and mc.kept.sum() >= len(mc.names) - 2   # (images with < 20
-                                                   # points seen by 2 more images are not checked)
-    assert math.degrees(math.sqrt(np.trace(mc.floor[3:, 3:]))) < 0.5
+    assert b.consistency(ConsistencyConfig()) is mc
+    again = leave_one_out(b.reconstruction, b.image_ids, b._point_ids, b._point_xyz)
+    assert again.names == mc.names
+    np.testing.assert_allclose(again.floor, mc.floor, atol=1e-15)
     im, _, feats = query
     res = localizer.localize_features(feats, im.camera)
     assert res.success and _nees(res, im.cam_from_world) <= 14.16

@@ -266,6 +266,15 @@ def test_diagnostics_report_rates_latency_and_stages(io):
     assert float(d["latency_ms_p95"]) >= float(d["latency_ms_p50"]) > 0
     assert int(d["localized"]) >= 1 and float(d["inliers_mean"]) >= 30
     assert d["map_frame"] == "the mapping dataset's poses"   # an SfM map without `map align` says "up to scale"
+    # the map's own images against their poses, and the floor it puts under the covariance: the node's figures are
+    # the map's (map_consistency; this 320x240 map has too few points seen by 3 other images to check: n/a, no floor)
+    from semcond_core.mapbundle import MapBundle
+
+    with MapBundle.load(io.proc.map_dir) as bundle:
+        s = bundle.consistency().summary()
+    median = s["rotation_deg_median"]
+    assert d["map_consistency_deg"] == ("n/a" if median is None else f"{median:.3f}")
+    assert d["covariance_floor_deg"] == f"{s['floor_rotation_deg']:.3f}"
 
 
 def test_proportional_image_size_scales_the_camera(io, test_frames):
