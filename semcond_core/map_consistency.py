@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .motion import so3_log
 from .types import Pose
 
 log = logging.getLogger(__name__)
@@ -102,18 +103,11 @@ class MapConsistency:
         return 0.5 * (out + out.T)
 
 
-def _rotvec(R: np.ndarray) -> np.ndarray:
-    angle = float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
-    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    s = np.sin(angle)
-    return axis * (0.5 if s < 1e-12 else angle / (2.0 * s))
-
-
 def camera_axes_error(est: Pose, ref: Pose, depth: float) -> np.ndarray:
     """(6,) ``est`` − ``ref`` in ``ref``'s camera axes: position / ``depth``, then the rotation vector δθ with
     world_from_camera(est) = Exp(δθ_world) world_from_camera(ref) (the ROS-order perturbation of the covariance)."""
     dc = ref.R @ (est.center - ref.center) / depth
-    dtheta = ref.R @ _rotvec(est.R.T @ ref.R)
+    dtheta = ref.R @ so3_log(est.R.T @ ref.R)
     return np.r_[dc, dtheta]
 
 

@@ -149,3 +149,13 @@ def test_a_map_whose_images_cannot_be_checked_keeps_localizing_without_a_floor(m
         "covariances have no map floor"]
     pose = Pose(np.eye(3), np.zeros(3))
     assert np.all(got.covariance(pose, 3.0) == 0)
+
+
+def test_camera_axes_error_of_a_half_turn_is_a_half_turn():
+    """A left-out image whose pose came out turned by exactly 180° is as far as a pose can be, not in agreement
+    (the rotation vector's axis then comes from the symmetric part: the antisymmetric one is zero)."""
+    ref = _look_at(np.array([1.0, 2.0, -5.0]), np.zeros(3))
+    est = Pose(np.diag([1.0, -1.0, -1.0]) @ ref.R, ref.t)       # a half turn about the camera's x axis
+    e = camera_axes_error(est, ref, depth=4.0)
+    assert math.isclose(np.linalg.norm(e[3:]), math.pi, rel_tol=1e-9)
+    np.testing.assert_allclose(np.abs(e[3:]), [math.pi, 0.0, 0.0], atol=1e-9)
