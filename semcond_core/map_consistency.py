@@ -42,7 +42,7 @@ class ConsistencyConfig:
                                   # 6 × 6 estimate from them: on nerf-bird 30 of its 46 gave within 3σ 0.90, all 0.96)
     min_points: int = 50          # … with at least this many re-triangulated points (with 20, images whose
                                   # own pose those points hardly fix counted as the map's: statue 0.50° → 0.25°)
-    min_track: int = 4            # a point is used when it keeps ≥ min_track − 1 observations without the image:
+    min_track: int = 4            # a point is used when it is seen by ≥ min_track − 1 images besides it:
                                   # re-triangulated from two, its own error counts as the map's (repeated-small,
                                   # exact synthetic poses: a floor of 0.155° with 3 and 20 points, 0.043° now)
     min_ray_spread: float = 1e-3  # and its remaining rays span this much: smallest eigenvalue / trace of their
@@ -190,15 +190,20 @@ def leave_one_out(rec, image_ids: tuple[int, ...], point_ids: np.ndarray, xyz: n
     M, Mc = _ray_terms(rec, iids, xy, X0[rows])
     A = np.zeros((len(seen), 3, 3))
     b = np.zeros((len(seen), 3))
-    count = np.bincount(rows, minlength=len(seen))
     np.add.at(A, rows, M)
     np.add.at(b, rows, Mc)
+    # per (point, image) pair its rays' sum: a track may list an image twice, and leaving it out takes out both
+    pair_key, pair = np.unique(rows * (int(iids.max(initial=0)) + 1) + iids, return_inverse=True)
+    Mp, Mcp = np.zeros((len(pair_key), 3, 3)), np.zeros((len(pair_key), 3))
+    np.add.at(Mp, pair, M)
+    np.add.at(Mcp, pair, Mc)
+    count = np.bincount(rows[np.unique(pair, return_index=True)[1]], minlength=len(seen))  # images per point
     opts = pycolmap.AbsolutePoseRefinementOptions()
     names, errors, owns = [], [], []
     for iid in ids:
         own = np.flatnonzero((iids == iid) & (count[rows] >= config.min_track))
         r = rows[own]
-        Al, bl = A[r] - M[own], b[r] - Mc[own]
+        Al, bl = A[r] - Mp[pair[own]], b[r] - Mcp[pair[own]]
         trace = np.trace(Al, axis1=1, axis2=2)
         good = np.linalg.eigvalsh(Al)[:, 0] / np.maximum(trace, 1e-300) > config.min_ray_spread
         if good.sum() < config.min_points:

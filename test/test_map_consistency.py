@@ -31,9 +31,11 @@ def _rigid(pose: Pose):
 
 
 def _reconstruction(n_images: int = 16, n_points: int = 400, pixel_noise: float = 0.0,
-                    stored_rotation_deg: float = 0.0, seed: int = 0):
+                    stored_rotation_deg: float = 0.0, seed: int = 0, listed_twice: int = 0):
     """Cameras on an arc looking at a box of points; observations are the exact projections (+ ``pixel_noise`` px)
-    at the true poses, the stored poses are those turned by a random rotation of ``stored_rotation_deg``."""
+    at the true poses, the stored poses are those turned by a random rotation of ``stored_rotation_deg``. Image
+    ``listed_twice`` (an image id) has each of its observations twice: two keypoints at the same place, both in the
+    point's track."""
     rng = np.random.default_rng(seed)
     X = rng.uniform([-1.5, -1.0, -1.0], [1.5, 1.0, 1.0], (n_points, 3))
     rec = pycolmap.Reconstruction()
@@ -46,6 +48,8 @@ def _reconstruction(n_images: int = 16, n_points: int = 400, pixel_noise: float 
         pc = X @ truth.R.T + truth.t
         uv = F * pc[:, :2] / pc[:, 2:] + [W / 2, H / 2] + rng.normal(0, pixel_noise, (n_points, 2))
         seen = np.flatnonzero((uv[:, 0] > 0) & (uv[:, 0] < W) & (uv[:, 1] > 0) & (uv[:, 1] < H))
+        if i + 1 == listed_twice:
+            seen = np.r_[seen, seen]
         turn = rng.normal(size=3)
         turn *= math.radians(stored_rotation_deg) / np.linalg.norm(turn)
         stored = Pose(rotvec_to_R(turn) @ truth.R, rotvec_to_R(turn) @ truth.t)   # turned about its own centre
@@ -159,3 +163,14 @@ def test_camera_axes_error_of_a_half_turn_is_a_half_turn():
     e = camera_axes_error(est, ref, depth=4.0)
     assert math.isclose(np.linalg.norm(e[3:]), math.pi, rel_tol=1e-9)
     np.testing.assert_allclose(np.abs(e[3:]), [math.pi, 0.0, 0.0], atol=1e-9)
+
+
+def test_an_image_listed_twice_in_a_track_is_left_out_whole():
+    """A track may list an image twice (COLMAP allows it). Left out, the image takes both of its rays out of the
+    re-triangulation: with one left in, its own stored pose pulled its points towards it and it looked closer to
+    that pose than it is. Listing each observation twice changes nothing of what the image is found to be."""
+    once = _check(_reconstruction(stored_rotation_deg=0.3))
+    twice = _check(_reconstruction(stored_rotation_deg=0.3, listed_twice=5))
+    k = once.names.index("im04.png")
+    assert twice.names == once.names and once.rotation_deg[k] > 0.2
+    np.testing.assert_allclose(twice.errors[k], once.errors[k], rtol=1e-6, atol=1e-12)
