@@ -63,3 +63,9 @@ def pose_to_rigid3d(pose: Pose):
 def pose_from_rigid3d(rigid) -> Pose:
     M = np.asarray(rigid.matrix(), dtype=np.float64)
     return Pose(M[:, :3], M[:, 3])
+
+
+def image_pose(image) -> Pose:
+    """cam_from_world of a posed pycolmap.Image (a method in pycolmap 4, a property before)."""
+    cfw = image.cam_from_world
+    return pose_from_rigid3d(cfw() if callable(cfw) else cfw)

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .colmap_glue import camera_from_pycolmap, image_pose, pose_from_rigid3d, pose_to_rigid3d
 from .motion import so3_log
 from .types import Pose
 
@@ -146,13 +147,6 @@ def _observations(rec, image_ids: tuple[int, ...], point_ids: np.ndarray) -> tup
     return np.asarray(rows, np.int64), np.asarray(iids, np.int64), np.asarray(xys, np.float64).reshape(-1, 2)
 
 
-def _pose(rec, iid: int) -> Pose:
-    from .colmap_glue import pose_from_rigid3d
-
-    im = rec.images[int(iid)]
-    return pose_from_rigid3d(im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world)
-
-
 def _ray_terms(rec, iids: np.ndarray, xy: np.ndarray, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per observation (image ``iids``, keypoint ``xy``, its point at ``xyz``) its term of the ray-midpoint normal
     equations ``A X = b``: ``M = w (I − d dᵀ)`` and ``M c`` (ray direction ``d`` from camera centre ``c``, weight
@@ -161,7 +155,7 @@ def _ray_terms(rec, iids: np.ndarray, xy: np.ndarray, xyz: np.ndarray) -> tuple[
     Mc = np.empty((len(iids), 3))
     for iid in np.unique(iids):
         sel = iids == iid
-        pose = _pose(rec, int(iid))
+        pose = image_pose(rec.images[int(iid)])
         n = np.asarray(rec.cameras[rec.images[int(iid)].camera_id].cam_from_img(xy[sel]), np.float64)
         d = np.c_[n, np.ones(len(n))] @ pose.R
         d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -178,7 +172,6 @@ def leave_one_out(rec, image_ids: tuple[int, ...], point_ids: np.ndarray, xyz: n
     re-triangulated without it (module docstring); ``point_ids`` / ``xyz``: the map's points."""
     import pycolmap
 
-    from .colmap_glue import camera_from_pycolmap, pose_from_rigid3d, pose_to_rigid3d
     from .localization import pose_covariance
 
     ids = _sampled(rec, image_ids, config.images)
@@ -210,7 +203,7 @@ def leave_one_out(rec, image_ids: tuple[int, ...], point_ids: np.ndarray, xyz: n
             continue
         X = np.linalg.solve(Al[good], bl[good][..., None])[..., 0]
         p2d = xy[own][good]
-        pose = _pose(rec, iid)
+        pose = image_pose(rec.images[iid])
         depth = float(np.median((X @ pose.R.T + pose.t)[:, 2]))
         if depth <= 0:
             continue

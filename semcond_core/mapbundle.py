@@ -27,8 +27,8 @@ from typing import Any, Iterable, Iterator, Mapping
 
 import numpy as np
 
-from .colmap_glue import (camera_to_pycolmap, pose_from_rigid3d, pose_to_rigid3d,  # noqa: F401 (re-exported)
-                          quiet_colmap)
+from .colmap_glue import (camera_to_pycolmap, image_pose, pose_from_rigid3d,  # noqa: F401 (re-exported)
+                          pose_to_rigid3d, quiet_colmap)
 from .colmap_glue import camera_from_pycolmap as _camera_from_pycolmap
 from .errors import MapError
 from .map_integrity import check_settings, file_records, read_text_utf8, verify_files  # noqa: F401 (file_records re-exported)
@@ -412,9 +412,7 @@ class MapBundle:
         self._index = {n: i for i, n in enumerate(self.names)}
         cams = {cid: camera_from_pycolmap(c) for cid, c in rec.cameras.items()}
         self.cameras: tuple[Camera, ...] = tuple(cams[im.camera_id] for _, im in images)
-        self.poses: tuple[Pose, ...] = tuple(
-            pose_from_rigid3d(im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world)
-            for _, im in images)
+        self.poses: tuple[Pose, ...] = tuple(image_pose(im) for _, im in images)
         # 3D points: sorted ids + xyz for vectorised lookup
         pids = np.array(sorted(rec.points3D.keys()), dtype=np.int64)
         self._point_ids = pids

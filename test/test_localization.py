@@ -455,7 +455,7 @@ def test_the_parallax_bound_is_applied_to_the_published_pose(localizer, query):
 def test_the_maps_consistency_floor_is_added_to_the_published_covariance(localizer, query):
     """The wiring: a known floor (``MapBundle.consistency`` for a config of this test's own) is added to the published
     covariance at the pose, with the inliers' median depth; the pose is the same as without it. (What the floor is on
-    real maps — nerf-bird's map images 0.26° from their own poses — README, "The map's own consistency".)"""
+    real maps — nerf-bird's, 0.245° in rotation — README, "The map's own consistency".)"""
     from dataclasses import replace
 
     from semcond_core.map_consistency import ConsistencyConfig, MapConsistency
