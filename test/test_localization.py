@@ -478,15 +478,21 @@ def test_the_maps_consistency_floor_is_added_to_the_published_covariance(localiz
 
 def test_the_default_floor_is_the_maps_own_and_keeps_a_right_pose_covered(localizer, query):
     """``MapBundle.consistency`` is the map's own check (:func:`~semcond_core.map_consistency.leave_one_out` on its
-    reconstruction), computed once; with it, the published pose of a right camera stays within 3σ."""
+    reconstruction), computed once per config; with the default one, the published pose of a right camera stays
+    within 3σ. (This map has no image the default config can check, so its floor is zero; a looser config checks
+    some of its images, which shows the bundle's check is the map's own and not an empty one.)"""
     from semcond_core.map_consistency import ConsistencyConfig, leave_one_out
 
     b = localizer.bundle
     mc = b.consistency()
     assert b.consistency(ConsistencyConfig()) is mc
-    again = leave_one_out(b.reconstruction, b.image_ids, b._point_ids, b._point_xyz)
-    assert again.names == mc.names
-    np.testing.assert_allclose(again.floor, mc.floor, atol=1e-15)
+    assert mc.names == () and np.all(mc.floor == 0)
+    loose = ConsistencyConfig(min_points=20, min_track=3)
+    some = b.consistency(loose)
+    assert b.consistency(loose) is some and len(some.names) >= loose.min_images and np.trace(some.floor) > 0
+    again = leave_one_out(b.reconstruction, b.image_ids, b._point_ids, b._point_xyz, loose)
+    assert again.names == some.names
+    np.testing.assert_allclose(again.floor, some.floor, atol=1e-15)
     im, _, feats = query
     res = localizer.localize_features(feats, im.camera)
     assert res.success and _nees(res, im.cam_from_world) <= 14.16
