@@ -172,7 +172,7 @@ def leave_one_out(rec, image_ids: tuple[int, ...], point_ids: np.ndarray, xyz: n
     re-triangulated without it (module docstring); ``point_ids`` / ``xyz``: the map's points."""
     import pycolmap
 
-    from .localization import pose_covariance
+    from .localization import inlier_depth, pose_covariance
 
     ids = _sampled(rec, image_ids, config.images)
     row_of = {int(p): i for i, p in enumerate(np.asarray(point_ids, np.int64))}
@@ -204,7 +204,7 @@ def leave_one_out(rec, image_ids: tuple[int, ...], point_ids: np.ndarray, xyz: n
         X = np.linalg.solve(Al[good], bl[good][..., None])[..., 0]
         p2d = xy[own][good]
         pose = image_pose(rec.images[iid])
-        depth = float(np.median((X @ pose.R.T + pose.t)[:, 2]))
+        depth = inlier_depth(pose, X)        # as the query's floor is placed (Localizer)
         if depth <= 0:
             continue
         cam = rec.cameras[rec.images[iid].camera_id]
