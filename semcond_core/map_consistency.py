@@ -181,6 +181,8 @@ def leave_one_out(rec, image_ids: tuple[int, ...], point_ids: np.ndarray, xyz: n
     X0 = np.asarray(xyz, np.float64).reshape(-1, 3)[[row_of[p] for p in seen]]
     rows, iids, xy = _observations(rec, image_ids, np.asarray(seen, np.int64))
     M, Mc = _ray_terms(rec, iids, xy, X0[rows])
+    ray = np.isfinite(M).all(axis=(1, 2)) & np.isfinite(Mc).all(axis=1)   # a keypoint the camera cannot undistort
+    rows, iids, xy, M, Mc = rows[ray], iids[ray], xy[ray], M[ray], Mc[ray]  # (cam_from_img: NaN) has no ray
     A = np.zeros((len(seen), 3, 3))
     b = np.zeros((len(seen), 3))
     np.add.at(A, rows, M)

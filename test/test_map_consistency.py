@@ -174,3 +174,16 @@ def test_an_image_listed_twice_in_a_track_is_left_out_whole():
     k = once.names.index("im04.png")
     assert twice.names == once.names and once.rotation_deg[k] > 0.2
     np.testing.assert_allclose(twice.errors[k], once.errors[k], rtol=1e-6, atol=1e-12)
+
+
+def test_keypoints_the_camera_cannot_undistort_are_left_out_not_the_map():
+    """A radial distortion with no inverse at some keypoints (pycolmap's ``cam_from_img`` gives NaN there: here 16
+    of 6400 observations) leaves those observations out; before, their NaN rays made the eigenvalue solve raise and
+    the whole map had no floor."""
+    rec = _reconstruction()
+    rec.cameras[1] = pycolmap.Camera(model="SIMPLE_RADIAL", width=W, height=H, params=[F, W / 2, H / 2, -1.5],
+                                     camera_id=1)
+    xy = np.concatenate([[p.xy for p in im.points2D] for im in rec.images.values()])
+    assert np.isnan(rec.cameras[1].cam_from_img(xy)).any(axis=1).sum() > 0
+    mc = _check(rec)
+    assert len(mc.names) == 16 and np.all(np.isfinite(mc.errors)) and np.all(np.isfinite(mc.floor))
