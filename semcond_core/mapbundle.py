@@ -23,7 +23,7 @@ import urllib.parse
 from collections import OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping
+from typing import TYPE_CHECKING, Any, Iterable, Iterator, Mapping
 
 import numpy as np
 
@@ -33,6 +33,9 @@ from .colmap_glue import camera_from_pycolmap as _camera_from_pycolmap
 from .errors import MapError
 from .map_integrity import check_settings, file_records, read_text_utf8, verify_files  # noqa: F401 (file_records re-exported)
 from .types import Camera, Features, Pose
+
+if TYPE_CHECKING:
+    from .map_consistency import ConsistencyConfig, MapConsistency
 
 log = logging.getLogger(__name__)
 
@@ -419,7 +422,7 @@ class MapBundle:
         self._point_xyz = (np.array([rec.points3D[int(p)].xyz for p in pids], dtype=np.float64).reshape(-1, 3))
         self._covis: list[list[tuple[int, int]]] | None = None
         self._parallax: np.ndarray | None = None    # per 3D point (``_point_ids`` order), degrees
-        self._consistency: dict = {}                 # ConsistencyConfig → MapConsistency
+        self._consistency: dict[ConsistencyConfig, MapConsistency] = {}
         self._global: np.ndarray | None = None
 
     # ---- loading
@@ -570,7 +573,7 @@ class MapBundle:
         out[ok] = self._parallax[pos[ok]]
         return out
 
-    def consistency(self, config=None):
+    def consistency(self, config: ConsistencyConfig | None = None) -> MapConsistency:
         """How well the map's own images agree with its points (:func:`semcond_core.map_consistency.leave_one_out`,
         ``config``: a :class:`~semcond_core.map_consistency.ConsistencyConfig`), computed on first use per config."""
         from . import map_consistency as mc
