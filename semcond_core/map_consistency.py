@@ -6,10 +6,11 @@ model the poses were fitted with that is not the images' (nerf-bird: one PINHOLE
 793–1037 px, principal point at the centre, no distortion) — no query can be placed in that frame better than
 the map's own images are, however many inliers it has: its Jacobian covariance shrinks with the inliers, its error
 does not. Measured (session 15, ``bench_verification``'s ``map_consistency``): left out one at a time and localized
-against their points re-triangulated without them, bird's map images differ from their own poses by 0.245° (rotation)
-beyond what their own uncertainty explains, against 0.007–0.089° on beer, fern, fountain, Herz-Jesus and the
+against their points re-triangulated without them, bird's map images differ from their own poses by 0.253° (rotation)
+beyond what their own uncertainty explains, against 0.007–0.105° on beer, fern, fountain, Herz-Jesus and the
 synthetic maps — the size of bird's queries' error against their ground truth (0.28° median), which their published
-rotation σ (0.24°, from ~770 inliers) did not cover: within 3σ 0.71 (0.96 with the floor).
+rotation σ (0.24°, from ~770 inliers) did not cover: within 3σ 0.71 (0.95 with the floor; README, "Review of
+session 15").
 
 :func:`leave_one_out` measures it once per map. For up to ``images`` (100) map images spread over the map, the
 points they observe that ≥ 3 other images see too (≥ 50 of them) are re-triangulated from those other images (ray
@@ -19,9 +20,9 @@ position divided by the image's median point depth. Part of each difference is t
 noise, which its Jacobian covariance (:func:`~semcond_core.localization.pose_covariance`, in the same axes)
 predicts; the floor is what it does not: the mean outer product of the differences minus the mean of those
 covariances, its negative eigenvalues set to 0. Where the poses fit the points it is small (rotation: the synthetic
-maps 0.03–0.04°; SfM maps of fountain, fern and Herz-Jesus 0–0.11°, by hand); on bird it is 0.245°.
-:meth:`MapConsistency.covariance` places it at a query's pose and inlier depth, and the localizer adds it to the
-published covariance (``VerificationConfig.consistency``).
+maps 0.05°; SfM maps of fountain, fern and Herz-Jesus 0–0.11° before the review's fix, by hand); on bird it is
+0.253°. :meth:`MapConsistency.covariance` places it at a query's pose and inlier depth, and the localizer adds it to
+the published covariance (``VerificationConfig.consistency``).
 """
 from __future__ import annotations
 
@@ -45,7 +46,7 @@ class ConsistencyConfig:
                                   # own pose those points hardly fix counted as the map's: statue 0.50° → 0.25°)
     min_track: int = 4            # a point is used when it is seen by ≥ min_track − 1 images besides it:
                                   # re-triangulated from two, its own error counts as the map's (repeated-small,
-                                  # exact synthetic poses: a floor of 0.155° with 3 and 20 points, 0.043° now)
+                                  # exact synthetic poses: a floor of 0.155° with 3 and 20 points, 0.050° now)
     min_ray_spread: float = 1e-3  # and its remaining rays span this much: smallest eigenvalue / trace of their
                                   # normal matrix (≈ θ²/8 for two rays θ apart: 1e-3 ↔ 5°)
     min_images: int = 5           # fewer images checked: no floor (a 6 × 6 covariance is not estimated from fewer)
