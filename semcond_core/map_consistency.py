@@ -6,10 +6,11 @@ model the poses were fitted with that is not the images' (nerf-bird: one PINHOLE
 793–1037 px, principal point at the centre, no distortion) — no query can be placed in that frame better than
 the map's own images are, however many inliers it has: its Jacobian covariance shrinks with the inliers, its error
 does not. Measured (session 15, ``bench_verification``'s ``map_consistency``): left out one at a time and localized
-against their points re-triangulated without them, bird's map images differ from their own poses by 0.245° (rotation)
-beyond what their own uncertainty explains, against 0.007–0.089° on beer, fern, fountain, Herz-Jesus and the
+against their points re-triangulated without them, bird's map images differ from their own poses by 0.253° (rotation)
+beyond what their own uncertainty explains, against 0.007–0.105° on beer, fern, fountain, Herz-Jesus and the
 synthetic maps — the size of bird's queries' error against their ground truth (0.28° median), which their published
-rotation σ (0.24°, from ~770 inliers) did not cover: within 3σ 0.71 (0.96 with the floor).
+rotation σ (0.24°, from ~770 inliers) did not cover: within 3σ 0.71 (0.95 with the floor; README, "Review of
+session 15").
 
 :func:`leave_one_out` measures it once per map. For up to ``images`` (100) map images spread over the map, the
 points they observe that ≥ 3 other images see too (≥ 50 of them) are re-triangulated from those other images (ray
@@ -19,9 +20,9 @@ position divided by the image's median point depth. Part of each difference is t
 noise, which its Jacobian covariance (:func:`~semcond_core.localization.pose_covariance`, in the same axes)
 predicts; the floor is what it does not: the mean outer product of the differences minus the mean of those
 covariances, its negative eigenvalues set to 0. Where the poses fit the points it is small (rotation: the synthetic
-maps 0.03–0.04°; SfM maps of fountain, fern and Herz-Jesus 0–0.11°, by hand); on bird it is 0.245°.
-:meth:`MapConsistency.covariance` places it at a query's pose and inlier depth, and the localizer adds it to the
-published covariance (``VerificationConfig.consistency``).
+maps 0.05°; SfM maps of fountain, fern and Herz-Jesus 0–0.11° before the review's fix, by hand); on bird it is
+0.253°. :meth:`MapConsistency.covariance` places it at a query's pose and inlier depth, and the localizer adds it to
+the published covariance (``VerificationConfig.consistency``).
 """
 from __future__ import annotations
 
@@ -30,6 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .colmap_glue import camera_from_pycolmap, image_pose, pose_from_rigid3d, pose_to_rigid3d
+from .motion import so3_log
 from .types import Pose
 
 log = logging.getLogger(__name__)
@@ -41,9 +44,9 @@ class ConsistencyConfig:
                                   # 6 × 6 estimate from them: on nerf-bird 30 of its 46 gave within 3σ 0.90, all 0.96)
     min_points: int = 50          # … with at least this many re-triangulated points (with 20, images whose
                                   # own pose those points hardly fix counted as the map's: statue 0.50° → 0.25°)
-    min_track: int = 4            # a point is used when it keeps ≥ min_track − 1 observations without the image:
+    min_track: int = 4            # a point is used when it is seen by ≥ min_track − 1 images besides it:
                                   # re-triangulated from two, its own error counts as the map's (repeated-small,
-                                  # exact synthetic poses: a floor of 0.155° with 3 and 20 points, 0.043° now)
+                                  # exact synthetic poses: a floor of 0.155° with 3 and 20 points, 0.050° now)
     min_ray_spread: float = 1e-3  # and its remaining rays span this much: smallest eigenvalue / trace of their
                                   # normal matrix (≈ θ²/8 for two rays θ apart: 1e-3 ↔ 5°)
     min_images: int = 5           # fewer images checked: no floor (a 6 × 6 covariance is not estimated from fewer)
@@ -102,18 +105,11 @@ class MapConsistency:
         return 0.5 * (out + out.T)
 
 
-def _rotvec(R: np.ndarray) -> np.ndarray:
-    angle = float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
-    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    s = np.sin(angle)
-    return axis * (0.5 if s < 1e-12 else angle / (2.0 * s))
-
-
 def camera_axes_error(est: Pose, ref: Pose, depth: float) -> np.ndarray:
     """(6,) ``est`` − ``ref`` in ``ref``'s camera axes: position / ``depth``, then the rotation vector δθ with
     world_from_camera(est) = Exp(δθ_world) world_from_camera(ref) (the ROS-order perturbation of the covariance)."""
     dc = ref.R @ (est.center - ref.center) / depth
-    dtheta = ref.R @ _rotvec(est.R.T @ ref.R)
+    dtheta = ref.R @ so3_log(est.R.T @ ref.R)
     return np.r_[dc, dtheta]
 
 
@@ -152,13 +148,6 @@ def _observations(rec, image_ids: tuple[int, ...], point_ids: np.ndarray) -> tup
     return np.asarray(rows, np.int64), np.asarray(iids, np.int64), np.asarray(xys, np.float64).reshape(-1, 2)
 
 
-def _pose(rec, iid: int) -> Pose:
-    from .colmap_glue import pose_from_rigid3d
-
-    im = rec.images[int(iid)]
-    return pose_from_rigid3d(im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world)
-
-
 def _ray_terms(rec, iids: np.ndarray, xy: np.ndarray, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per observation (image ``iids``, keypoint ``xy``, its point at ``xyz``) its term of the ray-midpoint normal
     equations ``A X = b``: ``M = w (I − d dᵀ)`` and ``M c`` (ray direction ``d`` from camera centre ``c``, weight
@@ -167,7 +156,7 @@ def _ray_terms(rec, iids: np.ndarray, xy: np.ndarray, xyz: np.ndarray) -> tuple[
     Mc = np.empty((len(iids), 3))
     for iid in np.unique(iids):
         sel = iids == iid
-        pose = _pose(rec, int(iid))
+        pose = image_pose(rec.images[int(iid)])
         n = np.asarray(rec.cameras[rec.images[int(iid)].camera_id].cam_from_img(xy[sel]), np.float64)
         d = np.c_[n, np.ones(len(n))] @ pose.R
         d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -184,8 +173,7 @@ def leave_one_out(rec, image_ids: tuple[int, ...], point_ids: np.ndarray, xyz: n
     re-triangulated without it (module docstring); ``point_ids`` / ``xyz``: the map's points."""
     import pycolmap
 
-    from .colmap_glue import camera_from_pycolmap, pose_from_rigid3d, pose_to_rigid3d
-    from .localization import pose_covariance
+    from .localization import inlier_depth, pose_covariance
 
     ids = _sampled(rec, image_ids, config.images)
     row_of = {int(p): i for i, p in enumerate(np.asarray(point_ids, np.int64))}
@@ -194,25 +182,32 @@ def leave_one_out(rec, image_ids: tuple[int, ...], point_ids: np.ndarray, xyz: n
     X0 = np.asarray(xyz, np.float64).reshape(-1, 3)[[row_of[p] for p in seen]]
     rows, iids, xy = _observations(rec, image_ids, np.asarray(seen, np.int64))
     M, Mc = _ray_terms(rec, iids, xy, X0[rows])
+    ray = np.isfinite(M).all(axis=(1, 2)) & np.isfinite(Mc).all(axis=1)   # a keypoint the camera cannot undistort
+    rows, iids, xy, M, Mc = rows[ray], iids[ray], xy[ray], M[ray], Mc[ray]  # (cam_from_img: NaN) has no ray
     A = np.zeros((len(seen), 3, 3))
     b = np.zeros((len(seen), 3))
-    count = np.bincount(rows, minlength=len(seen))
     np.add.at(A, rows, M)
     np.add.at(b, rows, Mc)
+    # per (point, image) pair its rays' sum: a track may list an image twice, and leaving it out takes out both
+    pair_key, pair = np.unique(rows * (int(iids.max(initial=0)) + 1) + iids, return_inverse=True)
+    Mp, Mcp = np.zeros((len(pair_key), 3, 3)), np.zeros((len(pair_key), 3))
+    np.add.at(Mp, pair, M)
+    np.add.at(Mcp, pair, Mc)
+    count = np.bincount(rows[np.unique(pair, return_index=True)[1]], minlength=len(seen))  # images per point
     opts = pycolmap.AbsolutePoseRefinementOptions()
     names, errors, owns = [], [], []
     for iid in ids:
         own = np.flatnonzero((iids == iid) & (count[rows] >= config.min_track))
         r = rows[own]
-        Al, bl = A[r] - M[own], b[r] - Mc[own]
+        Al, bl = A[r] - Mp[pair[own]], b[r] - Mcp[pair[own]]
         trace = np.trace(Al, axis1=1, axis2=2)
         good = np.linalg.eigvalsh(Al)[:, 0] / np.maximum(trace, 1e-300) > config.min_ray_spread
         if good.sum() < config.min_points:
             continue
         X = np.linalg.solve(Al[good], bl[good][..., None])[..., 0]
         p2d = xy[own][good]
-        pose = _pose(rec, iid)
-        depth = float(np.median((X @ pose.R.T + pose.t)[:, 2]))
+        pose = image_pose(rec.images[iid])
+        depth = inlier_depth(pose, X)        # as the query's floor is placed (Localizer)
         if depth <= 0:
             continue
         cam = rec.cameras[rec.images[iid].camera_id]
