@@ -9,8 +9,8 @@ does not. Measured (session 15, ``bench_verification``'s ``map_consistency``): l
 against their points re-triangulated without them, bird's map images differ from their own poses by 0.253° (rotation)
 beyond what their own uncertainty explains, against 0.007–0.105° on beer, fern, fountain, Herz-Jesus and the
 synthetic maps — the size of bird's queries' error against their ground truth (0.28° median), which their published
-rotation σ (0.24°, from ~770 inliers) did not cover: within 3σ 0.71 (0.95 with the floor; README, "Review of
-session 15").
+rotation σ (0.24°, from ~770 inliers) did not cover: within 3σ 0.71 (0.95 with the floor; README, "The map's own
+consistency in the covariance").
 
 :func:`leave_one_out` measures it once per map. For up to ``images`` (100) map images spread over the map, the
 points they observe that ≥ 3 other images see too (≥ 50 of them) are re-triangulated from those other images (ray
@@ -20,9 +20,9 @@ position divided by the image's median point depth. Part of each difference is t
 noise, which its Jacobian covariance (:func:`~semcond_core.localization.pose_covariance`, in the same axes)
 predicts; the floor is what it does not: the mean outer product of the differences minus the mean of those
 covariances, its negative eigenvalues set to 0. Where the poses fit the points it is small (rotation: the synthetic
-maps 0.05°; SfM maps of fountain, fern and Herz-Jesus 0–0.11° before the review's fix, by hand); on bird it is
-0.253°. :meth:`MapConsistency.covariance` places it at a query's pose and inlier depth, and the localizer adds it to
-the published covariance (``VerificationConfig.consistency``).
+maps 0.05°; SfM maps of fountain, fern and Herz-Jesus 0.02–0.11°, by hand); on bird it is 0.253°.
+:meth:`MapConsistency.covariance` places it at a query's pose and inlier depth, and the localizer adds it to the
+published covariance (``VerificationConfig.consistency``).
 """
 from __future__ import annotations
 
@@ -41,12 +41,12 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class ConsistencyConfig:
     images: int = 100             # map images left out, spread evenly over the map's image ids (the floor is a
-                                  # 6 × 6 estimate from them: on nerf-bird 30 of its 46 gave within 3σ 0.90, all 0.96)
+                                  # 6 × 6 estimate from them: on nerf-bird 30 of its 46 gave within 3σ 0.90, all 0.95)
     min_points: int = 50          # … with at least this many re-triangulated points (with 20, images whose
-                                  # own pose those points hardly fix counted as the map's: statue 0.50° → 0.25°)
+                                  # own pose those points hardly fix counted as the map's: statue 0.57° → 0.34°)
     min_track: int = 4            # a point is used when it is seen by ≥ min_track − 1 images besides it:
                                   # re-triangulated from two, its own error counts as the map's (repeated-small,
-                                  # exact synthetic poses: a floor of 0.155° with 3 and 20 points, 0.050° now)
+                                  # exact synthetic poses: a floor of 0.178° with 3, 0.050° with 4)
     min_ray_spread: float = 1e-3  # and its remaining rays span this much: smallest eigenvalue / trace of their
                                   # normal matrix (≈ θ²/8 for two rays θ apart: 1e-3 ↔ 5°)
     min_images: int = 5           # fewer images checked: no floor (a 6 × 6 covariance is not estimated from fewer)
