@@ -174,7 +174,8 @@ def scene_dataset(scene: Scene, root: Path):
     return load_dataset(scene.spec if kind == "synthetic" else f"{kind}:{root / rel}", scene.frames)
 
 
-def run_scene(scene: Scene, root: Path, work: Path, reuse: bool = False) -> dict:
+def run_scene(scene: Scene, root: Path, work: Path, reuse: bool = False,
+              max_keypoints: int = MAX_KEYPOINTS) -> dict:
     import pycolmap
 
     from semcond_core.camera_priors import withhold_calibration
@@ -183,7 +184,7 @@ def run_scene(scene: Scene, root: Path, work: Path, reuse: bool = False) -> dict
 
     gt = scene_dataset(scene, root)
     ds = withhold_calibration(gt)
-    settings = MethodSettings(name="conditioned", max_keypoints=MAX_KEYPOINTS, reasoning=False)
+    settings = MethodSettings(name="conditioned", max_keypoints=max_keypoints, reasoning=False)
     method = settings.build(device="cpu")
     out = work / scene.name
     t0 = time.perf_counter()
@@ -338,13 +339,14 @@ def run(args: argparse.Namespace) -> int:
     scenes = [s for s in SCENES if not wanted or s.name in wanted.split(",")]
     if getattr(args, "quick", False):
         scenes = scenes[:1]
+    max_keypoints = int(getattr(args, "max_keypoints", None) or MAX_KEYPOINTS)
     results = []
     localization = None
     work_arg = getattr(args, "work", None)
 
     def save() -> None:
         write_json(args.json, {"benchmark": "sfm-accuracy", "method": "conditioned, no reasoning",
-                               "max_keypoints": MAX_KEYPOINTS, "results": results, "localization": localization,
+                               "max_keypoints": max_keypoints, "results": results, "localization": localization,
                                "machine": machine_info()})
 
     with tempfile.TemporaryDirectory(prefix="sfm_accuracy_") as tmp_dir:
@@ -356,7 +358,8 @@ def run(args: argparse.Namespace) -> int:
             save()
         for scene in scenes:
             try:
-                results.append(run_scene(scene, root, Path(tmp), reuse=work_arg is not None))
+                results.append(run_scene(scene, root, Path(tmp), reuse=work_arg is not None,
+                                         max_keypoints=max_keypoints))
             except SemcondError as err:
                 log.warning("%s failed: %s", scene.name, err)
                 results.append({"scene": scene.name, "dataset": scene.spec, "frames": scene.frames,

@@ -305,6 +305,9 @@ def cli_map_align(args) -> int:
     from .mapbundle import read_map_yaml
     from .pose_refinement import PoseRefinementConfig
 
+    from .datasets.bag_poses import pose_source_from_args
+
+    pose_source = pose_source_from_args(args)        # bad --pose-* options fail before anything is read
     model = getattr(args, "refine_model", None)
     camera_file = getattr(args, "camera", None)
     if model and not getattr(args, "refine", False):
@@ -324,7 +327,7 @@ def cli_map_align(args) -> int:
 
         calibration = read_calibration_file(camera_file)
         target_cameras(meta, calibration)                # a calibration of another size fails before loading
-    dataset = load_dataset(args.to, args.frames)
+    dataset = load_dataset(args.to, args.frames, pose_source)
     if not any(im.cam_from_world is not None for im in dataset.images):
         raise InputError(f"dataset {args.to} has no poses to align the map to")
     fit = align_map(args.map, dataset, source=args.to, refine=bool(getattr(args, "refine", False)),

@@ -47,6 +47,25 @@ def _add_extraction_args(p: argparse.ArgumentParser, method: bool = True) -> Non
     p.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"))
 
 
+def add_pose_topic_args(p: argparse.ArgumentParser, title: str) -> None:
+    """``--pose-topic`` and its options (:func:`semcond_core.datasets.bag_poses.pose_source_from_args`)."""
+    g = p.add_argument_group(title)
+    g.add_argument("--pose-topic", default=None, metavar="TOPIC",
+                   help="read the images' poses from this PoseStamped / PoseWithCovarianceStamped / TransformStamped / "
+                        "Odometry topic (motion capture, odometry), interpolated at each image stamp, instead of "
+                        "/ground_truth/pose at the same stamps")
+    g.add_argument("--pose-time-offset", type=float, default=0.0, metavar="S",
+                   help="pose clock minus image clock in seconds (default 0)")
+    g.add_argument("--max-pose-gap", type=float, default=0.1, metavar="S",
+                   help="no pose for an image between samples further apart than this (default 0.1 s)")
+    g.add_argument("--pose-frame", default=None, metavar="FRAME",
+                   help="the frame the topic's poses are of, for PoseStamped / PoseWithCovarianceStamped (no "
+                        "child_frame_id); with /tf_static it gives the camera's mount")
+    g.add_argument("--body-from-camera", default=None, metavar="'X Y Z QX QY QZ QW'",
+                   help="the camera (the images' frame) in the tracked body, static_transform_publisher's order; "
+                        "default: the bag's /tf_static, identity when the topic tracks the images' frame")
+
+
 def add_executor_args(p: argparse.ArgumentParser) -> None:
     """``--executor local|ray [--ray-address ADDR] [--workers N]`` (see :mod:`semcond_core.executors`)."""
     p.add_argument("--executor", choices=("local", "ray"), default="local",
@@ -81,6 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the camera's calibration for every image, kept fixed (intrinsics.txt 'fx fy cx cy W H', a "
                         "COLMAP cameras.txt line or a ROS CameraInfo YAML); default: the dataset's, else estimated")
     _add_extraction_args(p)
+    add_pose_topic_args(p, "poses from a bag topic (DATASET = bag:PATH): motion capture or odometry")
     add_executor_args(p)
     p.set_defaults(func=_handler("semcond_core.mapping:cli_map_build"), outputs=(("out", "--out", DIRECTORY),))
     p = p_map.add_parser("align", help="move an SfM map into the frame of known poses (similarity)")
@@ -98,6 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --refine: the camera's own calibration (intrinsics.txt 'fx fy cx cy W H', a COLMAP "
                         "cameras.txt line or a ROS CameraInfo YAML) replaces the map's estimated camera; the points "
                         "are re-triangulated under the known poses")
+    add_pose_topic_args(p, "poses from a bag topic (--to bag:PATH): motion capture or odometry")
     p.set_defaults(func=_handler("semcond_core.alignment:cli_map_align"))
 
     p = sub.add_parser("localize", help="localize dataset frames against a map; writes hloc results")
@@ -141,6 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-keypoints", type=int, default=None)
     p.add_argument("--no-gate", action="store_true",
                    help="node without the motion gate (frames of a bag that are not a continuous trajectory)")
+    add_pose_topic_args(p, "ground truth from a pose topic of BAG (motion capture, odometry) instead of "
+                           "/ground_truth/pose")
     p.set_defaults(func=_handler("semcond_ros.replay:cli_bag_eval"),
                    outputs=(("json", "--json", FILE), ("plot", "--plot", FILE)))
 
@@ -172,7 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="latency / matching: cpu (default) or cuda[:N]")
     p.add_argument("--checkpoint", default=None, help="pairs: reasoning checkpoint to evaluate (default: packaged)")
     p.add_argument("--max-keypoints", type=int, default=None,
-                   help="pairs: keypoints per image (default 2048)")
+                   help="pairs: keypoints per image (default 2048); sfm-accuracy: (default 1024)")
     p.add_argument("--executor", choices=("local", "ray"), default="local",
                    help="mapping: local only, or local + Ray with 1..--workers workers on a local Ray instance")
     p.add_argument("--workers", type=int, default=2, help="mapping: most Ray workers to measure (default 2)")

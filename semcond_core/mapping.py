@@ -694,7 +694,10 @@ def cli_map_build(args) -> int:
     from .executors import build_executor, executor_config_from_args
     from .methods import check_conditioned_options
 
+    from .datasets.bag_poses import pose_source_from_args
+
     parse_pairs_spec(args.pairs)  # fail before loading anything
+    pose_source = pose_source_from_args(args)
     check_conditioned_options(args.method, args.checkpoint, args.no_reasoning, args.min_score)
     exec_config = executor_config_from_args(args)
     calibration = None
@@ -702,7 +705,7 @@ def cli_map_build(args) -> int:
         from .calibration_file import read_calibration_file
 
         calibration = read_calibration_file(args.intrinsics)
-    dataset = load_dataset(args.dataset, args.frames)
+    dataset = load_dataset(args.dataset, args.frames, pose_source)
     if calibration is not None:
         from .calibration_file import with_calibration
 

@@ -21,7 +21,7 @@ import shutil
 import socket
 import struct
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -249,15 +249,19 @@ class BagSummary:
         return self.topics.image_type == COMPRESSED_TYPE
 
 
-def summarize_bag(path: str | Path, require_ground_truth: bool = True) -> BagSummary:
+def summarize_bag(path: str | Path, require_ground_truth: bool = True, poses: Any = None) -> BagSummary:
     """Scan a bag completely (detects truncation up front), check its topics and image encoding and
-    collect the ground truth. Raises :class:`DatasetError` with a clear message on bad input."""
+    collect the ground truth: ``/ground_truth/pose`` at the image stamps, or with ``poses`` (a
+    :class:`~semcond_core.datasets.bag_poses.BagPoseSource`) a motion-capture / odometry topic interpolated
+    at them. Raises :class:`DatasetError` with a clear message on bad input."""
     bag = resolve_bag_path(path)
     reader = open_reader(bag)
     try:
         topics = find_topics(reader)
         require_image_topic(bag, topics)
-        if require_ground_truth and topics.ground_truth is None:
+        if poses is not None:
+            topics = replace(topics, ground_truth=None)
+        elif require_ground_truth and topics.ground_truth is None:
             raise DatasetError(f"bag {bag} has no ground truth ({GT_TOPIC}, geometry_msgs/msg/PoseStamped) to score "
                                f"against; its topics: {topics.describe()} (write one with `semcond bag write`)")
         store = typestore()
@@ -274,6 +278,7 @@ def summarize_bag(path: str | Path, require_ground_truth: bool = True) -> BagSum
                 if not encoding:
                     msg = store.deserialize_cdr(raw, msgtype)
                     encoding = str(msg.format if msgtype == COMPRESSED_TYPE else msg.encoding)
+                    camera_frame = str(msg.header.frame_id)
                     if msgtype == IMAGE_TYPE and encoding not in ENCODINGS:
                         raise DatasetError(f"bag {bag}: images on {topic} have encoding {encoding!r}, which the "
                                            f"localizer does not support; supported: {', '.join(ENCODINGS)}")
@@ -285,6 +290,10 @@ def summarize_bag(path: str | Path, require_ground_truth: bool = True) -> BagSum
                                    "(truncated or corrupt)") from None
         if not stamps:
             raise DatasetError(f"bag {bag}: topic {topics.image} has no messages")
+        if poses is not None:
+            from semcond_core.datasets.bag_poses import camera_poses_from_topic
+
+            gt = camera_poses_from_topic(reader, bag, poses, topics.all_topics, stamps, {camera_frame})
     finally:
         reader.close()
     return BagSummary(bag, topics, len(stamps), encoding, gt, stamps)

@@ -9,7 +9,8 @@ re-serialization) and listens to ``pose`` and ``~/frame_status``. Pacing:
 * ``recorded`` — the bag's own timing; ``HZ`` — a fixed rate. Frames the node drops (it keeps only
   the newest) are counted as dropped.
 
-Poses are associated with the ground truth (``/ground_truth/pose``) by header stamp and scored like
+Poses are associated with the ground truth (``/ground_truth/pose``, or a motion-capture / odometry topic
+interpolated at the image stamps: ``ReplayConfig.poses``, ``bag eval --pose-topic``) by header stamp and scored like
 7-Scenes (:func:`~semcond_core.evaluation.evaluate_localization`; an unanswered frame counts as not
 localized). Latency is measured here, from publishing the image to receiving the answer.
 """
@@ -67,6 +68,8 @@ class ReplayConfig:
     warmup_frames: int = 2
     #: called as ``on_frame(index, process)`` after each image was sent (and, with ack, answered)
     on_frame: Callable[[int, Any], None] | None = field(default=None, compare=False, repr=False)
+    #: score against this pose topic (motion capture, odometry; interpolated) instead of /ground_truth/pose
+    poses: Any = None                     # semcond_core.datasets.bag_poses.BagPoseSource | None
 
 
 #: added to the failure line when the motion gate held frames: what a user with a bag of unrelated views needs
@@ -216,7 +219,7 @@ def run_replay(config: ReplayConfig) -> ReplayResult:
     from .harness import LocalizerProcess, RosClient, wait_until_ready
 
     pacing = parse_rate(config.rate)
-    summary: BagSummary = summarize_bag(config.bag)
+    summary: BagSummary = summarize_bag(config.bag, poses=config.poses)
     _check_map(config.map_dir)
     if summary.topics.camera_info is None:
         log.warning("bag %s has no CameraInfo topic: the node will use the map's intrinsics", summary.path)
@@ -471,9 +474,12 @@ def write_outputs(result: ReplayResult, json_path: str | None, plot_path: str | 
 def cli_bag_eval(args) -> int:
     """``semcond bag eval BAG --map MAP [--json OUT] [--plot PNG] [--rate ack|recorded|HZ]``."""
     node_log = str(Path(args.json).with_suffix(".node.log")) if args.json else None
+    from semcond_core.datasets.bag_poses import pose_source_from_args
+
     params = {"gate": False} if getattr(args, "no_gate", False) else {}
     cfg = ReplayConfig(bag=args.bag, map_dir=args.map, rate=args.rate, timeout=float(args.timeout),
-                       max_keypoints=args.max_keypoints, node_log=node_log, node_params=params)
+                       max_keypoints=args.max_keypoints, node_log=node_log, node_params=params,
+                       poses=pose_source_from_args(args))
     result = run_replay(cfg)
     write_outputs(result, args.json, args.plot)
     print(result.format_summary())

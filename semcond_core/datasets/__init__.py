@@ -10,7 +10,7 @@ from __future__ import annotations
 import importlib
 from typing import Callable
 
-from ..errors import DatasetError
+from ..errors import DatasetError, InputError
 from .base import Dataset, PosedImage
 from .selection import SELECTIONS, select_frames
 
@@ -65,12 +65,19 @@ def _kinds() -> str:
     return ", ".join(f"{k}:PATH" if k != "synthetic" else "synthetic:NAME" for k in DATASETS)
 
 
-def load_dataset(spec: str, frames: str = "all") -> Dataset:
-    """Load ``KIND:PATH`` (e.g. ``7scenes:data/7scenes/chess``) with a frame selection applied."""
+def load_dataset(spec: str, frames: str = "all", poses=None) -> Dataset:
+    """Load ``KIND:PATH`` (e.g. ``7scenes:data/7scenes/chess``) with a frame selection applied; ``poses``
+    (a :class:`~semcond_core.datasets.bag_poses.BagPoseSource`, ``bag:`` only) reads the poses from a topic."""
     kind, sep, path = str(spec).partition(":")
     kind = kind.strip().lower()
     if not sep or not kind or not path.strip():
         raise DatasetError(f"dataset {spec!r} is not KIND:PATH; valid kinds: {_kinds()}")
     if kind not in DATASETS:
         raise DatasetError(f"unknown dataset kind {kind!r} in {spec!r}; valid kinds: {_kinds()}")
+    if poses is not None:
+        if kind != "bag":
+            raise InputError(f"--pose-topic reads poses from a bag; {spec!r} is a {kind} dataset")
+        from .bag import load_bag
+
+        return load_bag(path.strip(), frames, poses)
     return DATASETS[kind](path.strip(), frames)

@@ -19,12 +19,15 @@ import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import TYPE_CHECKING, Any, Iterator
 
 import numpy as np
 
 from ..errors import DatasetError, InputError
 from ..types import Camera, Pose
+
+if TYPE_CHECKING:
+    from .bag_poses import BagPoseSource
 
 log = logging.getLogger(__name__)
 
@@ -384,29 +387,31 @@ def _cleanup_tmp() -> None:
 atexit.register(_cleanup_tmp)
 
 
-def load_bag(path: str, frames: str = "all") -> "Dataset":
+def load_bag(path: str, frames: str = "all", poses: "BagPoseSource | None" = None) -> "Dataset":
     """Load a ``bag:PATH`` dataset (see module doc). Images without ground truth get ``cam_from_world=None``;
-    images before the first CameraInfo are skipped (logged)."""
+    images before the first CameraInfo are skipped (logged). Without a CameraInfo topic, or with one that
+    carries no calibration (K = 0, as uncalibrated drivers publish), every image gets a prior camera of its size
+    (:func:`~semcond_core.camera_priors.prior_camera`) that ``map build`` estimates by SfM. With ``poses`` the
+    images' poses come from that topic instead of ``/ground_truth/pose`` (:mod:`.bag_poses`)."""
     import cv2
 
     from .base import PosedImage, finish
 
     bag = resolve_bag_path(path)
     reader = open_reader(bag)
+    uncalibrated = 0
     try:
         topics = find_topics(reader)
         require_image_topic(bag, topics)
-        if topics.camera_info is None:
-            raise DatasetError(f"bag {bag} has no sensor_msgs/msg/CameraInfo topic, so the images have no "
-                               f"intrinsics; its topics: {topics.describe()}")
         ts_store = typestore()
-        wanted = [t for t in (topics.image, topics.camera_info, topics.ground_truth) if t]
+        gt_topic = topics.ground_truth if poses is None else None
+        wanted = [t for t in (topics.image, topics.camera_info, gt_topic) if t]
         gt: dict[int, Pose] = {}
         camera: Camera | None = None
         skipped = 0
         tmp = Path(tempfile.mkdtemp(prefix="semcond-bag-"))
         _TMP_DIRS.append(tmp)
-        pending: list[tuple[int, Camera, Path]] = []
+        pending: list[tuple[int, Camera | None, Path, str]] = []
         for topic, msgtype, _, raw in iter_messages(reader, wanted, bag):
             try:
                 msg = ts_store.deserialize_cdr(raw, msgtype)
@@ -414,31 +419,61 @@ def load_bag(path: str, frames: str = "all") -> "Dataset":
                 raise DatasetError(f"bag {bag}: cannot decode a {msgtype} message on {topic}: {err}") from None
             try:
                 if topic == topics.camera_info:
-                    camera = camera_from_info(msg)
-                elif topic == topics.ground_truth:
+                    try:
+                        camera = camera_from_info(msg)
+                    except ConversionError as err:
+                        if err.reason != "uncalibrated":
+                            raise
+                        uncalibrated += 1
+                        camera = None
+                elif topic == gt_topic:
                     gt[stamp_to_ns(msg.header.stamp)] = pose_from_ros(msg.pose)
                 else:
-                    if camera is None:
-                        skipped += 1
-                        continue
                     img = decode_image_message(msgtype, msg)
                     ns = stamp_to_ns(msg.header.stamp)
                     cam = camera
-                    if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
+                    if cam is not None and (img.shape[1], img.shape[0]) != (cam.width, cam.height):
                         raise DatasetError(f"bag {bag}: image at {stamp_name(ns)} is {img.shape[1]}x{img.shape[0]} "
                                            f"but camera_info says {cam.width}x{cam.height}")
                     out = tmp / f"{stamp_name(ns)}.png"
                     if not cv2.imwrite(str(out), img):
                         raise DatasetError(f"cannot write decoded image {out}")
-                    pending.append((ns, cam, out))
+                    pending.append((ns, cam, out, str(msg.header.frame_id)))
             except ConversionError as err:
                 raise DatasetError(f"bag {bag}: {topic}: {err}") from None
+        if any(cam is not None for _, cam, _, _ in pending):   # calibrated: images before the first CameraInfo go
+            skipped = sum(cam is None for _, cam, _, _ in pending)
+            pending = [e for e in pending if e[1] is not None]
         if skipped:
             log.warning("bag %s: %d images before the first camera_info were skipped", bag, skipped)
+        if poses is not None:
+            from .bag_poses import camera_poses_from_topic
+
+            gt = camera_poses_from_topic(reader, bag, poses, topics.all_topics, [ns for ns, *_ in pending],
+                                         {f for *_, f in pending})
     finally:
         reader.close()
-    images = [PosedImage(stamp_name(ns), cam, gt.get(ns), p) for ns, cam, p in pending]
+    images = [_bag_image(ns, cam, gt.get(ns), p) for ns, cam, p, _ in pending]
+    estimated = sum(im.camera_prior is not None for im in images)
+    if estimated:
+        why = (f"{topics.camera_info} carries no calibration (K = 0)" if uncalibrated else
+               f"no {CAMERA_INFO_TYPE} message" if topics.camera_info else f"no {CAMERA_INFO_TYPE} topic")
+        log.warning("bag %s: %d of %d images have no intrinsics (%s): their cameras start from f = 1.2·max(W, H), "
+                    "which `map build` estimates by SfM; pass `--intrinsics FILE` to fix them instead",
+                    bag, estimated, len(images), why)
     missing = sum(im.cam_from_world is None for im in images)
-    if missing and topics.ground_truth:
+    if missing and topics.ground_truth and poses is None:
         log.warning("bag %s: %d of %d images have no ground-truth pose with the same stamp", bag, missing, len(images))
     return finish("bag", bag, images, frames)
+
+
+def _bag_image(ns: int, camera: Camera | None, pose: Pose | None, path: Path):
+    """One frame; an image without calibration gets the default prior camera of its size."""
+    from ..camera_priors import prior_camera
+    from .base import PosedImage, image_size
+
+    if camera is not None:
+        return PosedImage(stamp_name(ns), camera, pose, path)
+    w, h = image_size(path)
+    prior = prior_camera(None, w, h)
+    return PosedImage(stamp_name(ns), prior.camera, pose, path, camera_prior=prior)
