@@ -202,8 +202,10 @@ def describe_frame(meta: Mapping[str, Any]) -> str:
         line = "the mapping dataset's poses"
     check = meta.get("consistency")
     if isinstance(check, Mapping) and check.get("agrees") is False:
-        line += (f"; MAY BE WRONG: the SfM reconstruction contradicted {check.get('pairs_contradicted')}/"
-                 f"{check.get('pairs_checked')} of its verified pairs")
+        what = ("the known poses contradicted {}/{} of the pairs that verify without them"
+                if check.get("checked") == "known_poses" else
+                "the SfM reconstruction contradicted {}/{} of its verified pairs")
+        line += "; MAY BE WRONG: " + what.format(check.get("pairs_contradicted"), check.get("pairs_checked"))
     reg = meta.get("registration")   # registration_check.py
     if isinstance(reg, Mapping) and reg.get("agrees") is False:
         line += f"; PARTIAL: the SfM placed only {reg.get('registered')}/{reg.get('images')} of its images"
@@ -343,4 +345,7 @@ def cli_map_align(args) -> int:
             how = "re-triangulated under the known poses" if calibration is not None and "calibration" in cam \
                 else "refined to the known poses"
             sys.stdout.write(f"camera {describe_camera(cam)} ({how})\n")
+        from .map_consistency import check_map     # the known poses are the map's now: do they fit its images?
+
+        sys.stdout.write(f"{check_map(Path(args.map).expanduser())['line']}\n")
     return 0

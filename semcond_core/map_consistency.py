@@ -234,3 +234,37 @@ def leave_one_out(rec, image_ids: tuple[int, ...], point_ids: np.ndarray, xyz: n
     out = MapConsistency(tuple(names), E, kept, 0.5 * (floor + floor.T))
     log.debug("map consistency: %s", out.summary())
     return out
+
+
+#: a floor above this (rotation, degrees) says the map's poses disagree with its images, and the build says so:
+#: the dev maps' floors are 0.007–0.341° (bird 0.253°, statue 0.341°, session 15)
+WARN_FLOOR_DEG = 0.5
+
+
+def describe(summary: dict) -> str:
+    """One line for ``map build`` / ``map align --refine`` / the node (``summary``: :meth:`MapConsistency.summary`)."""
+    if not summary["images_checked"]:
+        return ("map consistency: no map image has enough points seen by other map images to be checked against "
+                "its pose")
+    floor = summary["floor_rotation_deg"]
+    line = (f"map consistency: {summary['images_checked']} map images left out agree with their poses to "
+            f"{summary['rotation_deg_median']:.3f} deg and {100 * summary['position_per_depth_median']:.2f} % of "
+            f"their depth (median); beyond their own uncertainty {floor:.3f} deg")
+    if floor > WARN_FLOOR_DEG:
+        line += (f" -- above {WARN_FLOOR_DEG} deg: THE POSES DISAGREE WITH THE IMAGES (check the poses' clock, "
+                 "--pose-time-offset, the camera mount, --body-from-camera, and the calibration); every published "
+                 "covariance carries it")
+    return line
+
+
+def check_map(map_dir, config: ConsistencyConfig = ConsistencyConfig()) -> dict:
+    """:meth:`MapConsistency.summary` of a built map (as the node computes it at start-up), ``line`` added
+    (:func:`describe`) and ``warn``: the floor is above :data:`WARN_FLOOR_DEG`."""
+    from .mapbundle import MapBundle
+
+    with MapBundle.load(map_dir) as bundle:
+        summary = bundle.consistency(config).summary()
+    line = describe(summary)
+    if summary["floor_rotation_deg"] > WARN_FLOOR_DEG:
+        log.warning("map %s: %s", map_dir, line)
+    return {**summary, "line": line, "warn": bool(summary["floor_rotation_deg"] > WARN_FLOOR_DEG)}

@@ -25,6 +25,7 @@ from .alignment import FRAME_ALIGNED, FRAME_DATASET, FRAME_UP_TO_SCALE, frame_re
 from .errors import DatasetError, InputError, MapError
 from .feature_writer import FeatureWriter
 from .focal_estimation import FocalSearchConfig, two_view_focal_agreement, two_view_focal_estimates
+from .known_pose_check import KnownPoseCheckConfig, check_known_poses
 from .known_pose_triangulation import write_point3D_ids
 from .mapbundle import (DATABASE, FEATURES, FORMAT, MAP_YAML, SFM_DIR, VERSION, FeatureStore, MapBundle,
                         MethodSettings, camera_to_pycolmap, discard_unreadable_cache, file_records, identity_diff,
@@ -83,6 +84,8 @@ class MapBuildConfig:
                                          # default: the dataset), e.g. calibration_file.Calibration.record(...)
     focal_search: FocalSearchConfig = field(default_factory=FocalSearchConfig)  # two-view check of guessed focals
     consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)  # SfM vs its pairs (pair_consistency.py)
+    known_pose_check: KnownPoseCheckConfig = field(default_factory=KnownPoseCheckConfig)  # known poses vs the pairs'
+                                         # own geometry (known_pose_check.py)
     warn_registered_below: float = WARN_REGISTERED_BELOW  # SfM: warn when fewer images register (registration_check.py)
     warn_points_per_image: int = WARN_POINTS_PER_IMAGE    # warn when the map has fewer 3D points per image
     ransac_seed: int = 0                 # two-view RANSAC seed (COLMAP's -1 draws one per call: pairs vary run to run)
@@ -112,7 +115,8 @@ class MapBuildReport:
     cameras: tuple[dict, ...] = ()  # the map's cameras (refined when estimated), see sfm_cameras.camera_summary
     frame: str = FRAME_DATASET      # dataset | aligned | up_to_scale (alignment.py)
     num_pairs_cached: int = 0       # pairs whose matches + verification came from pairs.h5
-    consistency: dict | None = None  # SfM: verified pairs the reconstruction contradicts (pair_consistency.py)
+    consistency: dict | None = None  # SfM: verified pairs the reconstruction contradicts (pair_consistency.py); known
+                                     # poses: pairs verified without them that they contradict (known_pose_check.py)
     registration: dict | None = None  # SfM: how many of the images it placed (registration_check.py)
     sparse: str | None = None         # the warning when it has too few 3D points per image (registration_check.py)
 
@@ -520,6 +524,12 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
         log.info("%d/%d pairs verified (%d inlier matches)", len(verified), len(pairs), n_inl)
         two_view = two_view_focal_estimates(verified, cam_ids, focal_search_cameras(cams), config.focal_search)
         timings["match"] = time.perf_counter() - t
+        pose_check = None
+        if known and config.known_pose_check.enabled:
+            t = time.perf_counter()
+            pose_check = check_known_poses(matches, kps, verify_cameras, dict(enumerate(cam_ids)),
+                                           [im.cam_from_world for im in images], config, config.known_pose_check)
+            timings["pose_check"] = time.perf_counter() - t
         if not verified:
             raise MapError(f"no image pair of the dataset has {config.min_verified_matches} geometrically "
                            f"verified matches (and {100 * config.min_inlier_ratio:g} % of its matches; "
@@ -612,6 +622,14 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
     summaries = tuple(camera_summary(cid, c, cams[cid - 1], checks.get(cid), calibrated)
                       for cid, c in map_cams.items())
     consistency = None if view_graph is None else view_graph.to_dict([im.name for im in images])
+    if pose_check is not None:
+        consistency = {"checked": "known_poses", **pose_check.to_dict([im.name for im in images])}
+        if pose_check.suspicious:
+            log.warning("the known poses contradicted %d of %d pairs that verify without them (%.0f %%; warning above "
+                        "%.0f %%): they disagree with the images, or the scene repeats so that most matches go to a copy "
+                        "-- check the poses' clock offset, the camera mount and the calibration",
+                        pose_check.num_contradicted, pose_check.num_checked,
+                        100 * pose_check.contradicted_fraction, 100 * pose_check.warn_fraction)
     if view_graph is not None and view_graph.suspicious:
         log.warning("the SfM reconstruction contradicted %d of %d verified pairs (%.0f %%; after %d re-run(s) "
                     "without them %d of %d; warning above %.0f %%): the scene may be symmetric or repetitive and the "
@@ -737,6 +755,10 @@ def cli_map_build(args) -> int:
         sys.stdout.write(f"{report.sparse}\n")
     if report.consistency is not None:
         sys.stdout.write(f"{describe_consistency(report.consistency)}\n")
+    if report.mode == "triangulation":      # known poses: do they agree with the images? (what the node adds)
+        from .map_consistency import check_map
+
+        sys.stdout.write(f"{check_map(report.out_dir)['line']}\n")
     if report.frame == FRAME_UP_TO_SCALE:
         sys.stdout.write("frame: up to scale (SfM without known poses); give it one with "
                          "`semcond map align MAP --to DATASET_WITH_POSES`\n")

@@ -87,7 +87,6 @@ def pair_agreements(rec, keypoints: Sequence[np.ndarray], inliers: Mapping[tuple
     pixel convention) whose two images ``image_ids[i]``/``[j]`` are registered in ``rec``; and how many
     pairs had an unregistered image."""
     from .colmap_glue import camera_from_pycolmap, pose_from_rigid3d
-    from .mapping import sampson_error_px
 
     cams, poses = {}, {}
     for iid, im in rec.images.items():
@@ -104,11 +103,17 @@ def pair_agreements(rec, keypoints: Sequence[np.ndarray], inliers: Mapping[tuple
             continue
         if len(mm) == 0:
             continue
-        err = sampson_error_px(np.asarray(keypoints[i])[mm[:, 0]], np.asarray(keypoints[j])[mm[:, 1]],
-                               cams[a], cams[b], poses[a], poses[b])
-        frac = float(np.mean(np.nan_to_num(err, nan=np.inf) < config.max_error))
+        frac = agree_fraction(keypoints[i], keypoints[j], mm, cams[a], cams[b], poses[a], poses[b], config.max_error)
         out.append(PairAgreement(int(i), int(j), len(mm), frac))
     return out, skipped
+
+
+def agree_fraction(kp0, kp1, mm: np.ndarray, cam0, cam1, pose0, pose1, max_error: float) -> float:
+    """Fraction of the matches ``mm`` (M×2) within ``max_error`` px Sampson distance under two posed cameras."""
+    from .mapping import sampson_error_px
+
+    err = sampson_error_px(np.asarray(kp0)[mm[:, 0]], np.asarray(kp1)[mm[:, 1]], cam0, cam1, pose0, pose1)
+    return float(np.mean(np.nan_to_num(err, nan=np.inf) < max_error))
 
 
 def check_reconstruction(rec, keypoints: Sequence[np.ndarray], inliers: Mapping[tuple[int, int], np.ndarray],
@@ -179,8 +184,17 @@ def refine_view_graph(rec, keypoints: Sequence[np.ndarray], inliers: Mapping[tup
 
 
 def describe_consistency(record: Mapping) -> str:
-    """One line for ``map build`` from the ``map.yaml`` ``consistency`` record."""
+    """One line for ``map build`` from the ``map.yaml`` ``consistency`` record (an SfM reconstruction against its
+    verified pairs, or known poses against the pairs that verify without them: :mod:`.known_pose_check`)."""
     n, bad = int(record["pairs_checked"]), int(record["pairs_contradicted"])
+    if record.get("checked") == "known_poses":
+        line = (f"pose check: the known poses contradicted {bad}/{n} pairs that verify without them "
+                f"({100 * float(record['contradicted_fraction']):.1f} %)")
+        if not record.get("agrees", True):
+            line += (f" -- above {100 * float(record['warn_fraction']):.0f} %: THE POSES DISAGREE WITH THE IMAGES, or "
+                     "the scene repeats so that most matches go to a copy (check the poses' clock, --pose-time-offset, "
+                     "the camera mount, --body-from-camera, and the calibration)")
+        return line
     line = (f"view graph: the reconstruction contradicted {bad}/{n} verified pairs "
             f"({100 * float(record['contradicted_fraction']):.1f} %)")
     if record.get("rounds"):

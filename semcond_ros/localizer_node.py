@@ -221,11 +221,16 @@ def _map_consistency(localizer: Any) -> dict:
     if not getattr(vcfg, "enabled", False) or getattr(vcfg, "consistency", None) is None or \
             not hasattr(bundle, "consistency"):
         return {}
+    from semcond_core.map_consistency import WARN_FLOOR_DEG, describe
+
     s = bundle.consistency(vcfg.consistency).summary()
     median = s["rotation_deg_median"]
     return {"images_checked": s["images_checked"],
             "map_consistency_deg": "n/a" if median is None else f"{median:.3f}",
-            "covariance_floor_deg": f"{s['floor_rotation_deg']:.3f}"}
+            "covariance_floor_deg": f"{s['floor_rotation_deg']:.3f}",
+            "line": describe(s) + ("; the published covariance carries it as a floor" if s["images_checked"] else
+                                   "; the published covariance has no map floor"),
+            "warn": bool(s["floor_rotation_deg"] > WARN_FLOOR_DEG)}
 
 
 def _map_frame(localizer: Any) -> str:
@@ -334,15 +339,9 @@ def _make_node_class():
             if self.map_frame.startswith("up to scale"):
                 self.get_logger().warning(f"map {p['map']} is {self.map_frame}; `semcond map align` gives it a frame")
             self.map_consistency = _map_consistency(self.localizer)     # the covariance floor, before any frame
-            if self.map_consistency.get("images_checked") == 0:
-                self.get_logger().info("map consistency: no map image has enough points seen by other map images "
-                                       "to be checked; the published covariance has no map floor")
-            elif self.map_consistency:   # the median is over the images checked (the floor drops gross ones)
-                self.get_logger().info(
-                    f"map consistency: {self.map_consistency['images_checked']} map images left out agree with their "
-                    f"poses to {self.map_consistency['map_consistency_deg']} deg (median); the published covariance "
-                    f"has a floor of {self.map_consistency['covariance_floor_deg']} deg (what their own uncertainty "
-                    f"does not explain)")
+            if self.map_consistency:     # the median is over the images checked (the floor drops gross ones)
+                log_line = self.get_logger().warning if self.map_consistency["warn"] else self.get_logger().info
+                log_line(self.map_consistency["line"])
             self.stats = Stats()
             self.queue: deque[Frame] = deque(maxlen=int(p["queue_size"]))
             self.cond = threading.Condition()

@@ -238,6 +238,7 @@ def test_map_build_and_map_align_with_a_pose_topic(frames, tmp_path, capsys):
     common = ["--method", "sift", "--max-keypoints", "512", "--pairs", "sequential=3"]
     built = tmp_path / "built"
     assert cli_main(["map", "build", f"bag:{odom}", "--pose-topic", "/odom", "--out", str(built), *common]) == 0
+    assert "map consistency: " in capsys.readouterr().out     # known poses: checked against the images
     with MapBundle.load(built) as b:
         assert len(b.names) == len(frames)
         assert all(_close(p, truth[n], 1e-6) for n, p in zip(b.names, b.poses))

@@ -187,3 +187,16 @@ def test_keypoints_the_camera_cannot_undistort_are_left_out_not_the_map():
     assert np.isnan(rec.cameras[1].cam_from_img(xy)).any(axis=1).sum() > 0
     mc = _check(rec)
     assert len(mc.names) == 16 and np.all(np.isfinite(mc.errors)) and np.all(np.isfinite(mc.floor))
+
+
+def test_the_line_warns_when_the_poses_disagree_with_the_images():
+    """`map build` (known poses), `map align --refine` and the node print :func:`describe`; stored poses turned by
+    1.5° (a clock offset or a mount the poses were not corrected for) are named as wrong, 0.5 px noise is not."""
+    from semcond_core.map_consistency import WARN_FLOOR_DEG, describe
+
+    right = describe(_check(_reconstruction(pixel_noise=0.5)).summary())
+    assert right.startswith("map consistency: 16 map images left out agree with their poses to ") and "DISAGREE" not in right
+    turned = _check(_reconstruction(pixel_noise=0.5, stored_rotation_deg=1.5)).summary()
+    assert turned["floor_rotation_deg"] > WARN_FLOOR_DEG
+    assert "THE POSES DISAGREE WITH THE IMAGES" in describe(turned) and "--pose-time-offset" in describe(turned)
+    assert "no map image has enough points" in describe(MapConsistency.none().summary())

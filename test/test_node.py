@@ -276,7 +276,7 @@ def test_diagnostics_report_rates_latency_and_stages(io):
     assert d["map_consistency_deg"] == ("n/a" if median is None else f"{median:.3f}")
     assert d["covariance_floor_deg"] == f"{s['floor_rotation_deg']:.3f}"
     assert s["images_checked"] == 0 and "map consistency: no map image has enough points seen by other map images " \
-        "to be checked; the published covariance has no map floor" in io.proc.log_text()   # not "0 ... agree to n/a"
+        "to be checked against its pose; the published covariance has no map floor" in io.proc.log_text()   # not "0 ... agree to n/a"
 
 
 def test_proportional_image_size_scales_the_camera(io, test_frames):
