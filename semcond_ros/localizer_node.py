@@ -338,6 +338,8 @@ def _make_node_class():
             self.map_frame = _map_frame(self.localizer)
             if self.map_frame.startswith("up to scale"):
                 self.get_logger().warning(f"map {p['map']} is {self.map_frame}; `semcond map align` gives it a frame")
+            elif "MAY BE WRONG" in self.map_frame or "PARTIAL" in self.map_frame:
+                self.get_logger().warning(f"map {p['map']}: {self.map_frame}")
             self.map_consistency = _map_consistency(self.localizer)     # the covariance floor, before any frame
             if self.map_consistency:     # the median is over the images checked (the floor drops gross ones)
                 log_line = self.get_logger().warning if self.map_consistency["warn"] else self.get_logger().info
