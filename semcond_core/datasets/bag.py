@@ -3,7 +3,9 @@
 A frame is an image message (``sensor_msgs/Image`` or ``CompressedImage``) with the latest
 ``CameraInfo`` at or before it and the ``geometry_msgs/PoseStamped`` ground truth on
 ``/ground_truth/pose`` that has the same header stamp (poses are ``world_from_camera`` in the map
-frame, as ``semcond bag write`` writes them). Frame names are the image stamps
+frame, as ``semcond bag write`` writes them), or any pose topic interpolated at the image stamps
+(:mod:`.bag_poses`, ``--pose-topic``). Without a calibrated CameraInfo the images get prior cameras for SfM to
+estimate (:func:`load_bag`). Frame names are the image stamps
 (``"<sec>.<nanosec:09d>"``). Images are decoded into a temporary folder (removed at exit) so the
 frames behave like any other dataset.
 
@@ -395,7 +397,7 @@ def load_bag(path: str, frames: str = "all", poses: "BagPoseSource | None" = Non
     images' poses come from that topic instead of ``/ground_truth/pose`` (:mod:`.bag_poses`)."""
     import cv2
 
-    from .base import PosedImage, finish
+    from .base import finish
 
     bag = resolve_bag_path(path)
     reader = open_reader(bag)
