@@ -527,8 +527,8 @@ def build_map(dataset, out_dir: str | Path, method, config: MapBuildConfig = Map
         pose_check = None
         if known and config.known_pose_check.enabled:
             t = time.perf_counter()
-            pose_check = check_known_poses(matches, kps, verify_cameras, dict(enumerate(cam_ids)),
-                                           [im.cam_from_world for im in images], config, config.known_pose_check)
+            pose_check = check_known_poses(matches, kps, verify_cameras, [im.cam_from_world for im in images], config,
+                                           config.known_pose_check)
             timings["pose_check"] = time.perf_counter() - t
         if not verified:
             raise MapError(f"no image pair of the dataset has {config.min_verified_matches} geometrically "
