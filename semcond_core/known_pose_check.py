@@ -45,7 +45,7 @@ log = logging.getLogger(__name__)
 class KnownPoseCheckConfig:
     """``max_pairs``: pairs estimated without the poses, spread evenly over those with ``min_verified_matches``
     matches; each costs one essential-matrix RANSAC of at most ``max_trials`` (real pairs stop far earlier; on
-    ngp-kangaroo's 105 pairs 6.5 s against 39 s for verification's E + F + H at 10 000), and a pair that contradicts
+    ngp-kangaroo's 105 pairs 6.5 s against 39 s for verification's E + F + H at 10 000, timed by hand), and a pair that contradicts
     the poses two chance shuffles more; ``rule``: contradiction threshold and warning fraction."""
 
     enabled: bool = True

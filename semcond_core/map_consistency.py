@@ -241,6 +241,11 @@ def leave_one_out(rec, image_ids: tuple[int, ...], point_ids: np.ndarray, xyz: n
 WARN_FLOOR_DEG = 0.5
 
 
+def floor_warns(summary: dict) -> bool:
+    """Whether a :meth:`MapConsistency.summary` floor is above :data:`WARN_FLOOR_DEG`."""
+    return bool(summary["floor_rotation_deg"] > WARN_FLOOR_DEG)
+
+
 def describe(summary: dict) -> str:
     """One line for ``map build`` / ``map align --refine`` / the node (``summary``: :meth:`MapConsistency.summary`)."""
     if not summary["images_checked"]:
@@ -250,7 +255,7 @@ def describe(summary: dict) -> str:
     line = (f"map consistency: {summary['images_checked']} map images left out agree with their poses to "
             f"{summary['rotation_deg_median']:.3f} deg and {100 * summary['position_per_depth_median']:.2f} % of "
             f"their depth (median); beyond their own uncertainty {floor:.3f} deg")
-    if floor > WARN_FLOOR_DEG:
+    if floor_warns(summary):
         line += (f" -- above {WARN_FLOOR_DEG} deg: THE POSES DISAGREE WITH THE IMAGES (check the poses' clock, "
                  "--pose-time-offset, the camera mount, --body-from-camera, and the calibration); every published "
                  "covariance carries it")
@@ -264,7 +269,7 @@ def check_map(map_dir, config: ConsistencyConfig = ConsistencyConfig()) -> dict:
 
     with MapBundle.load(map_dir) as bundle:
         summary = bundle.consistency(config).summary()
-    line = describe(summary)
-    if summary["floor_rotation_deg"] > WARN_FLOOR_DEG:
+    line, warn = describe(summary), floor_warns(summary)
+    if warn:
         log.warning("map %s: %s", map_dir, line)
-    return {**summary, "line": line, "warn": bool(summary["floor_rotation_deg"] > WARN_FLOOR_DEG)}
+    return {**summary, "line": line, "warn": warn}

@@ -221,7 +221,7 @@ def _map_consistency(localizer: Any) -> dict:
     if not getattr(vcfg, "enabled", False) or getattr(vcfg, "consistency", None) is None or \
             not hasattr(bundle, "consistency"):
         return {}
-    from semcond_core.map_consistency import WARN_FLOOR_DEG, describe
+    from semcond_core.map_consistency import describe, floor_warns
 
     s = bundle.consistency(vcfg.consistency).summary()
     median = s["rotation_deg_median"]
@@ -230,7 +230,7 @@ def _map_consistency(localizer: Any) -> dict:
             "covariance_floor_deg": f"{s['floor_rotation_deg']:.3f}",
             "line": describe(s) + ("; the published covariance carries it as a floor" if s["images_checked"] else
                                    "; the published covariance has no map floor"),
-            "warn": bool(s["floor_rotation_deg"] > WARN_FLOOR_DEG)}
+            "warn": floor_warns(s)}
 
 
 def _map_frame(localizer: Any) -> str:

@@ -240,15 +240,22 @@ def stamp_name(ns: int) -> str:
     return f"{ns // 1_000_000_000}.{ns % 1_000_000_000:09d}"
 
 
-def pose_from_ros(pose_msg: Any) -> Pose:
-    """``geometry_msgs/Pose`` of the camera in the map (world_from_camera) → ``cam_from_world``."""
-    p, q = pose_msg.position, pose_msg.orientation
-    qv = np.array([q.w, q.x, q.y, q.z], dtype=np.float64)
+def parent_from_child(position: Any, orientation: Any) -> Pose:
+    """A ``geometry_msgs`` point/vector + quaternion (the child in the parent: a Pose, a Transform) → ``parent_from_child``;
+    a zero or non-finite quaternion or a non-finite position raises :class:`ConversionError`."""
+    qv = np.array([orientation.w, orientation.x, orientation.y, orientation.z], dtype=np.float64)
     n = float(np.linalg.norm(qv))
     if not np.isfinite(n) or n < 1e-6:
         raise ConversionError("pose", "pose orientation is not a valid quaternion")
-    world_from_cam = Pose.from_qt(qv / n, [p.x, p.y, p.z])
-    return world_from_cam.inverse()
+    t = np.array([position.x, position.y, position.z], dtype=np.float64)
+    if not np.all(np.isfinite(t)):
+        raise ConversionError("pose", "pose position is not finite")
+    return Pose.from_qt(qv / n, t)
+
+
+def pose_from_ros(pose_msg: Any) -> Pose:
+    """``geometry_msgs/Pose`` of the camera in the map (world_from_camera) → ``cam_from_world``."""
+    return parent_from_child(pose_msg.position, pose_msg.orientation).inverse()
 
 
 def pose_to_ros_fields(pose: Pose) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
@@ -406,6 +413,8 @@ def load_bag(path: str, frames: str = "all", poses: "BagPoseSource | None" = Non
         topics = find_topics(reader)
         require_image_topic(bag, topics)
         ts_store = typestore()
+        has_info = any(c.topic == topics.camera_info and c.msgcount for c in reader.connections)
+        seen_info = False
         gt_topic = topics.ground_truth if poses is None else None
         wanted = [t for t in (topics.image, topics.camera_info, gt_topic) if t]
         gt: dict[int, Pose] = {}
@@ -421,6 +430,7 @@ def load_bag(path: str, frames: str = "all", poses: "BagPoseSource | None" = Non
                 raise DatasetError(f"bag {bag}: cannot decode a {msgtype} message on {topic}: {err}") from None
             try:
                 if topic == topics.camera_info:
+                    seen_info = True
                     try:
                         camera = camera_from_info(msg)
                     except ConversionError as err:
@@ -431,6 +441,9 @@ def load_bag(path: str, frames: str = "all", poses: "BagPoseSource | None" = Non
                 elif topic == gt_topic:
                     gt[stamp_to_ns(msg.header.stamp)] = pose_from_ros(msg.pose)
                 else:
+                    if has_info and not seen_info:
+                        skipped += 1
+                        continue
                     img = decode_image_message(msgtype, msg)
                     ns = stamp_to_ns(msg.header.stamp)
                     cam = camera
@@ -443,9 +456,6 @@ def load_bag(path: str, frames: str = "all", poses: "BagPoseSource | None" = Non
                     pending.append((ns, cam, out, str(msg.header.frame_id)))
             except ConversionError as err:
                 raise DatasetError(f"bag {bag}: {topic}: {err}") from None
-        if any(cam is not None for _, cam, _, _ in pending):   # calibrated: images before the first CameraInfo go
-            skipped = sum(cam is None for _, cam, _, _ in pending)
-            pending = [e for e in pending if e[1] is not None]
         if skipped:
             log.warning("bag %s: %d images before the first camera_info were skipped", bag, skipped)
         if poses is not None:

@@ -87,14 +87,13 @@ def pose_source_from_args(args: Any) -> BagPoseSource | None:
 
 
 def _parent_from_child(position: Any, orientation: Any, what: str) -> Pose:
-    q = np.array([orientation.w, orientation.x, orientation.y, orientation.z], np.float64)
-    n = float(np.linalg.norm(q))
-    if not np.isfinite(n) or n < 1e-6:
-        raise DatasetError(f"{what}: orientation is not a valid quaternion")
-    t = np.array([position.x, position.y, position.z], np.float64)
-    if not np.all(np.isfinite(t)):
-        raise DatasetError(f"{what}: position is not finite")
-    return Pose.from_qt(q / n, t)
+    """:func:`~.bag.parent_from_child`, its error naming the message (``what``) as a :class:`DatasetError`."""
+    from .bag import ConversionError, parent_from_child
+
+    try:
+        return parent_from_child(position, orientation)
+    except ConversionError as err:
+        raise DatasetError(f"{what}: {err}") from None
 
 
 def _geometry(msg: Any, msgtype: str) -> tuple[Any, Any]:
